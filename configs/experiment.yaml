@@ -1,0 +1,27 @@
+# The chapter's experiment (§4.1).  Units: m, s, rad.
+# ERRATA.md §4: v_r and v_t are in m/s (the chapter prints m/s^2).
+waypoints:                      # start, corner 1, corner 2, end (m)
+  - [0.35, 0.0, 0.10]
+  - [0.41, 0.1, 0.15]
+  - [0.28, -0.1, 0.30]
+  - [0.35, 0.0, 0.35]
+rated_velocity: 0.15            # v_r (m/s)
+corner_velocity: 0.02           # v_t (m/s), one value for every corner
+max_joint_acceleration: 0.72    # rad/s^2, every joint
+tolerance: 1.0e-3               # rho (m)
+servo:
+  kp: 15.0                      # 1/s
+  kv: 15.0                      # 1/s
+poles:                          # compensator poles (1/s)
+  mu1: -60.0
+  mu2: -60.0
+  gamma: -200.0
+sample_time: 1.0e-3             # s
+# Fraction of rho left to the servo's own tracking error: arcs use rho * (1 - margin).
+tolerance_margin: 0.2
+# Conventional baseline of §4.1: uniform speed along the sharp polyline (m/s).
+conventional_velocity: 0.05
+# Fractions of the joint acceleration limit and of v_r the planner leaves free for the
+# compensated servo's transient (T(s) overshoots, ERRATA §2; held taught data adds ripple).
+accel_margin: 0.1
+velocity_margin: 0.01

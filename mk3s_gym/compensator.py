@@ -1,0 +1,152 @@
+"""The feed-forward delay compensator (chapter eq. 16, read as ERRATA.md §2).
+
+ERRATA §2: eq. (16) prints a leading minus sign (DC gain -1); we drop it.
+The compensator then factors exactly as ``C(s) = G(s)^-1 T(s)`` with
+
+* ``G(s) = Kp Kv / (s^2 + Kv s + Kp Kv)``, the servo's linear part (eq. 4,
+  ERRATA §1, not eq. 3's ``2 Kv``);
+* ``T(s) = (Q s - mu1 mu2 gamma) / ((s - mu1)(s - mu2)(s - gamma))`` with
+  ``Q = (Kv + gamma)(mu1 + mu2) + Kv^2 + mu1 mu2 + Kv gamma``; T(0) = 1.
+
+So the compensated servo C G is T, independent of Kp and Kv.  The filter is
+discretised at the sample time and run causally over each joint's
+realizable trajectory, starting in steady state at the start position.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import control
+import numpy as np
+import scipy.signal
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+DiscretisationMethod = Literal["zoh", "foh", "tustin"]
+
+
+@dataclass(frozen=True)
+class Poles:
+    """Compensator poles (1/s): regulator poles mu1, mu2 and observer pole gamma.
+
+    All three must be real and negative; repeated values are allowed (the
+    transfer function is built from the polynomial ``(s-mu1)(s-mu2)(s-gamma)``,
+    so a double or triple pole needs no special case).
+    """
+
+    mu1: float = -60.0
+    mu2: float = -60.0
+    gamma: float = -200.0
+
+    def __post_init__(self) -> None:
+        for name in ("mu1", "mu2", "gamma"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)):
+                raise ValueError(f"pole {name} = {v!r} must be a real number (1/s)")
+            if not math.isfinite(v) or v >= 0.0:
+                raise ValueError(f"pole {name} = {v!r} 1/s must be real, finite and negative")
+
+    def as_tuple(self) -> tuple[float, float, float]:
+        return (float(self.mu1), float(self.mu2), float(self.gamma))
+
+
+def q_coefficient(kv: float, poles: Poles) -> float:
+    """``Q = (Kv + gamma)(mu1 + mu2) + Kv^2 + mu1 mu2 + Kv gamma`` (ERRATA §2)."""
+    m1, m2, g = poles.as_tuple()
+    return (kv + g) * (m1 + m2) + kv * kv + m1 * m2 + kv * g
+
+
+def chapter_coefficients(kp: float, kv: float, poles: Poles) -> tuple[float, float, float, float]:
+    """``(a0, a1, a2, a3)`` of eq. (16), as printed (without the sign error)."""
+    m1, m2, g = poles.as_tuple()
+    Q = q_coefficient(kv, poles)
+    a0 = -m1 * m2 * g
+    a1 = Q - m1 * m2 * g / kp
+    a2 = Q / kp - m1 * m2 * g / (kp * kv)
+    a3 = Q / (kp * kv)
+    return a0, a1, a2, a3
+
+
+def _den(poles: Poles) -> FloatArray:
+    return np.real(np.poly(poles.as_tuple()))
+
+
+def closed_loop_tf(kv: float, poles: Poles) -> Any:
+    """``T(s)``, the compensated servo's transfer function (python-control)."""
+    m1, m2, g = poles.as_tuple()
+    return control.tf([q_coefficient(kv, poles), -m1 * m2 * g], _den(poles))
+
+
+def compensator_tf(kp: float, kv: float, poles: Poles) -> Any:
+    """``C(s) = G(s)^-1 T(s)`` as a python-control transfer function.
+
+    Its numerator is ``(a3 s^3 + a2 s^2 + a1 s + a0)`` of eq. (16); the product
+    is formed exactly rather than by cancelling G's poles numerically.
+    """
+    a0, a1, a2, a3 = chapter_coefficients(kp, kv, poles)
+    return control.tf([a3, a2, a1, a0], _den(poles))
+
+
+@dataclass(frozen=True)
+class DiscreteCompensator:
+    """Per-joint discrete filters ``u = C_d(z) q_ref``.
+
+    Attributes
+    ----------
+    num, den : ndarray, shape (3, 4)
+        Filter coefficients in powers of z^-1, one row per joint.
+    ts : float
+        Sample time (s).
+    poles : Poles
+    method : str
+        Discretisation method passed to ``control.sample_system``.
+    """
+
+    num: FloatArray
+    den: FloatArray
+    ts: float
+    poles: Poles
+    method: str
+
+    def apply(self, q_ref: FloatArray) -> FloatArray:
+        """Taught data from the realizable trajectory.
+
+        Parameters
+        ----------
+        q_ref : ndarray, shape (N, 3)
+            Realizable joint trajectory (rad) sampled at ``ts``.
+
+        Returns
+        -------
+        u : ndarray, shape (N, 3)
+            Taught data (rad).  The filter starts in steady state at
+            ``q_ref[0]`` (C has unit DC gain), so it adds no start-up transient.
+        """
+        q_ref = np.asarray(q_ref, dtype=float)
+        u = np.empty_like(q_ref)
+        for j in range(3):
+            zi = scipy.signal.lfilter_zi(self.num[j], self.den[j]) * q_ref[0, j]
+            u[:, j], _ = scipy.signal.lfilter(self.num[j], self.den[j], q_ref[:, j], zi=zi)
+        return u
+
+
+def design(
+    kp: tuple[float, float, float],
+    kv: tuple[float, float, float],
+    poles: Poles,
+    ts: float,
+    method: DiscretisationMethod = "tustin",
+) -> DiscreteCompensator:
+    """Build C(s) per joint with python-control and discretise it at ``ts``."""
+    num, den = np.empty((3, 4)), np.empty((3, 4))
+    for j in range(3):
+        cd = control.sample_system(compensator_tf(kp[j], kv[j], poles), ts, method=method)
+        n = np.atleast_1d(np.squeeze(cd.num[0][0]))
+        d = np.atleast_1d(np.squeeze(cd.den[0][0]))
+        num[j] = np.pad(n, (4 - n.size, 0)) / d[0]
+        den[j] = d / d[0]
+    return DiscreteCompensator(num, den, ts, poles, method)

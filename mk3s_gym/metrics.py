@@ -1,0 +1,141 @@
+"""Performance metrics of one executed trajectory (chapter §2.3, constraints 5-7)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+#: Relative slack on the rated velocity before constraint (6) counts as broken.
+SPEED_RTOL = 1e-6
+
+
+@numba.njit(cache=True)
+def polyline_distance(p: FloatArray, waypoints: FloatArray) -> FloatArray:
+    """Distance (m) of each point ``p`` (N, 3) to the polyline ``waypoints`` (n, 3)."""
+    n = p.shape[0]
+    m = waypoints.shape[0] - 1
+    out = np.empty(n)
+    for k in range(n):
+        best = math.inf
+        for i in range(m):
+            a0, a1, a2 = waypoints[i, 0], waypoints[i, 1], waypoints[i, 2]
+            d0, d1, d2 = waypoints[i + 1, 0] - a0, waypoints[i + 1, 1] - a1, waypoints[i + 1, 2] - a2
+            w0, w1, w2 = p[k, 0] - a0, p[k, 1] - a1, p[k, 2] - a2
+            dd = d0 * d0 + d1 * d1 + d2 * d2
+            s = (w0 * d0 + w1 * d1 + w2 * d2) / dd
+            s = min(1.0, max(0.0, s))
+            e0, e1, e2 = w0 - s * d0, w1 - s * d1, w2 - s * d2
+            dist = e0 * e0 + e1 * e1 + e2 * e2
+            if dist < best:
+                best = dist
+        out[k] = math.sqrt(best)
+    return out
+
+
+@dataclass(frozen=True)
+class Metrics:
+    """Scores of one run.  Units in the names.
+
+    Attributes
+    ----------
+    cycle_time_s : float
+        Time (s) after which the simulated end-effector stays within the
+        tolerance of the final waypoint.
+    planned_duration_s : float
+        Duration (s) of the taught trajectory.
+    max_contour_error_m, rms_contour_error_m : float
+        Distance of the simulated end-effector from the objective polyline (m).
+    max_tracking_error_m : float
+        Distance from the reference (realizable) end-effector position (m).
+    max_speed_mps : float
+        Peak simulated end-effector speed (m/s).
+    max_joint_accel_radps2, max_command_accel_radps2 : list of float
+        Per joint, peak |actual| and |commanded| acceleration (rad/s^2).
+    saturated_fraction : float
+        Fraction of samples with a saturated joint.
+    satisfies : dict
+        ``acceleration`` (5): no saturation; ``velocity`` (6): speed within
+        ``v_r (1 + 1e-6)``; ``tolerance`` (7): max contour error <= rho.
+    """
+
+    cycle_time_s: float
+    planned_duration_s: float
+    max_contour_error_m: float
+    rms_contour_error_m: float
+    max_tracking_error_m: float
+    max_speed_mps: float
+    max_joint_accel_radps2: list[float]
+    max_command_accel_radps2: list[float]
+    saturated_fraction: float
+    satisfies: dict[str, bool]
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def compute_metrics(
+    t: FloatArray,
+    p: FloatArray,
+    v: FloatArray,
+    p_ref: FloatArray,
+    thdd: FloatArray,
+    z: FloatArray,
+    saturated: NDArray[np.bool_],
+    waypoints: FloatArray,
+    planned_duration: float,
+    rated_velocity: float,
+    tolerance: float,
+) -> Metrics:
+    """Score a simulated run.
+
+    Parameters
+    ----------
+    t : ndarray, shape (N,)
+        Sample times (s).
+    p, v : ndarray, shape (N, 3)
+        Simulated end-effector position (m) and velocity (m/s).
+    p_ref : ndarray, shape (N, 3)
+        Reference end-effector position (m).
+    thdd, z : ndarray, shape (N, 3)
+        Actual and commanded joint accelerations (rad/s^2).
+    saturated : ndarray of bool, shape (N,)
+    waypoints : ndarray, shape (n, 3)
+        The objective polyline (m).
+    """
+    e = polyline_distance(np.ascontiguousarray(p), np.ascontiguousarray(waypoints))
+    d_end = p - waypoints[-1]
+    outside = np.flatnonzero(np.einsum("ni,ni->n", d_end, d_end) > tolerance * tolerance)
+    if outside.size == 0:
+        cycle = float(t[0])
+    elif outside[-1] + 1 < t.size:
+        cycle = float(t[outside[-1] + 1])
+    else:
+        cycle = math.inf  # never settled within the simulated time
+    dp = p - p_ref
+    speed = np.sqrt(np.einsum("ni,ni->n", v, v))
+    sat_frac = float(np.count_nonzero(saturated)) / saturated.size
+    max_e = float(e.max())
+    max_v = float(speed.max())
+    return Metrics(
+        cycle_time_s=cycle,
+        planned_duration_s=float(planned_duration),
+        max_contour_error_m=max_e,
+        rms_contour_error_m=float(np.sqrt(np.mean(e * e))),
+        max_tracking_error_m=float(np.sqrt(np.einsum("ni,ni->n", dp, dp).max())),
+        max_speed_mps=max_v,
+        max_joint_accel_radps2=[float(x) for x in np.abs(thdd).max(axis=0)],
+        max_command_accel_radps2=[float(x) for x in np.abs(z).max(axis=0)],
+        saturated_fraction=sat_frac,
+        satisfies={
+            "acceleration": sat_frac == 0.0,
+            "velocity": max_v <= rated_velocity * (1.0 + SPEED_RTOL),
+            "tolerance": max_e <= tolerance,
+        },
+    )

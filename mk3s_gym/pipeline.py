@@ -1,0 +1,211 @@
+"""End-to-end runs: plan, compensate, simulate the saturating servo, score.
+
+Methods of the chapter's experiment (§4.1):
+
+``conventional``
+    Uniform speed (0.05 m/s) along the sharp polyline, through IK, with no
+    compensator.
+``proposed``
+    Planner plus compensator at the chapter's settings (v_t = 0.02 m/s).
+``proposed_uncompensated``
+    The same realizable trajectory sent to the servo as taught data directly.
+``proposed_safe``
+    ``proposed`` with each corner's v_t lowered to its kinematic limit where
+    the requested value exceeds it (ERRATA §5).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from . import _kin
+from .compensator import DiscreteCompensator, DiscretisationMethod, Poles, design
+from .config import Task
+from .metrics import Metrics, compute_metrics
+from .planner import (
+    COLLINEAR_TURN_RAD,
+    RealizableTrajectory,
+    corner_geometry,
+    corner_speed_limit,
+    interior_angle,
+    joint_motion,
+    plan,
+)
+from .servo import ServoResponse, simulate
+
+FloatArray = NDArray[np.float64]
+
+#: Simulated time (s) after the taught data ends, so the servo can settle.
+SETTLE_TIME_S = 1.0
+
+METHODS = ("conventional", "proposed", "proposed_uncompensated", "proposed_safe")
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """One executed trajectory.  Arrays have N rows, sampled every ``ts``.
+
+    Attributes
+    ----------
+    name : str
+    t : ndarray, shape (N,)
+        Time (s).
+    q_ref : ndarray, shape (N, 3)
+        Reference joint trajectory (rad): realizable, or the conventional one.
+    u : ndarray, shape (N, 3)
+        Taught data sent to the servo (rad).
+    p_ref : ndarray, shape (N, 3)
+        Reference end-effector position (m).
+    response : ServoResponse
+        Simulated joints.
+    p, v : ndarray, shape (N, 3)
+        Simulated end-effector position (m) and velocity (m/s).
+    metrics : Metrics
+    corner_velocity : tuple of float
+        v_t (m/s) requested per interior waypoint (empty for conventional).
+    trajectory : RealizableTrajectory or None
+    """
+
+    name: str
+    t: FloatArray
+    q_ref: FloatArray
+    u: FloatArray
+    p_ref: FloatArray
+    response: ServoResponse
+    p: FloatArray
+    v: FloatArray
+    metrics: Metrics
+    corner_velocity: tuple[float, ...]
+    trajectory: RealizableTrajectory | None
+
+
+def _execute(
+    name: str,
+    task: Task,
+    t: FloatArray,
+    q_ref: FloatArray,
+    p_ref: FloatArray,
+    u: FloatArray,
+    duration: float,
+    corner_velocity: tuple[float, ...],
+    trajectory: RealizableTrajectory | None,
+) -> RunResult:
+    resp = simulate(u, task.servo, th0=q_ref[0])
+    p, v = _kin.fk_velocity(resp.th, resp.thd, np.asarray(task.arm.links, dtype=float))
+    m = compute_metrics(
+        t, p, v, p_ref, resp.thdd, resp.z, resp.saturated, task.waypoints, duration,
+        task.rated_velocity, task.tolerance,
+    )  # fmt: skip
+    return RunResult(name, t, q_ref, u, p_ref, resp, p, v, m, corner_velocity, trajectory)
+
+
+def _grid(duration: float, ts: float) -> FloatArray:
+    return np.arange(int(math.ceil((duration + SETTLE_TIME_S) / ts)) + 1) * ts
+
+
+def run_proposed(
+    task: Task,
+    corner_velocity: tuple[float, ...] | None = None,
+    compensate: bool = True,
+    compensator: DiscreteCompensator | None = None,
+    poles: Poles | None = None,
+    name: str = "proposed",
+    method: DiscretisationMethod = "tustin",
+) -> RunResult:
+    """Plan the realizable trajectory, compensate it and simulate the servo.
+
+    Parameters
+    ----------
+    task : Task
+    corner_velocity : tuple of float, optional
+        v_t per interior waypoint (m/s); default ``task.corner_velocity``.
+    compensate : bool
+        False sends the realizable trajectory itself as taught data.
+    compensator : DiscreteCompensator, optional
+        A pre-designed filter (saves the python-control design, ~1 ms).
+    poles : Poles, optional
+        Default ``task.poles``.
+    """
+    vt = task.corner_velocity if corner_velocity is None else tuple(corner_velocity)
+    traj = plan(task.planner_input(vt))
+    t = _grid(traj.duration, task.servo.ts)
+    s = traj.sample(t)
+    if compensate:
+        comp = compensator or design(task.servo.kp, task.servo.kv, poles or task.poles, task.servo.ts, method)
+        u = comp.apply(s.q)
+    else:
+        u = s.q
+    return _execute(name, task, t, s.q, s.p, u, traj.duration, vt, traj)
+
+
+def conventional_reference(task: Task, speed: float | None = None) -> tuple[FloatArray, FloatArray, FloatArray, float]:
+    """Uniform-speed motion along the sharp polyline (chapter §4.1).
+
+    Returns
+    -------
+    t : ndarray, shape (N,)
+        Time (s), including the settling tail.
+    q : ndarray, shape (N, 3)
+        Joint angles (rad) by IK.
+    p : ndarray, shape (N, 3)
+        Positions (m).
+    duration : float
+        Path length / speed (s).
+    """
+    v = task.conventional_velocity if speed is None else speed
+    wp = task.waypoints
+    seg = np.linalg.norm(np.diff(wp, axis=0), axis=1)
+    cum = np.concatenate(([0.0], np.cumsum(seg)))
+    duration = float(cum[-1] / v)
+    t = _grid(duration, task.servo.ts)
+    s = np.minimum(v * t, cum[-1])
+    i = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(seg) - 1)
+    frac = ((s - cum[i]) / seg[i])[:, None]
+    p = wp[i] + frac * (wp[i + 1] - wp[i])
+    q, _, _ = joint_motion(p, np.zeros_like(p), np.zeros_like(p), task.arm)
+    return t, q, p, duration
+
+
+def run_conventional(task: Task, speed: float | None = None) -> RunResult:
+    """The conventional baseline: no rounding, no compensator, taught data = IK of the path."""
+    t, q, p, duration = conventional_reference(task, speed)
+    return _execute("conventional", task, t, q, p, q, duration, (), None)
+
+
+def kinematic_corner_limits(task: Task) -> list[float]:
+    """Kinematic corner limit v_max (m/s) for each interior waypoint (inf where collinear).
+
+    The largest constant arc speed that keeps every joint within its planning
+    acceleration limit (``task.planning_accel_limit``) on the arc the planner
+    builds (ERRATA §5).
+    """
+    wp = task.waypoints
+    rho_c = task.tolerance * (1.0 - task.tolerance_margin)
+    out = []
+    for i in range(1, len(wp) - 1):
+        if math.pi - interior_angle(wp[i - 1], wp[i], wp[i + 1]) < COLLINEAR_TURN_RAD:
+            out.append(math.inf)
+            continue
+        g = corner_geometry(wp[i - 1], wp[i], wp[i + 1], rho_c, i)
+        out.append(corner_speed_limit(g, task.planning_accel_limit, task.arm).v_max)
+    return out
+
+
+def safe_corner_velocity(task: Task) -> tuple[float, ...]:
+    """Each corner's v_t, lowered to its kinematic limit where it exceeds it (m/s)."""
+    return tuple(min(v, lim) for v, lim in zip(task.corner_velocity, kinematic_corner_limits(task)))
+
+
+def reproduce(task: Task) -> dict[str, RunResult]:
+    """The chapter's experiment: all four methods on ``task``."""
+    comp = design(task.servo.kp, task.servo.kv, task.poles, task.servo.ts)
+    return {
+        "conventional": run_conventional(task),
+        "proposed": run_proposed(task, compensator=comp),
+        "proposed_uncompensated": run_proposed(task, compensate=False, name="proposed_uncompensated"),
+        "proposed_safe": run_proposed(task, safe_corner_velocity(task), compensator=comp, name="proposed_safe"),
+    }

@@ -1,0 +1,802 @@
+"""The realizable-trajectory planner (chapter §3, with ERRATA.md §3-§4).
+
+A polyline of waypoints goes in (:class:`PlannerInput`); a
+:class:`RealizableTrajectory` comes out, with ``.duration`` (s) and
+``sample(t)`` returning joint positions, velocities and accelerations.
+
+* Corners are circular arcs tangent to both legs with radius
+  ``rho_c / (1 - sin(beta/2))`` (ERRATA §3: the chapter's eq. (8) radius
+  ``2 rho / (1 - sin(beta/2))`` puts the arc 2 rho from the legs, breaking the
+  tolerance by a factor of two; it is kept as ``radius_rule="chapter"`` for
+  comparison only).  ``rho_c = rho * (1 - tolerance_margin)`` leaves part of
+  the tube to the servo's own tracking error.  Arcs are run at constant speed
+  with the sample-count rounding of eq. (9).
+* Straight lines have a forward piece (eqs. 10-14 from the line's start), a
+  middle piece at the rated velocity in Cartesian space (eq. 15 with the
+  missing ``t`` restored, ERRATA §4) and a reverse piece (eqs. 10-14 run
+  backwards from the line's end).  The via-point interval time is the
+  smallest time at which *every* joint stays within its limit, not eq. (11)'s
+  max of per-joint accelerating times (ERRATA §4: eq. 12 can otherwise put a
+  decelerating joint above its limit).  Short lines take the lower of the
+  forward and reverse profiles.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numba
+import numpy as np
+import scipy.optimize
+from numpy.typing import NDArray
+
+from . import _kin
+from .arm import ArmParams, ik, jacobian, jdot_qd, solve3
+
+FloatArray = NDArray[np.float64]
+
+#: Turning angles (pi - beta, rad) below this are collinear: passed straight through.
+COLLINEAR_TURN_RAD = 1e-7
+#: Interior angles (rad) below this are reversals and rejected (1 degree).
+MIN_INTERIOR_ANGLE_RAD = math.radians(1.0)
+#: Waypoints closer than this (m) count as repeated.
+MIN_SEGMENT_M = 1e-9
+
+RadiusRule = Literal["errata", "chapter"]
+
+
+@dataclass(frozen=True)
+class PlannerInput:
+    """Everything the planner needs.
+
+    Attributes
+    ----------
+    waypoints : ndarray, shape (n, 3)
+        Objective polyline (m), n >= 2.
+    rated_velocity : float
+        Rated Cartesian velocity v_r on straight lines (m/s).
+    corner_velocity : tuple of float
+        Tangential velocity v_t (m/s) for each interior waypoint (n - 2
+        values).  The value of a collinear waypoint is unused.
+    accel_limit : tuple of float
+        Joint acceleration limits (rad/s^2), shape (3,).
+    tolerance : float
+        Trajectory error tolerance rho (m).
+    ts : float
+        Sample time (s).
+    arm : ArmParams
+    tolerance_margin : float
+        Fraction of rho kept free for the servo's tracking error; the arcs
+        use ``rho_c = rho * (1 - tolerance_margin)``.
+    radius_rule : {"errata", "chapter"}
+        ``"errata"``: ``r = rho_c/(1 - sin(beta/2))`` (default).
+        ``"chapter"``: eq. (8), ``r = 2 rho/(1 - sin(beta/2))``, which leaves the
+        tube; for comparison only.
+    via_spacing : float
+        Distance (m) between the via points of eqs. (10)-(14).
+    """
+
+    waypoints: FloatArray
+    rated_velocity: float
+    corner_velocity: tuple[float, ...]
+    accel_limit: tuple[float, float, float]
+    tolerance: float
+    ts: float = 1.0e-3
+    arm: ArmParams = field(default_factory=ArmParams)
+    tolerance_margin: float = 0.2
+    radius_rule: RadiusRule = "errata"
+    via_spacing: float = 5.0e-4
+
+    def __post_init__(self) -> None:
+        wp = np.asarray(self.waypoints, dtype=float)
+        if wp.ndim != 2 or wp.shape[1] != 3 or wp.shape[0] < 2:
+            raise ValueError(f"waypoints must have shape (n, 3) with n >= 2 (m), got {wp.shape}")
+        if not np.all(np.isfinite(wp)):
+            raise ValueError("waypoints contain NaN or infinite values")
+        object.__setattr__(self, "waypoints", wp)
+        _positive("rated_velocity", self.rated_velocity, "m/s")
+        _positive("tolerance", self.tolerance, "m")
+        _positive("ts", self.ts, "s")
+        _positive("via_spacing", self.via_spacing, "m")
+        vt = tuple(float(v) for v in self.corner_velocity)
+        if len(vt) != wp.shape[0] - 2:
+            raise ValueError(
+                f"corner_velocity has {len(vt)} values but the path has {wp.shape[0] - 2} "
+                "interior waypoints (corners); give one per corner"
+            )
+        for k, v in enumerate(vt):
+            _positive(f"corner_velocity[{k}]", v, "m/s")
+            if v > self.rated_velocity:
+                raise ValueError(
+                    f"corner_velocity[{k}] = {v!r} m/s exceeds the rated velocity "
+                    f"{self.rated_velocity!r} m/s; it must lie in (0, v_r]"
+                )
+        object.__setattr__(self, "corner_velocity", vt)
+        if len(self.accel_limit) != 3:
+            raise ValueError(f"accel_limit must hold 3 values (rad/s^2), got {self.accel_limit!r}")
+        for j, a in enumerate(self.accel_limit):
+            _positive(f"accel_limit[{j}]", a, "rad/s^2")
+        object.__setattr__(self, "accel_limit", tuple(float(a) for a in self.accel_limit))
+        if not (0.0 <= self.tolerance_margin < 1.0):
+            raise ValueError(f"tolerance_margin = {self.tolerance_margin!r} must lie in [0, 1)")
+        if self.radius_rule not in ("errata", "chapter"):
+            raise ValueError(f"radius_rule = {self.radius_rule!r}; valid: 'errata', 'chapter'")
+
+
+def _positive(name: str, v: float, unit: str) -> None:
+    if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)):
+        raise ValueError(f"{name} = {v!r} must be a number ({unit})")
+    if not math.isfinite(v) or v <= 0.0:
+        raise ValueError(f"{name} = {v!r} {unit} must be a positive finite number")
+
+
+# --------------------------------------------------------------------------- corners
+
+
+@dataclass(frozen=True)
+class CornerGeometry:
+    """A rounded corner: arc tangent to both legs at waypoint ``index``.
+
+    Attributes
+    ----------
+    index : int
+        Index of the corner's waypoint in the polyline.
+    vertex : ndarray, shape (3,)
+        The sharp corner B (m).
+    beta : float
+        Interior angle (rad); pi is straight, 0 a reversal.
+    radius : float
+        Arc radius r (m).
+    tangent_length : float
+        Distance (m) from the vertex to each tangent point, ``r / tan(beta/2)``.
+    center, e1, e2 : ndarray, shape (3,)
+        Arc centre (m) and the in-plane unit vectors: the arc is
+        ``center + r (cos(phi) e1 + sin(phi) e2)`` for phi in [0, angle].
+    angle : float
+        Swept angle ``pi - beta`` (rad).
+    """
+
+    index: int
+    vertex: FloatArray
+    beta: float
+    radius: float
+    tangent_length: float
+    center: FloatArray
+    e1: FloatArray
+    e2: FloatArray
+    angle: float
+
+    @property
+    def start(self) -> FloatArray:
+        return self.center + self.radius * self.e1
+
+    @property
+    def end(self) -> FloatArray:
+        return self.point(self.angle)
+
+    @property
+    def length(self) -> float:
+        return self.radius * self.angle
+
+    def point(self, phi: FloatArray | float) -> FloatArray:
+        phi = np.asarray(phi, dtype=float)[..., None]
+        return self.center + self.radius * (np.cos(phi) * self.e1 + np.sin(phi) * self.e2)
+
+    def tangent(self, phi: FloatArray | float) -> FloatArray:
+        phi = np.asarray(phi, dtype=float)[..., None]
+        return -np.sin(phi) * self.e1 + np.cos(phi) * self.e2
+
+
+def interior_angle(a: FloatArray, b: FloatArray, c: FloatArray) -> float:
+    """Interior angle ABC (rad) at b: pi for a straight line, 0 for a reversal."""
+    u, w = a - b, c - b
+    cosb = float(np.dot(u, w) / (np.linalg.norm(u) * np.linalg.norm(w)))
+    return math.acos(min(1.0, max(-1.0, cosb)))
+
+
+def corner_geometry(
+    a: FloatArray, b: FloatArray, c: FloatArray, rho: float, index: int, rule: RadiusRule = "errata"
+) -> CornerGeometry:
+    """Arc tangent to legs AB and BC at corner B.
+
+    ``rho`` is the clearance the arc midpoint keeps from the legs (m) for the
+    errata rule; the chapter rule uses ``2 rho`` (ERRATA §3).
+    """
+    beta = interior_angle(a, b, c)
+    half = 0.5 * beta
+    k = 1.0 if rule == "errata" else 2.0
+    r = k * rho / (1.0 - math.sin(half))
+    ua = (a - b) / np.linalg.norm(a - b)
+    uc = (c - b) / np.linalg.norm(c - b)
+    bis = ua + uc
+    bis /= np.linalg.norm(bis)
+    center = b + bis * (r / math.sin(half))
+    tl = r / math.tan(half)
+    start = b + ua * tl
+    e1 = (start - center) / r
+    e2 = -ua
+    return CornerGeometry(index, b.copy(), beta, r, tl, center, e1, e2, math.pi - beta)
+
+
+def arc_accel_coefficients(geom: CornerGeometry, phi: FloatArray, arm: ArmParams) -> FloatArray:
+    """Joint accelerations per unit squared speed on an arc, ``c(phi)``.
+
+    At constant speed v the joint accelerations on the arc are ``v^2 c(phi)``
+    with ``c = J^-1 (n / r - Jdot(q, q') q')`` and ``q' = J^-1 t`` (ERRATA §5).
+
+    Returns
+    -------
+    ndarray, shape (len(phi), 3)
+        In rad/m^2, i.e. (rad/s^2) / (m/s)^2.
+    """
+    phi = np.asarray(phi, dtype=float)
+    p = geom.point(phi)
+    q = ik(p, arm)
+    J = jacobian(q, arm)
+    q1 = solve3(J, geom.tangent(phi))
+    normal = (geom.center - p) / geom.radius  # unit vector towards the centre
+    rhs = normal / geom.radius - jdot_qd(q, q1, arm)
+    return solve3(J, rhs)
+
+
+@dataclass(frozen=True)
+class CornerSpeedLimit:
+    """Result of :func:`corner_speed_limit`.
+
+    Attributes
+    ----------
+    v_max : float
+        Largest constant arc speed (m/s) keeping every joint within its limit.
+    joint : int
+        The joint (0-based) that binds.
+    phi : float
+        Arc angle (rad) where it binds; 0 is arc entry, ``angle`` arc exit.
+    """
+
+    v_max: float
+    joint: int
+    phi: float
+
+
+def corner_speed_limit(
+    geom: CornerGeometry, accel_limit: Sequence[float], arm: ArmParams, n_grid: int = 257
+) -> CornerSpeedLimit:
+    """Kinematic corner limit: ``min over arc and joints of sqrt(a_j / |c_j|)``.
+
+    A dense grid over the arc (entry and exit included) is refined by a
+    bounded scalar search around the worst grid point of each joint.
+    """
+    amax = np.asarray(accel_limit, dtype=float)
+    phis = np.linspace(0.0, geom.angle, n_grid)
+    c = np.abs(arc_accel_coefficients(geom, phis, arm))
+    best = (math.inf, 0, 0.0)
+    h = phis[1] - phis[0]
+    for j in range(3):
+        i = int(np.argmax(c[:, j]))
+        cj, pj = float(c[i, j]), float(phis[i])
+        lo, hi = max(0.0, pj - h), min(geom.angle, pj + h)
+        if hi > lo:
+            res = scipy.optimize.minimize_scalar(
+                lambda x, j=j: -abs(float(arc_accel_coefficients(geom, np.array([x]), arm)[0, j])),
+                bounds=(lo, hi),
+                method="bounded",
+                options={"xatol": 1e-10 * max(geom.angle, 1e-12)},
+            )
+            if -res.fun > cj:
+                cj, pj = float(-res.fun), float(res.x)
+        v = math.sqrt(amax[j] / cj) if cj > 0 else math.inf
+        if v < best[0]:
+            best = (v, j, pj)
+    return CornerSpeedLimit(v_max=best[0], joint=best[1], phi=best[2])
+
+
+# --------------------------------------------------------------------------- via-point kernel
+
+
+@numba.njit(cache=True)
+def _min_feasible_time(dq: FloatArray, qd: FloatArray, amax: FloatArray) -> float:
+    """Smallest t > 0 with |2 (dq_j - qd_j t) / t^2| <= amax_j for every joint.
+
+    Each bound is ``a t^2 + b t + c >= 0``; it forbids the open interval
+    between the roots.  The answer is the smallest right-hand root that no
+    other forbidden interval contains (a joint is then exactly at its limit).
+    """
+    lo = np.empty(6)
+    hi = np.empty(6)
+    m = 0
+    for j in range(3):
+        a = amax[j]
+        for sgn in (1.0, -1.0):
+            b = 2.0 * sgn * qd[j]
+            c = -2.0 * sgn * dq[j]
+            disc = b * b - 4.0 * a * c
+            if disc <= 0.0:
+                continue
+            sq = math.sqrt(disc)
+            qq = -0.5 * (b + (sq if b >= 0.0 else -sq))
+            r1 = qq / a
+            r2 = c / qq if qq != 0.0 else 0.0
+            if r1 > r2:
+                r1, r2 = r2, r1
+            if r2 <= 0.0:
+                continue
+            lo[m] = r1
+            hi[m] = r2
+            m += 1
+    best = math.inf
+    for i in range(m):
+        cand = hi[i]
+        ok = True
+        for k in range(m):
+            if k != i and lo[k] < cand and cand < hi[k] * (1.0 - 1e-14):
+                ok = False
+                break
+        if ok and cand < best:
+            best = cand
+    return best
+
+
+@numba.njit(cache=True)
+def _speed(J: FloatArray, qd: FloatArray) -> float:
+    s = 0.0
+    for i in range(3):
+        v = J[i, 0] * qd[0] + J[i, 1] * qd[1] + J[i, 2] * qd[2]
+        s += v * v
+    return math.sqrt(s)
+
+
+@numba.njit(cache=True)
+def _via_pass(
+    q: FloatArray, J: FloatArray, qd0: FloatArray, amax: FloatArray, v_cap: float
+) -> tuple[int, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Eqs. (10)-(14) from via point 0 until the speed reaches ``v_cap``.
+
+    Returns ``(K, dt, qdd, qd, v)``: the last via point reached, interval
+    times (s), interval accelerations (rad/s^2), via-point joint velocities
+    (rad/s) and via-point speeds (m/s); entries past K are unused.
+    """
+    n = q.shape[0] - 1
+    dt = np.zeros(n)
+    qdd = np.zeros((n, 3))
+    qd = np.zeros((n + 1, 3))
+    v = np.zeros(n + 1)
+    qd[0] = qd0
+    v[0] = _speed(J[0], qd0)
+    k = 0
+    while k < n and v[k] < v_cap:
+        dq = q[k + 1] - q[k]
+        t = _min_feasible_time(dq, qd[k], amax)
+        dt[k] = t
+        for j in range(3):
+            a = 2.0 * (dq[j] - qd[k, j] * t) / (t * t)
+            qdd[k, j] = a
+            qd[k + 1, j] = qd[k, j] + a * t
+        v[k + 1] = _speed(J[k + 1], qd[k + 1])
+        k += 1
+    return k, dt, qdd, qd, v
+
+
+@numba.njit(cache=True)
+def _retime_interval(
+    dq: FloatArray, qd: FloatArray, J1: FloatArray, amax: FloatArray, v_target: float, t_min: float, ds: float
+) -> float:
+    """Lengthen one interval so that it ends at speed ``v_target``; -1 if no feasible time."""
+    v0 = _speed(J1, qd)
+    t_hi = 4.0 * ds / max(v0 + v_target, 1e-300) + t_min
+    qe = np.empty(3)
+    for _ in range(60):
+        for j in range(3):
+            qe[j] = 2.0 * dq[j] / t_hi - qd[j]
+        if _speed(J1, qe) < v_target:
+            break
+        t_hi *= 2.0
+    else:
+        return -1.0
+    t_lo = t_min
+    for _ in range(100):
+        tm = 0.5 * (t_lo + t_hi)
+        for j in range(3):
+            qe[j] = 2.0 * dq[j] / tm - qd[j]
+        if _speed(J1, qe) > v_target:
+            t_lo = tm
+        else:
+            t_hi = tm
+    t = t_hi
+    for j in range(3):
+        if abs(2.0 * (dq[j] - qd[j] * t) / (t * t)) > amax[j]:
+            return -1.0
+    return t
+
+
+# --------------------------------------------------------------------------- pieces
+
+
+@dataclass(frozen=True)
+class ViaPiece:
+    """Joint-space piece of constant-acceleration intervals between via points (eqs. 13-14).
+
+    Attributes
+    ----------
+    label : str
+        ``"forward"`` or ``"reverse"``.
+    t0 : float
+        Start time (s).
+    starts : ndarray, shape (m,)
+        Interval start times relative to t0 (s).
+    dt : ndarray, shape (m,)
+        Interval durations (s).
+    q, qd, qdd : ndarray, shape (m, 3)
+        Joint angle (rad) and velocity (rad/s) at each interval start, and the
+        interval's constant acceleration (rad/s^2).
+    retimed : ndarray of bool, shape (m,)
+        True for an interval lengthened to meet a speed (the join with the
+        middle piece or the other profile); no joint need be at its limit there.
+    """
+
+    label: str
+    t0: float
+    starts: FloatArray
+    dt: FloatArray
+    q: FloatArray
+    qd: FloatArray
+    qdd: FloatArray
+    retimed: NDArray[np.bool_]
+
+    @property
+    def duration(self) -> float:
+        return float(self.starts[-1] + self.dt[-1]) if self.dt.size else 0.0
+
+    def evaluate(self, t: FloatArray, arm: ArmParams) -> tuple[FloatArray, FloatArray, FloatArray]:
+        return _eval_via(np.asarray(t, dtype=float) - self.t0, self.starts, self.q, self.qd, self.qdd)
+
+
+@numba.njit(cache=True)
+def _eval_via(
+    tau: FloatArray, starts: FloatArray, q0: FloatArray, qd0: FloatArray, qdd0: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    n = tau.shape[0]
+    q, qd, qdd = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
+    m = starts.shape[0]
+    for k in range(n):
+        i = min(max(np.searchsorted(starts, tau[k], side="right") - 1, 0), m - 1)
+        h = tau[k] - starts[i]
+        for j in range(3):
+            a = qdd0[i, j]
+            qdd[k, j] = a
+            qd[k, j] = qd0[i, j] + a * h
+            q[k, j] = q0[i, j] + qd0[i, j] * h + 0.5 * a * h * h
+    return q, qd, qdd
+
+
+@dataclass(frozen=True)
+class CartesianPiece:
+    """A constant-speed Cartesian piece: a straight middle piece or a corner arc.
+
+    ``kind`` is ``"line"`` (``p = start + v tau direction``) or ``"arc"``.
+    """
+
+    label: str
+    t0: float
+    duration: float
+    speed: float
+    kind: Literal["line", "arc"]
+    start: FloatArray
+    direction: FloatArray
+    corner: CornerGeometry | None = None
+
+    def evaluate(self, t: FloatArray, arm: ArmParams) -> tuple[FloatArray, FloatArray, FloatArray]:
+        tau = np.asarray(t) - self.t0
+        v = self.speed
+        if self.kind == "line":
+            p = self.start + (v * tau)[:, None] * self.direction
+            pd = np.broadcast_to(v * self.direction, p.shape)
+            pdd = np.zeros_like(p)
+        else:
+            g = self.corner
+            assert g is not None
+            phi = tau * (v / g.radius)
+            p = g.point(phi)
+            pd = v * g.tangent(phi)
+            pdd = (v * v / g.radius) * (g.center - p) / g.radius
+        return joint_motion(p, pd, pdd, arm)
+
+
+def _raise_unreachable(p: FloatArray, bad: int, arm: ArmParams) -> None:
+    if bad >= 0:
+        ik(p[bad], arm)  # raises with the message that names the point
+        raise ValueError(f"point {tuple(p[bad])} m is unreachable")  # pragma: no cover
+
+
+def joint_motion(
+    p: FloatArray, pd: FloatArray, pdd: FloatArray, arm: ArmParams
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Joint angles, velocities and accelerations of a Cartesian motion.
+
+    Parameters
+    ----------
+    p, pd, pdd : ndarray, shape (N, 3)
+        End-effector position (m), velocity (m/s) and acceleration (m/s^2).
+
+    Returns
+    -------
+    q, qd, qdd : ndarray, shape (N, 3)
+        In rad, rad/s and rad/s^2: ``qd = J^-1 pd``, ``qdd = J^-1 (pdd - Jdot qd)``.
+    """
+    p = np.ascontiguousarray(p, dtype=float)
+    q, qd, qdd, bad = _kin.cartesian_to_joint(
+        p, np.ascontiguousarray(pd, dtype=float), np.ascontiguousarray(pdd, dtype=float),
+        np.asarray(arm.links, dtype=float),
+    )  # fmt: skip
+    _raise_unreachable(p, bad, arm)
+    return q, qd, qdd
+
+
+Piece = ViaPiece | CartesianPiece
+
+
+@dataclass(frozen=True)
+class TrajectorySample:
+    """Samples of a trajectory; arrays have N rows.
+
+    Attributes
+    ----------
+    t : ndarray, shape (N,)
+        Time (s).
+    q, qd, qdd : ndarray, shape (N, 3)
+        Joint angles (rad), velocities (rad/s), accelerations (rad/s^2).
+    p : ndarray, shape (N, 3)
+        End-effector position (m).
+    speed : ndarray, shape (N,)
+        End-effector speed (m/s).
+    piece : ndarray of int, shape (N,)
+        Index into ``piece_labels`` of the piece each sample lies in.
+    piece_labels : tuple of str
+        ``forward``, ``middle``, ``reverse`` or ``corner-k`` (k: waypoint index).
+    """
+
+    t: FloatArray
+    q: FloatArray
+    qd: FloatArray
+    qdd: FloatArray
+    p: FloatArray
+    speed: FloatArray
+    piece: NDArray[np.intp]
+    piece_labels: tuple[str, ...]
+
+    @property
+    def labels(self) -> NDArray[np.str_]:
+        """Label of each sample, shape (N,)."""
+        return np.asarray(self.piece_labels)[self.piece]
+
+
+@dataclass(frozen=True)
+class RealizableTrajectory:
+    """The planner's output: a sequence of pieces in time.
+
+    Attributes
+    ----------
+    pieces : tuple of Piece
+    corners : tuple of CornerGeometry
+        Only the real corners (collinear waypoints are not corners).
+    ts : float
+        Sample time (s) of :meth:`sampled`.
+    arm : ArmParams
+    end_q : ndarray, shape (3,)
+        Joint angles (rad) at the final waypoint, held after ``duration``.
+    """
+
+    pieces: tuple[Piece, ...]
+    corners: tuple[CornerGeometry, ...]
+    ts: float
+    arm: ArmParams
+    end_q: FloatArray
+
+    @property
+    def duration(self) -> float:
+        """Total time (s)."""
+        last = self.pieces[-1]
+        return float(last.t0 + last.duration)
+
+    def sample(self, t: FloatArray | float) -> TrajectorySample:
+        """Evaluate at times ``t`` (s); times past the end hold the final state at rest."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        n = t.size
+        q, qd, qdd = np.empty((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
+        starts = np.array([pc.t0 for pc in self.pieces])
+        idx = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, len(self.pieces) - 1)
+        after = t >= self.duration
+        q[after] = self.end_q
+        ordered = n < 2 or bool(np.all(np.diff(t) >= 0.0))
+        for i, pc in enumerate(self.pieces):
+            if ordered:  # sorted times: each piece owns a contiguous slice
+                lo, hi = np.searchsorted(idx, i, "left"), np.searchsorted(idx, i, "right")
+                m: slice | NDArray[np.intp] = slice(lo, hi - int(np.count_nonzero(after[lo:hi])))
+                if m.stop <= m.start:
+                    continue
+            else:
+                m = np.flatnonzero((idx == i) & ~after)
+                if not m.size:
+                    continue
+            q[m], qd[m], qdd[m] = pc.evaluate(t[m], self.arm)
+        p, v = _kin.fk_velocity(q, qd, np.asarray(self.arm.links, dtype=float))
+        speed = np.sqrt(np.einsum("ni,ni->n", v, v))
+        return TrajectorySample(t, q, qd, qdd, p, speed, idx, tuple(pc.label for pc in self.pieces))
+
+    def sampled(self) -> TrajectorySample:
+        """Samples at ``k ts`` for k = 0 .. ceil(duration / ts)."""
+        n = int(math.ceil(self.duration / self.ts - 1e-9)) + 1
+        return self.sample(np.arange(n) * self.ts)
+
+
+# --------------------------------------------------------------------------- planning
+
+
+def _line_pieces(
+    a: FloatArray,
+    b: FloatArray,
+    v_start: float,
+    v_end: float,
+    inp: PlannerInput,
+    t0: float,
+    seg: int,
+) -> list[Piece]:
+    """Forward, middle and reverse pieces of the line a -> b (m), speeds in m/s."""
+    arm = inp.arm
+    amax = np.asarray(inp.accel_limit)
+    vr = inp.rated_velocity
+    L = float(np.linalg.norm(b - a))
+    d = (b - a) / L
+    n = max(1, int(math.ceil(L / inp.via_spacing)))
+    s = np.linspace(0.0, L, n + 1)
+    pts = a + s[:, None] * d
+    q, J, bad = _kin.ik_jac_batch(pts, np.asarray(arm.links, dtype=float))
+    _raise_unreachable(pts, bad, arm)
+    qd_a = solve3(J[0], d * v_start)
+    qd_b = solve3(J[-1], d * v_end)
+    # The middle piece at v_r must itself respect the limits: its qdd is v_r^2 c(s)
+    # with c = J^-1 (-Jdot q' q') for unit speed (ERRATA §5 with zero curvature).
+    _, _, c_line, _ = _kin.cartesian_to_joint(pts, np.broadcast_to(d, pts.shape).copy(), np.zeros_like(pts),
+                                              np.asarray(arm.links, dtype=float))  # fmt: skip
+    cl = np.abs(c_line)
+    need = vr * vr * cl.max(axis=0)
+    if np.any(need > amax):
+        vmax = float(np.min(np.sqrt(amax / np.maximum(cl.max(axis=0), 1e-300))))
+        j = int(np.argmax(need / amax))
+        raise ValueError(
+            f"rated velocity {vr:.6g} m/s is infeasible on segment {seg} (waypoints {seg}-{seg + 1}): "
+            f"joint {j + 1} would need {need[j]:.4g} rad/s^2 against its limit {amax[j]:.4g}; "
+            f"the largest feasible rated velocity there is {vmax:.6g} m/s"
+        )
+    Kf, dtf, qddf, qdf, vf = _via_pass(q, J, qd_a, amax, vr)
+    Kr, dtr, qddr, qdr, vr_rev = _via_pass(q[::-1].copy(), J[::-1].copy(), -qd_b, amax, vr)
+    kf = Kf  # forward reaches v_r at via point kf (or kf = n)
+    kb = n - Kr  # reverse reaches v_r at via point kb (or kb = 0)
+    vb = np.full(n + 1, np.inf)
+    vb[kb:] = vr_rev[: Kr + 1][::-1]
+    vfx = np.full(n + 1, np.inf)
+    vfx[: kf + 1] = vf[: kf + 1]
+    ds = L / n
+    if kf <= kb:
+        join_f, target_f, mid = kf, vr, True
+    else:
+        if not vb[0] >= v_start * (1 - 1e-9) and kb == 0:
+            raise ValueError(
+                f"segment {seg} (waypoints {seg}-{seg + 1}) is too short to slow from {v_start:.6g} m/s "
+                f"to {v_end:.6g} m/s within the joint acceleration limits; lower the corner velocity"
+            )
+        if not vfx[n] >= v_end * (1 - 1e-9) and kf == n:
+            raise ValueError(
+                f"segment {seg} (waypoints {seg}-{seg + 1}) is too short to speed up from {v_start:.6g} m/s "
+                f"to {v_end:.6g} m/s within the joint acceleration limits; lower the corner velocity"
+            )
+        kc = kb + int(np.argmax(vfx[kb : kf + 1] >= vb[kb : kf + 1]))
+        join_f, target_f, mid = kc, float(vb[kc]), False
+    # Forward intervals [0, join_f); the last is retimed to end at target_f.
+    join_r = kb if mid else join_f
+    fwd_dt, fwd_qdd, fwd_qd = dtf[:join_f].copy(), qddf[:join_f].copy(), qdf[:join_f].copy()
+    fwd_ret = np.zeros(join_f, dtype=bool)
+    if join_f > 0:
+        k = join_f - 1
+        tnew = _retime_interval(q[k + 1] - q[k], qdf[k], J[k + 1], amax, target_f, dtf[k], ds)
+        if tnew > 0:
+            fwd_dt[k] = tnew
+            fwd_qdd[k] = 2.0 * (q[k + 1] - q[k] - qdf[k] * tnew) / tnew**2
+            fwd_ret[k] = True
+        else:  # no feasible retiming: end the forward piece one via point early
+            fwd_dt, fwd_qdd, fwd_qd, fwd_ret = fwd_dt[:k], fwd_qdd[:k], fwd_qd[:k], fwd_ret[:k]
+            join_f = k
+            if not mid:
+                join_r = k
+    # Reverse intervals [join_r, n) in forward time: reverse-pass interval i = n - 1 - k.
+    qrev, Jrev = q[::-1], J[::-1]
+    m = n - join_r
+    rdt, rqdd = dtr[:m][::-1].copy(), qddr[:m][::-1].copy()
+    rqd = -qdr[1 : m + 1][::-1].copy()  # time reversal flips the velocity, keeps the acceleration
+    rret = np.zeros(m, dtype=bool)
+    if mid and m > 0:
+        i = m - 1  # the reverse-pass interval that reached v_r
+        tnew = _retime_interval(qrev[i + 1] - qrev[i], qdr[i], Jrev[i + 1], amax, vr, dtr[i], ds)
+        if tnew > 0:
+            rdt[0] = tnew
+            rqdd[0] = 2.0 * (qrev[i + 1] - qrev[i] - qdr[i] * tnew) / tnew**2
+            rqd[0] = -(qdr[i] + rqdd[0] * tnew)
+            rret[0] = True
+        else:  # no feasible retiming: give that interval to the middle piece
+            rdt, rqdd, rqd, rret = rdt[1:], rqdd[1:], rqd[1:], rret[1:]
+            join_r += 1
+    pieces: list[Piece] = []
+    t = t0
+    if join_f > 0:
+        starts = np.concatenate(([0.0], np.cumsum(fwd_dt)[:-1]))
+        pieces.append(ViaPiece("forward", t, starts, fwd_dt, q[:join_f].copy(), fwd_qd, fwd_qdd, fwd_ret))
+        t += pieces[-1].duration
+    if mid and join_r > join_f:
+        dur = (s[join_r] - s[join_f]) / vr
+        pieces.append(CartesianPiece("middle", t, dur, vr, "line", pts[join_f].copy(), d))
+        t += dur
+    if join_r < n:
+        starts = np.concatenate(([0.0], np.cumsum(rdt)[:-1]))
+        pieces.append(ViaPiece("reverse", t, starts, rdt, q[join_r:n].copy(), rqd, rqdd, rret))
+    return pieces
+
+
+def plan(inp: PlannerInput) -> RealizableTrajectory:
+    """Plan the realizable trajectory through ``inp.waypoints``.
+
+    Raises
+    ------
+    ValueError
+        With the reason: repeated waypoints, a reversal corner, overlapping
+        corner arcs, an unreachable point, or a speed the joints cannot meet.
+    """
+    wp = inp.waypoints
+    arm = inp.arm
+    seglen = np.linalg.norm(np.diff(wp, axis=0), axis=1)
+    for i, L in enumerate(seglen):
+        if L < MIN_SEGMENT_M:
+            raise ValueError(f"waypoints {i} and {i + 1} repeat the point {tuple(wp[i])} m; remove one")
+    ik(wp, arm)  # names the first unreachable waypoint
+    rho_c = inp.tolerance * (1.0 - inp.tolerance_margin) if inp.radius_rule == "errata" else inp.tolerance
+    corners: list[CornerGeometry] = []
+    speeds: list[float] = []
+    for i in range(1, len(wp) - 1):
+        beta = interior_angle(wp[i - 1], wp[i], wp[i + 1])
+        if math.pi - beta < COLLINEAR_TURN_RAD:
+            continue  # collinear: not a corner (ERRATA §3)
+        if beta < MIN_INTERIOR_ANGLE_RAD:
+            raise ValueError(
+                f"waypoint {i} is a reversal corner: interior angle {math.degrees(beta):.4g} deg, "
+                f"below the minimum {math.degrees(MIN_INTERIOR_ANGLE_RAD):.4g} deg"
+            )
+        g = corner_geometry(wp[i - 1], wp[i], wp[i + 1], rho_c, i, inp.radius_rule)
+        # Arc speed after eq. (9)'s rounding to a whole number of samples.
+        nsamp = max(1, int(math.ceil(g.length / (inp.corner_velocity[i - 1] * inp.ts) - 1e-9)))
+        corners.append(g)
+        speeds.append(g.length / (nsamp * inp.ts))
+    # Overlap check, segment by segment, on the waypoints of the real corners.
+    used = np.zeros(len(wp) - 1)
+    for g in corners:
+        used[g.index - 1] += g.tangent_length
+        used[g.index] += g.tangent_length
+    for i, L in enumerate(seglen):
+        if used[i] >= L:
+            raise ValueError(
+                f"corner arcs overlap on segment {i} (waypoints {i}-{i + 1}): the arcs need "
+                f"{used[i]:.6g} m of its {L:.6g} m; lengthen the segment or lower the tolerance"
+            )
+    # Lines between: start / arc exits and arc entries / end.
+    pieces: list[Piece] = []
+    t = 0.0
+    p_from, v_from = wp[0], 0.0
+    seg = 0
+    for g, v in zip(corners, speeds):
+        pieces += _line_pieces(p_from, g.start, v_from, v, inp, t, seg)
+        t = pieces[-1].t0 + pieces[-1].duration
+        pieces.append(CartesianPiece(f"corner-{g.index}", t, g.length / v, v, "arc", g.start, g.e2, g))
+        t += pieces[-1].duration
+        p_from, v_from, seg = g.end, v, g.index
+    pieces += _line_pieces(p_from, wp[-1], v_from, 0.0, inp, t, seg)
+    return RealizableTrajectory(tuple(pieces), tuple(corners), inp.ts, arm, ik(wp[-1], arm))

@@ -1,0 +1,227 @@
+"""The decoupled, saturating P/velocity-loop joint servo (chapter eq. 4).
+
+Per joint ``thdd = sat(Kv * (Kp * (u - th) - thd))`` with the taught data
+``u`` held constant over each sample period (zero-order hold).  ERRATA.md §1:
+the chapter's eq. (3) prints ``s^2 + 2 Kv s + Kp Kv``, which does not follow
+from eq. (4); we use eq. (4), whose linear part is
+``Kp Kv / (s^2 + Kv s + Kp Kv)``.
+
+Integration.  While the commanded acceleration stays within the limit the
+state is advanced with the exact zero-order-hold transition of the linear
+loop, so the simulation equals the linear system sampled exactly (the test
+suite checks it against python-control to 1e-6 rad).  In a sample period
+where the command leaves the limit, the period is split into ``substeps``
+sub-intervals; in each the acceleration is the saturated command at its
+start (exact constant-acceleration integration) or, if unsaturated, the exact
+linear transition over the sub-interval.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+import scipy.linalg
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+#: Relative slack before a command counts as saturated: floating-point noise
+#: of a command planned exactly at the limit must not raise the flag.
+SAT_RTOL = 1e-9
+
+
+@dataclass(frozen=True)
+class ServoParams:
+    """Servo gains and limits for the three joints.
+
+    Attributes
+    ----------
+    kp : tuple of float
+        Position-loop gains Kp (1/s), one per joint.
+    kv : tuple of float
+        Velocity-loop gains Kv (1/s), one per joint.
+    accel_limit : tuple of float
+        Joint acceleration limits (rad/s^2), one per joint.
+    ts : float
+        Sample time (s).
+    """
+
+    kp: tuple[float, float, float] = (15.0, 15.0, 15.0)
+    kv: tuple[float, float, float] = (15.0, 15.0, 15.0)
+    accel_limit: tuple[float, float, float] = (0.72, 0.72, 0.72)
+    ts: float = 1.0e-3
+
+    def __post_init__(self) -> None:
+        for name in ("kp", "kv", "accel_limit"):
+            vals = getattr(self, name)
+            if len(vals) != 3:
+                raise ValueError(f"{name} must hold 3 values, one per joint, got {vals!r}")
+            for v in vals:
+                if not np.isfinite(v) or v <= 0.0:
+                    raise ValueError(f"{name} = {vals!r}: every entry must be a positive finite number")
+        if not np.isfinite(self.ts) or self.ts <= 0.0:
+            raise ValueError(f"sample time ts = {self.ts!r} s must be a positive finite number")
+
+
+@dataclass(frozen=True)
+class ServoResponse:
+    """Result of :func:`simulate`; every array has shape (N, 3) except ``saturated``.
+
+    Attributes
+    ----------
+    th : ndarray
+        Joint angles (rad) at the sample instants.
+    thd : ndarray
+        Joint velocities (rad/s).
+    thdd : ndarray
+        Actual joint accelerations (rad/s^2), ``sat(z)``, at the sample instants.
+    z : ndarray
+        Commanded accelerations before saturation (rad/s^2).
+    saturated : ndarray of bool, shape (N,)
+        True where any joint's command exceeded its limit in that sample period.
+    """
+
+    th: FloatArray
+    thd: FloatArray
+    thdd: FloatArray
+    z: FloatArray
+    saturated: NDArray[np.bool_]
+
+
+def _transition(kp: float, kv: float, h: float) -> tuple[FloatArray, FloatArray]:
+    """Exact ZOH transition of x' = A x + B u for the linear loop over h seconds."""
+    A = np.array([[0.0, 1.0], [-kp * kv, -kv]])
+    B = np.array([0.0, kp * kv])
+    M = np.zeros((3, 3))
+    M[:2, :2] = A * h
+    M[:2, 2] = B * h
+    E = scipy.linalg.expm(M)
+    return E[:2, :2].copy(), E[:2, 2].copy()
+
+
+@numba.njit(cache=True)
+def _simulate_kernel(
+    u: FloatArray,
+    th0: FloatArray,
+    thd0: FloatArray,
+    kp: FloatArray,
+    kv: FloatArray,
+    amax: FloatArray,
+    Ad: FloatArray,
+    Bd: FloatArray,
+    Ah: FloatArray,
+    Bh: FloatArray,
+    h: float,
+    substeps: int,
+    th: FloatArray,
+    thd: FloatArray,
+    thdd: FloatArray,
+    z: FloatArray,
+    sat: NDArray[np.bool_],
+) -> None:
+    n = u.shape[0]
+    for j in range(3):
+        x0 = th0[j]
+        x1 = thd0[j]
+        lim = amax[j]
+        tol = lim * (1.0 + 1e-9)
+        for k in range(n):
+            uk = u[k, j]
+            zk = kv[j] * (kp[j] * (uk - x0) - x1)
+            th[k, j] = x0
+            thd[k, j] = x1
+            z[k, j] = zk
+            thdd[k, j] = min(max(zk, -lim), lim)
+            # Exact linear step, then check the command at the end of the period.
+            n0 = Ad[j, 0, 0] * x0 + Ad[j, 0, 1] * x1 + Bd[j, 0] * uk
+            n1 = Ad[j, 1, 0] * x0 + Ad[j, 1, 1] * x1 + Bd[j, 1] * uk
+            ze = kv[j] * (kp[j] * (uk - n0) - n1)
+            if abs(zk) <= tol and abs(ze) <= tol:
+                x0 = n0
+                x1 = n1
+                continue
+            if abs(zk) > tol:
+                sat[k] = True
+            for _ in range(substeps):
+                zs = kv[j] * (kp[j] * (uk - x0) - x1)
+                if abs(zs) <= tol:
+                    m0 = Ah[j, 0, 0] * x0 + Ah[j, 0, 1] * x1 + Bh[j, 0] * uk
+                    m1 = Ah[j, 1, 0] * x0 + Ah[j, 1, 1] * x1 + Bh[j, 1] * uk
+                    x0 = m0
+                    x1 = m1
+                else:
+                    sat[k] = True
+                    a = lim if zs > 0.0 else -lim
+                    x0 = x0 + x1 * h + 0.5 * a * h * h
+                    x1 = x1 + a * h
+
+
+@dataclass(frozen=True)
+class _Transitions:
+    Ad: FloatArray
+    Bd: FloatArray
+    Ah: FloatArray
+    Bh: FloatArray
+
+
+def _transitions(servo: ServoParams, substeps: int) -> _Transitions:
+    h = servo.ts / substeps
+    Ad, Bd, Ah, Bh = (np.empty((3, 2, 2)), np.empty((3, 2)), np.empty((3, 2, 2)), np.empty((3, 2)))
+    for j in range(3):
+        Ad[j], Bd[j] = _transition(servo.kp[j], servo.kv[j], servo.ts)
+        Ah[j], Bh[j] = _transition(servo.kp[j], servo.kv[j], h)
+    return _Transitions(Ad, Bd, Ah, Bh)
+
+
+def simulate(
+    u: FloatArray,
+    servo: ServoParams,
+    th0: FloatArray | None = None,
+    thd0: FloatArray | None = None,
+    substeps: int = 20,
+) -> ServoResponse:
+    """Simulate the saturating servo for N samples of taught data.
+
+    Parameters
+    ----------
+    u : array_like, shape (N, 3)
+        Taught data (rad), held over each sample period ``servo.ts``.
+    servo : ServoParams
+    th0, thd0 : array_like, shape (3,), optional
+        Initial joint angles (rad) and velocities (rad/s).  Default: at rest
+        at ``u[0]``.
+    substeps : int
+        Sub-intervals per period used only in periods where saturation occurs.
+
+    Returns
+    -------
+    ServoResponse
+        State at the start of each period, so ``th[0] == th0``.
+    """
+    u = np.ascontiguousarray(u, dtype=float)
+    if u.ndim != 2 or u.shape[1] != 3 or u.shape[0] < 1:
+        raise ValueError(f"taught data must have shape (N, 3) with N >= 1, got {u.shape}")
+    if not np.all(np.isfinite(u)):
+        raise ValueError("taught data contains NaN or infinite values")
+    th0a = u[0].copy() if th0 is None else np.asarray(th0, dtype=float).copy()
+    thd0a = np.zeros(3) if thd0 is None else np.asarray(thd0, dtype=float).copy()
+    tr = _transitions(servo, substeps)
+    n = u.shape[0]
+    th, thd, thdd, z = (np.empty((n, 3)) for _ in range(4))
+    sat = np.zeros(n, dtype=np.bool_)
+    _simulate_kernel(
+        u, th0a, thd0a,
+        np.asarray(servo.kp, float), np.asarray(servo.kv, float), np.asarray(servo.accel_limit, float),
+        tr.Ad, tr.Bd, tr.Ah, tr.Bh, servo.ts / substeps, substeps,
+        th, thd, thdd, z, sat,
+    )  # fmt: skip
+    return ServoResponse(th=th, thd=thd, thdd=thdd, z=z, saturated=sat)
+
+
+def servo_tf(kp: float, kv: float):  # type: ignore[no-untyped-def]
+    """The linear part of eq. (4) as a python-control transfer function."""
+    import control
+
+    return control.tf([kp * kv], [1.0, kv, kp * kv])
