@@ -134,3 +134,28 @@ def fk_velocity(q: FloatArray, qd: FloatArray, links: FloatArray) -> tuple[Float
         for i in range(3):
             v[k, i] = J[i, 0] * qd[k, 0] + J[i, 1] * qd[k, 1] + J[i, 2] * qd[k, 2]
     return p, v
+
+
+@numba.njit(cache=True)
+def line_prep(a: FloatArray, d: FloatArray, s: FloatArray,
+              links: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, int]:  # fmt: skip
+    """Via points ``a + s d`` of a line: IK, Jacobian, and the peak over the line of
+    ``|J^-1 (-Jdot q' q')|`` per joint (rad/m^2), i.e. joint acceleration per unit
+    squared Cartesian speed.  The last value is the first unreachable index or -1."""
+    n = s.shape[0]
+    q = np.empty((n, 3))
+    J = np.empty((n, 3, 3))
+    cmax = np.zeros(3)
+    q1 = np.empty(3)
+    c = np.empty(3)
+    h = np.empty(3)
+    for k in range(n):
+        if not _ik_into(a[0] + s[k] * d[0], a[1] + s[k] * d[1], a[2] + s[k] * d[2], links, q[k]):
+            return q, J, cmax, k
+        _jac_into(q[k, 0], q[k, 1], q[k, 2], links, J[k])
+        _solve_into(J[k], d[0], d[1], d[2], q1)
+        _jdot_qd(q[k, 0], q[k, 1], q[k, 2], q1[0], q1[1], q1[2], links, h)
+        _solve_into(J[k], -h[0], -h[1], -h[2], c)
+        for j in range(3):
+            cmax[j] = max(cmax[j], abs(c[j]))
+    return q, J, cmax, -1

@@ -39,6 +39,37 @@ def polyline_distance(p: FloatArray, waypoints: FloatArray) -> FloatArray:
     return out
 
 
+@numba.njit(cache=True)
+def _scores(
+    p: FloatArray, v: FloatArray, p_ref: FloatArray, waypoints: FloatArray, tol: float
+) -> tuple[float, float, float, float, int]:
+    """max and mean-square contour error, max tracking error, max speed, last sample outside
+    the tolerance ball around the final waypoint (-1 if none)."""
+    e = polyline_distance(p, waypoints)
+    n = p.shape[0]
+    end = waypoints[waypoints.shape[0] - 1]
+    max_e = 0.0
+    sum_e2 = 0.0
+    max_tr2 = 0.0
+    max_v2 = 0.0
+    last_out = -1
+    for k in range(n):
+        max_e = max(max_e, e[k])
+        sum_e2 += e[k] * e[k]
+        tr2 = 0.0
+        v2 = 0.0
+        de2 = 0.0
+        for i in range(3):
+            tr2 += (p[k, i] - p_ref[k, i]) ** 2
+            v2 += v[k, i] ** 2
+            de2 += (p[k, i] - end[i]) ** 2
+        max_tr2 = max(max_tr2, tr2)
+        max_v2 = max(max_v2, v2)
+        if de2 > tol * tol:
+            last_out = k
+    return max_e, sum_e2 / n, math.sqrt(max_tr2), math.sqrt(max_v2), last_out
+
+
 @dataclass(frozen=True)
 class Metrics:
     """Scores of one run.  Units in the names.
@@ -109,26 +140,21 @@ def compute_metrics(
     waypoints : ndarray, shape (n, 3)
         The objective polyline (m).
     """
-    e = polyline_distance(np.ascontiguousarray(p), np.ascontiguousarray(waypoints))
-    d_end = p - waypoints[-1]
-    outside = np.flatnonzero(np.einsum("ni,ni->n", d_end, d_end) > tolerance * tolerance)
-    if outside.size == 0:
-        cycle = float(t[0])
-    elif outside[-1] + 1 < t.size:
-        cycle = float(t[outside[-1] + 1])
+    max_e, ms_e, max_tr, max_v, last_out = _scores(
+        np.ascontiguousarray(p), np.ascontiguousarray(v), np.ascontiguousarray(p_ref),
+        np.ascontiguousarray(waypoints), float(tolerance),
+    )  # fmt: skip
+    if last_out + 1 < t.size:
+        cycle = float(t[last_out + 1])
     else:
         cycle = math.inf  # never settled within the simulated time
-    dp = p - p_ref
-    speed = np.sqrt(np.einsum("ni,ni->n", v, v))
     sat_frac = float(np.count_nonzero(saturated)) / saturated.size
-    max_e = float(e.max())
-    max_v = float(speed.max())
     return Metrics(
         cycle_time_s=cycle,
         planned_duration_s=float(planned_duration),
         max_contour_error_m=max_e,
-        rms_contour_error_m=float(np.sqrt(np.mean(e * e))),
-        max_tracking_error_m=float(np.sqrt(np.einsum("ni,ni->n", dp, dp).max())),
+        rms_contour_error_m=math.sqrt(ms_e),
+        max_tracking_error_m=max_tr,
         max_speed_mps=max_v,
         max_joint_accel_radps2=[float(x) for x in np.abs(thdd).max(axis=0)],
         max_command_accel_radps2=[float(x) for x in np.abs(z).max(axis=0)],

@@ -40,7 +40,9 @@ from .servo import ServoResponse, simulate
 FloatArray = NDArray[np.float64]
 
 #: Simulated time (s) after the taught data ends, so the servo can settle.
-SETTLE_TIME_S = 1.0
+SETTLE_TIME_S = 0.5
+#: The conventional baseline lags by 1/Kp and saturates; it needs longer to settle.
+CONVENTIONAL_SETTLE_TIME_S = 1.5
 
 METHODS = ("conventional", "proposed", "proposed_uncompensated", "proposed_safe")
 
@@ -103,8 +105,8 @@ def _execute(
     return RunResult(name, t, q_ref, u, p_ref, resp, p, v, m, corner_velocity, trajectory)
 
 
-def _grid(duration: float, ts: float) -> FloatArray:
-    return np.arange(int(math.ceil((duration + SETTLE_TIME_S) / ts)) + 1) * ts
+def _grid(duration: float, ts: float, settle: float = SETTLE_TIME_S) -> FloatArray:
+    return np.arange(int(math.ceil((duration + settle) / ts)) + 1) * ts
 
 
 def run_proposed(
@@ -161,7 +163,7 @@ def conventional_reference(task: Task, speed: float | None = None) -> tuple[Floa
     seg = np.linalg.norm(np.diff(wp, axis=0), axis=1)
     cum = np.concatenate(([0.0], np.cumsum(seg)))
     duration = float(cum[-1] / v)
-    t = _grid(duration, task.servo.ts)
+    t = _grid(duration, task.servo.ts, CONVENTIONAL_SETTLE_TIME_S)
     s = np.minimum(v * t, cum[-1])
     i = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(seg) - 1)
     frac = ((s - cum[i]) / seg[i])[:, None]

@@ -506,8 +506,9 @@ class CartesianPiece:
 
 def _raise_unreachable(p: FloatArray, bad: int, arm: ArmParams) -> None:
     if bad >= 0:
-        ik(p[bad], arm)  # raises with the message that names the point
-        raise ValueError(f"point {tuple(p[bad])} m is unreachable")  # pragma: no cover
+        pt = np.atleast_2d(p)[bad]
+        ik(pt, arm)  # raises with the message that names the point
+        raise ValueError(f"point {tuple(pt)} m is unreachable")  # pragma: no cover
 
 
 def joint_motion(
@@ -651,19 +652,16 @@ def _line_pieces(
     d = (b - a) / L
     n = max(1, int(math.ceil(L / inp.via_spacing)))
     s = np.linspace(0.0, L, n + 1)
-    pts = a + s[:, None] * d
-    q, J, bad = _kin.ik_jac_batch(pts, np.asarray(arm.links, dtype=float))
-    _raise_unreachable(pts, bad, arm)
+    # Via points, and the middle piece's demand at v_r: its qdd is v_r^2 c(s) with
+    # c = J^-1 (-Jdot q' q') for unit speed (ERRATA §5 with zero curvature).
+    q, J, cl, bad = _kin.line_prep(a, d, s, np.asarray(arm.links, dtype=float))
+    if bad >= 0:
+        _raise_unreachable(a + s[bad] * d, 0, arm)
     qd_a = solve3(J[0], d * v_start)
     qd_b = solve3(J[-1], d * v_end)
-    # The middle piece at v_r must itself respect the limits: its qdd is v_r^2 c(s)
-    # with c = J^-1 (-Jdot q' q') for unit speed (ERRATA §5 with zero curvature).
-    _, _, c_line, _ = _kin.cartesian_to_joint(pts, np.broadcast_to(d, pts.shape).copy(), np.zeros_like(pts),
-                                              np.asarray(arm.links, dtype=float))  # fmt: skip
-    cl = np.abs(c_line)
-    need = vr * vr * cl.max(axis=0)
+    need = vr * vr * cl
     if np.any(need > amax):
-        vmax = float(np.min(np.sqrt(amax / np.maximum(cl.max(axis=0), 1e-300))))
+        vmax = float(np.min(np.sqrt(amax / np.maximum(cl, 1e-300))))
         j = int(np.argmax(need / amax))
         raise ValueError(
             f"rated velocity {vr:.6g} m/s is infeasible on segment {seg} (waypoints {seg}-{seg + 1}): "
@@ -735,7 +733,7 @@ def _line_pieces(
         t += pieces[-1].duration
     if mid and join_r > join_f:
         dur = (s[join_r] - s[join_f]) / vr
-        pieces.append(CartesianPiece("middle", t, dur, vr, "line", pts[join_f].copy(), d))
+        pieces.append(CartesianPiece("middle", t, dur, vr, "line", a + s[join_f] * d, d))
         t += dur
     if join_r < n:
         starts = np.concatenate(([0.0], np.cumsum(rdt)[:-1]))

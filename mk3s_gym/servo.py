@@ -22,7 +22,6 @@ from dataclasses import dataclass
 
 import numba
 import numpy as np
-import scipy.linalg
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
@@ -90,14 +89,40 @@ class ServoResponse:
     saturated: NDArray[np.bool_]
 
 
+@numba.njit(cache=True)
+def _expm(M: FloatArray) -> FloatArray:
+    """Matrix exponential by scaling and squaring with an 18-term Taylor series.
+
+    The matrices here are tiny (3x3) and well scaled, where this is accurate to
+    a few ulp; the tests check it against ``scipy.linalg.expm``.  (scipy's expm
+    costs milliseconds per call, which the hot path cannot afford.)
+    """
+    norm = np.abs(M).sum(axis=1).max()
+    sq = 0
+    while norm > 0.5:
+        norm *= 0.5
+        sq += 1
+    A = M / (2.0**sq)
+    n = M.shape[0]
+    E = np.eye(n)
+    term = np.eye(n)
+    for k in range(1, 19):
+        term = term @ A / k
+        E = E + term
+    for _ in range(sq):
+        E = E @ E
+    return E
+
+
+@numba.njit(cache=True)
 def _transition(kp: float, kv: float, h: float) -> tuple[FloatArray, FloatArray]:
     """Exact ZOH transition of x' = A x + B u for the linear loop over h seconds."""
-    A = np.array([[0.0, 1.0], [-kp * kv, -kv]])
-    B = np.array([0.0, kp * kv])
     M = np.zeros((3, 3))
-    M[:2, :2] = A * h
-    M[:2, 2] = B * h
-    E = scipy.linalg.expm(M)
+    M[0, 1] = h
+    M[1, 0] = -kp * kv * h
+    M[1, 1] = -kv * h
+    M[1, 2] = kp * kv * h
+    E = _expm(M)
     return E[:2, :2].copy(), E[:2, 2].copy()
 
 

@@ -1,0 +1,171 @@
+"""The ``mk3s`` command line.
+
+``mk3s reproduce [--out DIR]``
+    The chapter's experiment (configs/experiment.yaml) for the four methods.
+``mk3s simulate TASK.yaml [--out DIR]``
+    The proposed pipeline (and the conventional baseline) on a user's task.
+
+Bad input gets a one-line error and exit code 2; outputs are written only
+after every run succeeded, each file whole (temporary file, then rename).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import yaml
+
+from .config import ConfigError, Task, experiment_task, load_task
+
+EXIT_USAGE = 2
+
+
+def _progress(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _fmt_row(cells: Sequence[str], widths: Sequence[int]) -> str:
+    return "  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(cells, widths)))
+
+
+def metrics_table(runs: Mapping[str, object]) -> str:
+    """A plain-text table of the headline metrics (units in the header)."""
+    head = ["method", "cycle s", "max contour mm", "rms contour mm", "max track mm", "max speed m/s",
+            "saturated %", "(5) accel", "(6) speed", "(7) tol"]  # fmt: skip
+    rows = []
+    for name, r in runs.items():
+        m = r.metrics  # type: ignore[attr-defined]
+        ok = m.satisfies
+        rows.append([
+            name, f"{m.cycle_time_s:.3f}", f"{m.max_contour_error_m * 1e3:.3f}", f"{m.rms_contour_error_m * 1e3:.3f}",
+            f"{m.max_tracking_error_m * 1e3:.3f}", f"{m.max_speed_mps:.4f}", f"{100 * m.saturated_fraction:.2f}",
+            "yes" if ok["acceleration"] else "NO", "yes" if ok["velocity"] else "NO", "yes" if ok["tolerance"] else "NO",
+        ])  # fmt: skip
+    widths = [max(len(str(x)) for x in col) for col in zip(head, *rows)]
+    lines = [_fmt_row(head, widths), _fmt_row(["-" * w for w in widths], widths)]
+    lines += [_fmt_row(r, widths) for r in rows]
+    return "\n".join(lines)
+
+
+def _write_outputs(out: Path, task: Task, runs: Mapping[str, object], command: str) -> list[Path]:
+    from . import plots
+    from .io import atomic_write_text, run_csv, write_json
+    from .pipeline import kinematic_corner_limits
+
+    doc = {
+        "command": command,
+        "units": {"time": "s", "length": "m", "angle": "rad", "speed": "m/s", "acceleration": "rad/s^2"},
+        "kinematic_corner_limit_mps": kinematic_corner_limits(task),
+        "methods": {
+            name: {**r.metrics.to_dict(), "corner_velocity_mps": list(r.corner_velocity)}  # type: ignore[attr-defined]
+            for name, r in runs.items()
+        },
+    }
+    written = []
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "metrics.json", doc)
+    written.append(out / "metrics.json")
+    atomic_write_text(
+        out / "config.yaml",
+        "# Resolved task of this run (m, s, rad).\n" + yaml.safe_dump(task.to_dict(), sort_keys=False),
+    )
+    written.append(out / "config.yaml")
+    for name, r in runs.items():
+        atomic_write_text(out / f"{name}.csv", run_csv(r))  # type: ignore[arg-type]
+        written.append(out / f"{name}.csv")
+    fig_runs = {k: runs[k] for k in ("conventional", "proposed", "proposed_safe") if k in runs}
+    plots.fig_velocity_acceleration(fig_runs, task, out / "fig6_velocity_acceleration.png")  # type: ignore[arg-type]
+    plots.fig_paths(fig_runs, task, out / "fig7_paths.png")  # type: ignore[arg-type]
+    written += [out / "fig6_velocity_acceleration.png", out / "fig7_paths.png"]
+    return written
+
+
+def _run_methods(task: Task, names: Sequence[str]) -> dict[str, object]:
+    from .compensator import design
+    from .pipeline import run_conventional, run_proposed, safe_corner_velocity
+
+    comp = design(task.servo.kp, task.servo.kv, task.poles, task.servo.ts)
+    makers = {
+        "conventional": lambda: run_conventional(task),
+        "proposed": lambda: run_proposed(task, compensator=comp),
+        "proposed_uncompensated": lambda: run_proposed(task, compensate=False, name="proposed_uncompensated"),
+        "proposed_safe": lambda: run_proposed(task, safe_corner_velocity(task), compensator=comp, name="proposed_safe"),
+    }
+    runs: dict[str, object] = {}
+    for i, name in enumerate(names, 1):
+        t0 = time.perf_counter()
+        runs[name] = makers[name]()
+        _progress(f"[{i}/{len(names)}] {name}: {time.perf_counter() - t0:.2f} s")
+    return runs
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    task = experiment_task()
+    _progress("mk3s reproduce: the chapter's experiment (first run compiles the numba kernels, ~30 s)")
+    runs = _run_methods(task, ("conventional", "proposed", "proposed_uncompensated", "proposed_safe"))
+    written = _write_outputs(Path(args.out), task, runs, "reproduce")
+    print(metrics_table(runs))
+    print(f"\nwrote {len(written)} files to {args.out}/")
+    return 0
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    task = load_task(args.task)
+    _progress(f"mk3s simulate: {args.task}")
+    runs = _run_methods(task, ("conventional", "proposed"))
+    written = _write_outputs(Path(args.out), task, runs, f"simulate {args.task}")
+    print(metrics_table(runs))
+    print(f"\nwrote {len(written)} files to {args.out}/")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="mk3s",
+        description="Realizable trajectories, feed-forward compensation and a saturating servo "
+        "for the Performer MK-3s arm (Munasinghe & Nakamura). Units: m, s, rad.",
+    )
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    r = sub.add_parser(
+        "reproduce",
+        help="run the chapter's experiment for the four methods",
+        description="Run the chapter's experiment (configs/experiment.yaml) for conventional, proposed, "
+        "proposed_uncompensated and proposed_safe; print a table; write metrics.json, one CSV per method, "
+        "config.yaml and the figures fig6_velocity_acceleration.png and fig7_paths.png.",
+    )
+    r.add_argument("--out", default="out/reproduce", metavar="DIR", help="output directory (default: %(default)s)")
+    r.set_defaults(func=cmd_reproduce)
+    s = sub.add_parser(
+        "simulate",
+        help="run the proposed pipeline on your own task file",
+        description="Plan, compensate and simulate a task file (YAML: waypoints (m), rated_velocity (m/s), "
+        "corner_velocity (m/s, one or per corner), max_joint_acceleration (rad/s^2, one or per joint), "
+        "tolerance (m), servo {kp, kv} (1/s), poles {mu1, mu2, gamma} (1/s), sample_time (s), robot {links} (m)). "
+        "Missing keys default to the chapter's experiment.",
+    )
+    s.add_argument("task", metavar="TASK.yaml", help="task file")
+    s.add_argument("--out", default="out/simulate", metavar="DIR", help="output directory (default: %(default)s)")
+    s.set_defaults(func=cmd_simulate)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return EXIT_USAGE
+    try:
+        return int(args.func(args))
+    except (ConfigError, ValueError) as exc:
+        # User mistakes (bad task file, infeasible path): one line, no traceback.
+        print(f"mk3s: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
