@@ -29,6 +29,7 @@ from .metrics import Metrics, compute_metrics
 from .planner import (
     COLLINEAR_TURN_RAD,
     RealizableTrajectory,
+    check_polyline,
     corner_geometry,
     corner_speed_limit,
     interior_angle,
@@ -160,7 +161,7 @@ def conventional_reference(task: Task, speed: float | None = None) -> tuple[Floa
     """
     v = task.conventional_velocity if speed is None else speed
     wp = task.waypoints
-    seg = np.linalg.norm(np.diff(wp, axis=0), axis=1)
+    seg = check_polyline(wp, task.arm)
     cum = np.concatenate(([0.0], np.cumsum(seg)))
     duration = float(cum[-1] / v)
     t = _grid(duration, task.servo.ts, CONVENTIONAL_SETTLE_TIME_S)

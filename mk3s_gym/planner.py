@@ -741,6 +741,16 @@ def _line_pieces(
     return pieces
 
 
+def check_polyline(wp: FloatArray, arm: ArmParams) -> FloatArray:
+    """Reject repeated and unreachable waypoints; return the segment lengths (m)."""
+    seglen = np.linalg.norm(np.diff(wp, axis=0), axis=1)
+    for i, L in enumerate(seglen):
+        if L < MIN_SEGMENT_M:
+            raise ValueError(f"waypoints {i} and {i + 1} repeat the point {tuple(wp[i])} m; remove one")
+    ik(wp, arm)  # names the first unreachable waypoint
+    return seglen
+
+
 def plan(inp: PlannerInput) -> RealizableTrajectory:
     """Plan the realizable trajectory through ``inp.waypoints``.
 
@@ -752,11 +762,7 @@ def plan(inp: PlannerInput) -> RealizableTrajectory:
     """
     wp = inp.waypoints
     arm = inp.arm
-    seglen = np.linalg.norm(np.diff(wp, axis=0), axis=1)
-    for i, L in enumerate(seglen):
-        if L < MIN_SEGMENT_M:
-            raise ValueError(f"waypoints {i} and {i + 1} repeat the point {tuple(wp[i])} m; remove one")
-    ik(wp, arm)  # names the first unreachable waypoint
+    seglen = check_polyline(wp, arm)
     rho_c = inp.tolerance * (1.0 - inp.tolerance_margin) if inp.radius_rule == "errata" else inp.tolerance
     corners: list[CornerGeometry] = []
     speeds: list[float] = []

@@ -1,0 +1,107 @@
+"""The mk3s command line: outputs, --help and bad input (exit code 2, one line, nothing written)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import subprocess
+import sys
+
+import pytest
+
+from mk3s_gym.cli import main
+from mk3s_gym.io import CSV_COLUMNS
+
+METRIC_KEYS = {
+    "cycle_time_s", "max_contour_error_m", "rms_contour_error_m", "max_tracking_error_m", "max_speed_mps",
+    "max_joint_accel_radps2", "max_command_accel_radps2", "saturated_fraction", "satisfies",
+}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def reproduced(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reproduce")
+    assert main(["reproduce", "--out", str(out)]) == 0
+    return out
+
+
+def test_reproduce_writes_metrics_csvs_and_figures(reproduced) -> None:
+    doc = json.loads((reproduced / "metrics.json").read_text())
+    assert set(doc["methods"]) == {"conventional", "proposed", "proposed_uncompensated", "proposed_safe"}
+    for m in doc["methods"].values():
+        assert METRIC_KEYS <= set(m)
+        assert len(m["max_joint_accel_radps2"]) == 3 and len(m["max_command_accel_radps2"]) == 3
+        assert set(m["satisfies"]) == {"acceleration", "velocity", "tolerance"}
+    for name, m in doc["methods"].items():
+        with open(reproduced / f"{name}.csv", newline="") as fh:
+            rows = list(csv.reader(fh))
+        assert tuple(rows[0]) == CSV_COLUMNS
+        body = rows[1:]
+        assert all(len(r) == len(CSV_COLUMNS) for r in body)
+        sat = [int(r[-1]) for r in body]
+        assert set(sat) <= {0, 1}
+        assert sum(sat) / len(sat) == pytest.approx(m["saturated_fraction"])
+        assert float(body[-1][0]) >= m["cycle_time_s"] or math.isinf(m["cycle_time_s"])
+    for fig in ("fig6_velocity_acceleration.png", "fig7_paths.png"):
+        assert (reproduced / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "waypoints" in (reproduced / "config.yaml").read_text()
+    assert not list(reproduced.glob(".*.tmp"))  # no temporary files left behind
+
+
+def test_reproduce_prints_the_table(capsys, tmp_path) -> None:
+    assert main(["reproduce", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    for name in ("conventional", "proposed_safe", "max contour mm"):
+        assert name in out
+
+
+def test_simulate_a_user_task(tmp_path, capsys) -> None:
+    task = tmp_path / "task.yaml"
+    task.write_text(
+        "waypoints: [[0.33, -0.05, 0.12], [0.38, 0.05, 0.16], [0.31, 0.06, 0.26]]\n"
+        "rated_velocity: 0.1\ncorner_velocity: 0.01\ntolerance: 2.0e-3\n"
+    )
+    out = tmp_path / "out"
+    assert main(["simulate", str(task), "--out", str(out)]) == 0
+    doc = json.loads((out / "metrics.json").read_text())
+    assert {"proposed", "conventional"} <= set(doc["methods"])
+    assert (out / "proposed.csv").exists() and (out / "fig7_paths.png").exists()
+
+
+@pytest.mark.parametrize(
+    ("body", "needle"),
+    [
+        ("waypoints: [[0.35, 0, 0.1], [0.4, 0.05, 0.2]]\nspeed: 3\n", "unknown key 'speed'"),
+        ("waypoints: [[0.35, 0, 0.1], [0.4, 0.05, 0.2]]\nrated_velocity: .nan\n", "rated_velocity"),
+        ("waypoints: [[0.35, 0, 0.1], [0.4, 0.05, 0.2]]\ntolerance: -1.0\n", "tolerance"),
+        ("waypoints: [[0.35, 0, 0.1], [0.4, 0.05, 0.2]]\nmax_joint_acceleration: 0\n", "max_joint_acceleration"),
+        ("waypoints: [[0.35, 0, 0.1], [0.4, 0.05, 0.2]]\nsample_time: 1e-3\n", "sample_time"),
+        ("waypoints: [[0.35, 0, 0.1], [0.95, 0.05, 0.2]]\n", "unreachable"),
+        ("waypoints: [[0.35, 0, 0.1], [0.35, 0, 0.1]]\n", "repeat"),
+        ("waypoints: [[0.35, 0, 0.1], [0.4, 0.05, 0.2]]\npoles: {mu1: 5.0}\n", "poles.mu1"),
+    ],
+)
+def test_bad_task_files_exit_2_with_one_line_and_write_nothing(tmp_path, capsys, body, needle) -> None:
+    task = tmp_path / "bad.yaml"
+    task.write_text(body)
+    out = tmp_path / "out"
+    assert main(["simulate", str(task), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("mk3s: error:") and needle in err[-1]
+    assert "Traceback" not in "\n".join(err)
+    assert not out.exists()
+
+
+def test_missing_task_file_exits_2(tmp_path, capsys) -> None:
+    assert main(["simulate", str(tmp_path / "nope.yaml"), "--out", str(tmp_path / "o")]) == 2
+    assert "cannot read" in capsys.readouterr().err
+
+
+def test_console_script_help() -> None:
+    for args in (["--help"], ["reproduce", "--help"], ["simulate", "--help"]):
+        res = subprocess.run([sys.executable, "-m", "mk3s_gym.cli", *args], capture_output=True, text=True)
+        assert res.returncode == 0, res.stderr
+        assert "usage:" in res.stdout
+    res = subprocess.run([sys.executable, "-m", "mk3s_gym.cli", "fly"], capture_output=True, text=True)
+    assert res.returncode == 2
