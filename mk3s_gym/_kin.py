@@ -19,11 +19,17 @@ FloatArray = NDArray[np.float64]
 
 
 @numba.njit(cache=True, inline="always")
-def _jac_into(t1: float, t2: float, t3: float, links: FloatArray, J: FloatArray) -> None:
+def _trig_q(t1: float, t2: float, t3: float, tr: FloatArray) -> None:
+    """tr = (s1, c1, s2, c2, s23, c23) of joint angles."""
+    tr[0], tr[1] = math.sin(t1), math.cos(t1)
+    tr[2], tr[3] = math.sin(t2), math.cos(t2)
+    tr[4], tr[5] = math.sin(t2 + t3), math.cos(t2 + t3)
+
+
+@numba.njit(cache=True, inline="always")
+def _jac_trig(tr: FloatArray, links: FloatArray, J: FloatArray) -> None:
     L1, L2, L3 = links[0], links[1], links[2]
-    s1, c1 = math.sin(t1), math.cos(t1)
-    s2, c2 = math.sin(t2), math.cos(t2)
-    s23, c23 = math.sin(t2 + t3), math.cos(t2 + t3)
+    s1, c1, s2, c2, s23, c23 = tr[0], tr[1], tr[2], tr[3], tr[4], tr[5]
     R = L1 + L2 * s2 + L3 * s23
     Z = L2 * c2 + L3 * c23
     J[0, 0] = -s1 * R
@@ -49,27 +55,36 @@ def _solve_into(a: FloatArray, b0: float, b1: float, b2: float, x: FloatArray) -
 
 
 @numba.njit(cache=True, inline="always")
-def _ik_into(x: float, y: float, z: float, links: FloatArray, q: FloatArray) -> bool:
+def _ik_trig(x: float, y: float, z: float, links: FloatArray, q: FloatArray, tr: FloatArray) -> bool:
+    """IK on the elbow branch theta3 > 0; also fills tr = (s1, c1, s2, c2, s23, c23)
+    algebraically, without further sin/cos calls.  False if unreachable."""
     L1, L2, L3 = links[0], links[1], links[2]
     rxy = math.hypot(x, y)
     r = rxy - L1
-    c3 = (r * r + z * z - L2 * L2 - L3 * L3) / (2.0 * L2 * L3)
+    d2 = r * r + z * z
+    c3 = (d2 - L2 * L2 - L3 * L3) / (2.0 * L2 * L3)
     if not (abs(c3) < 1.0) or not (rxy > 0.0):
         return False
-    t3 = math.acos(c3)
+    s3 = math.sqrt(1.0 - c3 * c3)
+    d = math.sqrt(d2)
     q[0] = math.atan2(y, x)
-    q[1] = math.atan2(r, z) - math.atan2(L3 * math.sin(t3), L2 + L3 * c3)
-    q[2] = t3
+    q[1] = math.atan2(r, z) - math.atan2(L3 * s3, L2 + L3 * c3)
+    q[2] = math.acos(c3)
+    # theta2 = alpha - beta with alpha = atan2(r, z), beta = atan2(L3 s3, L2 + L3 c3); both radii are d.
+    sa, ca = r / d, z / d
+    sb, cb = L3 * s3 / d, (L2 + L3 * c3) / d
+    s2 = sa * cb - ca * sb
+    c2 = ca * cb + sa * sb
+    tr[0], tr[1] = y / rxy, x / rxy
+    tr[2], tr[3] = s2, c2
+    tr[4], tr[5] = s2 * c3 + c2 * s3, c2 * c3 - s2 * s3
     return True
 
 
 @numba.njit(cache=True, inline="always")
-def _jdot_qd(t1: float, t2: float, t3: float, w1: float, w2: float, w3: float, links: FloatArray,
-             out: FloatArray) -> None:  # fmt: skip
+def _jdot_trig(tr: FloatArray, w1: float, w2: float, w3: float, links: FloatArray, out: FloatArray) -> None:
     L1, L2, L3 = links[0], links[1], links[2]
-    s1, c1 = math.sin(t1), math.cos(t1)
-    s2, c2 = math.sin(t2), math.cos(t2)
-    s23, c23 = math.sin(t2 + t3), math.cos(t2 + t3)
+    s1, c1, s2, c2, s23, c23 = tr[0], tr[1], tr[2], tr[3], tr[4], tr[5]
     w23 = w2 + w3
     R = L1 + L2 * s2 + L3 * s23
     Rd = L2 * c2 * w2 + L3 * c23 * w23
@@ -85,10 +100,11 @@ def ik_jac_batch(p: FloatArray, links: FloatArray) -> tuple[FloatArray, FloatArr
     n = p.shape[0]
     q = np.empty((n, 3))
     J = np.empty((n, 3, 3))
+    tr = np.empty(6)
     for k in range(n):
-        if not _ik_into(p[k, 0], p[k, 1], p[k, 2], links, q[k]):
+        if not _ik_trig(p[k, 0], p[k, 1], p[k, 2], links, q[k], tr):
             return q, J, k
-        _jac_into(q[k, 0], q[k, 1], q[k, 2], links, J[k])
+        _jac_trig(tr, links, J[k])
     return q, J, -1
 
 
@@ -106,12 +122,13 @@ def cartesian_to_joint(p: FloatArray, pd: FloatArray, pdd: FloatArray,
     qdd = np.empty((n, 3))
     J = np.empty((3, 3))
     h = np.empty(3)
+    tr = np.empty(6)
     for k in range(n):
-        if not _ik_into(p[k, 0], p[k, 1], p[k, 2], links, q[k]):
+        if not _ik_trig(p[k, 0], p[k, 1], p[k, 2], links, q[k], tr):
             return q, qd, qdd, k
-        _jac_into(q[k, 0], q[k, 1], q[k, 2], links, J)
+        _jac_trig(tr, links, J)
         _solve_into(J, pd[k, 0], pd[k, 1], pd[k, 2], qd[k])
-        _jdot_qd(q[k, 0], q[k, 1], q[k, 2], qd[k, 0], qd[k, 1], qd[k, 2], links, h)
+        _jdot_trig(tr, qd[k, 0], qd[k, 1], qd[k, 2], links, h)
         _solve_into(J, pdd[k, 0] - h[0], pdd[k, 1] - h[1], pdd[k, 2] - h[2], qdd[k])
     return q, qd, qdd, -1
 
@@ -123,14 +140,15 @@ def fk_velocity(q: FloatArray, qd: FloatArray, links: FloatArray) -> tuple[Float
     p = np.empty((n, 3))
     v = np.empty((n, 3))
     J = np.empty((3, 3))
+    tr = np.empty(6)
     L1, L2, L3 = links[0], links[1], links[2]
     for k in range(n):
-        t1, t2, t3 = q[k, 0], q[k, 1], q[k, 2]
-        _jac_into(t1, t2, t3, links, J)
-        R = L1 + L2 * math.sin(t2) + L3 * math.sin(t2 + t3)
-        p[k, 0] = R * math.cos(t1)
-        p[k, 1] = R * math.sin(t1)
-        p[k, 2] = L2 * math.cos(t2) + L3 * math.cos(t2 + t3)
+        _trig_q(q[k, 0], q[k, 1], q[k, 2], tr)
+        _jac_trig(tr, links, J)
+        R = L1 + L2 * tr[2] + L3 * tr[4]
+        p[k, 0] = R * tr[1]
+        p[k, 1] = R * tr[0]
+        p[k, 2] = L2 * tr[3] + L3 * tr[5]
         for i in range(3):
             v[k, i] = J[i, 0] * qd[k, 0] + J[i, 1] * qd[k, 1] + J[i, 2] * qd[k, 2]
     return p, v
@@ -149,13 +167,56 @@ def line_prep(a: FloatArray, d: FloatArray, s: FloatArray,
     q1 = np.empty(3)
     c = np.empty(3)
     h = np.empty(3)
+    tr = np.empty(6)
     for k in range(n):
-        if not _ik_into(a[0] + s[k] * d[0], a[1] + s[k] * d[1], a[2] + s[k] * d[2], links, q[k]):
+        if not _ik_trig(a[0] + s[k] * d[0], a[1] + s[k] * d[1], a[2] + s[k] * d[2], links, q[k], tr):
             return q, J, cmax, k
-        _jac_into(q[k, 0], q[k, 1], q[k, 2], links, J[k])
+        _jac_trig(tr, links, J[k])
         _solve_into(J[k], d[0], d[1], d[2], q1)
-        _jdot_qd(q[k, 0], q[k, 1], q[k, 2], q1[0], q1[1], q1[2], links, h)
+        _jdot_trig(tr, q1[0], q1[1], q1[2], links, h)
         _solve_into(J[k], -h[0], -h[1], -h[2], c)
         for j in range(3):
             cmax[j] = max(cmax[j], abs(c[j]))
     return q, J, cmax, -1
+
+
+@numba.njit(cache=True)
+def constant_speed_motion(
+    arc: bool, start: FloatArray, direction: FloatArray, center: FloatArray, e1: FloatArray, e2: FloatArray,
+    radius: float, v: float, tau: FloatArray, links: FloatArray,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, int]:  # fmt: skip
+    """Joint motion along a line ``start + v tau direction`` or an arc
+    ``center + r (cos(phi) e1 + sin(phi) e2)``, ``phi = v tau / r``, at constant speed v (m/s).
+
+    Returns q, qd, qdd (rad, rad/s, rad/s^2), p (m), pd (m/s), and the first
+    unreachable index or -1.
+    """
+    n = tau.shape[0]
+    q = np.empty((n, 3))
+    qd = np.empty((n, 3))
+    qdd = np.empty((n, 3))
+    p = np.empty((n, 3))
+    pd = np.empty((n, 3))
+    J = np.empty((3, 3))
+    h = np.empty(3)
+    tr = np.empty(6)
+    pdd = np.zeros(3)
+    for k in range(n):
+        if arc:
+            phi = v * tau[k] / radius
+            c, s = math.cos(phi), math.sin(phi)
+            for i in range(3):
+                p[k, i] = center[i] + radius * (c * e1[i] + s * e2[i])
+                pd[k, i] = v * (-s * e1[i] + c * e2[i])
+                pdd[i] = -(v * v / radius) * (c * e1[i] + s * e2[i])
+        else:
+            for i in range(3):
+                p[k, i] = start[i] + v * tau[k] * direction[i]
+                pd[k, i] = v * direction[i]
+        if not _ik_trig(p[k, 0], p[k, 1], p[k, 2], links, q[k], tr):
+            return q, qd, qdd, p, pd, k
+        _jac_trig(tr, links, J)
+        _solve_into(J, pd[k, 0], pd[k, 1], pd[k, 2], qd[k])
+        _jdot_trig(tr, qd[k, 0], qd[k, 1], qd[k, 2], links, h)
+        _solve_into(J, pdd[0] - h[0], pdd[1] - h[1], pdd[2] - h[2], qdd[k])
+    return q, qd, qdd, p, pd, -1

@@ -104,6 +104,8 @@ class DiscreteCompensator:
     poles : Poles
     method : str
         Discretisation method passed to ``control.sample_system``.
+    zi_unit : ndarray, shape (3, 3)
+        Filter state in steady state for a unit input (lfilter's ``zi``).
     """
 
     num: FloatArray
@@ -111,6 +113,15 @@ class DiscreteCompensator:
     ts: float
     poles: Poles
     method: str
+    zi_unit: FloatArray
+
+    @classmethod
+    def from_coefficients(
+        cls, num: FloatArray, den: FloatArray, ts: float, poles: Poles, method: str
+    ) -> DiscreteCompensator:
+        """Normalise and precompute the unit steady-state filter state (shape (3, 3))."""
+        zi = np.stack([scipy.signal.lfilter_zi(num[j], den[j]) for j in range(3)])
+        return cls(num, den, ts, poles, method, zi)
 
     def apply(self, q_ref: FloatArray) -> FloatArray:
         """Taught data from the realizable trajectory.
@@ -129,8 +140,7 @@ class DiscreteCompensator:
         q_ref = np.asarray(q_ref, dtype=float)
         u = np.empty_like(q_ref)
         for j in range(3):
-            zi = scipy.signal.lfilter_zi(self.num[j], self.den[j]) * q_ref[0, j]
-            u[:, j], _ = scipy.signal.lfilter(self.num[j], self.den[j], q_ref[:, j], zi=zi)
+            u[:, j], _ = scipy.signal.lfilter(self.num[j], self.den[j], q_ref[:, j], zi=self.zi_unit[j] * q_ref[0, j])
         return u
 
 
@@ -141,12 +151,28 @@ def design(
     ts: float,
     method: DiscretisationMethod = "tustin",
 ) -> DiscreteCompensator:
-    """Build C(s) per joint with python-control and discretise it at ``ts``."""
+    """Build C(s) per joint with python-control and discretise it at ``ts`` (s).
+
+    ``"tustin"`` (the default) is the bilinear transform, done in closed form by
+    ``scipy.signal.bilinear`` (python-control's ``sample_system`` gives the same
+    filter, as the tests check, but takes milliseconds).  It follows the
+    continuous filter far better than ``"zoh"``, whose discrete command
+    overshoots an acceleration step by ~50 % instead of T's 10.6 %.
+    Joints with equal gains share one design.
+    """
     num, den = np.empty((3, 4)), np.empty((3, 4))
+    done: dict[tuple[float, float], tuple[FloatArray, FloatArray]] = {}
     for j in range(3):
-        cd = control.sample_system(compensator_tf(kp[j], kv[j], poles), ts, method=method)
-        n = np.atleast_1d(np.squeeze(cd.num[0][0]))
-        d = np.atleast_1d(np.squeeze(cd.den[0][0]))
-        num[j] = np.pad(n, (4 - n.size, 0)) / d[0]
-        den[j] = d / d[0]
-    return DiscreteCompensator(num, den, ts, poles, method)
+        key = (float(kp[j]), float(kv[j]))
+        if key not in done:
+            c = compensator_tf(key[0], key[1], poles)
+            cn, cd = np.ravel(c.num[0][0]), np.ravel(c.den[0][0])
+            if method == "tustin":
+                n, d = scipy.signal.bilinear(cn, cd, fs=1.0 / ts)
+            else:
+                sysd = control.sample_system(c, ts, method=method)
+                n, d = np.ravel(sysd.num[0][0]), np.ravel(sysd.den[0][0])
+            n = np.pad(np.atleast_1d(n), (4 - np.size(n), 0))
+            done[key] = (n / d[0], np.asarray(d) / d[0])
+        num[j], den[j] = done[key]
+    return DiscreteCompensator.from_coefficients(num, den, ts, poles, method)

@@ -70,6 +70,16 @@ def _scores(
     return max_e, sum_e2 / n, math.sqrt(max_tr2), math.sqrt(max_v2), last_out
 
 
+@numba.njit(cache=True)
+def _absmax_columns(x: FloatArray) -> FloatArray:
+    """max |x[:, j]| per column (numpy's strided axis-0 reduction is ~10x slower here)."""
+    out = np.zeros(x.shape[1])
+    for k in range(x.shape[0]):
+        for j in range(x.shape[1]):
+            out[j] = max(out[j], abs(x[k, j]))
+    return out
+
+
 @dataclass(frozen=True)
 class Metrics:
     """Scores of one run.  Units in the names.
@@ -156,8 +166,8 @@ def compute_metrics(
         rms_contour_error_m=math.sqrt(ms_e),
         max_tracking_error_m=max_tr,
         max_speed_mps=max_v,
-        max_joint_accel_radps2=[float(x) for x in np.abs(thdd).max(axis=0)],
-        max_command_accel_radps2=[float(x) for x in np.abs(z).max(axis=0)],
+        max_joint_accel_radps2=[float(x) for x in _absmax_columns(thdd)],
+        max_command_accel_radps2=[float(x) for x in _absmax_columns(z)],
         saturated_fraction=sat_frac,
         satisfies={
             "acceleration": sat_frac == 0.0,

@@ -88,7 +88,7 @@ class PlannerInput:
     arm: ArmParams = field(default_factory=ArmParams)
     tolerance_margin: float = 0.2
     radius_rule: RadiusRule = "errata"
-    via_spacing: float = 5.0e-4
+    via_spacing: float = 1.0e-3
 
     def __post_init__(self) -> None:
         wp = np.asarray(self.waypoints, dtype=float)
@@ -449,8 +449,11 @@ class ViaPiece:
     def duration(self) -> float:
         return float(self.starts[-1] + self.dt[-1]) if self.dt.size else 0.0
 
-    def evaluate(self, t: FloatArray, arm: ArmParams) -> tuple[FloatArray, FloatArray, FloatArray]:
-        return _eval_via(np.asarray(t, dtype=float) - self.t0, self.starts, self.q, self.qd, self.qdd)
+    def evaluate(self, t: FloatArray, arm: ArmParams) -> tuple[FloatArray, ...]:
+        """q, qd, qdd (rad, rad/s, rad/s^2), p (m) and pd (m/s) at absolute times t (s)."""
+        q, qd, qdd = _eval_via(np.asarray(t, dtype=float) - self.t0, self.starts, self.q, self.qd, self.qdd)
+        p, pd = _kin.fk_velocity(q, qd, np.asarray(arm.links, dtype=float))
+        return q, qd, qdd, p, pd
 
 
 @numba.njit(cache=True)
@@ -488,20 +491,19 @@ class CartesianPiece:
     corner: CornerGeometry | None = None
 
     def evaluate(self, t: FloatArray, arm: ArmParams) -> tuple[FloatArray, FloatArray, FloatArray]:
-        tau = np.asarray(t) - self.t0
-        v = self.speed
-        if self.kind == "line":
-            p = self.start + (v * tau)[:, None] * self.direction
-            pd = np.broadcast_to(v * self.direction, p.shape)
-            pdd = np.zeros_like(p)
+        """q, qd, qdd (rad, rad/s, rad/s^2), p (m) and pd (m/s) at absolute times t (s)."""
+        tau = np.asarray(t, dtype=float) - self.t0
+        g = self.corner
+        zero = np.zeros(3)
+        if g is None:
+            geo = (False, self.start, self.direction, zero, zero, zero, 1.0)
         else:
-            g = self.corner
-            assert g is not None
-            phi = tau * (v / g.radius)
-            p = g.point(phi)
-            pd = v * g.tangent(phi)
-            pdd = (v * v / g.radius) * (g.center - p) / g.radius
-        return joint_motion(p, pd, pdd, arm)
+            geo = (True, zero, zero, g.center, g.e1, g.e2, g.radius)
+        q, qd, qdd, p, pd, bad = _kin.constant_speed_motion(
+            *geo, self.speed, tau, np.asarray(arm.links, dtype=float)
+        )
+        _raise_unreachable(p, bad, arm)
+        return q, qd, qdd, p, pd
 
 
 def _raise_unreachable(p: FloatArray, bad: int, arm: ArmParams) -> None:
@@ -587,6 +589,8 @@ class RealizableTrajectory:
     arm : ArmParams
     end_q : ndarray, shape (3,)
         Joint angles (rad) at the final waypoint, held after ``duration``.
+    end_p : ndarray, shape (3,)
+        The final waypoint (m).
     """
 
     pieces: tuple[Piece, ...]
@@ -594,6 +598,7 @@ class RealizableTrajectory:
     ts: float
     arm: ArmParams
     end_q: FloatArray
+    end_p: FloatArray
 
     @property
     def duration(self) -> float:
@@ -606,23 +611,26 @@ class RealizableTrajectory:
         t = np.atleast_1d(np.asarray(t, dtype=float))
         n = t.size
         q, qd, qdd = np.empty((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
+        p, v = np.empty((n, 3)), np.zeros((n, 3))
         starts = np.array([pc.t0 for pc in self.pieces])
         idx = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, len(self.pieces) - 1)
         after = t >= self.duration
         q[after] = self.end_q
-        ordered = n < 2 or bool(np.all(np.diff(t) >= 0.0))
+        p[after] = self.end_p
+        ordered = n < 2 or bool(np.all(t[1:] >= t[:-1]))
+        if ordered:  # sorted times: each piece owns a contiguous slice
+            bounds = np.searchsorted(idx, np.arange(len(self.pieces) + 1), "left")
+            bounds[-1] = n - int(np.count_nonzero(after))
         for i, pc in enumerate(self.pieces):
-            if ordered:  # sorted times: each piece owns a contiguous slice
-                lo, hi = np.searchsorted(idx, i, "left"), np.searchsorted(idx, i, "right")
-                m: slice | NDArray[np.intp] = slice(lo, hi - int(np.count_nonzero(after[lo:hi])))
+            if ordered:
+                m: slice | NDArray[np.intp] = slice(bounds[i], min(bounds[i + 1], bounds[-1]))
                 if m.stop <= m.start:
                     continue
             else:
                 m = np.flatnonzero((idx == i) & ~after)
                 if not m.size:
                     continue
-            q[m], qd[m], qdd[m] = pc.evaluate(t[m], self.arm)
-        p, v = _kin.fk_velocity(q, qd, np.asarray(self.arm.links, dtype=float))
+            q[m], qd[m], qdd[m], p[m], v[m] = pc.evaluate(t[m], self.arm)
         speed = np.sqrt(np.einsum("ni,ni->n", v, v))
         return TrajectorySample(t, q, qd, qdd, p, speed, idx, tuple(pc.label for pc in self.pieces))
 
@@ -803,4 +811,4 @@ def plan(inp: PlannerInput) -> RealizableTrajectory:
         t += pieces[-1].duration
         p_from, v_from, seg = g.end, v, g.index
     pieces += _line_pieces(p_from, wp[-1], v_from, 0.0, inp, t, seg)
-    return RealizableTrajectory(tuple(pieces), tuple(corners), inp.ts, arm, ik(wp[-1], arm))
+    return RealizableTrajectory(tuple(pieces), tuple(corners), inp.ts, arm, ik(wp[-1], arm), wp[-1].copy())

@@ -10,7 +10,7 @@ Integration.  While the commanded acceleration stays within the limit the
 state is advanced with the exact zero-order-hold transition of the linear
 loop, so the simulation equals the linear system sampled exactly (the test
 suite checks it against python-control to 1e-6 rad).  In a sample period
-where the command leaves the limit, the period is split into ``substeps``
+where the command leaves the limit, the period is split into ``SUBSTEPS``
 sub-intervals; in each the acceleration is the saturated command at its
 start (exact constant-acceleration integration) or, if unsaturated, the exact
 linear transition over the sub-interval.
@@ -18,6 +18,7 @@ linear transition over the sub-interval.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numba
@@ -25,6 +26,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
+
+#: Sub-intervals per sample period, used only in periods where the command saturates.
+SUBSTEPS = 20
 
 #: Relative slack before a command counts as saturated: floating-point noise
 #: of a command planned exactly at the limit must not raise the flag.
@@ -51,6 +55,11 @@ class ServoParams:
     kv: tuple[float, float, float] = (15.0, 15.0, 15.0)
     accel_limit: tuple[float, float, float] = (0.72, 0.72, 0.72)
     ts: float = 1.0e-3
+
+    @functools.cached_property
+    def _zoh(self) -> _Transitions:
+        # Derived from the frozen fields only, so caching it on the instance is safe.
+        return _transitions(self, SUBSTEPS)
 
     def __post_init__(self) -> None:
         for name in ("kp", "kv", "accel_limit"):
@@ -205,7 +214,6 @@ def simulate(
     servo: ServoParams,
     th0: FloatArray | None = None,
     thd0: FloatArray | None = None,
-    substeps: int = 20,
 ) -> ServoResponse:
     """Simulate the saturating servo for N samples of taught data.
 
@@ -217,8 +225,6 @@ def simulate(
     th0, thd0 : array_like, shape (3,), optional
         Initial joint angles (rad) and velocities (rad/s).  Default: at rest
         at ``u[0]``.
-    substeps : int
-        Sub-intervals per period used only in periods where saturation occurs.
 
     Returns
     -------
@@ -232,14 +238,14 @@ def simulate(
         raise ValueError("taught data contains NaN or infinite values")
     th0a = u[0].copy() if th0 is None else np.asarray(th0, dtype=float).copy()
     thd0a = np.zeros(3) if thd0 is None else np.asarray(thd0, dtype=float).copy()
-    tr = _transitions(servo, substeps)
+    tr = servo._zoh
     n = u.shape[0]
     th, thd, thdd, z = (np.empty((n, 3)) for _ in range(4))
     sat = np.zeros(n, dtype=np.bool_)
     _simulate_kernel(
         u, th0a, thd0a,
         np.asarray(servo.kp, float), np.asarray(servo.kv, float), np.asarray(servo.accel_limit, float),
-        tr.Ad, tr.Bd, tr.Ah, tr.Bh, servo.ts / substeps, substeps,
+        tr.Ad, tr.Bd, tr.Ah, tr.Bh, servo.ts / SUBSTEPS, SUBSTEPS,
         th, thd, thdd, z, sat,
     )  # fmt: skip
     return ServoResponse(th=th, thd=thd, thdd=thdd, z=z, saturated=sat)
