@@ -220,3 +220,11 @@ def constant_speed_motion(
         _jdot_trig(tr, qd[k, 0], qd[k, 1], qd[k, 2], links, h)
         _solve_into(J, pdd[0] - h[0], pdd[1] - h[1], pdd[2] - h[2], qdd[k])
     return q, qd, qdd, p, pd, -1
+
+
+@numba.njit(cache=True)
+def solve_one(J: FloatArray, b: FloatArray) -> FloatArray:
+    """x with J x = b for one 3x3 system."""
+    x = np.empty(3)
+    _solve_into(J, b[0], b[1], b[2], x)
+    return x

@@ -12,14 +12,20 @@ after every run succeeded, each file whole (temporary file, then rename).
 from __future__ import annotations
 
 import argparse
+import json
+import math
 import sys
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import yaml
 
 from .config import ConfigError, Task, experiment_task, load_task
+
+if TYPE_CHECKING:  # the pipeline (numba, scipy) is imported only when a command runs
+    from .pipeline import RunResult
 
 EXIT_USAGE = 2
 
@@ -32,18 +38,17 @@ def _fmt_row(cells: Sequence[str], widths: Sequence[int]) -> str:
     return "  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(cells, widths)))
 
 
-def metrics_table(runs: Mapping[str, object]) -> str:
+def metrics_table(runs: Mapping[str, RunResult]) -> str:
     """A plain-text table of the headline metrics (units in the header)."""
     head = ["method", "cycle s", "max contour mm", "rms contour mm", "max track mm", "max speed m/s",
             "saturated %", "(5) accel", "(6) speed", "(7) tol"]  # fmt: skip
     rows = []
     for name, r in runs.items():
-        m = r.metrics  # type: ignore[attr-defined]
-        ok = m.satisfies
+        m = r.metrics
+        ok = ["yes" if m.satisfies[k] else "NO" for k in ("acceleration", "velocity", "tolerance")]
         rows.append([
             name, f"{m.cycle_time_s:.3f}", f"{m.max_contour_error_m * 1e3:.3f}", f"{m.rms_contour_error_m * 1e3:.3f}",
-            f"{m.max_tracking_error_m * 1e3:.3f}", f"{m.max_speed_mps:.4f}", f"{100 * m.saturated_fraction:.2f}",
-            "yes" if ok["acceleration"] else "NO", "yes" if ok["velocity"] else "NO", "yes" if ok["tolerance"] else "NO",
+            f"{m.max_tracking_error_m * 1e3:.3f}", f"{m.max_speed_mps:.4f}", f"{100 * m.saturated_fraction:.2f}", *ok,
         ])  # fmt: skip
     widths = [max(len(str(x)) for x in col) for col in zip(head, *rows)]
     lines = [_fmt_row(head, widths), _fmt_row(["-" * w for w in widths], widths)]
@@ -51,40 +56,38 @@ def metrics_table(runs: Mapping[str, object]) -> str:
     return "\n".join(lines)
 
 
-def _write_outputs(out: Path, task: Task, runs: Mapping[str, object], command: str) -> list[Path]:
+def _write_outputs(out: Path, task: Task, runs: Mapping[str, RunResult], command: str) -> list[Path]:
     from . import plots
-    from .io import atomic_write_text, run_csv, write_json
+    from .io import atomic_write_bytes, run_csv
     from .pipeline import kinematic_corner_limits
 
     doc = {
         "command": command,
         "units": {"time": "s", "length": "m", "angle": "rad", "speed": "m/s", "acceleration": "rad/s^2"},
-        "kinematic_corner_limit_mps": kinematic_corner_limits(task),
+        # null where a waypoint is collinear (no corner, no limit)
+        "kinematic_corner_limit_mps": [v if math.isfinite(v) else None for v in kinematic_corner_limits(task)],
         "methods": {
-            name: {**r.metrics.to_dict(), "corner_velocity_mps": list(r.corner_velocity)}  # type: ignore[attr-defined]
+            name: {**r.metrics.to_dict(), "corner_velocity_mps": list(r.corner_velocity)}
             for name, r in runs.items()
         },
     }
-    written = []
-    out.mkdir(parents=True, exist_ok=True)
-    write_json(out / "metrics.json", doc)
-    written.append(out / "metrics.json")
-    atomic_write_text(
-        out / "config.yaml",
-        "# Resolved task of this run (m, s, rad).\n" + yaml.safe_dump(task.to_dict(), sort_keys=False),
-    )
-    written.append(out / "config.yaml")
-    for name, r in runs.items():
-        atomic_write_text(out / f"{name}.csv", run_csv(r))  # type: ignore[arg-type]
-        written.append(out / f"{name}.csv")
     fig_runs = {k: runs[k] for k in ("conventional", "proposed", "proposed_safe") if k in runs}
-    plots.fig_velocity_acceleration(fig_runs, task, out / "fig6_velocity_acceleration.png")  # type: ignore[arg-type]
-    plots.fig_paths(fig_runs, task, out / "fig7_paths.png")  # type: ignore[arg-type]
-    written += [out / "fig6_velocity_acceleration.png", out / "fig7_paths.png"]
-    return written
+    # Everything is rendered before the first file is written: a failure leaves no partial output.
+    files: dict[str, bytes] = {
+        "metrics.json": (json.dumps(doc, indent=2, allow_nan=False) + "\n").encode(),
+        "config.yaml": (
+            "# Resolved task of this run (m, s, rad).\n" + yaml.safe_dump(task.to_dict(), sort_keys=False)
+        ).encode(),
+        **{f"{name}.csv": run_csv(r).encode() for name, r in runs.items()},
+        "fig6_velocity_acceleration.png": plots.fig_velocity_acceleration(fig_runs, task),
+        "fig7_paths.png": plots.fig_paths(fig_runs, task),
+    }
+    for name, data in files.items():
+        atomic_write_bytes(out / name, data)
+    return [out / name for name in files]
 
 
-def _run_methods(task: Task, names: Sequence[str]) -> dict[str, object]:
+def _run_methods(task: Task, names: Sequence[str]) -> dict[str, RunResult]:
     from .compensator import design
     from .pipeline import run_conventional, run_proposed, safe_corner_velocity
 
@@ -95,7 +98,7 @@ def _run_methods(task: Task, names: Sequence[str]) -> dict[str, object]:
         "proposed_uncompensated": lambda: run_proposed(task, compensate=False, name="proposed_uncompensated"),
         "proposed_safe": lambda: run_proposed(task, safe_corner_velocity(task), compensator=comp, name="proposed_safe"),
     }
-    runs: dict[str, object] = {}
+    runs: dict[str, RunResult] = {}
     for i, name in enumerate(names, 1):
         t0 = time.perf_counter()
         runs[name] = makers[name]()

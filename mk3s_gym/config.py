@@ -5,7 +5,10 @@ A task file holds ``waypoints`` (m) and, optionally, ``rated_velocity``
 ``max_joint_acceleration`` (rad/s^2, one number or one per joint),
 ``tolerance`` (m), ``servo: {kp, kv}`` (1/s), ``poles: {mu1, mu2, gamma}``
 (1/s), ``sample_time`` (s), ``robot: {links}`` (m) and ``tolerance_margin``
-(fraction of the tolerance kept for the servo's error).  What is missing
+(fraction of the tolerance kept for the servo's error), ``accel_margin`` and
+``velocity_margin`` (fractions of the joint limits and of v_r the planner
+leaves for the servo) and ``conventional_velocity`` (m/s, the baseline's
+speed).  What is missing
 comes from ``configs/experiment.yaml`` and ``configs/robot.yaml``.  Unknown
 keys, wrong types, NaN and non-positive limits raise :class:`ConfigError`
 with a one-line message.
@@ -190,8 +193,8 @@ class Task:
 TASK_KEYS = {
     "waypoints", "rated_velocity", "corner_velocity", "max_joint_acceleration", "tolerance",
     "servo", "poles", "sample_time", "robot", "tolerance_margin", "accel_margin", "velocity_margin",
+    "conventional_velocity",
 }  # fmt: skip
-EXPERIMENT_KEYS = TASK_KEYS | {"conventional_velocity"}
 
 
 def _robot_defaults() -> dict[str, Any]:
@@ -215,7 +218,8 @@ def parse_task(
     robot = _robot_defaults()
     if defaults is None:
         defaults = _load_yaml(config_text("experiment.yaml"), "configs/experiment.yaml")
-    merged: dict[str, Any] = {**defaults, **data}
+    # The path itself never defaults: a task file without waypoints is an error.
+    merged: dict[str, Any] = {**{k: v for k, v in defaults.items() if k != "waypoints"}, **data}
 
     wp_raw = merged.get("waypoints")
     if wp_raw is None:
@@ -296,4 +300,4 @@ def load_task(path: str | Path) -> Task:
 def experiment_task() -> Task:
     """The chapter's experiment (``configs/experiment.yaml``)."""
     data = _load_yaml(config_text("experiment.yaml"), "configs/experiment.yaml")
-    return parse_task(data, "configs/experiment.yaml", EXPERIMENT_KEYS, defaults={})
+    return parse_task(data, "configs/experiment.yaml", defaults={})

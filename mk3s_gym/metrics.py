@@ -88,7 +88,8 @@ class Metrics:
     ----------
     cycle_time_s : float
         Time (s) after which the simulated end-effector stays within the
-        tolerance of the final waypoint.
+        tolerance of the final waypoint; inf (None in JSON) if it never does
+        within the simulated time.
     planned_duration_s : float
         Duration (s) of the taught trajectory.
     max_contour_error_m, rms_contour_error_m : float
@@ -98,7 +99,8 @@ class Metrics:
     max_speed_mps : float
         Peak simulated end-effector speed (m/s).
     max_joint_accel_radps2, max_command_accel_radps2 : list of float
-        Per joint, peak |actual| and |commanded| acceleration (rad/s^2).
+        Per joint, peak |actual| and |commanded| acceleration (rad/s^2); the
+        command's peak is over each whole sample period (its start and end).
     saturated_fraction : float
         Fraction of samples with a saturated joint.
     satisfies : dict
@@ -118,7 +120,11 @@ class Metrics:
     satisfies: dict[str, bool]
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        """Plain data for JSON; a cycle time that never settled (inf) becomes None."""
+        d = asdict(self)
+        if not math.isfinite(d["cycle_time_s"]):
+            d["cycle_time_s"] = None
+        return d
 
 
 def compute_metrics(
@@ -145,7 +151,9 @@ def compute_metrics(
     p_ref : ndarray, shape (N, 3)
         Reference end-effector position (m).
     thdd, z : ndarray, shape (N, 3)
-        Actual and commanded joint accelerations (rad/s^2).
+        Actual and commanded joint accelerations (rad/s^2).  Pass for ``z`` the
+        period peaks (``max(|z|, |z_end|)`` of :class:`~mk3s_gym.servo.ServoResponse`)
+        so that the reported peak command agrees with the saturation flag.
     saturated : ndarray of bool, shape (N,)
     waypoints : ndarray, shape (n, 3)
         The objective polyline (m).

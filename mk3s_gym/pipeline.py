@@ -41,7 +41,7 @@ from .servo import ServoResponse, simulate
 FloatArray = NDArray[np.float64]
 
 #: Simulated time (s) after the taught data ends, so the servo can settle.
-SETTLE_TIME_S = 0.5
+SETTLE_TIME_S = 0.3
 #: The conventional baseline lags by 1/Kp and saturates; it needs longer to settle.
 CONVENTIONAL_SETTLE_TIME_S = 1.5
 
@@ -99,15 +99,16 @@ def _execute(
 ) -> RunResult:
     resp = simulate(u, task.servo, th0=q_ref[0])
     p, v = _kin.fk_velocity(resp.th, resp.thd, np.asarray(task.arm.links, dtype=float))
+    z_peak = np.maximum(np.abs(resp.z), np.abs(resp.z_end))
     m = compute_metrics(
-        t, p, v, p_ref, resp.thdd, resp.z, resp.saturated, task.waypoints, duration,
+        t, p, v, p_ref, resp.thdd, z_peak, resp.saturated, task.waypoints, duration,
         task.rated_velocity, task.tolerance,
     )  # fmt: skip
     return RunResult(name, t, q_ref, u, p_ref, resp, p, v, m, corner_velocity, trajectory)
 
 
 def _grid(duration: float, ts: float, settle: float = SETTLE_TIME_S) -> FloatArray:
-    return np.arange(int(math.ceil((duration + settle) / ts)) + 1) * ts
+    return np.arange(int(math.ceil((duration + settle) / ts)) + 1, dtype=np.float64) * ts
 
 
 def run_proposed(
@@ -161,7 +162,7 @@ def conventional_reference(task: Task, speed: float | None = None) -> tuple[Floa
     """
     v = task.conventional_velocity if speed is None else speed
     wp = task.waypoints
-    seg = check_polyline(wp, task.arm)
+    seg, _ = check_polyline(wp, task.arm)
     cum = np.concatenate(([0.0], np.cumsum(seg)))
     duration = float(cum[-1] / v)
     t = _grid(duration, task.servo.ts, CONVENTIONAL_SETTLE_TIME_S)

@@ -490,7 +490,7 @@ class CartesianPiece:
     direction: FloatArray
     corner: CornerGeometry | None = None
 
-    def evaluate(self, t: FloatArray, arm: ArmParams) -> tuple[FloatArray, FloatArray, FloatArray]:
+    def evaluate(self, t: FloatArray, arm: ArmParams) -> tuple[FloatArray, ...]:
         """q, qd, qdd (rad, rad/s, rad/s^2), p (m) and pd (m/s) at absolute times t (s)."""
         tau = np.asarray(t, dtype=float) - self.t0
         g = self.corner
@@ -622,10 +622,12 @@ class RealizableTrajectory:
             bounds = np.searchsorted(idx, np.arange(len(self.pieces) + 1), "left")
             bounds[-1] = n - int(np.count_nonzero(after))
         for i, pc in enumerate(self.pieces):
+            m: slice | NDArray[np.intp]
             if ordered:
-                m: slice | NDArray[np.intp] = slice(bounds[i], min(bounds[i + 1], bounds[-1]))
-                if m.stop <= m.start:
+                lo, hi = int(bounds[i]), int(min(bounds[i + 1], bounds[-1]))
+                if hi <= lo:
                     continue
+                m = slice(lo, hi)
             else:
                 m = np.flatnonzero((idx == i) & ~after)
                 if not m.size:
@@ -637,7 +639,7 @@ class RealizableTrajectory:
     def sampled(self) -> TrajectorySample:
         """Samples at ``k ts`` for k = 0 .. ceil(duration / ts)."""
         n = int(math.ceil(self.duration / self.ts - 1e-9)) + 1
-        return self.sample(np.arange(n) * self.ts)
+        return self.sample(np.arange(n, dtype=np.float64) * self.ts)
 
 
 # --------------------------------------------------------------------------- planning
@@ -665,8 +667,8 @@ def _line_pieces(
     q, J, cl, bad = _kin.line_prep(a, d, s, np.asarray(arm.links, dtype=float))
     if bad >= 0:
         _raise_unreachable(a + s[bad] * d, 0, arm)
-    qd_a = solve3(J[0], d * v_start)
-    qd_b = solve3(J[-1], d * v_end)
+    qd_a = _kin.solve_one(J[0], d * v_start)
+    qd_b = _kin.solve_one(J[-1], d * v_end)
     need = vr * vr * cl
     if np.any(need > amax):
         vmax = float(np.min(np.sqrt(amax / np.maximum(cl, 1e-300))))
@@ -749,14 +751,16 @@ def _line_pieces(
     return pieces
 
 
-def check_polyline(wp: FloatArray, arm: ArmParams) -> FloatArray:
-    """Reject repeated and unreachable waypoints; return the segment lengths (m)."""
+def check_polyline(wp: FloatArray, arm: ArmParams) -> tuple[FloatArray, FloatArray]:
+    """Reject repeated and unreachable waypoints.
+
+    Returns the segment lengths (m), shape (n-1,), and the waypoints' joint angles (rad), shape (n, 3).
+    """
     seglen = np.linalg.norm(np.diff(wp, axis=0), axis=1)
     for i, L in enumerate(seglen):
         if L < MIN_SEGMENT_M:
             raise ValueError(f"waypoints {i} and {i + 1} repeat the point {tuple(wp[i])} m; remove one")
-    ik(wp, arm)  # names the first unreachable waypoint
-    return seglen
+    return seglen, ik(wp, arm)  # ik names the first unreachable waypoint
 
 
 def plan(inp: PlannerInput) -> RealizableTrajectory:
@@ -770,7 +774,7 @@ def plan(inp: PlannerInput) -> RealizableTrajectory:
     """
     wp = inp.waypoints
     arm = inp.arm
-    seglen = check_polyline(wp, arm)
+    seglen, q_wp = check_polyline(wp, arm)
     rho_c = inp.tolerance * (1.0 - inp.tolerance_margin) if inp.radius_rule == "errata" else inp.tolerance
     corners: list[CornerGeometry] = []
     speeds: list[float] = []
@@ -811,4 +815,4 @@ def plan(inp: PlannerInput) -> RealizableTrajectory:
         t += pieces[-1].duration
         p_from, v_from, seg = g.end, v, g.index
     pieces += _line_pieces(p_from, wp[-1], v_from, 0.0, inp, t, seg)
-    return RealizableTrajectory(tuple(pieces), tuple(corners), inp.ts, arm, ik(wp[-1], arm), wp[-1].copy())
+    return RealizableTrajectory(tuple(pieces), tuple(corners), inp.ts, arm, q_wp[-1], wp[-1].copy())

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import io
 from collections.abc import Mapping
-from pathlib import Path
 
 import matplotlib
 
@@ -13,7 +12,6 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from .config import Task  # noqa: E402
-from .io import atomic_write_bytes  # noqa: E402
 from .pipeline import RunResult  # noqa: E402
 
 COLORS = {
@@ -24,19 +22,19 @@ COLORS = {
 }
 
 
-def _save(fig: plt.Figure, path: Path) -> None:
+def _png(fig: plt.Figure) -> bytes:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=120)
     plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())
+    return buf.getvalue()
 
 
 def _color(name: str) -> str:
     return COLORS.get(name, "tab:purple")
 
 
-def fig_velocity_acceleration(runs: Mapping[str, RunResult], task: Task, path: Path) -> None:
-    """End-effector speed (m/s) and joint accelerations (rad/s^2) against time (s), as in Fig. 6."""
+def fig_velocity_acceleration(runs: Mapping[str, RunResult], task: Task) -> bytes:
+    """End-effector speed (m/s) and joint accelerations (rad/s^2) against time (s), as in Fig. 6 (PNG)."""
     names = list(runs)
     fig, axes = plt.subplots(4, len(names), figsize=(4.2 * len(names), 9.0), sharex="col", squeeze=False)
     amax = np.asarray(task.servo.accel_limit)
@@ -64,11 +62,11 @@ def fig_velocity_acceleration(runs: Mapping[str, RunResult], task: Task, path: P
         axes[-1, c].set_xlabel("t (s)")
     fig.suptitle("End-effector speed and joint accelerations (cf. chapter Fig. 6); dotted: limits", fontsize=10)
     fig.tight_layout()
-    _save(fig, path)
+    return _png(fig)
 
 
-def fig_paths(runs: Mapping[str, RunResult], task: Task, path: Path) -> None:
-    """3-D path, XY / YZ / ZX projections and a corner zoom with the tolerance, as in Fig. 7."""
+def fig_paths(runs: Mapping[str, RunResult], task: Task) -> bytes:
+    """3-D path, XY / YZ / ZX projections and corner zooms with the tolerance, as in Fig. 7 (PNG)."""
     wp = task.waypoints
     fig = plt.figure(figsize=(13.0, 8.5))
     ax3 = fig.add_subplot(2, 3, 1, projection="3d")
@@ -93,7 +91,7 @@ def fig_paths(runs: Mapping[str, RunResult], task: Task, path: Path) -> None:
         ax = fig.add_subplot(2, 3, 5 + c)
         _corner_zoom(ax, runs, task, c + 1)
     fig.tight_layout()
-    _save(fig, path)
+    return _png(fig)
 
 
 def _corner_zoom(ax: plt.Axes, runs: Mapping[str, RunResult], task: Task, i: int) -> None:

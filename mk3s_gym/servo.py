@@ -86,9 +86,15 @@ class ServoResponse:
     thdd : ndarray
         Actual joint accelerations (rad/s^2), ``sat(z)``, at the sample instants.
     z : ndarray
-        Commanded accelerations before saturation (rad/s^2).
+        Commanded accelerations before saturation (rad/s^2) at the sample instants.
     saturated : ndarray of bool, shape (N,)
         True where any joint's command exceeded its limit in that sample period.
+    z_end : ndarray
+        The command at the end of each period, just before the next taught
+        value (rad/s^2).  Within a period the command drifts by about
+        ``-Kp Kv thd ts`` (the hold ripple), so for a joint moving in the
+        negative direction it peaks here rather than at the sample instant;
+        ``max(|z|, |z_end|)`` is the period's peak command.
     """
 
     th: FloatArray
@@ -96,6 +102,7 @@ class ServoResponse:
     thdd: FloatArray
     z: FloatArray
     saturated: NDArray[np.bool_]
+    z_end: FloatArray
 
 
 @numba.njit(cache=True)
@@ -154,6 +161,7 @@ def _simulate_kernel(
     thdd: FloatArray,
     z: FloatArray,
     sat: NDArray[np.bool_],
+    z_end: FloatArray,
 ) -> None:
     n = u.shape[0]
     for j in range(3):
@@ -175,6 +183,7 @@ def _simulate_kernel(
             if abs(zk) <= tol and abs(ze) <= tol:
                 x0 = n0
                 x1 = n1
+                z_end[k, j] = ze
                 continue
             if abs(zk) > tol:
                 sat[k] = True
@@ -190,6 +199,9 @@ def _simulate_kernel(
                     a = lim if zs > 0.0 else -lim
                     x0 = x0 + x1 * h + 0.5 * a * h * h
                     x1 = x1 + a * h
+            z_end[k, j] = kv[j] * (kp[j] * (uk - x0) - x1)
+            if abs(z_end[k, j]) > tol:
+                sat[k] = True
 
 
 @dataclass(frozen=True)
@@ -240,15 +252,15 @@ def simulate(
     thd0a = np.zeros(3) if thd0 is None else np.asarray(thd0, dtype=float).copy()
     tr = servo._zoh
     n = u.shape[0]
-    th, thd, thdd, z = (np.empty((n, 3)) for _ in range(4))
+    th, thd, thdd, z, z_end = (np.empty((n, 3)) for _ in range(5))
     sat = np.zeros(n, dtype=np.bool_)
     _simulate_kernel(
         u, th0a, thd0a,
         np.asarray(servo.kp, float), np.asarray(servo.kv, float), np.asarray(servo.accel_limit, float),
         tr.Ad, tr.Bd, tr.Ah, tr.Bh, servo.ts / SUBSTEPS, SUBSTEPS,
-        th, thd, thdd, z, sat,
+        th, thd, thdd, z, sat, z_end,
     )  # fmt: skip
-    return ServoResponse(th=th, thd=thd, thdd=thdd, z=z, saturated=sat)
+    return ServoResponse(th=th, thd=thd, thdd=thdd, z=z, saturated=sat, z_end=z_end)
 
 
 def servo_tf(kp: float, kv: float):  # type: ignore[no-untyped-def]

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 import subprocess
 import sys
 
@@ -42,7 +41,7 @@ def test_reproduce_writes_metrics_csvs_and_figures(reproduced) -> None:
         sat = [int(r[-1]) for r in body]
         assert set(sat) <= {0, 1}
         assert sum(sat) / len(sat) == pytest.approx(m["saturated_fraction"])
-        assert float(body[-1][0]) >= m["cycle_time_s"] or math.isinf(m["cycle_time_s"])
+        assert m["cycle_time_s"] is not None and float(body[-1][0]) >= m["cycle_time_s"]
     for fig in ("fig6_velocity_acceleration.png", "fig7_paths.png"):
         assert (reproduced / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "waypoints" in (reproduced / "config.yaml").read_text()
