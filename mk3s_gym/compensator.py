@@ -104,8 +104,6 @@ class DiscreteCompensator:
     poles : Poles
     method : str
         Discretisation method passed to ``control.sample_system``.
-    zi_unit : ndarray, shape (3, 3)
-        Filter state in steady state for a unit input (lfilter's ``zi``).
     """
 
     num: FloatArray
@@ -113,15 +111,6 @@ class DiscreteCompensator:
     ts: float
     poles: Poles
     method: str
-    zi_unit: FloatArray
-
-    @classmethod
-    def from_coefficients(
-        cls, num: FloatArray, den: FloatArray, ts: float, poles: Poles, method: str
-    ) -> DiscreteCompensator:
-        """Normalise and precompute the unit steady-state filter state (shape (3, 3))."""
-        zi = np.stack([scipy.signal.lfilter_zi(num[j], den[j]) for j in range(3)])
-        return cls(num, den, ts, poles, method, zi)
 
     def apply(self, q_ref: FloatArray) -> FloatArray:
         """Taught data from the realizable trajectory.
@@ -138,9 +127,14 @@ class DiscreteCompensator:
             ``q_ref[0]`` (C has unit DC gain), so it adds no start-up transient.
         """
         q_ref = np.asarray(q_ref, dtype=float)
+        q0 = q_ref[0]
+        dq = q_ref - q0
         u = np.empty_like(q_ref)
+        # Filter the deviation from the start from a zero state and add the start back:
+        # that is the steady-state start (C(0) = 1), exact for a constant input, and it
+        # avoids lfilter_zi, which is ill-conditioned for poles near z = 1.
         for j in range(3):
-            u[:, j], _ = scipy.signal.lfilter(self.num[j], self.den[j], q_ref[:, j], zi=self.zi_unit[j] * q_ref[0, j])
+            u[:, j] = scipy.signal.lfilter(self.num[j], self.den[j], dq[:, j]) + q0[j]
         return u
 
 
@@ -175,4 +169,4 @@ def design(
             n = np.pad(np.atleast_1d(n), (4 - np.size(n), 0))
             done[key] = (n / d[0], np.asarray(d) / d[0])
         num[j], den[j] = done[key]
-    return DiscreteCompensator.from_coefficients(num, den, ts, poles, method)
+    return DiscreteCompensator(num, den, ts, poles, method)

@@ -17,6 +17,7 @@ with a one-line message.
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from importlib import resources
@@ -60,7 +61,9 @@ def _load_yaml(text: str, where: str) -> dict[str, Any]:
 
 def _number(v: Any, key: str, where: str) -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float)):
-        hint = " (write floats as 1.0e-3: YAML reads 1e-3 as a string)" if isinstance(v, str) else ""
+        # PyYAML reads 1e-3 (no dot) as a string: say so when the string is such a number.
+        looks_numeric = isinstance(v, str) and re.fullmatch(r"[-+]?\d+(\.\d*)?[eE][-+]?\d+", v.strip())
+        hint = " (write floats as 1.0e-3: YAML reads 1e-3 as a string)" if looks_numeric else ""
         raise ConfigError(f"{where}: {key} = {v!r} must be a number{hint}")
     f = float(v)
     if not math.isfinite(f):

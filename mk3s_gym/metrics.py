@@ -71,12 +71,13 @@ def _scores(
 
 
 @numba.njit(cache=True)
-def _absmax_columns(x: FloatArray) -> FloatArray:
-    """max |x[:, j]| per column (numpy's strided axis-0 reduction is ~10x slower here)."""
+def _absmax_columns(x: FloatArray, y: FloatArray) -> FloatArray:
+    """max over rows of max(|x[:, j]|, |y[:, j]|) per column (numpy's strided axis-0
+    reduction is ~10x slower here)."""
     out = np.zeros(x.shape[1])
     for k in range(x.shape[0]):
         for j in range(x.shape[1]):
-            out[j] = max(out[j], abs(x[k, j]))
+            out[j] = max(out[j], abs(x[k, j]), abs(y[k, j]))
     return out
 
 
@@ -139,6 +140,7 @@ def compute_metrics(
     planned_duration: float,
     rated_velocity: float,
     tolerance: float,
+    z_end: FloatArray | None = None,
 ) -> Metrics:
     """Score a simulated run.
 
@@ -151,9 +153,11 @@ def compute_metrics(
     p_ref : ndarray, shape (N, 3)
         Reference end-effector position (m).
     thdd, z : ndarray, shape (N, 3)
-        Actual and commanded joint accelerations (rad/s^2).  Pass for ``z`` the
-        period peaks (``max(|z|, |z_end|)`` of :class:`~mk3s_gym.servo.ServoResponse`)
-        so that the reported peak command agrees with the saturation flag.
+        Actual and commanded joint accelerations (rad/s^2).
+    z_end : ndarray, shape (N, 3), optional
+        The command at the end of each period (:class:`~mk3s_gym.servo.ServoResponse`);
+        with it the reported peak command is over whole periods and agrees
+        with the saturation flag.
     saturated : ndarray of bool, shape (N,)
     waypoints : ndarray, shape (n, 3)
         The objective polyline (m).
@@ -174,8 +178,8 @@ def compute_metrics(
         rms_contour_error_m=math.sqrt(ms_e),
         max_tracking_error_m=max_tr,
         max_speed_mps=max_v,
-        max_joint_accel_radps2=[float(x) for x in _absmax_columns(thdd)],
-        max_command_accel_radps2=[float(x) for x in _absmax_columns(z)],
+        max_joint_accel_radps2=[float(x) for x in _absmax_columns(thdd, thdd)],
+        max_command_accel_radps2=[float(x) for x in _absmax_columns(z, z if z_end is None else z_end)],
         saturated_fraction=sat_frac,
         satisfies={
             "acceleration": sat_frac == 0.0,

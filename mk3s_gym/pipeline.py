@@ -99,10 +99,9 @@ def _execute(
 ) -> RunResult:
     resp = simulate(u, task.servo, th0=q_ref[0])
     p, v = _kin.fk_velocity(resp.th, resp.thd, np.asarray(task.arm.links, dtype=float))
-    z_peak = np.maximum(np.abs(resp.z), np.abs(resp.z_end))
     m = compute_metrics(
-        t, p, v, p_ref, resp.thdd, z_peak, resp.saturated, task.waypoints, duration,
-        task.rated_velocity, task.tolerance,
+        t, p, v, p_ref, resp.thdd, resp.z, resp.saturated, task.waypoints, duration,
+        task.rated_velocity, task.tolerance, z_end=resp.z_end,
     )  # fmt: skip
     return RunResult(name, t, q_ref, u, p_ref, resp, p, v, m, corner_velocity, trajectory)
 

@@ -11,9 +11,9 @@ state is advanced with the exact zero-order-hold transition of the linear
 loop, so the simulation equals the linear system sampled exactly (the test
 suite checks it against python-control to 1e-6 rad).  In a sample period
 where the command leaves the limit, the period is split into ``SUBSTEPS``
-sub-intervals; in each the acceleration is the saturated command at its
-start (exact constant-acceleration integration) or, if unsaturated, the exact
-linear transition over the sub-interval.
+sub-intervals; in each the acceleration is the saturated command (exact
+constant-acceleration integration) if the command is beyond the limit at the
+sub-interval's start or end, and otherwise the exact linear transition.
 """
 
 from __future__ import annotations
@@ -192,13 +192,18 @@ def _simulate_kernel(
                 if abs(zs) <= tol:
                     m0 = Ah[j, 0, 0] * x0 + Ah[j, 0, 1] * x1 + Bh[j, 0] * uk
                     m1 = Ah[j, 1, 0] * x0 + Ah[j, 1, 1] * x1 + Bh[j, 1] * uk
-                    x0 = m0
-                    x1 = m1
-                else:
-                    sat[k] = True
-                    a = lim if zs > 0.0 else -lim
-                    x0 = x0 + x1 * h + 0.5 * a * h * h
-                    x1 = x1 + a * h
+                    zm = kv[j] * (kp[j] * (uk - m0) - m1)
+                    if abs(zm) <= tol:
+                        x0 = m0
+                        x1 = m1
+                        continue
+                    # The command crosses the limit inside this sub-step: hold it at the
+                    # limit for the whole sub-step, so |thdd| never exceeds the limit.
+                    zs = zm
+                sat[k] = True
+                a = lim if zs > 0.0 else -lim
+                x0 = x0 + x1 * h + 0.5 * a * h * h
+                x1 = x1 + a * h
             z_end[k, j] = kv[j] * (kp[j] * (uk - x0) - x1)
             if abs(z_end[k, j]) > tol:
                 sat[k] = True

@@ -131,16 +131,18 @@ def test_analytic_velocity_and_acceleration_match_finite_differences(inp: Planne
     s0, sm, sp = traj.sample(t), traj.sample(t - h), traj.sample(t + h)
     # Skip samples whose stencil straddles a piece boundary (acceleration steps there by design).
     same = (sm.piece == sp.piece) & (s0.piece == sp.piece)
+    # ... and stencils straddling a via interval, where the constant acceleration changes.
+    via_interval_jump = np.max(np.abs(sp.qdd - sm.qdd), axis=1) > 1e-4  # smooth pieces change far less
+    ok = same & ~via_interval_jump
+    assert np.count_nonzero(ok) > 0.8 * t.size
     fd_v = (sp.q - sm.q) / (2 * h)
-    np.testing.assert_allclose(fd_v[same], s0.qd[same], atol=1e-6)
+    np.testing.assert_allclose(fd_v[ok], s0.qd[ok], atol=1e-7)
     # At piece junctions position is continuous and velocity nearly so: the via-point profiles
     # meet the middle piece or each other within one via interval's speed change.
     ends = np.array([pc.t0 + pc.duration for pc in traj.pieces[:-1]])
     before, after = traj.sample(ends - 1e-9), traj.sample(ends + 1e-9)
     np.testing.assert_allclose(before.q, after.q, atol=1e-8)
     np.testing.assert_allclose(before.qd, after.qd, atol=2e-3)
-    via_interval_jump = np.max(np.abs(sp.qdd - sm.qdd), axis=1) > 0
-    ok = same & ~via_interval_jump
     fd_a = (sp.q - 2 * s0.q + sm.q) / h**2
     np.testing.assert_allclose(fd_a[ok], s0.qdd[ok], atol=2e-3)
 

@@ -1,0 +1,286 @@
+"""Tests for mk3s_gym.config: strict task files with defaults from configs/*.yaml.
+
+The expected experiment values come from the chapter's §4.1 text (and ERRATA
+§5 for the link lengths and sample time the chapter does not give).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from mk3s_gym.config import ConfigError, experiment_task, load_task, parse_task
+
+CHAPTER_WAYPOINTS = [[0.35, 0.0, 0.1], [0.41, 0.1, 0.15], [0.28, -0.1, 0.3], [0.35, 0.0, 0.35]]
+WAYPOINTS_YAML = "waypoints:\n" + "".join(f"  - [{x}, {y}, {z}]\n" for x, y, z in CHAPTER_WAYPOINTS)
+
+
+def write(tmp_path: Path, text: str, name: str = "task.yaml") -> Path:
+    p = tmp_path / name
+    p.write_text(text, encoding="utf-8")
+    return p
+
+
+def assert_one_line_error(exc: pytest.ExceptionInfo, *needles: str) -> str:
+    msg = str(exc.value)
+    assert isinstance(exc.value, ConfigError)
+    assert "\n" not in msg and msg.strip() == msg and msg
+    for n in needles:
+        assert n in msg, (n, msg)
+    return msg
+
+
+# --------------------------------------------------------------------------- good files
+
+
+def test_config_error_is_value_error():
+    assert issubclass(ConfigError, ValueError)
+
+
+def test_experiment_task_matches_chapter_section_4_1():
+    t = experiment_task()
+    np.testing.assert_array_equal(t.waypoints, CHAPTER_WAYPOINTS)
+    assert t.waypoints.shape == (4, 3)
+    assert t.rated_velocity == 0.15  # v_r (m/s, ERRATA §4)
+    assert t.corner_velocity == (0.02, 0.02)  # v_t at both corners
+    assert t.servo.accel_limit == (0.72, 0.72, 0.72)
+    assert t.tolerance == 0.001
+    assert t.servo.kp == (15.0, 15.0, 15.0) and t.servo.kv == (15.0, 15.0, 15.0)
+    assert t.poles.as_tuple() == (-60.0, -60.0, -200.0)
+    assert t.conventional_velocity == 0.05
+    # Not in the chapter; ERRATA §5 fixes them.
+    assert t.servo.ts == 1e-3
+    assert t.arm.links == (0.10, 0.25, 0.25)
+
+
+def test_minimal_file_loads_with_defaults(tmp_path):
+    path = write(tmp_path, "waypoints:\n  - [0.35, 0.0, 0.1]\n  - [0.41, 0.1, 0.15]\n  - [0.30, 0.0, 0.3]\n")
+    t = load_task(path)
+    ref = experiment_task()
+    np.testing.assert_array_equal(t.waypoints, [[0.35, 0.0, 0.1], [0.41, 0.1, 0.15], [0.30, 0.0, 0.3]])
+    assert t.corner_velocity == (0.02,)  # one interior waypoint
+    assert t.rated_velocity == ref.rated_velocity
+    assert t.tolerance == ref.tolerance
+    assert t.servo == ref.servo
+    assert t.poles == ref.poles
+    assert t.arm == ref.arm
+    assert (t.tolerance_margin, t.accel_margin, t.velocity_margin) == (
+        ref.tolerance_margin,
+        ref.accel_margin,
+        ref.velocity_margin,
+    )
+
+
+def test_two_waypoints_have_no_corners(tmp_path):
+    t = load_task(write(tmp_path, "waypoints: [[0.35, 0, 0.1], [0.35, 0, 0.3]]\n"))
+    assert t.corner_velocity == ()
+
+
+def test_full_file_with_every_key(tmp_path):
+    text = WAYPOINTS_YAML + (
+        "rated_velocity: 0.1\n"
+        "corner_velocity: [0.01, 0.015]\n"
+        "max_joint_acceleration: [0.5, 0.6, 0.7]\n"
+        "tolerance: 2.0e-3\n"
+        "servo: {kp: [10, 12, 14], kv: 20}\n"
+        "poles: {mu1: -30, mu2: -40.5, gamma: -100}\n"
+        "sample_time: 2.0e-3\n"
+        "robot: {links: [0.12, 0.3, 0.28]}\n"
+        "tolerance_margin: 0.0\n"
+        "accel_margin: 0.25\n"
+        "velocity_margin: 0.5\n"
+    )
+    t = load_task(write(tmp_path, text))
+    assert t.rated_velocity == 0.1
+    assert t.corner_velocity == (0.01, 0.015)
+    assert t.servo.accel_limit == (0.5, 0.6, 0.7)
+    assert t.tolerance == 2e-3
+    assert t.servo.kp == (10.0, 12.0, 14.0) and t.servo.kv == (20.0, 20.0, 20.0)
+    assert t.poles.as_tuple() == (-30.0, -40.5, -100.0)
+    assert t.servo.ts == 2e-3
+    assert t.arm.links == (0.12, 0.3, 0.28)
+    assert (t.tolerance_margin, t.accel_margin, t.velocity_margin) == (0.0, 0.25, 0.5)
+    assert t.planning_accel_limit == pytest.approx((0.375, 0.45, 0.525))
+    assert t.planning_rated_velocity == pytest.approx(0.05)
+
+
+def test_partial_nested_mappings_fill_from_defaults(tmp_path):
+    t = load_task(write(tmp_path, WAYPOINTS_YAML + "servo: {kp: 20.0}\npoles: {gamma: -150}\n"))
+    assert t.servo.kp == (20.0,) * 3 and t.servo.kv == (15.0,) * 3
+    assert t.poles.as_tuple() == (-60.0, -60.0, -150.0)
+
+
+def test_to_dict_reloads_to_the_same_task(tmp_path):
+    """Task.to_dict() is the schema of a task file: written out and loaded, it gives the task back."""
+    ref = experiment_task()
+    t = load_task(write(tmp_path, yaml.safe_dump(ref.to_dict())))
+    np.testing.assert_array_equal(t.waypoints, ref.waypoints)
+    for name in (
+        "rated_velocity", "corner_velocity", "tolerance", "servo", "poles", "arm",
+        "tolerance_margin", "accel_margin", "velocity_margin", "conventional_velocity",
+    ):  # fmt: skip
+        assert getattr(t, name) == getattr(ref, name), name
+
+
+def test_conventional_velocity_is_a_task_key(tmp_path):
+    t = load_task(write(tmp_path, WAYPOINTS_YAML + "conventional_velocity: 0.08\n"))
+    assert t.conventional_velocity == 0.08
+    assert load_task(write(tmp_path, WAYPOINTS_YAML, "b.yaml")).conventional_velocity == 0.05
+
+
+def test_parse_task_accepts_a_mapping_and_names_where():
+    t = parse_task({"waypoints": CHAPTER_WAYPOINTS, "rated_velocity": 0.12}, "inline")
+    assert t.rated_velocity == 0.12 and t.corner_velocity == (0.02, 0.02)
+    with pytest.raises(ConfigError) as exc:
+        parse_task({"waypoints": CHAPTER_WAYPOINTS, "rated_velocity": -1}, "my-inline-task")
+    assert_one_line_error(exc, "my-inline-task", "rated_velocity")
+
+
+def test_float_written_with_dot_parses(tmp_path):
+    t = load_task(write(tmp_path, WAYPOINTS_YAML + "sample_time: 1.0e-3\ntolerance: 5.0e-4\n"))
+    assert t.servo.ts == 1e-3 and t.tolerance == 5e-4
+
+
+# --------------------------------------------------------------------------- bad files
+
+BAD = [
+    # (id, extra YAML after the waypoints, substrings the message must contain)
+    ("unknown-top-level", "speed: 0.1\n", ["speed"]),
+    ("unknown-servo-key", "servo: {kp: 15, kd: 1}\n", ["kd"]),
+    ("unknown-poles-key", "poles: {mu1: -60, mu3: -10}\n", ["mu3"]),
+    ("unknown-robot-key", "robot: {links: [0.1, 0.25, 0.25], foo: 1}\n", ["foo"]),
+    ("string-rated", "rated_velocity: fast\n", ["rated_velocity", "fast"]),
+    ("bool-rated", "rated_velocity: true\n", ["rated_velocity"]),
+    ("1e-3-sample-time", "sample_time: 1e-3\n", ["sample_time", "1e-3", "1.0e-3"]),
+    ("1e-3-tolerance", "tolerance: 1e-3\n", ["tolerance", "1e-3", "1.0e-3"]),
+    ("nan-rated", "rated_velocity: .nan\n", ["rated_velocity", "nan"]),
+    ("nan-tolerance", "tolerance: .nan\n", ["tolerance", "nan"]),
+    ("inf-sample-time", "sample_time: .inf\n", ["sample_time", "inf"]),
+    ("nan-pole", "poles: {gamma: .nan}\n", ["gamma", "nan"]),
+    ("nan-waypoint", "waypoints: [[0.35, 0, .nan], [0.4, 0, 0.2]]\n", ["waypoints", "nan"]),
+    ("zero-rated", "rated_velocity: 0\n", ["rated_velocity", "0"]),
+    ("negative-rated", "rated_velocity: -0.15\n", ["rated_velocity", "-0.15"]),
+    ("zero-tolerance", "tolerance: 0.0\n", ["tolerance", "0.0"]),
+    ("negative-tolerance", "tolerance: -1.0e-3\n", ["tolerance", "-0.001"]),
+    ("zero-sample-time", "sample_time: 0\n", ["sample_time", "0"]),
+    ("negative-sample-time", "sample_time: -1.0e-3\n", ["sample_time", "-0.001"]),
+    ("zero-accel", "max_joint_acceleration: 0\n", ["max_joint_acceleration", "0"]),
+    ("negative-accel", "max_joint_acceleration: -0.72\n", ["max_joint_acceleration", "-0.72"]),
+    ("zero-accel-in-list", "max_joint_acceleration: [0.72, 0.0, 0.72]\n", ["max_joint_acceleration", "0.0"]),
+    ("zero-kp", "servo: {kp: 0}\n", ["kp", "0"]),
+    ("negative-kp", "servo: {kp: [15, -15, 15]}\n", ["kp", "-15"]),
+    ("zero-kv", "servo: {kv: 0.0}\n", ["kv", "0.0"]),
+    ("zero-link", "robot: {links: [0.1, 0.0, 0.25]}\n", ["links", "0.0"]),
+    ("negative-link", "robot: {links: [0.1, 0.25, -0.25]}\n", ["links", "-0.25"]),
+    ("positive-pole", "poles: {mu1: 60}\n", ["mu1", "60"]),
+    ("zero-pole", "poles: {gamma: 0}\n", ["gamma", "0"]),
+    ("string-pole", "poles: {mu2: fast}\n", ["mu2", "fast"]),
+    ("corner-count-1", "corner_velocity: [0.02]\n", ["corner_velocity", "1"]),
+    ("corner-count-3", "corner_velocity: [0.02, 0.02, 0.02]\n", ["corner_velocity", "3"]),
+    ("two-accelerations", "max_joint_acceleration: [0.72, 0.72]\n", ["max_joint_acceleration", "2"]),
+    ("two-links", "robot: {links: [0.1, 0.25]}\n", ["links", "2"]),
+    ("two-kp", "servo: {kp: [15, 15]}\n", ["kp", "2"]),
+    ("corner-above-rated", "corner_velocity: 0.2\n", ["corner_velocity", "0.2", "rated_velocity"]),
+    ("corner-above-rated-list", "rated_velocity: 0.1\ncorner_velocity: [0.02, 0.11]\n", ["corner_velocity", "0.11"]),
+    (
+        "corner-above-rated-no-margin",
+        "velocity_margin: 0.0\ncorner_velocity: 0.2\n",
+        ["corner_velocity", "0.2", "rated_velocity"],
+    ),
+    # Between the planned rated velocity v_r (1 - velocity_margin) = 0.1485 m/s and v_r.
+    ("corner-above-planned-rated", "corner_velocity: 0.149\n", ["corner_velocity", "0.149", "velocity_margin"]),
+    ("servo-not-mapping", "servo: 15\n", ["servo"]),
+    ("poles-not-mapping", "poles: [-60, -60, -200]\n", ["poles"]),
+    ("robot-not-mapping", "robot: [0.1, 0.25, 0.25]\n", ["robot"]),
+    ("tolerance-margin-1", "tolerance_margin: 1.0\n", ["tolerance_margin", "1.0"]),
+    ("tolerance-margin-negative", "tolerance_margin: -0.1\n", ["tolerance_margin", "-0.1"]),
+    ("accel-margin-above-1", "accel_margin: 1.5\n", ["accel_margin", "1.5"]),
+    ("velocity-margin-negative", "velocity_margin: -0.01\n", ["velocity_margin", "-0.01"]),
+    ("velocity-margin-string", "velocity_margin: lots\n", ["velocity_margin", "lots"]),
+    ("waypoints-not-list", "waypoints: here\n", ["waypoints"]),
+    ("waypoints-one-point", "waypoints: [[0.35, 0, 0.1]]\n", ["waypoints"]),
+    ("waypoints-two-coords", "waypoints: [[0.35, 0], [0.4, 0, 0.2]]\n", ["waypoints"]),
+    ("waypoints-four-coords", "waypoints: [[0.35, 0, 0.1, 0], [0.4, 0, 0.2, 0]]\n", ["waypoints"]),
+    ("waypoints-flat", "waypoints: [0.35, 0, 0.1]\n", ["waypoints"]),
+    ("waypoints-string-coord", "waypoints: [[0.35, 0, 0.1], [0.4, zero, 0.2]]\n", ["waypoints", "zero"]),
+    ("waypoints-mapping", "waypoints: {start: [0.35, 0, 0.1]}\n", ["waypoints"]),
+    ("waypoints-null", "waypoints: null\n", ["waypoints"]),
+    ("zero-conventional-velocity", "conventional_velocity: 0\n", ["conventional_velocity"]),
+    ("negative-conventional-velocity", "conventional_velocity: -0.05\n", ["conventional_velocity", "-0.05"]),
+]
+
+
+@pytest.mark.parametrize("extra, needles", [pytest.param(e, n, id=i) for i, e, n in BAD])
+def test_bad_task_file_raises_one_line_config_error(tmp_path, extra, needles):
+    # The chapter's (valid) waypoints plus the bad entry, or the bad waypoints alone.
+    path = write(tmp_path, extra if extra.startswith("waypoints:") else WAYPOINTS_YAML + extra)
+    with pytest.raises(ConfigError) as exc:
+        load_task(path)
+    assert_one_line_error(exc, str(path), *needles)
+
+
+def test_1e3_hint_is_given_for_yaml_string(tmp_path):
+    """PyYAML (YAML 1.1) reads 1e-3 as a string; the message says how to write it."""
+    assert yaml.safe_load("x: 1e-3")["x"] == "1e-3"  # the premise of the hint
+    with pytest.raises(ConfigError) as exc:
+        load_task(write(tmp_path, WAYPOINTS_YAML + "sample_time: 1e-3\n"))
+    msg = assert_one_line_error(exc, "sample_time")
+    assert "1.0e-3" in msg and "string" in msg
+
+
+@pytest.mark.parametrize("text", ["rated_velocity: 0.1\n", "", "# only a comment\n"])
+def test_missing_waypoints_raises(tmp_path, text):
+    """The path never defaults to the experiment's: a task file without waypoints is an error."""
+    path = write(tmp_path, text)
+    with pytest.raises(ConfigError) as exc:
+        load_task(path)
+    assert_one_line_error(exc, "waypoints")
+
+
+def test_missing_waypoints_raises_for_parse_task_without_defaults():
+    with pytest.raises(ConfigError) as exc:
+        parse_task({"rated_velocity": 0.1}, "inline", defaults={})
+    assert_one_line_error(exc, "inline", "waypoints")
+
+
+def test_file_not_found(tmp_path):
+    path = tmp_path / "does-not-exist.yaml"
+    with pytest.raises(ConfigError) as exc:
+        load_task(path)
+    assert_one_line_error(exc, str(path))
+
+
+def test_directory_instead_of_file(tmp_path):
+    with pytest.raises(ConfigError) as exc:
+        load_task(tmp_path)
+    assert_one_line_error(exc, str(tmp_path))
+
+
+@pytest.mark.parametrize(
+    "text",
+    ["waypoints: [[0.35, 0, 0.1], [0.4, 0, 0.2]\n", "waypoints:\n  - [0.35, 0, 0.1]\n - : :\n", "a: b: c\n", "\t- x\n"],
+)
+def test_invalid_yaml(tmp_path, text):
+    path = write(tmp_path, text)
+    with pytest.raises(ConfigError) as exc:
+        load_task(path)
+    assert_one_line_error(exc, str(path), "YAML")
+
+
+@pytest.mark.parametrize("text", ["- [0.35, 0, 0.1]\n- [0.4, 0, 0.2]\n", "just a string\n", "42\n"])
+def test_top_level_not_a_mapping(tmp_path, text):
+    path = write(tmp_path, text)
+    with pytest.raises(ConfigError) as exc:
+        load_task(path)
+    assert_one_line_error(exc, str(path), "mapping")
+
+
+@pytest.mark.parametrize("m", [0.0, 0.5, 0.999])
+@pytest.mark.parametrize("key", ["tolerance_margin", "accel_margin", "velocity_margin"])
+def test_margins_inside_unit_interval_are_accepted(tmp_path, key, m):
+    t = load_task(write(tmp_path, WAYPOINTS_YAML + f"rated_velocity: 100.0\n{key}: {m}\n"))
+    assert math.isclose(getattr(t, key), m)
