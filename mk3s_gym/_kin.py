@@ -139,6 +139,14 @@ def fk_velocity(q: FloatArray, qd: FloatArray, links: FloatArray) -> tuple[Float
     n = q.shape[0]
     p = np.empty((n, 3))
     v = np.empty((n, 3))
+    fk_velocity_into(q, qd, links, p, v)
+    return p, v
+
+
+@numba.njit(cache=True)
+def fk_velocity_into(q: FloatArray, qd: FloatArray, links: FloatArray, p: FloatArray, v: FloatArray) -> None:
+    """:func:`fk_velocity` writing into ``p`` and ``v``."""
+    n = q.shape[0]
     J = np.empty((3, 3))
     tr = np.empty(6)
     L1, L2, L3 = links[0], links[1], links[2]
@@ -151,7 +159,6 @@ def fk_velocity(q: FloatArray, qd: FloatArray, links: FloatArray) -> tuple[Float
         p[k, 2] = L2 * tr[3] + L3 * tr[5]
         for i in range(3):
             v[k, i] = J[i, 0] * qd[k, 0] + J[i, 1] * qd[k, 1] + J[i, 2] * qd[k, 2]
-    return p, v
 
 
 @numba.njit(cache=True)
@@ -197,6 +204,18 @@ def constant_speed_motion(
     qdd = np.empty((n, 3))
     p = np.empty((n, 3))
     pd = np.empty((n, 3))
+    bad = constant_speed_motion_into(arc, start, direction, center, e1, e2, radius, v, tau, links, q, qd, qdd, p, pd)
+    return q, qd, qdd, p, pd, bad
+
+
+@numba.njit(cache=True)
+def constant_speed_motion_into(
+    arc: bool, start: FloatArray, direction: FloatArray, center: FloatArray, e1: FloatArray, e2: FloatArray,
+    radius: float, v: float, tau: FloatArray, links: FloatArray,
+    q: FloatArray, qd: FloatArray, qdd: FloatArray, p: FloatArray, pd: FloatArray,
+) -> int:  # fmt: skip
+    """:func:`constant_speed_motion` writing into the given arrays; returns the first unreachable index or -1."""
+    n = tau.shape[0]
     J = np.empty((3, 3))
     h = np.empty(3)
     tr = np.empty(6)
@@ -214,12 +233,12 @@ def constant_speed_motion(
                 p[k, i] = start[i] + v * tau[k] * direction[i]
                 pd[k, i] = v * direction[i]
         if not _ik_trig(p[k, 0], p[k, 1], p[k, 2], links, q[k], tr):
-            return q, qd, qdd, p, pd, k
+            return k
         _jac_trig(tr, links, J)
         _solve_into(J, pd[k, 0], pd[k, 1], pd[k, 2], qd[k])
         _jdot_trig(tr, qd[k, 0], qd[k, 1], qd[k, 2], links, h)
         _solve_into(J, pdd[0] - h[0], pdd[1] - h[1], pdd[2] - h[2], qdd[k])
-    return q, qd, qdd, p, pd, -1
+    return -1
 
 
 @numba.njit(cache=True)

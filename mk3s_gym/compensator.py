@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import control
+import numba
 import numpy as np
 import scipy.signal
 from numpy.typing import NDArray
@@ -133,9 +134,26 @@ class DiscreteCompensator:
         # Filter the deviation from the start from a zero state and add the start back:
         # that is the steady-state start (C(0) = 1), exact for a constant input, and it
         # avoids lfilter_zi, which is ill-conditioned for poles near z = 1.
-        for j in range(3):
-            u[:, j] = scipy.signal.lfilter(self.num[j], self.den[j], dq[:, j]) + q0[j]
+        _iir3(self.num, self.den, np.ascontiguousarray(dq), q0, u)
         return u
+
+
+@numba.njit(cache=True)
+def _iir3(b: FloatArray, a: FloatArray, x: FloatArray, offset: FloatArray, y: FloatArray) -> None:
+    """Third-order IIR per column (transposed direct form II, as scipy.signal.lfilter,
+    from a zero state), plus a per-column offset: y = lfilter(b, a, x) + offset."""
+    n, m = x.shape
+    for j in range(m):
+        b0, b1, b2, b3 = b[j, 0], b[j, 1], b[j, 2], b[j, 3]
+        a1, a2, a3 = a[j, 1], a[j, 2], a[j, 3]
+        z0 = z1 = z2 = 0.0
+        for k in range(n):
+            xk = x[k, j]
+            yk = b0 * xk + z0
+            z0 = b1 * xk - a1 * yk + z1
+            z1 = b2 * xk - a2 * yk + z2
+            z2 = b3 * xk - a3 * yk
+            y[k, j] = yk + offset[j]
 
 
 def design(

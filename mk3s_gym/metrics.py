@@ -21,20 +21,22 @@ def polyline_distance(p: FloatArray, waypoints: FloatArray) -> FloatArray:
     """Distance (m) of each point ``p`` (N, 3) to the polyline ``waypoints`` (n, 3)."""
     n = p.shape[0]
     m = waypoints.shape[0] - 1
+    d = np.empty((m, 3))
+    inv = np.empty(m)
+    for i in range(m):
+        for c in range(3):
+            d[i, c] = waypoints[i + 1, c] - waypoints[i, c]
+        inv[i] = 1.0 / (d[i, 0] ** 2 + d[i, 1] ** 2 + d[i, 2] ** 2)
     out = np.empty(n)
     for k in range(n):
         best = math.inf
         for i in range(m):
-            a0, a1, a2 = waypoints[i, 0], waypoints[i, 1], waypoints[i, 2]
-            d0, d1, d2 = waypoints[i + 1, 0] - a0, waypoints[i + 1, 1] - a1, waypoints[i + 1, 2] - a2
-            w0, w1, w2 = p[k, 0] - a0, p[k, 1] - a1, p[k, 2] - a2
-            dd = d0 * d0 + d1 * d1 + d2 * d2
-            s = (w0 * d0 + w1 * d1 + w2 * d2) / dd
-            s = min(1.0, max(0.0, s))
-            e0, e1, e2 = w0 - s * d0, w1 - s * d1, w2 - s * d2
-            dist = e0 * e0 + e1 * e1 + e2 * e2
-            if dist < best:
-                best = dist
+            w0 = p[k, 0] - waypoints[i, 0]
+            w1 = p[k, 1] - waypoints[i, 1]
+            w2 = p[k, 2] - waypoints[i, 2]
+            s = min(1.0, max(0.0, (w0 * d[i, 0] + w1 * d[i, 1] + w2 * d[i, 2]) * inv[i]))
+            e0, e1, e2 = w0 - s * d[i, 0], w1 - s * d[i, 1], w2 - s * d[i, 2]
+            best = min(best, e0 * e0 + e1 * e1 + e2 * e2)
         out[k] = math.sqrt(best)
     return out
 

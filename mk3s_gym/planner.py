@@ -451,17 +451,23 @@ class ViaPiece:
 
     def evaluate(self, t: FloatArray, arm: ArmParams) -> tuple[FloatArray, ...]:
         """q, qd, qdd (rad, rad/s, rad/s^2), p (m) and pd (m/s) at absolute times t (s)."""
-        q, qd, qdd = _eval_via(np.asarray(t, dtype=float) - self.t0, self.starts, self.q, self.qd, self.qdd)
-        p, pd = _kin.fk_velocity(q, qd, np.asarray(arm.links, dtype=float))
-        return q, qd, qdd, p, pd
+        out = tuple(np.empty((np.size(t), 3)) for _ in range(5))
+        self.evaluate_into(np.asarray(t, dtype=float), arm, *out)
+        return out
+
+    def evaluate_into(self, t: FloatArray, arm: ArmParams, q: FloatArray, qd: FloatArray, qdd: FloatArray,
+                      p: FloatArray, pd: FloatArray) -> None:  # fmt: skip
+        """:meth:`evaluate` writing into the given (N, 3) arrays."""
+        _eval_via_into(t - self.t0, self.starts, self.q, self.qd, self.qdd, q, qd, qdd)
+        _kin.fk_velocity_into(q, qd, np.asarray(arm.links, dtype=float), p, pd)
 
 
 @numba.njit(cache=True)
-def _eval_via(
-    tau: FloatArray, starts: FloatArray, q0: FloatArray, qd0: FloatArray, qdd0: FloatArray
-) -> tuple[FloatArray, FloatArray, FloatArray]:
+def _eval_via_into(
+    tau: FloatArray, starts: FloatArray, q0: FloatArray, qd0: FloatArray, qdd0: FloatArray,
+    q: FloatArray, qd: FloatArray, qdd: FloatArray,
+) -> None:  # fmt: skip
     n = tau.shape[0]
-    q, qd, qdd = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
     m = starts.shape[0]
     for k in range(n):
         i = min(max(np.searchsorted(starts, tau[k], side="right") - 1, 0), m - 1)
@@ -471,7 +477,6 @@ def _eval_via(
             qdd[k, j] = a
             qd[k, j] = qd0[i, j] + a * h
             q[k, j] = q0[i, j] + qd0[i, j] * h + 0.5 * a * h * h
-    return q, qd, qdd
 
 
 @dataclass(frozen=True)
@@ -492,18 +497,22 @@ class CartesianPiece:
 
     def evaluate(self, t: FloatArray, arm: ArmParams) -> tuple[FloatArray, ...]:
         """q, qd, qdd (rad, rad/s, rad/s^2), p (m) and pd (m/s) at absolute times t (s)."""
-        tau = np.asarray(t, dtype=float) - self.t0
+        out = tuple(np.empty((np.size(t), 3)) for _ in range(5))
+        self.evaluate_into(np.asarray(t, dtype=float), arm, *out)
+        return out
+
+    def evaluate_into(self, t: FloatArray, arm: ArmParams, q: FloatArray, qd: FloatArray, qdd: FloatArray,
+                      p: FloatArray, pd: FloatArray) -> None:  # fmt: skip
+        """:meth:`evaluate` writing into the given (N, 3) arrays."""
         g = self.corner
         zero = np.zeros(3)
         if g is None:
             geo = (False, self.start, self.direction, zero, zero, zero, 1.0)
         else:
             geo = (True, zero, zero, g.center, g.e1, g.e2, g.radius)
-        q, qd, qdd, p, pd, bad = _kin.constant_speed_motion(
-            *geo, self.speed, tau, np.asarray(arm.links, dtype=float)
-        )
+        links = np.asarray(arm.links, dtype=float)
+        bad = _kin.constant_speed_motion_into(*geo, self.speed, t - self.t0, links, q, qd, qdd, p, pd)
         _raise_unreachable(p, bad, arm)
-        return q, qd, qdd, p, pd
 
 
 def _raise_unreachable(p: FloatArray, bad: int, arm: ArmParams) -> None:
@@ -622,17 +631,14 @@ class RealizableTrajectory:
             bounds = np.searchsorted(idx, np.arange(len(self.pieces) + 1), "left")
             bounds[-1] = n - int(np.count_nonzero(after))
         for i, pc in enumerate(self.pieces):
-            m: slice | NDArray[np.intp]
             if ordered:
                 lo, hi = int(bounds[i]), int(min(bounds[i + 1], bounds[-1]))
-                if hi <= lo:
-                    continue
-                m = slice(lo, hi)
+                if hi > lo:  # contiguous views: the kernels write in place
+                    pc.evaluate_into(t[lo:hi], self.arm, q[lo:hi], qd[lo:hi], qdd[lo:hi], p[lo:hi], v[lo:hi])
             else:
                 m = np.flatnonzero((idx == i) & ~after)
-                if not m.size:
-                    continue
-            q[m], qd[m], qdd[m], p[m], v[m] = pc.evaluate(t[m], self.arm)
+                if m.size:
+                    q[m], qd[m], qdd[m], p[m], v[m] = pc.evaluate(t[m], self.arm)
         speed = np.sqrt(np.einsum("ni,ni->n", v, v))
         return TrajectorySample(t, q, qd, qdd, p, speed, idx, tuple(pc.label for pc in self.pieces))
 
@@ -661,7 +667,8 @@ def _line_pieces(
     L = float(np.linalg.norm(b - a))
     d = (b - a) / L
     n = max(1, int(math.ceil(L / inp.via_spacing)))
-    s = np.linspace(0.0, L, n + 1)
+    s = np.arange(n + 1, dtype=np.float64) * (L / n)
+    s[-1] = L
     # Via points, and the middle piece's demand at v_r: its qdd is v_r^2 c(s) with
     # c = J^-1 (-Jdot q' q') for unit speed (ERRATA §5 with zero curvature).
     q, J, cl, bad = _kin.line_prep(a, d, s, np.asarray(arm.links, dtype=float))
@@ -760,7 +767,9 @@ def check_polyline(wp: FloatArray, arm: ArmParams) -> tuple[FloatArray, FloatArr
     for i, L in enumerate(seglen):
         if L < MIN_SEGMENT_M:
             raise ValueError(f"waypoints {i} and {i + 1} repeat the point {tuple(wp[i])} m; remove one")
-    return seglen, ik(wp, arm)  # ik names the first unreachable waypoint
+    q, _, bad = _kin.ik_jac_batch(np.ascontiguousarray(wp, dtype=float), np.asarray(arm.links, dtype=float))
+    _raise_unreachable(wp, bad, arm)  # names the first unreachable waypoint and how far out it is
+    return seglen, q
 
 
 def plan(inp: PlannerInput) -> RealizableTrajectory:
