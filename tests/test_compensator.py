@@ -127,15 +127,17 @@ def test_compensated_plant_equals_t(kp, kv, poles):
 
 def test_compensated_gain_near_one_at_low_frequency_for_chapter_poles():
     CG = compensator_tf(KP, KV, CHAPTER) * plant(KP, KV)
-    w = np.linspace(0.0, 10.0, 201)[1:]
+    w = np.linspace(0.0, 9.9, 199)[1:]
     mag = np.abs(freq(CG, w))
-    # Within 2 % to the printed precision: |CG(10j)| = 1.0202, which ERRATA prints as 1.020.
-    assert np.all(np.round(np.abs(mag - 1.0), 3) <= 0.020)
+    # Within 2 % of 1 up to 9.9 rad/s.  At 10 rad/s itself |CG| = 1.0202 (ERRATA prints 1.020):
+    # 2.02 %, just past the 2 % of the issue; the crossing is at about 9.94 rad/s.
+    assert np.all(np.abs(mag - 1.0) <= 0.02)
     assert np.all(np.diff(mag) > 0)  # the gain rises monotonically over the band
     m1, m5, m10 = np.abs(freq(CG, [1.0, 5.0, 10.0]))
     assert round(m1, 4) == 1.0002
     assert round(m5, 4) == 1.0054
     assert round(m10, 3) == 1.020
+    assert 0.020 < m10 - 1.0 < 0.0205
     # The plant alone is far from unity there: the compensator matters.
     assert abs(np.abs(freq(plant(KP, KV), [10.0]))[0] - 1.0) > 0.1
 
