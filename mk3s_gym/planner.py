@@ -414,8 +414,22 @@ def _retime_interval(
 # --------------------------------------------------------------------------- pieces
 
 
+class _Evaluates:
+    """Shared by the pieces: :meth:`evaluate` allocates and calls the piece's ``evaluate_into``."""
+
+    def evaluate_into(self, t: FloatArray, arm: ArmParams, q: FloatArray, qd: FloatArray, qdd: FloatArray,
+                      p: FloatArray, pd: FloatArray) -> None:  # fmt: skip
+        raise NotImplementedError
+
+    def evaluate(self, t: FloatArray, arm: ArmParams) -> tuple[FloatArray, ...]:
+        """q, qd, qdd (rad, rad/s, rad/s^2), p (m) and pd (m/s) at absolute times t (s)."""
+        out = tuple(np.empty((np.size(t), 3)) for _ in range(5))
+        self.evaluate_into(np.asarray(t, dtype=float), arm, *out)
+        return out
+
+
 @dataclass(frozen=True)
-class ViaPiece:
+class ViaPiece(_Evaluates):
     """Joint-space piece of constant-acceleration intervals between via points (eqs. 13-14).
 
     Attributes
@@ -449,12 +463,6 @@ class ViaPiece:
     def duration(self) -> float:
         return float(self.starts[-1] + self.dt[-1]) if self.dt.size else 0.0
 
-    def evaluate(self, t: FloatArray, arm: ArmParams) -> tuple[FloatArray, ...]:
-        """q, qd, qdd (rad, rad/s, rad/s^2), p (m) and pd (m/s) at absolute times t (s)."""
-        out = tuple(np.empty((np.size(t), 3)) for _ in range(5))
-        self.evaluate_into(np.asarray(t, dtype=float), arm, *out)
-        return out
-
     def evaluate_into(self, t: FloatArray, arm: ArmParams, q: FloatArray, qd: FloatArray, qdd: FloatArray,
                       p: FloatArray, pd: FloatArray) -> None:  # fmt: skip
         """:meth:`evaluate` writing into the given (N, 3) arrays."""
@@ -480,7 +488,7 @@ def _eval_via_into(
 
 
 @dataclass(frozen=True)
-class CartesianPiece:
+class CartesianPiece(_Evaluates):
     """A constant-speed Cartesian piece: a straight middle piece or a corner arc.
 
     ``kind`` is ``"line"`` (``p = start + v tau direction``) or ``"arc"``.
@@ -494,12 +502,6 @@ class CartesianPiece:
     start: FloatArray
     direction: FloatArray
     corner: CornerGeometry | None = None
-
-    def evaluate(self, t: FloatArray, arm: ArmParams) -> tuple[FloatArray, ...]:
-        """q, qd, qdd (rad, rad/s, rad/s^2), p (m) and pd (m/s) at absolute times t (s)."""
-        out = tuple(np.empty((np.size(t), 3)) for _ in range(5))
-        self.evaluate_into(np.asarray(t, dtype=float), arm, *out)
-        return out
 
     def evaluate_into(self, t: FloatArray, arm: ArmParams, q: FloatArray, qd: FloatArray, qdd: FloatArray,
                       p: FloatArray, pd: FloatArray) -> None:  # fmt: skip
@@ -681,7 +683,7 @@ def _line_pieces(
         vmax = float(np.min(np.sqrt(amax / np.maximum(cl, 1e-300))))
         j = int(np.argmax(need / amax))
         raise ValueError(
-            f"rated velocity {vr:.6g} m/s is infeasible on segment {seg} (waypoints {seg}-{seg + 1}): "
+            f"the planned rated velocity {vr:.6g} m/s is infeasible on segment {seg} (waypoints {seg}-{seg + 1}): "
             f"joint {j + 1} would need {need[j]:.4g} rad/s^2 against its limit {amax[j]:.4g}; "
             f"the largest feasible rated velocity there is {vmax:.6g} m/s"
         )
