@@ -109,7 +109,9 @@ def _run_methods(task: Task, names: Sequence[str]) -> dict[str, RunResult]:
 def cmd_reproduce(args: argparse.Namespace) -> int:
     task = experiment_task()
     _progress("mk3s reproduce: the chapter's experiment (first run compiles the numba kernels, ~30 s)")
-    runs = _run_methods(task, ("conventional", "proposed", "proposed_uncompensated", "proposed_safe"))
+    from .pipeline import METHODS
+
+    runs = _run_methods(task, METHODS)
     written = _write_outputs(Path(args.out), task, runs, "reproduce")
     print(metrics_table(runs))
     print(f"\nwrote {len(written)} files to {args.out}/")

@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 import re
 from collections.abc import Mapping
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -170,9 +170,6 @@ class Task:
             tolerance_margin=self.tolerance_margin,
             **kw,
         )
-
-    def with_corner_velocity(self, corner_velocity: tuple[float, ...]) -> Task:
-        return replace(self, corner_velocity=tuple(float(v) for v in corner_velocity))
 
     def to_dict(self) -> dict[str, Any]:
         """The resolved task as plain data (the schema of a task file)."""

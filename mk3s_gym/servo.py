@@ -168,7 +168,7 @@ def _simulate_kernel(
         x0 = th0[j]
         x1 = thd0[j]
         lim = amax[j]
-        tol = lim * (1.0 + 1e-9)
+        tol = lim * (1.0 + SAT_RTOL)
         for k in range(n):
             uk = u[k, j]
             zk = kv[j] * (kp[j] * (uk - x0) - x1)
