@@ -72,7 +72,7 @@ def test_planned_trajectory_keeps_the_constraints(inp: PlannerInput) -> None:
     # (5): no joint above its limit anywhere (sampled densely, not only at ts).
     assert np.all(np.abs(s.qdd) <= amax * (1 + 1e-9))
     # (6): speed at most v_r everywhere, and at most v_t on each arc.
-    assert s.speed.max() <= inp.rated_velocity * (1 + 1e-6)
+    assert s.speed.max() <= inp.rated_velocity * (1 + 1e-9)
     for pc in traj.pieces:
         if isinstance(pc, CartesianPiece) and pc.kind == "arc":
             k = pc.corner.index - 1
