@@ -27,14 +27,12 @@ from .compensator import DiscreteCompensator, DiscretisationMethod, Poles, desig
 from .config import Task
 from .metrics import Metrics, compute_metrics
 from .planner import (
-    COLLINEAR_TURN_RAD,
     RealizableTrajectory,
     check_polyline,
-    corner_geometry,
     corner_speed_limit,
-    interior_angle,
     joint_motion,
     plan,
+    polyline_corners,
 )
 from .servo import ServoResponse, simulate
 
@@ -186,16 +184,11 @@ def kinematic_corner_limits(task: Task) -> list[float]:
     acceleration limit (``task.planning_accel_limit``) on the arc the planner
     builds (ERRATA §5).
     """
-    wp = task.waypoints
-    rho_c = task.tolerance * (1.0 - task.tolerance_margin)
-    out = []
-    for i in range(1, len(wp) - 1):
-        if math.pi - interior_angle(wp[i - 1], wp[i], wp[i + 1]) < COLLINEAR_TURN_RAD:
-            out.append(math.inf)
-            continue
-        g = corner_geometry(wp[i - 1], wp[i], wp[i + 1], rho_c, i)
-        out.append(corner_speed_limit(g, task.planning_accel_limit, task.arm).v_max)
-    return out
+    corners = polyline_corners(task.waypoints, task.tolerance, task.tolerance_margin)
+    return [
+        math.inf if g is None else corner_speed_limit(g, task.planning_accel_limit, task.arm).v_max
+        for g in corners
+    ]
 
 
 def safe_corner_velocity(task: Task) -> tuple[float, ...]:

@@ -760,6 +760,30 @@ def _line_pieces(
     return pieces
 
 
+def polyline_corners(
+    wp: FloatArray, tolerance: float, tolerance_margin: float, rule: RadiusRule = "errata"
+) -> list[CornerGeometry | None]:
+    """The arc at each interior waypoint (None where collinear), as the planner builds it.
+
+    The errata rule uses ``rho_c = tolerance (1 - tolerance_margin)``; the chapter rule
+    uses the tolerance itself (eq. 8).  Raises ValueError for a reversal corner.
+    """
+    rho_c = tolerance * (1.0 - tolerance_margin) if rule == "errata" else tolerance
+    out: list[CornerGeometry | None] = []
+    for i in range(1, len(wp) - 1):
+        beta = interior_angle(wp[i - 1], wp[i], wp[i + 1])
+        if math.pi - beta < COLLINEAR_TURN_RAD:
+            out.append(None)
+            continue
+        if beta < MIN_INTERIOR_ANGLE_RAD:
+            raise ValueError(
+                f"waypoint {i} is a reversal corner: interior angle {math.degrees(beta):.4g} deg, "
+                f"below the minimum {math.degrees(MIN_INTERIOR_ANGLE_RAD):.4g} deg"
+            )
+        out.append(corner_geometry(wp[i - 1], wp[i], wp[i + 1], rho_c, i, rule))
+    return out
+
+
 def check_polyline(wp: FloatArray, arm: ArmParams) -> tuple[FloatArray, FloatArray]:
     """Reject repeated and unreachable waypoints.
 
@@ -786,19 +810,12 @@ def plan(inp: PlannerInput) -> RealizableTrajectory:
     wp = inp.waypoints
     arm = inp.arm
     seglen, q_wp = check_polyline(wp, arm)
-    rho_c = inp.tolerance * (1.0 - inp.tolerance_margin) if inp.radius_rule == "errata" else inp.tolerance
     corners: list[CornerGeometry] = []
     speeds: list[float] = []
-    for i in range(1, len(wp) - 1):
-        beta = interior_angle(wp[i - 1], wp[i], wp[i + 1])
-        if math.pi - beta < COLLINEAR_TURN_RAD:
+    for g in polyline_corners(wp, inp.tolerance, inp.tolerance_margin, inp.radius_rule):
+        if g is None:
             continue  # collinear: not a corner (ERRATA §3)
-        if beta < MIN_INTERIOR_ANGLE_RAD:
-            raise ValueError(
-                f"waypoint {i} is a reversal corner: interior angle {math.degrees(beta):.4g} deg, "
-                f"below the minimum {math.degrees(MIN_INTERIOR_ANGLE_RAD):.4g} deg"
-            )
-        g = corner_geometry(wp[i - 1], wp[i], wp[i + 1], rho_c, i, inp.radius_rule)
+        i = g.index
         # Arc speed after eq. (9)'s rounding to a whole number of samples.
         nsamp = max(1, int(math.ceil(g.length / (inp.corner_velocity[i - 1] * inp.ts) - 1e-9)))
         corners.append(g)
