@@ -10,10 +10,19 @@ from .config import ConfigError, Task, experiment_task, load_task
 from .planner import PlannerInput, RealizableTrajectory, corner_speed_limit, plan
 from .servo import ServoParams, ServoResponse, simulate
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
+
+import gymnasium as _gym  # noqa: E402
+
+#: Registered environment ids (one-step tuning episodes; see mk3s_gym.envs.Mk3sEnv).
+ENV_IDS: tuple[str, ...] = ("mk3s_gym/ChapterPath-v0", "mk3s_gym/RandomPath-v0")
+
+for _env_id, _kwargs in zip(ENV_IDS, ({}, {"random_tasks": True})):
+    if _env_id not in _gym.registry:
+        _gym.register(id=_env_id, entry_point="mk3s_gym.envs:Mk3sEnv", kwargs=_kwargs)
 
 __all__ = [
-    "ArmParams", "ConfigError", "PlannerInput", "Poles", "RealizableTrajectory", "ServoParams",
+    "ENV_IDS", "ArmParams", "ConfigError", "PlannerInput", "Poles", "RealizableTrajectory", "ServoParams",
     "ServoResponse", "Task", "closed_loop_tf", "compensator_tf", "corner_speed_limit", "design",
     "experiment_task", "fk", "ik", "jacobian", "jdot_qd", "load_task", "plan", "simulate",
 ]  # fmt: skip

@@ -247,3 +247,92 @@ def solve_one(J: FloatArray, b: FloatArray) -> FloatArray:
     x = np.empty(3)
     _solve_into(J, b[0], b[1], b[2], x)
     return x
+
+
+@numba.njit(cache=True)
+def sample_pieces(
+    t: FloatArray, kind: NDArray[np.int64], t0: FloatArray, cart: FloatArray, voff: NDArray[np.int64],
+    vstart: FloatArray, vq: FloatArray, vqd: FloatArray, vqdd: FloatArray, duration: float,
+    end_q: FloatArray, end_p: FloatArray, links: FloatArray,
+    q: FloatArray, qd: FloatArray, qdd: FloatArray, p: FloatArray, pd: FloatArray, idx: NDArray[np.int64],
+    derivatives: bool,
+) -> int:  # fmt: skip
+    """All pieces of a trajectory at sorted times ``t`` in one pass (one dispatch per sample call).
+
+    With ``derivatives`` False only q and p are written (qd, qdd and pd are left
+    untouched): the env's hot path needs no more.
+
+    ``kind[i]``: 0 via piece (intervals ``voff[i]:voff[i+1]`` of vstart/vq/vqd/vqdd,
+    starts relative to ``t0[i]``), 1 line, 2 arc; ``cart[i]`` = start(3), direction(3),
+    center(3), e1(3), e2(3), radius, speed.  Times at or past ``duration`` hold the end
+    at rest.  Returns the first unreachable sample index or -1.
+    """
+    n = t.shape[0]
+    m = kind.shape[0]
+    J = np.empty((3, 3))
+    h = np.empty(3)
+    tr = np.empty(6)
+    pdd = np.zeros(3)
+    w = np.zeros(3)  # end-effector velocity of the current sample (m/s)
+    i = 0
+    for k in range(n):
+        tk = t[k]
+        while i + 1 < m and tk >= t0[i + 1]:
+            i += 1
+        idx[k] = i
+        if tk >= duration:
+            for c in range(3):
+                q[k, c] = end_q[c]
+                p[k, c] = end_p[c]
+                if derivatives:
+                    qd[k, c] = 0.0
+                    qdd[k, c] = 0.0
+                    pd[k, c] = 0.0
+            continue
+        tau = tk - t0[i]
+        if kind[i] == 0:
+            lo, hi = voff[i], voff[i + 1]
+            r = lo + np.searchsorted(vstart[lo:hi], tau, side="right") - 1
+            r = min(max(r, lo), hi - 1)
+            dt = tau - vstart[r]
+            for c in range(3):
+                a = vqdd[r, c]
+                q[k, c] = vq[r, c] + vqd[r, c] * dt + 0.5 * a * dt * dt
+                if derivatives:
+                    qdd[k, c] = a
+                    qd[k, c] = vqd[r, c] + a * dt
+            _trig_q(q[k, 0], q[k, 1], q[k, 2], tr)
+            R = links[0] + links[1] * tr[2] + links[2] * tr[4]
+            p[k, 0] = R * tr[1]
+            p[k, 1] = R * tr[0]
+            p[k, 2] = links[1] * tr[3] + links[2] * tr[5]
+            if derivatives:
+                _jac_trig(tr, links, J)
+                for c in range(3):
+                    pd[k, c] = J[c, 0] * qd[k, 0] + J[c, 1] * qd[k, 1] + J[c, 2] * qd[k, 2]
+            continue
+        v = cart[i, 16]
+        if kind[i] == 2:
+            radius = cart[i, 15]
+            phi = v * tau / radius
+            cs, sn = math.cos(phi), math.sin(phi)
+            for c in range(3):
+                u1, u2 = cart[i, 9 + c], cart[i, 12 + c]
+                p[k, c] = cart[i, 6 + c] + radius * (cs * u1 + sn * u2)
+                w[c] = v * (-sn * u1 + cs * u2)
+                pdd[c] = -(v * v / radius) * (cs * u1 + sn * u2)
+        else:
+            for c in range(3):
+                p[k, c] = cart[i, c] + v * tau * cart[i, 3 + c]
+                w[c] = v * cart[i, 3 + c]
+                pdd[c] = 0.0
+        if not _ik_trig(p[k, 0], p[k, 1], p[k, 2], links, q[k], tr):
+            return k
+        if derivatives:
+            for c in range(3):
+                pd[k, c] = w[c]
+            _jac_trig(tr, links, J)
+            _solve_into(J, w[0], w[1], w[2], qd[k])
+            _jdot_trig(tr, qd[k, 0], qd[k, 1], qd[k, 2], links, h)
+            _solve_into(J, pdd[0] - h[0], pdd[1] - h[1], pdd[2] - h[2], qdd[k])
+    return -1

@@ -22,7 +22,6 @@ from typing import Any, Literal
 import control
 import numba
 import numpy as np
-import scipy.signal
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
@@ -163,28 +162,45 @@ def design(
     ts: float,
     method: DiscretisationMethod = "tustin",
 ) -> DiscreteCompensator:
-    """Build C(s) per joint with python-control and discretise it at ``ts`` (s).
+    """Build C(s) per joint (eq. 16) and discretise it at ``ts`` (s).
 
-    ``"tustin"`` (the default) is the bilinear transform, done in closed form by
-    ``scipy.signal.bilinear`` (python-control's ``sample_system`` gives the same
-    filter, as the tests check, but takes milliseconds).  It follows the
+    ``"tustin"`` (the default) is the bilinear transform, done in closed form
+    (python-control's ``sample_system`` gives the same filter, as the tests
+    check, but takes milliseconds; ``"zoh"`` and ``"foh"`` use it).  It follows the
     continuous filter far better than ``"zoh"``, whose discrete command
     overshoots an acceleration step by ~50 % instead of T's 10.6 %.
     Joints with equal gains share one design.
     """
     num, den = np.empty((3, 4)), np.empty((3, 4))
     done: dict[tuple[float, float], tuple[FloatArray, FloatArray]] = {}
+    poly = _den(poles)
     for j in range(3):
         key = (float(kp[j]), float(kv[j]))
         if key not in done:
-            c = compensator_tf(key[0], key[1], poles)
-            cn, cd = np.ravel(c.num[0][0]), np.ravel(c.den[0][0])
+            a0, a1, a2, a3 = chapter_coefficients(key[0], key[1], poles)
+            cn = np.array([a3, a2, a1, a0])
             if method == "tustin":
-                n, d = scipy.signal.bilinear(cn, cd, fs=1.0 / ts)
+                n, d = _bilinear3(cn, poly, ts)
             else:
-                sysd = control.sample_system(c, ts, method=method)
+                sysd = control.sample_system(control.tf(cn, poly), ts, method=method)
                 n, d = np.ravel(sysd.num[0][0]), np.ravel(sysd.den[0][0])
-            n = np.pad(np.atleast_1d(n), (4 - np.size(n), 0))
+                n = np.pad(np.atleast_1d(n), (4 - np.size(n), 0))
             done[key] = (n / d[0], np.asarray(d) / d[0])
         num[j], den[j] = done[key]
     return DiscreteCompensator(num, den, ts, poles, method)
+
+
+# Row k: coefficients (powers of z^-1) of (1 - z^-1)^k (1 + z^-1)^(3 - k).
+_TUSTIN3 = np.array([[1.0, 3.0, 3.0, 1.0], [1.0, 1.0, -1.0, -1.0], [1.0, -1.0, -1.0, 1.0], [1.0, -3.0, 3.0, -1.0]])
+
+
+def _bilinear3(b: FloatArray, a: FloatArray, ts: float) -> tuple[FloatArray, FloatArray]:
+    """Tustin transform of a third-order ``b(s)/a(s)`` (coefficients, highest power first).
+
+    ``s = (2/ts)(1 - z^-1)/(1 + z^-1)``, multiplied through by ``(1 + z^-1)^3``:
+    the same filter as ``scipy.signal.bilinear`` in ~2 us, so the env can design
+    one per step.
+    """
+    c = (2.0 / ts) ** np.arange(3, -1, -1)  # c^3 .. c^0 for s^3 .. s^0
+    w = _TUSTIN3[::-1]  # row for s^3 first
+    return (b * c) @ w, (a * c) @ w

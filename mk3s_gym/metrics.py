@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any
 
 import numba
@@ -124,7 +124,11 @@ class Metrics:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain data for JSON; a cycle time that never settled (inf) becomes None."""
-        d = asdict(self)
+        # By hand: dataclasses.asdict deep-copies recursively and costs ~0.1 ms per env step.
+        d = {k: getattr(self, k) for k in self.__dataclass_fields__}
+        d["max_joint_accel_radps2"] = list(self.max_joint_accel_radps2)
+        d["max_command_accel_radps2"] = list(self.max_command_accel_radps2)
+        d["satisfies"] = dict(self.satisfies)
         if not math.isfinite(d["cycle_time_s"]):
             d["cycle_time_s"] = None
         return d

@@ -27,6 +27,7 @@ from .compensator import DiscreteCompensator, DiscretisationMethod, Poles, desig
 from .config import Task
 from .metrics import Metrics, compute_metrics
 from .planner import (
+    PathGeometry,
     RealizableTrajectory,
     check_polyline,
     corner_speed_limit,
@@ -116,6 +117,7 @@ def run_proposed(
     poles: Poles | None = None,
     name: str = "proposed",
     method: DiscretisationMethod = "tustin",
+    geometry: PathGeometry | None = None,
 ) -> RunResult:
     """Plan the realizable trajectory, compensate it and simulate the servo.
 
@@ -130,17 +132,19 @@ def run_proposed(
         A pre-designed filter (saves the python-control design, ~1 ms).
     poles : Poles, optional
         Default ``task.poles``.
+    geometry : PathGeometry, optional
+        ``path_geometry(task.planner_input())``, to plan many settings on one task.
     """
     vt = task.corner_velocity if corner_velocity is None else tuple(corner_velocity)
-    traj = plan(task.planner_input(vt))
+    traj = plan(task.planner_input(vt), geometry)
     t = _grid(traj.duration, task.servo.ts)
-    s = traj.sample(t)
+    q, p = traj.positions(t)
     if compensate:
         comp = compensator or design(task.servo.kp, task.servo.kv, poles or task.poles, task.servo.ts, method)
-        u = comp.apply(s.q)
+        u = comp.apply(q)
     else:
-        u = s.q
-    return _execute(name, task, t, s.q, s.p, u, traj.duration, vt, traj)
+        u = q
+    return _execute(name, task, t, q, p, u, traj.duration, vt, traj)
 
 
 def conventional_reference(task: Task, speed: float | None = None) -> tuple[FloatArray, FloatArray, FloatArray, float]:

@@ -23,6 +23,7 @@ A polyline of waypoints goes in (:class:`PlannerInput`); a
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -617,10 +618,55 @@ class RealizableTrajectory:
         last = self.pieces[-1]
         return float(last.t0 + last.duration)
 
+    @functools.cached_property
+    def _packed(self) -> tuple[NDArray[np.int64], FloatArray, FloatArray, NDArray[np.int64], FloatArray,
+                               FloatArray, FloatArray, FloatArray]:  # fmt: skip
+        """The pieces as flat arrays for :func:`~mk3s_gym._kin.sample_pieces` (derived from
+        the frozen fields only, so caching it on the instance is safe)."""
+        m = len(self.pieces)
+        kind = np.zeros(m, dtype=np.int64)
+        t0 = np.array([pc.t0 for pc in self.pieces])
+        cart = np.zeros((m, 17))
+        voff = np.zeros(m + 1, dtype=np.int64)
+        vs, vq, vqd, vqdd = [], [], [], []
+        for i, pc in enumerate(self.pieces):
+            if isinstance(pc, ViaPiece):
+                vs.append(pc.starts)
+                vq.append(pc.q)
+                vqd.append(pc.qd)
+                vqdd.append(pc.qdd)
+                voff[i + 1] = voff[i] + pc.starts.size
+                continue
+            voff[i + 1] = voff[i]
+            g = pc.corner
+            if g is None:
+                kind[i] = 1
+                cart[i, 0:3], cart[i, 3:6] = pc.start, pc.direction
+            else:
+                kind[i] = 2
+                cart[i, 6:9], cart[i, 9:12], cart[i, 12:15], cart[i, 15] = g.center, g.e1, g.e2, g.radius
+            cart[i, 16] = pc.speed
+        cat = (lambda xs, shape: np.concatenate(xs) if xs else np.zeros(shape))  # noqa: E731
+        return (kind, t0, cart, voff, cat(vs, (0,)), np.ascontiguousarray(cat(vq, (0, 3))),
+                np.ascontiguousarray(cat(vqd, (0, 3))), np.ascontiguousarray(cat(vqdd, (0, 3))))  # fmt: skip
+
     def sample(self, t: FloatArray | float) -> TrajectorySample:
         """Evaluate at times ``t`` (s); times past the end hold the final state at rest."""
         t = np.atleast_1d(np.asarray(t, dtype=float))
         n = t.size
+        labels = tuple(pc.label for pc in self.pieces)
+        if n < 2 or bool(np.all(t[1:] >= t[:-1])):
+            # Sorted times (the usual case): one compiled pass over all pieces.
+            q, qd, qdd, p, v = (np.empty((n, 3)) for _ in range(5))
+            idx = np.empty(n, dtype=np.int64)
+            tc = np.ascontiguousarray(t)
+            bad = _kin.sample_pieces(
+                tc, *self._packed, self.duration, self.end_q, self.end_p,
+                np.asarray(self.arm.links, dtype=float), q, qd, qdd, p, v, idx, True,
+            )  # fmt: skip
+            _raise_unreachable(p, bad, self.arm)
+            speed = np.sqrt(np.einsum("ni,ni->n", v, v))
+            return TrajectorySample(t, q, qd, qdd, p, speed, idx.astype(np.intp), labels)
         q, qd, qdd = np.empty((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
         p, v = np.empty((n, 3)), np.zeros((n, 3))
         starts = np.array([pc.t0 for pc in self.pieces])
@@ -628,21 +674,31 @@ class RealizableTrajectory:
         after = t >= self.duration
         q[after] = self.end_q
         p[after] = self.end_p
-        ordered = n < 2 or bool(np.all(t[1:] >= t[:-1]))
-        if ordered:  # sorted times: each piece owns a contiguous slice
-            bounds = np.searchsorted(idx, np.arange(len(self.pieces) + 1), "left")
-            bounds[-1] = n - int(np.count_nonzero(after))
         for i, pc in enumerate(self.pieces):
-            if ordered:
-                lo, hi = int(bounds[i]), int(min(bounds[i + 1], bounds[-1]))
-                if hi > lo:  # contiguous views: the kernels write in place
-                    pc.evaluate_into(t[lo:hi], self.arm, q[lo:hi], qd[lo:hi], qdd[lo:hi], p[lo:hi], v[lo:hi])
-            else:
-                m = np.flatnonzero((idx == i) & ~after)
-                if m.size:
-                    q[m], qd[m], qdd[m], p[m], v[m] = pc.evaluate(t[m], self.arm)
+            m = np.flatnonzero((idx == i) & ~after)
+            if m.size:
+                q[m], qd[m], qdd[m], p[m], v[m] = pc.evaluate(t[m], self.arm)
         speed = np.sqrt(np.einsum("ni,ni->n", v, v))
-        return TrajectorySample(t, q, qd, qdd, p, speed, idx, tuple(pc.label for pc in self.pieces))
+        return TrajectorySample(t, q, qd, qdd, p, speed, idx, labels)
+
+    def positions(self, t: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Joint angles q (rad) and positions p (m), shape (N, 3), at sorted times ``t`` (s).
+
+        :meth:`sample` without the derivatives: the env's hot path (about a third cheaper).
+        """
+        t = np.ascontiguousarray(t, dtype=float)
+        if t.ndim != 1 or (t.size > 1 and not bool(np.all(t[1:] >= t[:-1]))):
+            raise ValueError("positions() needs a 1-D array of sorted times; use sample() otherwise")
+        n = t.size
+        q, p = np.empty((n, 3)), np.empty((n, 3))
+        dummy = np.empty((0, 3))
+        idx = np.empty(n, dtype=np.int64)
+        bad = _kin.sample_pieces(
+            t, *self._packed, self.duration, self.end_q, self.end_p,
+            np.asarray(self.arm.links, dtype=float), q, dummy, dummy, p, dummy, idx, False,
+        )  # fmt: skip
+        _raise_unreachable(p, bad, self.arm)
+        return q, p
 
     def sampled(self) -> TrajectorySample:
         """Samples at ``k ts`` for k = 0 .. ceil(duration / ts)."""
@@ -653,6 +709,25 @@ class RealizableTrajectory:
 # --------------------------------------------------------------------------- planning
 
 
+LinePrep = tuple[float, FloatArray, int, FloatArray, FloatArray, FloatArray, FloatArray]
+
+
+def _line_prep(a: FloatArray, b: FloatArray, inp: PlannerInput) -> LinePrep:
+    """Length L (m), direction, via count n, via arc lengths s (m), and per via point the
+    joint angles and Jacobian, plus the middle piece's demand: its qdd is v_r^2 c(s) with
+    c = J^-1 (-Jdot q' q') for unit speed (ERRATA §5 with zero curvature).  Independent
+    of the speeds, so :class:`PathGeometry` computes it once per path."""
+    L = float(np.linalg.norm(b - a))
+    d = (b - a) / L
+    n = max(1, int(math.ceil(L / inp.via_spacing)))
+    s = np.arange(n + 1, dtype=np.float64) * (L / n)
+    s[-1] = L
+    q, J, cl, bad = _kin.line_prep(a, d, s, np.asarray(inp.arm.links, dtype=float))
+    if bad >= 0:
+        _raise_unreachable(a + s[bad] * d, 0, inp.arm)
+    return L, d, n, s, q, J, cl
+
+
 def _line_pieces(
     a: FloatArray,
     b: FloatArray,
@@ -661,21 +736,12 @@ def _line_pieces(
     inp: PlannerInput,
     t0: float,
     seg: int,
+    prep: LinePrep | None = None,
 ) -> list[Piece]:
     """Forward, middle and reverse pieces of the line a -> b (m), speeds in m/s."""
-    arm = inp.arm
     amax = np.asarray(inp.accel_limit)
     vr = inp.rated_velocity
-    L = float(np.linalg.norm(b - a))
-    d = (b - a) / L
-    n = max(1, int(math.ceil(L / inp.via_spacing)))
-    s = np.arange(n + 1, dtype=np.float64) * (L / n)
-    s[-1] = L
-    # Via points, and the middle piece's demand at v_r: its qdd is v_r^2 c(s) with
-    # c = J^-1 (-Jdot q' q') for unit speed (ERRATA §5 with zero curvature).
-    q, J, cl, bad = _kin.line_prep(a, d, s, np.asarray(arm.links, dtype=float))
-    if bad >= 0:
-        _raise_unreachable(a + s[bad] * d, 0, arm)
+    L, d, n, s, q, J, cl = prep if prep is not None else _line_prep(a, b, inp)
     qd_a = _kin.solve_one(J[0], d * v_start)
     qd_b = _kin.solve_one(J[-1], d * v_end)
     need = vr * vr * cl
@@ -760,6 +826,21 @@ def _line_pieces(
     return pieces
 
 
+def line_reach_speed(a: FloatArray, b: FloatArray, v_start: float, inp: PlannerInput) -> float:
+    """Speed (m/s) at ``b`` of the full-acceleration via pass from ``v_start`` at ``a``.
+
+    Capped at the planner's rated velocity.  It is the highest speed a line
+    a -> b can end at when it starts at ``v_start`` (and, run from b to a, the
+    highest speed it can start at to end at ``v_start``); the planner rejects
+    corner speeds beyond it ("too short to speed up / slow").
+    """
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    L, d, n, s, q, J, _ = _line_prep(a, b, inp)
+    qd0 = _kin.solve_one(J[0], d * v_start)
+    k, _, _, _, v = _via_pass(q, J, qd0, np.asarray(inp.accel_limit), inp.rated_velocity)
+    return float(min(v[k], inp.rated_velocity)) if k == n else float(inp.rated_velocity)
+
+
 def polyline_corners(
     wp: FloatArray, tolerance: float, tolerance_margin: float, rule: RadiusRule = "errata"
 ) -> list[CornerGeometry | None]:
@@ -798,28 +879,45 @@ def check_polyline(wp: FloatArray, arm: ArmParams) -> tuple[FloatArray, FloatArr
     return seglen, q
 
 
-def plan(inp: PlannerInput) -> RealizableTrajectory:
-    """Plan the realizable trajectory through ``inp.waypoints``.
+@dataclass(frozen=True)
+class PathGeometry:
+    """What the planner derives from the path alone, independent of the speeds.
 
-    Raises
-    ------
-    ValueError
-        With the reason: repeated waypoints, a reversal corner, overlapping
-        corner arcs, an unreachable point, or a speed the joints cannot meet.
+    Built by :func:`path_geometry`; pass it to :func:`plan` to plan many corner
+    velocities on one path (the envs do, once per task).
+
+    Attributes
+    ----------
+    key : tuple
+        The inputs it was built from (waypoints, tolerance, margin, radius rule,
+        via spacing, arm, v_r, limits); :func:`plan` checks it.
+    seglen : ndarray, shape (n-1,)
+        Segment lengths (m).
+    q_wp : ndarray, shape (n, 3)
+        Joint angles at the waypoints (rad).
+    corners : tuple of CornerGeometry
+        The real corners.
+    lines : tuple of LinePrep
+        Per line between corners, the speed-independent part of the via pass.
     """
+
+    key: tuple[object, ...]
+    seglen: FloatArray
+    q_wp: FloatArray
+    corners: tuple[CornerGeometry, ...]
+    lines: tuple[LinePrep, ...]
+
+
+def _geometry_key(inp: PlannerInput) -> tuple[object, ...]:
+    return (inp.waypoints.tobytes(), inp.waypoints.shape, inp.tolerance, inp.tolerance_margin, inp.radius_rule,
+            inp.via_spacing, inp.arm, inp.rated_velocity, tuple(inp.accel_limit))  # fmt: skip
+
+
+def path_geometry(inp: PlannerInput) -> PathGeometry:
+    """The speed-independent part of :func:`plan` (same errors as :func:`plan` for the path)."""
     wp = inp.waypoints
-    arm = inp.arm
-    seglen, q_wp = check_polyline(wp, arm)
-    corners: list[CornerGeometry] = []
-    speeds: list[float] = []
-    for g in polyline_corners(wp, inp.tolerance, inp.tolerance_margin, inp.radius_rule):
-        if g is None:
-            continue  # collinear: not a corner (ERRATA §3)
-        i = g.index
-        # Arc speed after eq. (9)'s rounding to a whole number of samples.
-        nsamp = max(1, int(math.ceil(g.length / (inp.corner_velocity[i - 1] * inp.ts) - 1e-9)))
-        corners.append(g)
-        speeds.append(g.length / (nsamp * inp.ts))
+    seglen, q_wp = check_polyline(wp, inp.arm)
+    corners = tuple(g for g in polyline_corners(wp, inp.tolerance, inp.tolerance_margin, inp.radius_rule) if g)
     # Overlap check, segment by segment, on the waypoints of the real corners.
     used = np.zeros(len(wp) - 1)
     for g in corners:
@@ -831,16 +929,47 @@ def plan(inp: PlannerInput) -> RealizableTrajectory:
                 f"corner arcs overlap on segment {i} (waypoints {i}-{i + 1}): the arcs need "
                 f"{used[i]:.6g} m of its {L:.6g} m; lengthen the segment or lower the tolerance"
             )
+    ends = [wp[0]] + [p for g in corners for p in (g.start, g.end)] + [wp[-1]]
+    lines = tuple(_line_prep(ends[2 * k], ends[2 * k + 1], inp) for k in range(len(corners) + 1))
+    return PathGeometry(_geometry_key(inp), seglen, q_wp, corners, lines)
+
+
+def plan(inp: PlannerInput, geometry: PathGeometry | None = None) -> RealizableTrajectory:
+    """Plan the realizable trajectory through ``inp.waypoints``.
+
+    Parameters
+    ----------
+    inp : PlannerInput
+    geometry : PathGeometry, optional
+        :func:`path_geometry` of the same input (only the corner velocities
+        may differ); saves recomputing it.
+
+    Raises
+    ------
+    ValueError
+        With the reason: repeated waypoints, a reversal corner, overlapping
+        corner arcs, an unreachable point, or a speed the joints cannot meet.
+    """
+    if geometry is None:
+        geometry = path_geometry(inp)
+    elif geometry.key != _geometry_key(inp):
+        raise ValueError("plan(): the PathGeometry was built for a different path or limits")
+    wp = inp.waypoints
+    speeds: list[float] = []
+    for g in geometry.corners:
+        # Arc speed after eq. (9)'s rounding to a whole number of samples.
+        nsamp = max(1, int(math.ceil(g.length / (inp.corner_velocity[g.index - 1] * inp.ts) - 1e-9)))
+        speeds.append(g.length / (nsamp * inp.ts))
     # Lines between: start / arc exits and arc entries / end.
     pieces: list[Piece] = []
     t = 0.0
     p_from, v_from = wp[0], 0.0
     seg = 0
-    for g, v in zip(corners, speeds):
-        pieces += _line_pieces(p_from, g.start, v_from, v, inp, t, seg)
+    for k, (g, v) in enumerate(zip(geometry.corners, speeds)):
+        pieces += _line_pieces(p_from, g.start, v_from, v, inp, t, seg, geometry.lines[k])
         t = pieces[-1].t0 + pieces[-1].duration
         pieces.append(CartesianPiece(f"corner-{g.index}", t, g.length / v, v, "arc", g.start, g.e2, g))
         t += pieces[-1].duration
         p_from, v_from, seg = g.end, v, g.index
-    pieces += _line_pieces(p_from, wp[-1], v_from, 0.0, inp, t, seg)
-    return RealizableTrajectory(tuple(pieces), tuple(corners), inp.ts, arm, q_wp[-1], wp[-1].copy())
+    pieces += _line_pieces(p_from, wp[-1], v_from, 0.0, inp, t, seg, geometry.lines[-1])
+    return RealizableTrajectory(tuple(pieces), geometry.corners, inp.ts, inp.arm, geometry.q_wp[-1], wp[-1].copy())

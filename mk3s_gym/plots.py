@@ -138,3 +138,34 @@ def _corner_zoom(ax: plt.Axes, runs: Mapping[str, RunResult], task: Task, i: int
     ax.set_xlabel("along incoming leg (mm)")
     ax.set_ylabel("in corner plane (mm)")
     ax.legend(fontsize=6, loc="lower left")
+
+
+def env_frame(task: Task, run: RunResult | None) -> np.ndarray:
+    """The env's ``rgb_array`` frame (H, W, 3) uint8: the XY path and the speed profile.
+
+    Before a step (``run`` None) only the objective polyline is drawn.
+    """
+    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(8.0, 3.2), dpi=80)
+    wp = task.waypoints
+    ax0.plot(wp[:, 0], wp[:, 1], "k.-", lw=0.8, label="objective")
+    if run is not None:
+        ax0.plot(run.p[:, 0], run.p[:, 1], color="tab:blue", lw=1.0, label="simulated")
+        ax1.plot(run.t, np.linalg.norm(run.v, axis=1), color="tab:blue", lw=1.0, label="simulated")
+        m = run.metrics
+        ax1.set_title(
+            f"cycle {m.cycle_time_s:.2f} s, contour {1e3 * m.max_contour_error_m:.2f} mm, "
+            f"saturated {100 * m.saturated_fraction:.1f} %",
+            fontsize=8,
+        )
+    ax1.axhline(task.rated_velocity, color="gray", ls=":", lw=0.8, label="$v_r$")
+    ax0.set_xlabel("x (m)")
+    ax0.set_ylabel("y (m)")
+    ax0.set_aspect("equal", adjustable="datalim")
+    ax0.legend(fontsize=7)
+    ax1.set_xlabel("time (s)")
+    ax1.set_ylabel("speed (m/s)")
+    fig.tight_layout()
+    fig.canvas.draw()
+    rgba = np.asarray(fig.canvas.buffer_rgba())  # type: ignore[attr-defined]
+    plt.close(fig)
+    return np.ascontiguousarray(rgba[:, :, :3])

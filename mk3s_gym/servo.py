@@ -187,6 +187,24 @@ def _simulate_kernel(
                 continue
             if abs(zk) > tol:
                 sat[k] = True
+                # Fast path, same result as the sub-steps: under the constant saturated
+                # acceleration a the command is a parabola c0 + c1 tau + c2 tau^2; if it stays
+                # beyond the limit (same side) at every sub-step start, every sub-step holds a.
+                a = lim if zk > 0.0 else -lim
+                sg = 1.0 if zk > 0.0 else -1.0
+                c1 = -kv[j] * (kp[j] * x1 + a)
+                c2 = -0.5 * kv[j] * kp[j] * a
+                te = (substeps - 1) * h
+                lo = min(sg * zk, sg * (zk + c1 * te + c2 * te * te))
+                tv = -c1 / (2.0 * c2)
+                if 0.0 < tv < te:
+                    lo = min(lo, sg * (zk + c1 * tv + c2 * tv * tv))
+                if lo > tol:
+                    T = substeps * h
+                    x0 = x0 + x1 * T + 0.5 * a * T * T
+                    x1 = x1 + a * T
+                    z_end[k, j] = kv[j] * (kp[j] * (uk - x0) - x1)
+                    continue
             for _ in range(substeps):
                 zs = kv[j] * (kp[j] * (uk - x0) - x1)
                 if abs(zs) <= tol:
@@ -266,6 +284,72 @@ def simulate(
         th, thd, thdd, z, sat, z_end,
     )  # fmt: skip
     return ServoResponse(th=th, thd=thd, thdd=thdd, z=z, saturated=sat, z_end=z_end)
+
+
+@dataclass(frozen=True)
+class LinearResponse:
+    """Result of :func:`linear_response`; arrays have shape (N, 3).
+
+    Attributes
+    ----------
+    th, thd : ndarray
+        Joint angle (rad) and velocity (rad/s) at the start of each period.
+    z, z_end : ndarray
+        Command ``Kv (Kp (u - th) - thd)`` (rad/s^2) at the start and at the
+        end of each period.
+    """
+
+    th: FloatArray
+    thd: FloatArray
+    z: FloatArray
+    z_end: FloatArray
+
+
+@numba.njit(cache=True)
+def _linear_kernel(
+    u: FloatArray, th0: FloatArray, kp: FloatArray, kv: FloatArray, Ad: FloatArray, Bd: FloatArray,
+    th: FloatArray, thd: FloatArray, z: FloatArray, z_end: FloatArray,
+) -> None:  # fmt: skip
+    for j in range(3):
+        x0 = th0[j]
+        x1 = 0.0
+        for k in range(u.shape[0]):
+            uk = u[k, j]
+            th[k, j] = x0
+            thd[k, j] = x1
+            z[k, j] = kv[j] * (kp[j] * (uk - x0) - x1)
+            n0 = Ad[j, 0, 0] * x0 + Ad[j, 0, 1] * x1 + Bd[j, 0] * uk
+            n1 = Ad[j, 1, 0] * x0 + Ad[j, 1, 1] * x1 + Bd[j, 1] * uk
+            x0 = n0
+            x1 = n1
+            z_end[k, j] = kv[j] * (kp[j] * (uk - x0) - x1)
+
+
+def linear_response(u: FloatArray, servo: ServoParams, th0: FloatArray | None = None) -> LinearResponse:
+    """The servo's linear part (no saturation), sampled exactly, from rest at ``th0``.
+
+    While every ``|z|`` and ``|z_end|`` stays within the limit this *is* what
+    :func:`simulate` computes (it takes the same exact step and raises no
+    flag), so a linear response within the limits proves a run free of
+    saturation.  Used by the analytical pole selection, which must not tune on
+    the saturating simulation.
+
+    Parameters
+    ----------
+    u : array_like, shape (N, 3)
+        Taught data (rad).
+    servo : ServoParams
+    th0 : array_like, shape (3,), optional
+        Initial joint angles (rad); default ``u[0]``.
+    """
+    u = np.ascontiguousarray(u, dtype=float)
+    th0a = u[0].copy() if th0 is None else np.asarray(th0, dtype=float).copy()
+    tr = servo._zoh
+    th, thd, z, z_end = (np.empty_like(u) for _ in range(4))
+    _linear_kernel(
+        u, th0a, np.asarray(servo.kp, float), np.asarray(servo.kv, float), tr.Ad, tr.Bd, th, thd, z, z_end
+    )
+    return LinearResponse(th, thd, z, z_end)
 
 
 def servo_tf(kp: float, kv: float):  # type: ignore[no-untyped-def]

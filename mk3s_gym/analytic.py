@@ -1,0 +1,257 @@
+"""Analytical settings: corner velocities from the kinematics, poles from T(s).
+
+The derivation is in ``docs/analytic.md``; in short:
+
+Corner velocity (ERRATA §5)
+    On an arc of radius r at constant speed v the joints need
+    ``qdd = J^-1 (v^2 kappa n - Jdot qd) = v^2 c(phi)``, so the largest v_t
+    keeping every joint within its (planning) limit is
+    ``min over phi and j of sqrt(a_j / |c_j(phi)|)``.  The minimum is taken
+    over a grid that includes both ends of the arc: there the curvature jumps
+    from 0 to 1/r, and the arc's one-sided demand at phi = 0 and phi = end is
+    what the joints meet on entry and exit.  It is capped at the planned v_r.
+Poles
+    In the linear region the compensated servo is T(s) (ERRATA §2), so the
+    command is T applied to the planned acceleration, plus the ripple of the
+    held taught data within each period.  In the family
+    ``(mu1, mu2, gamma) = (-lam, -lam, -POLE_RATIO lam)`` (the chapter's
+    shape) we take the largest lam for which that linear response keeps
+    every command within the joint limit at both ends of every period, the
+    simulated speed within v_r and the path within rho.  While the command
+    stays within the limit the saturating servo *is* this linear system, so
+    the selection holds in simulation without tuning on it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from . import _kin
+from .compensator import Poles, design
+from .config import Task
+from .metrics import SPEED_RTOL, polyline_distance
+from .pipeline import SETTLE_TIME_S, _grid
+from .planner import TrajectorySample, corner_speed_limit, line_reach_speed, plan, polyline_corners
+from .servo import linear_response
+
+FloatArray = NDArray[np.float64]
+
+#: gamma / mu of the pole family: the chapter's -200 / -60.
+POLE_RATIO = 200.0 / 60.0
+#: Range of lam (1/s) searched, and the log grid scanned from the fast end.
+LAMBDA_RANGE = (1.0, 1000.0)
+LAMBDA_GRID = 61
+#: Bisection steps between the fastest feasible grid point and the next one.
+BISECTION_STEPS = 24
+
+
+@dataclass(frozen=True)
+class Settings:
+    """The tunable settings of one task.
+
+    Attributes
+    ----------
+    corner_velocity : tuple of float
+        v_t per corner (m/s).
+    poles : Poles
+        Compensator poles (1/s).
+    """
+
+    corner_velocity: tuple[float, ...]
+    poles: Poles
+
+    def to_dict(self) -> dict[str, object]:
+        return {
+            "corner_velocity": list(self.corner_velocity),
+            "poles": {"mu1": self.poles.mu1, "mu2": self.poles.mu2, "gamma": self.poles.gamma},
+        }
+
+
+@dataclass(frozen=True)
+class LinearCheck:
+    """Constraints (5)-(7) on the linear response for one set of poles.
+
+    Attributes
+    ----------
+    command_ratio : float
+        max over joints and periods of ``|z| / a_j`` (1 = at the limit).
+    max_speed_mps : float
+    max_contour_error_m : float
+    ok : bool
+        All three constraints hold.
+    """
+
+    command_ratio: float
+    max_speed_mps: float
+    max_contour_error_m: float
+    ok: bool
+
+
+@dataclass(frozen=True)
+class PoleSelection:
+    """Result of :func:`select_poles`.
+
+    Attributes
+    ----------
+    poles : Poles
+    lam : float
+        The family parameter (1/s).
+    feasible : bool
+        False when no lam in ``LAMBDA_RANGE`` keeps the constraints; ``poles``
+        is then the lam with the smallest command ratio.
+    check : LinearCheck
+        The linear response at ``lam``.
+    """
+
+    poles: Poles
+    lam: float
+    feasible: bool
+    check: LinearCheck
+
+
+def pole_family(lam: float) -> Poles:
+    """``(-lam, -lam, -POLE_RATIO lam)`` (1/s)."""
+    return Poles(-lam, -lam, -POLE_RATIO * lam)
+
+
+def _whole_samples(length: float, v: float, ts: float) -> float:
+    """The arc speed the planner runs for a requested v (eq. 9: whole samples; never above v)."""
+    return length / (max(1, math.ceil(length / (v * ts) - 1e-9)) * ts)
+
+
+def kinematic_corner_velocity(task: Task) -> tuple[float, ...]:
+    """Per corner, the largest arc speed (m/s) keeping every joint within its planning limit.
+
+    ``min(v_r plan, min over the arc (ends included) and joints of sqrt(a_j / |c_j|))``;
+    a collinear waypoint (no arc) gets the planned v_r.
+    """
+    vmax = task.planning_rated_velocity
+    out = []
+    for g in polyline_corners(task.waypoints, task.tolerance, task.tolerance_margin):
+        lim = math.inf if g is None else corner_speed_limit(g, task.planning_accel_limit, task.arm).v_max
+        out.append(min(vmax, lim))
+    return tuple(out)
+
+
+def analytic_corner_velocity(task: Task) -> tuple[float, ...]:
+    """The analytical v_t (m/s) per corner.
+
+    1. :func:`kinematic_corner_velocity`, the arc's own limit;
+    2. lowered where a line is too short to connect its two corner speeds at
+       full joint acceleration: a forward pass caps each corner at what the
+       line before it can reach from the previous corner, a backward pass at
+       what the line after it can still slow down from
+       (:func:`~mk3s_gym.planner.line_reach_speed`);
+    3. rounded down to a whole number of samples on the arc, as the planner
+       does (eq. 9), so the value is the arc speed actually run.
+    """
+    inp = task.planner_input()
+    ts = task.servo.ts
+    corners = polyline_corners(task.waypoints, task.tolerance, task.tolerance_margin)
+    v = list(kinematic_corner_velocity(task))
+    real = [i for i, g in enumerate(corners) if g is not None]
+    for i in real:
+        g = corners[i]
+        assert g is not None
+        v[i] = _whole_samples(g.length, v[i], ts)
+    wp = task.waypoints
+    # Lines between real corners: (start point, end point, corner before or None, corner after or None).
+    lines: list[tuple[FloatArray, FloatArray, int | None, int | None]] = []
+    prev_p, prev_i = wp[0], None
+    for i in real:
+        g = corners[i]
+        assert g is not None
+        lines.append((prev_p, g.start, prev_i, i))
+        prev_p, prev_i = g.end, i
+    lines.append((prev_p, wp[-1], prev_i, None))
+    slack = 1.0 - 1e-6  # the planner compares on its own via grid; stay clear of the edge
+    for _ in range(3):
+        for a, b, i0, i1 in lines:  # forward: can the line reach its end corner's speed?
+            if i1 is not None:
+                reach = line_reach_speed(a, b, 0.0 if i0 is None else v[i0], inp) * slack
+                if v[i1] > reach:
+                    g = corners[i1]
+                    assert g is not None
+                    v[i1] = _whole_samples(g.length, reach, ts)
+        for a, b, i0, i1 in reversed(lines):  # backward: can it slow to the next corner's speed?
+            if i0 is not None:
+                reach = line_reach_speed(b, a, 0.0 if i1 is None else v[i1], inp) * slack
+                if v[i0] > reach:
+                    g = corners[i0]
+                    assert g is not None
+                    v[i0] = _whole_samples(g.length, reach, ts)
+        try:
+            plan(task.planner_input(tuple(v)))
+            break
+        except ValueError:
+            continue  # a lowered start speed can make the next line short again: one more pass
+    return tuple(v)
+
+
+def reference_sample(task: Task, corner_velocity: tuple[float, ...]) -> TrajectorySample:
+    """The planned trajectory on the pipeline's time grid (duration plus settling)."""
+    traj = plan(task.planner_input(corner_velocity))
+    return traj.sample(_grid(traj.duration, task.servo.ts, SETTLE_TIME_S))
+
+
+def linear_check(task: Task, ref: TrajectorySample, poles: Poles) -> LinearCheck:
+    """Constraints (5)-(7) on the linear response of the compensated servo to ``ref``."""
+    comp = design(task.servo.kp, task.servo.kv, poles, task.servo.ts)
+    lin = linear_response(comp.apply(ref.q), task.servo, th0=ref.q[0])
+    amax = np.asarray(task.servo.accel_limit)
+    ratio = float(max(np.max(np.abs(lin.z) / amax), np.max(np.abs(lin.z_end) / amax)))
+    p, v = _kin.fk_velocity(lin.th, lin.thd, np.asarray(task.arm.links, dtype=float))
+    speed = float(np.sqrt(np.max(np.einsum("ni,ni->n", v, v))))
+    contour = float(np.max(polyline_distance(p, np.ascontiguousarray(task.waypoints))))
+    # ratio <= 1 exactly (not the flag's 1 + SAT_RTOL): the 1e-9 left over absorbs the
+    # rounding differences between this response and the saturating servo's.
+    ok = (
+        ratio <= 1.0
+        and speed <= task.rated_velocity * (1.0 + SPEED_RTOL)
+        and contour <= task.tolerance
+    )
+    return LinearCheck(ratio, speed, contour, ok)
+
+
+def select_poles(task: Task, corner_velocity: tuple[float, ...]) -> PoleSelection:
+    """The fastest poles of the family whose linear response keeps (5)-(7).
+
+    Scans ``LAMBDA_GRID`` log-spaced lam from the fast end of ``LAMBDA_RANGE``
+    and takes the first that passes :func:`linear_check`, then bisects
+    between it and the faster grid neighbour that failed.
+    """
+    ref = reference_sample(task, corner_velocity)
+    grid = np.geomspace(LAMBDA_RANGE[1], LAMBDA_RANGE[0], LAMBDA_GRID)
+    checks: list[LinearCheck] = []
+    first: int | None = None
+    for k, lam in enumerate(grid):
+        checks.append(linear_check(task, ref, pole_family(float(lam))))
+        if checks[-1].ok:
+            first = k
+            break
+    if first is None:
+        best = int(np.argmin([c.command_ratio for c in checks]))
+        lam = float(grid[best])
+        return PoleSelection(pole_family(lam), lam, False, checks[best])
+    lo, best_check = float(grid[first]), checks[first]
+    if first > 0:  # refine between the fastest feasible grid point and its faster neighbour
+        hi = float(grid[first - 1])
+        for _ in range(BISECTION_STEPS):
+            mid = math.sqrt(lo * hi)
+            cm = linear_check(task, ref, pole_family(mid))
+            if cm.ok:
+                lo, best_check = mid, cm
+            else:
+                hi = mid
+    return PoleSelection(pole_family(lo), lo, True, best_check)
+
+
+def analytic_settings(task: Task) -> tuple[Settings, PoleSelection]:
+    """Corner velocities, then the poles for them."""
+    vt = analytic_corner_velocity(task)
+    sel = select_poles(task, vt)
+    return Settings(vt, sel.poles), sel

@@ -1,0 +1,179 @@
+"""Seeded random tasks for ``RandomPath-v0``: a documented function of the seed.
+
+:func:`random_task` draws everything from ``np.random.default_rng(seed)`` in a
+fixed order, so task ``k`` is the same on every machine and a held-out set is
+just another range of seeds.  The draw, with the ranges of
+:class:`RandomTaskParams` (each contains the chapter's value):
+
+1. the number of corners ``n`` uniform in ``1 .. max_corners``; then, per draw,
+2. ``rated_velocity`` uniform in ``[0.05, 0.20]`` m/s (chapter: 0.15);
+3. one acceleration limit for all joints, uniform in ``[0.5, 1.0]`` rad/s^2 (0.72);
+4. ``tolerance`` log-uniform in ``[0.5, 2.0]`` mm (1 mm);
+5. the path, grown segment by segment: a start point uniform in the box, then
+   per segment a length uniform in ``[0.05, 0.20]`` m and a direction (the
+   first uniform on the sphere; after that one making an interior angle beta
+   uniform in ``[30, 160]`` deg with the previous segment, about a uniformly
+   drawn axis).  A segment is kept when it stays (checked every 5 mm) in the
+   box, at least ``min_workspace_margin`` inside the arm's reachable shell and
+   at least ``min_radius`` from the base axis; it is redrawn up to 50 times,
+   then the draw restarts from item 2.  A finished draw is kept when the
+   planner accepts it (arcs do not overlap, the joints can hold v_r on every
+   line); otherwise it restarts from item 2.  Every redraw continues the same
+   generator, so the distribution is the one above conditioned on a plannable
+   task (it leans to lower v_r / a ratios than the ranges alone).
+
+Servo gains, sample time, links and margins are the chapter's
+(``configs/robot.yaml``), except ``accel_margin`` (see
+:class:`RandomTaskParams`).  The task's own ``corner_velocity`` and ``poles``
+are placeholders (0.1 v_r and the chapter's poles): choosing them is the
+agent's job.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .arm import ArmParams, workspace_margin
+from .compensator import Poles
+from .config import Task, experiment_task
+from .planner import plan
+from .servo import ServoParams
+
+FloatArray = NDArray[np.float64]
+
+#: Largest corner count of the envs' fixed-size action and observation.
+K_MAX = 6
+
+
+@dataclass(frozen=True)
+class RandomTaskParams:
+    """Ranges of the random task distribution (SI units in the names).
+
+    ``accel_margin`` is 0.2 rather than the chapter experiment's 0.1: at
+    v_r up to 0.2 m/s the held taught data's ripple ``Kp Kv |qd| ts / 2``
+    (ERRATA §2; ``docs/analytic.md``) alone can reach 0.1 of a 0.5 rad/s^2
+    limit, and a task no setting can run without saturation would be no test
+    of the settings.
+    """
+
+    max_corners: int = K_MAX
+    rated_velocity_mps: tuple[float, float] = (0.05, 0.20)
+    accel_limit_radps2: tuple[float, float] = (0.5, 1.0)
+    tolerance_m: tuple[float, float] = (0.5e-3, 2.0e-3)
+    segment_length_m: tuple[float, float] = (0.05, 0.20)
+    interior_angle_deg: tuple[float, float] = (30.0, 160.0)
+    box_low_m: tuple[float, float, float] = (0.20, -0.25, 0.02)
+    box_high_m: tuple[float, float, float] = (0.48, 0.25, 0.40)
+    min_workspace_margin_m: float = 0.04
+    min_radius_m: float = 0.2
+    accel_margin: float = 0.2
+    max_draws: int = 10_000
+
+
+#: Redraws of one segment before the path is restarted from a new start point.
+SEGMENT_TRIES = 50
+
+
+def _unit(rng: np.random.Generator) -> FloatArray:
+    v = rng.normal(size=3)
+    return v / np.linalg.norm(v)
+
+
+def _turn(d: FloatArray, beta: float, rng: np.random.Generator) -> FloatArray:
+    """A unit direction making the interior angle ``beta`` (rad) with the incoming ``d``."""
+    a = _unit(rng)
+    e1 = a - (a @ d) * d
+    e1 /= np.linalg.norm(e1)
+    th = math.pi - beta  # turning angle
+    return math.cos(th) * d + math.sin(th) * e1
+
+
+def _inside(wp: FloatArray, prm: RandomTaskParams, arm: ArmParams) -> bool:
+    if len(wp) == 1:
+        pts = wp
+    else:
+        seg = np.diff(wp, axis=0)
+        n = np.maximum(2, np.ceil(np.linalg.norm(seg, axis=1) / 5e-3).astype(int))
+        pts = np.concatenate([wp[i] + np.linspace(0.0, 1.0, n[i])[:, None] * seg[i] for i in range(len(seg))])
+    lo, hi = np.asarray(prm.box_low_m), np.asarray(prm.box_high_m)
+    return bool(
+        np.all(pts >= lo)
+        and np.all(pts <= hi)
+        and np.all(workspace_margin(pts, arm) >= prm.min_workspace_margin_m)
+        and np.all(np.hypot(pts[:, 0], pts[:, 1]) >= prm.min_radius_m)
+    )
+
+
+def _draw_path(
+    rng: np.random.Generator, n: int, prm: RandomTaskParams, arm: ArmParams, b_lo: float, b_hi: float
+) -> FloatArray | None:
+    """A polyline of n corners grown segment by segment; each segment is redrawn up to
+    ``SEGMENT_TRIES`` times until it stays inside (``_inside``); None if one never does."""
+    p = rng.uniform(prm.box_low_m, prm.box_high_m)
+    if not _inside(p[None, :], prm, arm):
+        return None
+    wp = [p]
+    d = _unit(rng)
+    for k in range(n + 1):
+        for _ in range(SEGMENT_TRIES):
+            dk = _turn(d, float(rng.uniform(b_lo, b_hi)), rng) if k else _unit(rng)
+            nxt = wp[-1] + float(rng.uniform(*prm.segment_length_m)) * dk
+            if _inside(np.array([wp[-1], nxt]), prm, arm):
+                break
+        else:
+            return None
+        wp.append(nxt)
+        d = dk
+    return np.array(wp)
+
+
+def random_task(seed: int, params: RandomTaskParams | None = None) -> Task:
+    """Task number ``seed`` of the random distribution (module docstring).
+
+    Raises
+    ------
+    ValueError
+        If ``seed`` is not a non-negative integer.
+    RuntimeError
+        If no draw is accepted within ``params.max_draws`` (not seen with the defaults).
+    """
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"task seed {seed!r} must be a non-negative integer")
+    prm = params or RandomTaskParams()
+    rng = np.random.default_rng(int(seed))
+    base = experiment_task()
+    arm = base.arm
+    n = int(rng.integers(1, prm.max_corners + 1))
+    b_lo, b_hi = (math.radians(x) for x in prm.interior_angle_deg)
+    lo_t, hi_t = prm.tolerance_m
+    for _ in range(prm.max_draws):
+        vr = float(rng.uniform(*prm.rated_velocity_mps))
+        a = float(rng.uniform(*prm.accel_limit_radps2))
+        tol = float(math.exp(rng.uniform(math.log(lo_t), math.log(hi_t))))
+        w = _draw_path(rng, n, prm, arm, b_lo, b_hi)
+        if w is None:
+            continue
+        servo = ServoParams(kp=base.servo.kp, kv=base.servo.kv, accel_limit=(a, a, a), ts=base.servo.ts)
+        task = Task(
+            waypoints=w,
+            rated_velocity=vr,
+            corner_velocity=(0.1 * vr * (1.0 - base.velocity_margin),) * n,
+            tolerance=tol,
+            servo=servo,
+            poles=Poles(),
+            arm=arm,
+            tolerance_margin=base.tolerance_margin,
+            accel_margin=prm.accel_margin,
+            velocity_margin=base.velocity_margin,
+            conventional_velocity=base.conventional_velocity,
+        )
+        try:
+            plan(task.planner_input())
+        except ValueError:
+            continue  # overlapping arcs, or v_r not holdable on a line
+        return task
+    raise RuntimeError(f"no random task accepted for seed {seed} in {prm.max_draws} draws")
