@@ -4,6 +4,8 @@
     The chapter's experiment (configs/experiment.yaml) for the four methods.
 ``mk3s simulate TASK.yaml [--out DIR]``
     The proposed pipeline (and the conventional baseline) on a user's task.
+``mk3s tune [TASK.yaml] --method analytic|search [--out DIR]``
+    Corner velocities and poles for a task (default: the chapter's path).
 
 Bad input gets a one-line error and exit code 2; outputs are written only
 after every run succeeded, each file whole (temporary file, then rename).
@@ -56,7 +58,9 @@ def metrics_table(runs: Mapping[str, RunResult]) -> str:
     return "\n".join(lines)
 
 
-def _write_outputs(out: Path, task: Task, runs: Mapping[str, RunResult], command: str) -> list[Path]:
+def _write_outputs(
+    out: Path, task: Task, runs: Mapping[str, RunResult], command: str, extra: Mapping[str, bytes] | None = None
+) -> list[Path]:
     from . import plots
     from .io import atomic_write_bytes, run_csv
     from .pipeline import kinematic_corner_limits
@@ -71,7 +75,7 @@ def _write_outputs(out: Path, task: Task, runs: Mapping[str, RunResult], command
             for name, r in runs.items()
         },
     }
-    fig_runs = {k: runs[k] for k in ("conventional", "proposed", "proposed_safe") if k in runs}
+    fig_runs = {k: runs[k] for k in ("conventional", "proposed", "proposed_safe", "tuned") if k in runs}
     # Everything is rendered before the first file is written: a failure leaves no partial output.
     files: dict[str, bytes] = {
         "metrics.json": (json.dumps(doc, indent=2, allow_nan=False) + "\n").encode(),
@@ -81,6 +85,7 @@ def _write_outputs(out: Path, task: Task, runs: Mapping[str, RunResult], command
         **{f"{name}.csv": run_csv(r).encode() for name, r in runs.items()},
         "fig6_velocity_acceleration.png": plots.fig_velocity_acceleration(fig_runs, task),
         "fig7_paths.png": plots.fig_paths(fig_runs, task),
+        **(extra or {}),
     }
     for name, data in files.items():
         atomic_write_bytes(out / name, data)
@@ -128,6 +133,113 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bar(done: int, total: int, text: str) -> None:
+    """A one-line progress bar on stderr (redrawn in place on a terminal)."""
+    width = 24
+    fill = int(round(width * done / max(total, 1)))
+    end = "\n" if done >= total or not sys.stderr.isatty() else ""
+    print(f"\r[{'#' * fill}{'.' * (width - fill)}] {done}/{total} {text}", end=end, file=sys.stderr, flush=True)
+
+
+def comparison_table(rows: Mapping[str, object]) -> str:
+    """Hand-picked against tuned settings: v_t, poles, reward and the headline metrics."""
+    from .envs import Outcome
+
+    head = ["settings", "v_t m/s", "poles 1/s", "reward", "cycle s", "max contour mm", "saturated %", "(5)(6)(7)"]
+    body = []
+    for name, o in rows.items():
+        assert isinstance(o, Outcome)
+        vt = " ".join(f"{v:.5f}" for v in o.settings.corner_velocity)
+        poles = " ".join(f"{p:.1f}" for p in o.settings.poles.as_tuple())
+        if o.run is None:
+            body.append([name, vt, poles, f"{o.reward:.4f}", "-", "-", "-", "planner rejected"])
+            continue
+        m = o.run.metrics
+        ok = "".join("y" if m.satisfies[k] else "N" for k in ("acceleration", "velocity", "tolerance"))
+        body.append([
+            name, vt, poles, f"{o.reward:.4f}", f"{m.cycle_time_s:.3f}", f"{1e3 * m.max_contour_error_m:.3f}",
+            f"{100 * m.saturated_fraction:.2f}", ok,
+        ])  # fmt: skip
+    widths = [max(len(str(x)) for x in col) for col in zip(head, *body)]
+    lines = [_fmt_row(head, widths), _fmt_row(["-" * w for w in widths], widths)]
+    return "\n".join(lines + [_fmt_row(r, widths) for r in body])
+
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    from .analytic import Settings, analytic_settings
+    from .envs import execute
+    from .io import taught_data_csv
+    from .pipeline import run_conventional
+    from .search import SearchBudget, search_settings
+
+    task = experiment_task() if args.task is None else load_task(args.task)
+    where = "the chapter's path" if args.task is None else args.task
+    budget = SearchBudget(maxiter=args.generations, popsize=args.popsize, seed=args.seed)
+    _progress(f"mk3s tune: {where}, method {args.method} (first run compiles the numba kernels, ~30 s)")
+    t0 = time.perf_counter()
+    note = ""
+    if args.method == "analytic":
+        settings, sel = analytic_settings(task)
+        if not sel.feasible:
+            note = "no pole of the family keeps the constraints in the linear response; the closest is used"
+    else:
+        res = search_settings(
+            task, budget, progress=lambda g, best: _bar(g, budget.maxiter, f"generations, best reward {best:.4f}")
+        )
+        settings = res.settings
+        note = f"{res.evaluations} evaluations from the analytical start"
+    seconds = time.perf_counter() - t0
+    tuned = execute(task, settings)
+    hand = execute(task, Settings(task.corner_velocity, task.poles))
+    assert tuned.run is not None  # the analytical and searched settings always plan
+    runs: dict[str, RunResult] = {"conventional": run_conventional(task)}
+    if hand.run is not None:
+        runs["proposed"] = hand.run
+    runs["tuned"] = tuned.run
+    doc = {
+        "method": args.method,
+        "task": where,
+        "units": {"corner_velocity": "m/s", "poles": "1/s"},
+        **settings.to_dict(),
+        "reward": tuned.reward,
+        "reward_terms": tuned.terms.to_dict(),
+        "metrics": tuned.run.metrics.to_dict(),
+        "seconds": seconds,
+        "note": note,
+        "hand_picked": {**Settings(task.corner_velocity, task.poles).to_dict(), "reward": hand.reward},
+    }
+    extra = {
+        "settings.json": (json.dumps(doc, indent=2, allow_nan=False) + "\n").encode(),
+        "taught_data.csv": taught_data_csv(tuned.run).encode(),
+    }
+    written = _write_outputs(Path(args.out), task, runs, f"tune {where} --method {args.method}", extra)
+    print(comparison_table({"hand-picked": hand, args.method: tuned}))
+    if note:
+        print(f"\nnote: {note}")
+    print(f"\n{args.method} took {seconds:.2f} s; wrote {len(written)} files to {args.out}/")
+    return 0
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{v} must be a positive integer")
+    return v
+
+
+def _seed(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{v} must be a non-negative integer")
+    return v
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="mk3s",
@@ -155,6 +267,24 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("task", metavar="TASK.yaml", help="task file")
     s.add_argument("--out", default="out/simulate", metavar="DIR", help="output directory (default: %(default)s)")
     s.set_defaults(func=cmd_simulate)
+    t = sub.add_parser(
+        "tune",
+        help="choose the corner velocities and compensator poles of a task (default: the chapter's path)",
+        description="Tune the corner tangential velocities v_t (m/s) and the compensator poles (1/s) of a task "
+        "file, or of the chapter's path when none is given. 'analytic' derives them (docs/analytic.md); 'search' "
+        "maximises the env's reward by differential evolution from the analytical start. Writes settings.json, "
+        "taught_data.csv (t, u1, u2, u3: s, rad) and the outputs of 'mk3s simulate', and prints the tuned "
+        "settings against the task's hand-picked ones (the chapter's 0.02 m/s and -60, -60, -200 by default).",
+    )
+    t.add_argument("task", nargs="?", default=None, metavar="TASK.yaml", help="task file (default: the chapter's)")
+    t.add_argument("--method", choices=("analytic", "search"), default="analytic", help="default: %(default)s")
+    t.add_argument("--out", default="out/tune", metavar="DIR", help="output directory (default: %(default)s)")
+    t.add_argument("--generations", type=_positive_int, default=20, metavar="N",
+                   help="search: differential-evolution generations (default: %(default)s)")  # fmt: skip
+    t.add_argument("--popsize", type=_positive_int, default=10, metavar="N",
+                   help="search: population per dimension (default: %(default)s)")  # fmt: skip
+    t.add_argument("--seed", type=_seed, default=0, help="search: random seed (default: %(default)s)")
+    t.set_defaults(func=cmd_tune)
     return p
 
 

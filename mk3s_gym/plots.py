@@ -19,6 +19,7 @@ COLORS = {
     "proposed": "tab:blue",
     "proposed_uncompensated": "tab:orange",
     "proposed_safe": "tab:green",
+    "tuned": "tab:purple",
 }
 
 
@@ -127,7 +128,7 @@ def _corner_zoom(ax: plt.Axes, runs: Mapping[str, RunResult], task: Task, i: int
         q = proj(r.p)
         near = np.all(np.abs(q) < 3.0 * span, axis=1)
         ax.plot(q[near, 0], q[near, 1], color=_color(name), lw=1.0, label=name)
-        if r.trajectory is not None and name == "proposed_safe":
+        if r.trajectory is not None and name in ("proposed_safe", "tuned"):
             qr = proj(r.p_ref)
             near = np.all(np.abs(qr) < 3.0 * span, axis=1)
             ax.plot(qr[near, 0], qr[near, 1], "k--", lw=0.7, label="realizable (plan)")
