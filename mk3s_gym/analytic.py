@@ -16,7 +16,8 @@ Poles
     held taught data within each period.  In the family
     ``(mu1, mu2, gamma) = (-lam, -lam, -POLE_RATIO lam)`` (the chapter's
     shape) we take the largest lam for which that linear response keeps
-    every command within the joint limit at both ends of every period, the
+    every command within the joint limit (less 1e-4 of it, COMMAND_MARGIN) at
+    both ends of every period, the
     simulated speed within v_r and the path within rho.  While the command
     stays within the limit the saturating servo *is* this linear system, so
     the selection holds in simulation without tuning on it.
@@ -47,6 +48,10 @@ LAMBDA_RANGE = (1.0, 1000.0)
 LAMBDA_GRID = 61
 #: Bisection steps between the fastest feasible grid point and the next one.
 BISECTION_STEPS = 24
+#: The selection keeps the linear command within ``(1 - COMMAND_MARGIN)`` of the limit,
+#: so that the settings survive a float32 action (relative rounding ~6e-8) and the small
+#: rounding differences between this response and the saturating servo.
+COMMAND_MARGIN = 1.0e-4
 
 
 @dataclass(frozen=True)
@@ -90,6 +95,14 @@ class LinearCheck:
     max_contour_error_m: float
     ok: bool
 
+    def excess(self, task: Task) -> float:
+        """Sum of the relative excesses over the three limits (0 when all hold)."""
+        return (
+            max(self.command_ratio - 1.0, 0.0)
+            + max(self.max_speed_mps / task.rated_velocity - 1.0, 0.0)
+            + max(self.max_contour_error_m / task.tolerance - 1.0, 0.0)
+        )
+
 
 @dataclass(frozen=True)
 class PoleSelection:
@@ -101,8 +114,8 @@ class PoleSelection:
     lam : float
         The family parameter (1/s).
     feasible : bool
-        False when no lam in ``LAMBDA_RANGE`` keeps the constraints; ``poles``
-        is then the lam with the smallest command ratio.
+        False when no lam of the grid keeps the constraints; ``poles`` is then
+        the grid lam with the smallest :meth:`LinearCheck.excess`.
     check : LinearCheck
         The linear response at ``lam``.
     """
@@ -207,10 +220,8 @@ def linear_check(task: Task, ref: TrajectorySample, poles: Poles) -> LinearCheck
     p, v = _kin.fk_velocity(lin.th, lin.thd, np.asarray(task.arm.links, dtype=float))
     speed = float(np.sqrt(np.max(np.einsum("ni,ni->n", v, v))))
     contour = float(np.max(polyline_distance(p, np.ascontiguousarray(task.waypoints))))
-    # ratio <= 1 exactly (not the flag's 1 + SAT_RTOL): the 1e-9 left over absorbs the
-    # rounding differences between this response and the saturating servo's.
     ok = (
-        ratio <= 1.0
+        ratio <= 1.0 - COMMAND_MARGIN
         and speed <= task.rated_velocity * (1.0 + SPEED_RTOL)
         and contour <= task.tolerance
     )
@@ -234,7 +245,7 @@ def select_poles(task: Task, corner_velocity: tuple[float, ...]) -> PoleSelectio
             first = k
             break
     if first is None:
-        best = int(np.argmin([c.command_ratio for c in checks]))
+        best = int(np.argmin([c.excess(task) for c in checks]))
         lam = float(grid[best])
         return PoleSelection(pole_family(lam), lam, False, checks[best])
     lo, best_check = float(grid[first]), checks[first]

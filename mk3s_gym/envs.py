@@ -117,11 +117,16 @@ def decode_action(action: ArrayLike, task: Task, scaling: ActionScaling = Action
 
 
 def encode_settings(
-    settings: Settings, task: Task, max_corners: int = K_MAX, scaling: ActionScaling = ActionScaling()
-) -> NDArray[np.float32]:
-    """The action (float32, shape (max_corners + 3,)) that decodes to ``settings``.
+    settings: Settings,
+    task: Task,
+    max_corners: int = K_MAX,
+    scaling: ActionScaling = ActionScaling(),  # noqa: B008
+    dtype: type[np.floating[Any]] = np.float32,
+) -> NDArray[Any]:
+    """The action (shape (max_corners + 3,), float32 as the action space) that decodes to ``settings``.
 
-    Raises ValueError if a setting lies outside the action's range.
+    ``dtype=np.float64`` keeps the settings exact (float32 rounds them by ~6e-8
+    relative).  Raises ValueError if a setting lies outside the action's range.
     """
     n = len(task.corner_velocity)
     if len(settings.corner_velocity) != n:
@@ -142,7 +147,7 @@ def encode_settings(
     a = np.zeros(max_corners + 3)
     a[:n] = _unlerp_log(f, lo, hi)
     a[max_corners:] = _unlerp_log(m, plo, phi)
-    return np.clip(a, -1.0, 1.0).astype(np.float32)
+    return np.clip(a, -1.0, 1.0).astype(dtype)
 
 
 def observe(task: Task, max_corners: int = K_MAX) -> NDArray[np.float32]:

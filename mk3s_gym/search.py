@@ -93,7 +93,7 @@ def search_settings(
     if start is None:
         start = analytic_settings(task)[0]
     geometry = path_geometry(task.planner_input())
-    x0 = encode_settings(start, task, K_MAX, scaling).astype(float)
+    x0 = encode_settings(start, task, K_MAX, scaling, dtype=np.float64)
     x0 = np.concatenate([x0[:n], x0[K_MAX:]])
     count = 0
 
@@ -130,4 +130,9 @@ def search_settings(
     )
     best = decode_action(full(res.x), task, scaling)
     out = execute(task, best, reward, geometry)
-    return SearchResult(best, out, count + 1, time.perf_counter() - t0, start)
+    # The start went in through the action encoding, which rounds it by ~1e-16; keep the
+    # start itself if nothing beat it, so the result is never below it, even by rounding.
+    out_start = execute(task, start, reward, geometry)
+    if out_start.reward >= out.reward:
+        best, out = start, out_start
+    return SearchResult(best, out, count + 2, time.perf_counter() - t0, start)

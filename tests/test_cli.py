@@ -81,11 +81,12 @@ def test_simulate_a_user_task(tmp_path, capsys) -> None:
         ("waypoints: [[0.35, 0, 0.1], [0.4, 0.05, 0.2]]\npoles: {mu1: 5.0}\n", "poles.mu1"),
     ],
 )
-def test_bad_task_files_exit_2_with_one_line_and_write_nothing(tmp_path, capsys, body, needle) -> None:
+@pytest.mark.parametrize("command", ["simulate", "tune"])
+def test_bad_task_files_exit_2_with_one_line_and_write_nothing(tmp_path, capsys, body, needle, command) -> None:
     task = tmp_path / "bad.yaml"
     task.write_text(body)
     out = tmp_path / "out"
-    assert main(["simulate", str(task), "--out", str(out)]) == 2
+    assert main([command, str(task), "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("mk3s: error:") and needle in err[-1]
     assert "Traceback" not in "\n".join(err)
@@ -98,9 +99,67 @@ def test_missing_task_file_exits_2(tmp_path, capsys) -> None:
 
 
 def test_console_script_help() -> None:
-    for args in (["--help"], ["reproduce", "--help"], ["simulate", "--help"]):
+    for args in (["--help"], ["reproduce", "--help"], ["simulate", "--help"], ["tune", "--help"]):
         res = subprocess.run([sys.executable, "-m", "mk3s_gym.cli", *args], capture_output=True, text=True)
         assert res.returncode == 0, res.stderr
         assert "usage:" in res.stdout
     res = subprocess.run([sys.executable, "-m", "mk3s_gym.cli", "fly"], capture_output=True, text=True)
     assert res.returncode == 2
+
+
+@pytest.fixture(scope="module")
+def tuned(tmp_path_factory):
+    out = {}
+    for method, extra in (("analytic", []), ("search", ["--generations", "2", "--popsize", "2"])):
+        d = tmp_path_factory.mktemp(method)
+        assert main(["tune", "--method", method, "--out", str(d), *extra]) == 0
+        out[method] = d
+    return out
+
+
+def test_tune_writes_settings_taught_data_and_the_simulate_outputs(tuned) -> None:
+    from mk3s_gym import experiment_task
+    from mk3s_gym.analytic import analytic_settings
+
+    for method, d in tuned.items():
+        doc = json.loads((d / "settings.json").read_text())
+        assert doc["method"] == method
+        assert set(doc["poles"]) == {"mu1", "mu2", "gamma"} and all(v < 0 for v in doc["poles"].values())
+        assert len(doc["corner_velocity"]) == 2 and all(v > 0 for v in doc["corner_velocity"])
+        assert METRIC_KEYS <= set(doc["metrics"])
+        assert doc["reward"] == pytest.approx(doc["reward_terms"]["total"])
+        with open(d / "taught_data.csv", newline="") as fh:
+            rows = list(csv.reader(fh))
+        assert rows[0] == ["t", "u1", "u2", "u3"]
+        with open(d / "tuned.csv", newline="") as fh:
+            full = list(csv.DictReader(fh))
+        assert len(full) == len(rows) - 1
+        k = len(full) // 2  # the taught data is the tuned run's u columns
+        assert [float(x) for x in rows[1 + k][1:]] == pytest.approx([float(full[k][f"u{j}"]) for j in (1, 2, 3)])
+        for name in ("metrics.json", "config.yaml", "conventional.csv", "proposed.csv", "fig7_paths.png"):
+            assert (d / name).exists()
+        m = json.loads((d / "metrics.json").read_text())["methods"]
+        assert m["tuned"]["saturated_fraction"] == doc["metrics"]["saturated_fraction"]
+    a = json.loads((tuned["analytic"] / "settings.json").read_text())
+    s = json.loads((tuned["search"] / "settings.json").read_text())
+    assert s["reward"] >= a["reward"]  # the search starts from the analytical settings
+    exact = analytic_settings(experiment_task())[0]
+    assert a["corner_velocity"] == pytest.approx(list(exact.corner_velocity), rel=1e-12)
+    assert all(a["metrics"]["satisfies"].values())
+
+
+def test_tune_prints_the_comparison_with_the_hand_picked_settings(tmp_path, capsys) -> None:
+    assert main(["tune", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "hand-picked" in out and "analytic" in out and "0.02000 0.02000" in out
+
+
+@pytest.mark.parametrize(
+    "args", [["--method", "policy"], ["--generations", "0"], ["--popsize", "x"], ["--seed", "-1"]]
+)
+def test_tune_bad_options_exit_2(tmp_path, capsys, args) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["tune", "--out", str(tmp_path / "o"), *args])
+    assert exc.value.code == 2
+    assert "error:" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()

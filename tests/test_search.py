@@ -1,0 +1,45 @@
+"""The search tuner: never worse than its analytical start, deterministic for a seed."""
+
+from __future__ import annotations
+
+import pytest
+
+from mk3s_gym import experiment_task
+from mk3s_gym.analytic import Settings, analytic_settings
+from mk3s_gym.compensator import Poles
+from mk3s_gym.envs import execute
+from mk3s_gym.search import SearchBudget, search_settings
+from mk3s_gym.tasks import random_task
+
+SMALL = SearchBudget(maxiter=3, popsize=3, seed=7)
+
+
+@pytest.mark.parametrize("task", [experiment_task(), random_task(5)], ids=["chapter", "random-5"])
+def test_search_is_at_least_the_analytical_reward(task) -> None:
+    start = analytic_settings(task)[0]
+    res = search_settings(task, SMALL)
+    assert res.start == start
+    assert res.reward >= execute(task, start).reward
+    assert res.reward == execute(task, res.settings).reward  # the reported outcome is the settings'
+    dims = len(task.corner_velocity) + 3
+    assert res.evaluations <= (SMALL.maxiter + 1) * SMALL.popsize * dims + 2
+
+
+def test_search_is_deterministic_for_a_seed() -> None:
+    task = experiment_task()
+    a, b = search_settings(task, SMALL), search_settings(task, SMALL)
+    assert a.settings == b.settings and a.reward == b.reward
+
+
+def test_search_improves_a_poor_start() -> None:
+    """From the chapter's hand-picked (saturating) settings the search finds a better reward."""
+    task = experiment_task()
+    poor = Settings(task.corner_velocity, Poles(-60.0, -60.0, -200.0))
+    res = search_settings(task, SearchBudget(maxiter=4, popsize=4, seed=0), start=poor)
+    assert res.reward > execute(task, poor).reward
+
+
+@pytest.mark.parametrize("kw", [{"maxiter": 0}, {"popsize": -1}, {"seed": -2}, {"maxiter": 1.5}])
+def test_bad_budgets_raise(kw) -> None:
+    with pytest.raises(ValueError, match="search"):
+        SearchBudget(**kw)
