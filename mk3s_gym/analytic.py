@@ -150,22 +150,20 @@ def kinematic_corner_velocity(task: Task) -> tuple[float, ...]:
     return tuple(out)
 
 
-def analytic_corner_velocity(task: Task) -> tuple[float, ...]:
-    """The analytical v_t (m/s) per corner.
+def reachable_corner_velocity(task: Task, corner_velocity: tuple[float, ...]) -> tuple[float, ...]:
+    """``corner_velocity`` (m/s) lowered where a line cannot connect its two corner speeds.
 
-    1. :func:`kinematic_corner_velocity`, the arc's own limit;
-    2. lowered where a line is too short to connect its two corner speeds at
-       full joint acceleration: a forward pass caps each corner at what the
-       line before it can reach from the previous corner, a backward pass at
-       what the line after it can still slow down from
-       (:func:`~mk3s_gym.planner.line_reach_speed`);
-    3. rounded down to a whole number of samples on the arc, as the planner
-       does (eq. 9), so the value is the arc speed actually run.
+    A forward pass caps each corner at what the line before it can reach from
+    the previous corner at full joint acceleration, a backward pass at what
+    the line after it can still slow down from
+    (:func:`~mk3s_gym.planner.line_reach_speed`); each speed is then rounded
+    down to a whole number of samples on its arc, as the planner does (eq. 9).
+    Speeds the planner accepts come back unchanged but for that rounding.
     """
     inp = task.planner_input()
     ts = task.servo.ts
     corners = polyline_corners(task.waypoints, task.tolerance, task.tolerance_margin)
-    v = list(kinematic_corner_velocity(task))
+    v = list(corner_velocity)
     real = [i for i, g in enumerate(corners) if g is not None]
     for i in real:
         g = corners[i]
@@ -203,6 +201,18 @@ def analytic_corner_velocity(task: Task) -> tuple[float, ...]:
         except ValueError:
             continue  # a lowered start speed can make the next line short again: one more pass
     return tuple(v)
+
+
+def analytic_corner_velocity(task: Task) -> tuple[float, ...]:
+    """The analytical v_t (m/s) per corner.
+
+    1. :func:`kinematic_corner_velocity`, the arc's own limit;
+    2. :func:`reachable_corner_velocity`: lowered where a line is too short to
+       connect its two corner speeds at full joint acceleration, and rounded
+       down to a whole number of samples on the arc, as the planner does
+       (eq. 9), so the value is the arc speed actually run.
+    """
+    return reachable_corner_velocity(task, kinematic_corner_velocity(task))
 
 
 def reference_sample(task: Task, corner_velocity: tuple[float, ...]) -> TrajectorySample:

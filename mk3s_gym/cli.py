@@ -151,11 +151,10 @@ def comparison_table(rows: Mapping[str, object]) -> str:
         assert isinstance(o, Outcome)
         vt = " ".join(f"{v:.5f}" for v in o.settings.corner_velocity)
         poles = " ".join(f"{p:.1f}" for p in o.settings.poles.as_tuple())
-        if o.run is None:
-            body.append([name, vt, poles, f"{o.reward:.4f}", "-", "-", "-", "planner rejected"])
-            continue
         m = o.run.metrics
         ok = "".join("y" if m.satisfies[k] else "N" for k in ("acceleration", "velocity", "tolerance"))
+        if o.error is not None:
+            ok += " (v_t lowered: planner rejected them)"
         body.append([
             name, vt, poles, f"{o.reward:.4f}", f"{m.cycle_time_s:.3f}", f"{1e3 * m.max_contour_error_m:.3f}",
             f"{100 * m.saturated_fraction:.2f}", ok,
@@ -191,11 +190,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
     seconds = time.perf_counter() - t0
     tuned = execute(task, settings)
     hand = execute(task, Settings(task.corner_velocity, task.poles))
-    assert tuned.run is not None  # the analytical and searched settings always plan
-    runs: dict[str, RunResult] = {"conventional": run_conventional(task)}
-    if hand.run is not None:
-        runs["proposed"] = hand.run
-    runs["tuned"] = tuned.run
+    runs: dict[str, RunResult] = {"conventional": run_conventional(task), "proposed": hand.run, "tuned": tuned.run}
     doc = {
         "method": args.method,
         "task": where,

@@ -18,12 +18,12 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .analytic import Settings
+from .analytic import Settings, reachable_corner_velocity
 from .compensator import Poles
 from .config import ConfigError, Task, experiment_task, load_task, parse_task
 from .metrics import SPEED_RTOL
-from .pipeline import RunResult, run_proposed
-from .planner import PathGeometry, path_geometry, polyline_corners
+from .pipeline import RunResult, _grid, run_proposed
+from .planner import PathGeometry, path_geometry, plan, polyline_corners
 from .tasks import K_MAX, RandomTaskParams, random_task
 
 FloatArray = NDArray[np.float64]
@@ -69,7 +69,33 @@ class RewardParams:
     overspeed_weight: float = 10.0
     tube_weight: float = 1.0
     unsettled_penalty: float = 10.0
-    failure_reward: float = -100.0
+
+
+@dataclass(frozen=True)
+class RewardScales:
+    """Per-task time scales of the reward (s).
+
+    Attributes
+    ----------
+    t_ref_s : float
+        Path length / v_r.
+    slowest_s : float
+        The simulated horizon of the slowest setting the action space holds
+        (every corner at the lowest v_t): no run's time term is below
+        ``-slowest_s / t_ref_s``.
+    """
+
+    t_ref_s: float
+    slowest_s: float
+
+    def violation_cost(self, params: RewardParams) -> float:
+        """What one broken constraint costs: more than a run that keeps them all can lose
+        to time (at most t_slow / t_ref), contour error (at most the weight, e <= 1) and
+        not settling together, so such a run always scores higher."""
+        return (
+            params.violation_penalty + params.unsettled_penalty + params.contour_weight
+            + self.slowest_s / self.t_ref_s
+        )  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -82,6 +108,7 @@ class RewardTerms:
     overspeed: float
     tube: float
     unsettled: float
+    unplannable: float
     total: float
 
     def to_dict(self) -> dict[str, float]:
@@ -107,7 +134,7 @@ def decode_action(action: ArrayLike, task: Task, scaling: ActionScaling = Action
     if a.ndim != 1 or a.size < n + 3:
         raise ValueError(f"action has shape {a.shape}; expected (K + 3,) with K >= {n} corners")
     if not np.all(np.isfinite(a)) or np.any(np.abs(a) > 1.0 + 1e-6):
-        bad = a[~np.isfinite(a) | (np.abs(a) > 1.0 + 1e-6)][0]
+        bad = float(a[~np.isfinite(a) | (np.abs(a) > 1.0 + 1e-6)][0])
         raise ValueError(f"action entry {bad!r} is outside [-1, 1]")
     a = np.clip(a, -1.0, 1.0)  # float32 rounding only (checked above)
     k = a.size - 3
@@ -186,6 +213,16 @@ def path_time_scale(task: Task) -> float:
     return float(np.sum(np.linalg.norm(np.diff(task.waypoints, axis=0), axis=1)) / task.rated_velocity)
 
 
+def reward_scales(
+    task: Task, scaling: ActionScaling = ActionScaling(), geometry: PathGeometry | None = None  # noqa: B008
+) -> RewardScales:
+    """The task's :class:`RewardScales` (plans the slowest setting once)."""
+    vmin = task.planning_rated_velocity * scaling.vt_fraction[0]
+    traj = plan(task.planner_input((vmin,) * len(task.corner_velocity)), geometry)
+    horizon = float(_grid(traj.duration, task.servo.ts)[-1])
+    return RewardScales(path_time_scale(task), horizon)
+
+
 def reward_terms(
     cycle_time_s: float,
     max_contour_error_m: float,
@@ -193,29 +230,50 @@ def reward_terms(
     max_speed_mps: float,
     horizon_s: float,
     task: Task,
-    params: RewardParams = RewardParams(),
+    params: RewardParams = RewardParams(),  # noqa: B008
+    scales: RewardScales | None = None,
+    unplannable: bool = False,
 ) -> RewardTerms:
-    """The reward of one executed trajectory (formula in :class:`Mk3sEnv`)."""
-    t_ref = path_time_scale(task)
+    """The reward of one executed trajectory (formula in :class:`Mk3sEnv`).
+
+    ``scales`` defaults to :func:`reward_scales` of the task (one extra plan).
+    """
+    sc = scales or reward_scales(task)
+    cost = sc.violation_cost(params)
     settled = math.isfinite(cycle_time_s)
-    time = -(cycle_time_s if settled else horizon_s) / t_ref
+    time = -(cycle_time_s if settled else horizon_s) / sc.t_ref_s
     unsettled = 0.0 if settled else -params.unsettled_penalty
     e = max_contour_error_m / task.tolerance
     contour = -params.contour_weight * e
-    sat = -(params.violation_penalty + params.saturation_weight * saturated_fraction) if saturated_fraction > 0 else 0.0
+    sat = -(cost + params.saturation_weight * saturated_fraction) if saturated_fraction > 0 else 0.0
     over = max_speed_mps / task.rated_velocity - 1.0
-    overspeed = -(params.violation_penalty + params.overspeed_weight * over) if over > SPEED_RTOL else 0.0
-    tube = -(params.violation_penalty + params.tube_weight * (e - 1.0)) if e > 1.0 else 0.0
-    total = time + contour + sat + overspeed + tube + unsettled
-    return RewardTerms(time, contour, sat, overspeed, tube, unsettled, total)
+    overspeed = -(cost + params.overspeed_weight * over) if over > SPEED_RTOL else 0.0
+    tube = -(cost + params.tube_weight * (e - 1.0)) if e > 1.0 else 0.0
+    unplan = -cost if unplannable else 0.0
+    total = time + contour + sat + overspeed + tube + unsettled + unplan
+    return RewardTerms(time, contour, sat, overspeed, tube, unsettled, unplan, total)
 
 
 @dataclass(frozen=True)
 class Outcome:
-    """One executed setting: the run (None if the planner rejected it), reward terms, error."""
+    """One executed setting.
+
+    Attributes
+    ----------
+    settings : Settings
+        As requested.
+    executed : Settings
+        As run: equal to ``settings`` unless the planner rejected its corner
+        speeds, which are then lowered to what the lines can reach.
+    run : RunResult
+    terms : RewardTerms
+    error : str or None
+        The planner's reason when it rejected ``settings``.
+    """
 
     settings: Settings
-    run: RunResult | None
+    executed: Settings
+    run: RunResult
     terms: RewardTerms
     error: str | None = None
 
@@ -225,25 +283,34 @@ class Outcome:
 
 
 def execute(
-    task: Task, settings: Settings, params: RewardParams = RewardParams(), geometry: PathGeometry | None = None
+    task: Task,
+    settings: Settings,
+    params: RewardParams = RewardParams(),  # noqa: B008
+    geometry: PathGeometry | None = None,
+    scales: RewardScales | None = None,
 ) -> Outcome:
     """Plan, compensate, simulate and score ``settings`` on ``task``.
 
     A setting the planner rejects (a line too short to join its two corner
-    speeds) is not an exception here: it scores ``params.failure_reward``.
-    ``geometry`` (:func:`~mk3s_gym.planner.path_geometry` of the task) saves
-    re-deriving the path per call.
+    speeds) runs with those speeds lowered by
+    :func:`~mk3s_gym.analytic.reachable_corner_velocity` and is charged one
+    violation (``unplannable``).  ``geometry`` and ``scales`` (per task) save
+    re-deriving them per call.
     """
+    error = None
+    executed = settings
     try:
         run = run_proposed(task, settings.corner_velocity, poles=settings.poles, geometry=geometry)
     except ValueError as exc:
-        f = params.failure_reward
-        return Outcome(settings, None, RewardTerms(f, 0.0, 0.0, 0.0, 0.0, 0.0, f), str(exc))
+        error = str(exc)
+        executed = Settings(reachable_corner_velocity(task, settings.corner_velocity), settings.poles)
+        run = run_proposed(task, executed.corner_velocity, poles=settings.poles, geometry=geometry)
     m = run.metrics
     terms = reward_terms(
-        m.cycle_time_s, m.max_contour_error_m, m.saturated_fraction, m.max_speed_mps, float(run.t[-1]), task, params
-    )
-    return Outcome(settings, run, terms)
+        m.cycle_time_s, m.max_contour_error_m, m.saturated_fraction, m.max_speed_mps, float(run.t[-1]), task,
+        params, scales or reward_scales(task, geometry=geometry), unplannable=error is not None,
+    )  # fmt: skip
+    return Outcome(settings, executed, run, terms, error)
 
 
 def resolve_task(task: str | Path | Mapping[str, Any] | Task | None) -> Task:
@@ -294,7 +361,7 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     built from the polynomial ``(s - mu1)(s - mu2)(s - gamma)``; mu1 and mu2
     enter symmetrically, so swapping them gives the same filter.  The
     chapter's settings (0.02 m/s = f 0.135; -60, -60, -200) decode from
-    about (-0.13; 0.19, 0.19, 0.53).  See :class:`ActionScaling`.
+    about (+0.13; 0.19, 0.19, 0.53).  See :class:`ActionScaling`.
 
     ## Observation Space
 
@@ -318,19 +385,27 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
 
     ## Rewards
 
-    With t_ref = path length / v_r (s), e = max contour error / rho:
+    With t_ref = path length / v_r (s) and e = max contour error / rho:
 
-    ``r = -t_cycle / t_ref - 0.2 e + P5 + P6 + P7 + P_settle``
+    ``r = -t_cycle / t_ref - 0.2 e + P5 + P6 + P7 + P_settle + P_plan``
 
-    * ``P5 = -(10 + 10 s)`` if the fraction s of saturated samples is > 0;
-    * ``P6 = -(10 + 10 (v_max / v_r - 1))`` if the peak speed v_max exceeds v_r;
-    * ``P7 = -(10 + (e - 1))`` if e > 1 (the path left the tube);
+    Each broken constraint costs ``C = 10 + 10 + 0.2 + t_slow / t_ref``, where
+    t_slow is the simulated horizon of the slowest setting the action space
+    holds (every corner at the lowest v_t).  A run that keeps every
+    constraint loses at most ``t_slow / t_ref`` to time, 0.2 to contour error
+    (e <= 1) and 10 to not settling, so any run that breaks a constraint
+    scores below every run that keeps them all:
+
+    * ``P5 = -(C + 10 s)`` if the fraction s of saturated samples is > 0;
+    * ``P6 = -(C + 10 (v_max / v_r - 1))`` if the peak speed v_max exceeds v_r;
+    * ``P7 = -(C + (e - 1))`` if e > 1 (the path left the tube);
     * ``P_settle = -10`` if the end-effector never settles within rho of the
-      end in the simulated time; t_cycle is then the simulated horizon.
+      end in the simulated time; t_cycle is then the simulated horizon;
+    * ``P_plan = -C`` if the planner rejects the corner speeds (a line too
+      short to join them): the run then uses them lowered to what the lines
+      can reach (``info["executed"]``).
 
-    A broken constraint costs 10 t_ref of cycle time, more than any setting
-    can save.  A setting the planner rejects (a line too short to join its
-    two corner speeds) scores -100.  Weights: :class:`RewardParams`.
+    Weights: :class:`RewardParams`; scales: :func:`reward_scales`.
 
     ## Starting State
 
@@ -353,9 +428,9 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
       ``scaling`` (:class:`ActionScaling`), ``render_mode`` (``"rgb_array"``).
 
     ``info`` after a step holds ``reward_terms``, ``settings`` (decoded: v_t
-    m/s, poles 1/s), ``metrics`` (the dict of ``mk3s simulate``'s
-    metrics.json, or None if the planner rejected the setting), ``error``
-    and ``task_seed``.
+    m/s, poles 1/s), ``executed`` (the settings run; see P_plan),
+    ``metrics`` (the dict of ``mk3s simulate``'s metrics.json), ``error``
+    (the planner's reason for P_plan, else None) and ``task_seed``.
 
     ## Version History
 
@@ -395,14 +470,19 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         n_obs = len(CORNER_FEATURES) * max_corners + len(TASK_FEATURES)
         self.observation_space = gym.spaces.Box(-OBS_LIMIT, OBS_LIMIT, (n_obs,), np.float32)
         self.task_seed: int | None = None
+        self._where = str(task) if isinstance(task, (str, Path)) else ("RandomPath task" if random_tasks else "task")
         self.task: Task = experiment_task() if random_tasks else resolve_task(task)
         self.last: Outcome | None = None
         self._set_task(self.task, None)
 
     def _set_task(self, task: Task, seed: int | None) -> None:
         self.task, self.task_seed = task, seed
-        self._obs = observe(task, self.max_corners)
-        self._geometry = path_geometry(task.planner_input())  # raises ValueError for a bad path
+        try:
+            self._obs = observe(task, self.max_corners)
+            self._geometry = path_geometry(task.planner_input())
+        except ValueError as exc:  # name the task, as the config errors do
+            raise ValueError(f"{self._where}: {exc}") from None
+        self._scales = reward_scales(task, self.scaling, self._geometry)
         self.last = None
 
     def reset(
@@ -417,6 +497,9 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             k = opts.get("task_seed")
             if k is None:
                 k = int(self.np_random.integers(*self.task_seeds))
+            elif isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
+                raise ValueError(f"task_seed = {k!r} must be a non-negative integer")
+            self._where = f"RandomPath task {int(k)}"
             self._set_task(random_task(int(k), self.task_params), int(k))
         elif "task_seed" in opts:
             raise ValueError("task_seed applies to RandomPath-v0 only")
@@ -427,13 +510,17 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     def step(
         self, action: NDArray[np.float32]
     ) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
-        settings = decode_action(action, self.task, self.scaling)
-        out = execute(self.task, settings, self.reward_params, self._geometry)
+        a = np.asarray(action)
+        if a.shape != self.action_space.shape:
+            raise ValueError(f"action has shape {a.shape}; this env takes {self.action_space.shape}")
+        settings = decode_action(a, self.task, self.scaling)
+        out = execute(self.task, settings, self.reward_params, self._geometry, self._scales)
         self.last = out
         info = {
             "reward_terms": out.terms.to_dict(),
             "settings": settings.to_dict(),
-            "metrics": None if out.run is None else out.run.metrics.to_dict(),
+            "executed": out.executed.to_dict(),
+            "metrics": out.run.metrics.to_dict(),
             "error": out.error,
             "task_seed": self.task_seed,
         }

@@ -21,7 +21,7 @@ import scipy.optimize
 
 from .analytic import Settings, analytic_settings
 from .config import Task
-from .envs import ActionScaling, Outcome, RewardParams, decode_action, encode_settings, execute
+from .envs import ActionScaling, Outcome, RewardParams, decode_action, encode_settings, execute, reward_scales
 from .planner import path_geometry
 from .tasks import K_MAX
 
@@ -93,6 +93,7 @@ def search_settings(
     if start is None:
         start = analytic_settings(task)[0]
     geometry = path_geometry(task.planner_input())
+    scales = reward_scales(task, scaling, geometry)
     x0 = encode_settings(start, task, K_MAX, scaling, dtype=np.float64)
     x0 = np.concatenate([x0[:n], x0[K_MAX:]])
     count = 0
@@ -106,7 +107,7 @@ def search_settings(
     def cost(x: np.ndarray) -> float:
         nonlocal count
         count += 1
-        return -execute(task, decode_action(full(x), task, scaling), reward, geometry).reward
+        return -execute(task, decode_action(full(x), task, scaling), reward, geometry, scales).reward
 
     gen = 0
 
@@ -129,10 +130,10 @@ def search_settings(
         callback=callback,
     )
     best = decode_action(full(res.x), task, scaling)
-    out = execute(task, best, reward, geometry)
+    out = execute(task, best, reward, geometry, scales)
     # The start went in through the action encoding, which rounds it by ~1e-16; keep the
     # start itself if nothing beat it, so the result is never below it, even by rounding.
-    out_start = execute(task, start, reward, geometry)
+    out_start = execute(task, start, reward, geometry, scales)
     if out_start.reward >= out.reward:
         best, out = start, out_start
     return SearchResult(best, out, count + 2, time.perf_counter() - t0, start)
