@@ -16,9 +16,9 @@ Poles
     held taught data within each period.  In the family
     ``(mu1, mu2, gamma) = (-lam, -lam, -POLE_RATIO lam)`` (the chapter's
     shape) we take the largest lam for which that linear response keeps
-    every command within the joint limit (less 1e-4 of it, COMMAND_MARGIN) at
-    both ends of every period, the
-    simulated speed within v_r and the path within rho.  While the command
+    every command within the joint limit at both ends of every period, the
+    simulated speed within v_r and the path within rho (each less 1e-4 of its
+    limit, MARGIN).  While the command
     stays within the limit the saturating servo *is* this linear system, so
     the selection holds in simulation without tuning on it.
 """
@@ -34,7 +34,7 @@ from numpy.typing import NDArray
 from . import _kin
 from .compensator import Poles, design
 from .config import Task
-from .metrics import SPEED_RTOL, polyline_distance
+from .metrics import polyline_distance
 from .pipeline import SETTLE_TIME_S, _grid
 from .planner import TrajectorySample, corner_speed_limit, line_reach_speed, plan, polyline_corners
 from .servo import linear_response
@@ -43,15 +43,17 @@ FloatArray = NDArray[np.float64]
 
 #: gamma / mu of the pole family: the chapter's -200 / -60.
 POLE_RATIO = 200.0 / 60.0
-#: Range of lam (1/s) searched, and the log grid scanned from the fast end.
-LAMBDA_RANGE = (1.0, 1000.0)
-LAMBDA_GRID = 61
+#: Range of lam (1/s) searched, and the log grid scanned from the fast end.  The top keeps
+#: gamma = POLE_RATIO lam = 667 1/s inside the envs' action range (poles down to -1000 1/s).
+LAMBDA_RANGE = (1.0, 200.0)
+LAMBDA_GRID = 47
 #: Bisection steps between the fastest feasible grid point and the next one.
 BISECTION_STEPS = 24
-#: The selection keeps the linear command within ``(1 - COMMAND_MARGIN)`` of the limit,
-#: so that the settings survive a float32 action (relative rounding ~6e-8) and the small
-#: rounding differences between this response and the saturating servo.
-COMMAND_MARGIN = 1.0e-4
+#: The selection keeps the linear command, speed and contour error within ``(1 - MARGIN)``
+#: of their limits, so that the settings survive a float32 action (relative rounding ~6e-8)
+#: and the rounding differences between this response and the saturating servo; without it
+#: the bisection lands exactly on a constraint's boundary.
+MARGIN = 1.0e-4
 
 
 @dataclass(frozen=True)
@@ -230,11 +232,8 @@ def linear_check(task: Task, ref: TrajectorySample, poles: Poles) -> LinearCheck
     p, v = _kin.fk_velocity(lin.th, lin.thd, np.asarray(task.arm.links, dtype=float))
     speed = float(np.sqrt(np.max(np.einsum("ni,ni->n", v, v))))
     contour = float(np.max(polyline_distance(p, np.ascontiguousarray(task.waypoints))))
-    ok = (
-        ratio <= 1.0 - COMMAND_MARGIN
-        and speed <= task.rated_velocity * (1.0 + SPEED_RTOL)
-        and contour <= task.tolerance
-    )
+    keep = 1.0 - MARGIN
+    ok = ratio <= keep and speed <= task.rated_velocity * keep and contour <= task.tolerance * keep
     return LinearCheck(ratio, speed, contour, ok)
 
 

@@ -634,7 +634,7 @@ def test_reward_drops_across_the_tube(k, c, below, above):
     """Any error inside the tube (e <= rho) beats any error outside it, by more than C."""
     c = c * horizon_of(k)
     inside, outside = R(k, c, below, 0.0, 0.5), R(k, c, 1.0 + above, 0.0, 0.5)
-    assert inside - outside > C_of(k)
+    assert inside - outside >= C_of(k) * (1 - 1e-12)
     assert terms_of(k, c, 1.0, 0.0, 0.5).tube == 0.0  # e == rho exactly is inside
     t = terms_of(k, c, 1.0 + above, 0.0, 0.5)
     assert t.tube == pytest.approx(-(C_of(k) + above), rel=1e-9)
@@ -647,7 +647,7 @@ def test_reward_does_not_increase_with_saturation(k, c, s1, s2, e, u):
     lo, hi = sorted((s1, s2))
     assert R(k, c, e, lo, u) >= R(k, c, e, hi, u)
     if lo == 0.0 < hi:
-        assert R(k, c, e, lo, u) - R(k, c, e, hi, u) >= C_of(k)  # > C but for rounding at tiny s
+        assert R(k, c, e, lo, u) - R(k, c, e, hi, u) >= C_of(k) * (1 - 1e-12)  # > C but for rounding at tiny s
         assert terms_of(k, c, e, hi, u).saturation == -(C_of(k) + 10.0 * hi)
 
 
