@@ -183,7 +183,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
             note = "no pole of the family keeps the constraints in the linear response; the closest is used"
     else:
         res = search_settings(
-            task, budget, progress=lambda g, best: _bar(g, budget.maxiter, f"generations, best reward {best:.4f}")
+            task, budget, progress=lambda g, best: _bar(g, budget.maxiter + 1, f"stages, best reward {best:.4f}")
         )
         settings = res.settings
         note = f"{res.evaluations} evaluations from the analytical start"
@@ -199,7 +199,6 @@ def cmd_tune(args: argparse.Namespace) -> int:
         "reward": tuned.reward,
         "reward_terms": tuned.terms.to_dict(),
         "metrics": tuned.run.metrics.to_dict(),
-        "seconds": seconds,
         "note": note,
         "hand_picked": {**Settings(task.corner_velocity, task.poles).to_dict(), "reward": hand.reward},
     }

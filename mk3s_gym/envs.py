@@ -422,8 +422,11 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
 
     * ``task``: a task file path, a task mapping (the schema of ``mk3s
       simulate``) or None for the chapter's experiment (ChapterPath only);
+    * ``random_tasks``: True for RandomPath (set by its registration);
     * ``task_seeds``: ``(low, high)`` range of RandomPath task numbers
       (default ``(0, 1_000_000)``; held-out sets use other ranges);
+    * ``task_params``: the random task distribution
+      (:class:`~mk3s_gym.tasks.RandomTaskParams`);
     * ``max_corners`` (6), ``reward`` (:class:`RewardParams`),
       ``scaling`` (:class:`ActionScaling`), ``render_mode`` (``"rgb_array"``).
 

@@ -1,13 +1,21 @@
 """The search tuner: derivative-free maximisation of the env's own reward.
 
-scipy's differential evolution over the env's action space (the entries of
-the task's corners and the three poles, each in [-1, 1]), with a fixed
-budget and seed.  The first member of the initial population is the
-analytical setting (``x0``), and differential evolution only ever replaces a
-member by a better one, so the result is never worse than the analytical
-setting; the rest of the population is a seeded Latin hypercube.  It is the
-numerical reference that the analytical and the learned settings are scored
-against.
+Two stages over the env's action space (the entries of the task's corners
+and the three poles, each in [-1, 1]), with a fixed budget and seed:
+
+1. scipy's differential evolution (global).  The first member of the initial
+   population is the analytical setting (``x0``); the rest is a seeded Latin
+   hypercube.  Differential evolution only ever replaces a member by a better
+   one, so its best is never worse than the analytical setting.
+2. A compass search from that best (local): each coordinate in turn is moved
+   by +-step, a move is kept when it raises the reward, and the step halves
+   when a full sweep finds none, from 0.1 down to 1e-4 (action units) or until
+   ``polish_evals`` rewards have been computed.  It finds what the population
+   misses in many dimensions: each corner's v_t pushed up to where that corner
+   starts to saturate.
+
+It is the numerical reference that the analytical and the learned settings
+are scored against.
 """
 
 from __future__ import annotations
@@ -28,13 +36,18 @@ from .tasks import K_MAX
 
 @dataclass(frozen=True)
 class SearchBudget:
-    """Differential-evolution budget: ``(maxiter + 1) * popsize * dims`` evaluations at most."""
+    """At most ``(maxiter + 1) * popsize * dims`` differential-evolution evaluations, then
+    ``polish_evals`` compass-search evaluations (0: none)."""
 
     maxiter: int = 20
     popsize: int = 10
     seed: int = 0
+    polish_evals: int = 600
 
     def __post_init__(self) -> None:
+        p = self.polish_evals
+        if isinstance(p, bool) or not isinstance(p, int) or p < 0:
+            raise ValueError(f"search polish_evals = {p!r} must be a non-negative integer")
         for name in ("maxiter", "popsize"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -86,7 +99,8 @@ def search_settings(
     start : Settings, optional
         Initial best member; default the analytical settings.
     progress : callable, optional
-        Called after each generation with (generation, best reward so far).
+        Called after each generation with (generation, best reward so far), and
+        once more, as generation ``maxiter + 1``, after the compass search.
     """
     t0 = time.perf_counter()
     n = len(task.corner_velocity)
@@ -129,7 +143,10 @@ def search_settings(
         init="latinhypercube",
         callback=callback,
     )
-    best = decode_action(full(res.x), task, scaling)
+    x, fx = _compass(cost, np.asarray(res.x, dtype=float), float(res.fun), budget.polish_evals)
+    if progress is not None:
+        progress(budget.maxiter + 1, -fx)
+    best = decode_action(full(x), task, scaling)
     out = execute(task, best, reward, geometry, scales)
     # The start went in through the action encoding, which rounds it by ~1e-16; keep the
     # start itself if nothing beat it, so the result is never below it, even by rounding.
@@ -137,3 +154,30 @@ def search_settings(
     if out_start.reward >= out.reward:
         best, out = start, out_start
     return SearchResult(best, out, count + 2, time.perf_counter() - t0, start)
+
+
+#: Compass-search steps (action units): start, and the smallest before it stops.
+COMPASS_STEP = (0.1, 1.0e-4)
+
+
+def _compass(cost: Callable[[np.ndarray], float], x: np.ndarray, fx: float, max_evals: int) -> tuple[np.ndarray, float]:
+    """Minimise ``cost`` from x within [-1, 1]^d by compass search (module docstring)."""
+    step, evals = COMPASS_STEP[0], 0
+    while step >= COMPASS_STEP[1] and evals < max_evals:
+        improved = False
+        for i in range(x.size):
+            for sign in (1.0, -1.0):
+                if evals >= max_evals:
+                    break
+                y = x.copy()
+                y[i] = min(1.0, max(-1.0, x[i] + sign * step))
+                if y[i] == x[i]:
+                    continue
+                fy = cost(y)
+                evals += 1
+                if fy < fx:
+                    x, fx, improved = y, fy, True
+                    break
+        if not improved:
+            step *= 0.5
+    return x, fx

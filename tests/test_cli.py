@@ -163,3 +163,15 @@ def test_tune_bad_options_exit_2(tmp_path, capsys, args) -> None:
     assert exc.value.code == 2
     assert "error:" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+def test_tune_is_byte_for_byte_deterministic(tmp_path) -> None:
+    """The same input and seed give the same bytes out, search included."""
+    for method, extra in (("analytic", []), ("search", ["--generations", "1", "--popsize", "2", "--seed", "3"])):
+        a, b = tmp_path / f"{method}-a", tmp_path / f"{method}-b"
+        for d in (a, b):
+            assert main(["tune", "--method", method, "--out", str(d), *extra]) == 0
+        names = sorted(p.name for p in a.iterdir())
+        assert names == sorted(p.name for p in b.iterdir()) and "settings.json" in names
+        for n in names:
+            assert (a / n).read_bytes() == (b / n).read_bytes(), n

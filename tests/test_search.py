@@ -11,7 +11,7 @@ from mk3s_gym.envs import execute
 from mk3s_gym.search import SearchBudget, search_settings
 from mk3s_gym.tasks import random_task
 
-SMALL = SearchBudget(maxiter=3, popsize=3, seed=7)
+SMALL = SearchBudget(maxiter=3, popsize=3, seed=7, polish_evals=50)
 
 
 @pytest.mark.parametrize("task", [experiment_task(), random_task(5)], ids=["chapter", "random-5"])
@@ -22,7 +22,7 @@ def test_search_is_at_least_the_analytical_reward(task) -> None:
     assert res.reward >= execute(task, start).reward
     assert res.reward == execute(task, res.settings).reward  # the reported outcome is the settings'
     dims = len(task.corner_velocity) + 3
-    assert res.evaluations <= (SMALL.maxiter + 1) * SMALL.popsize * dims + 2
+    assert res.evaluations <= (SMALL.maxiter + 1) * SMALL.popsize * dims + SMALL.polish_evals + 2
 
 
 def test_search_is_deterministic_for_a_seed() -> None:
@@ -39,7 +39,30 @@ def test_search_improves_a_poor_start() -> None:
     assert res.reward > execute(task, poor).reward
 
 
-@pytest.mark.parametrize("kw", [{"maxiter": 0}, {"popsize": -1}, {"seed": -2}, {"maxiter": 1.5}])
+@pytest.mark.parametrize(
+    "kw", [{"maxiter": 0}, {"popsize": -1}, {"seed": -2}, {"maxiter": 1.5}, {"polish_evals": -1}]
+)
 def test_bad_budgets_raise(kw) -> None:
     with pytest.raises(ValueError, match="search"):
         SearchBudget(**kw)
+
+
+def test_compass_polish_finds_what_the_population_misses() -> None:
+    """On a 6-corner task the population alone keeps the analytical start; the compass search
+    raises the reward further, and never below the population's best."""
+    task = random_task(66)
+    pop = search_settings(task, SearchBudget(maxiter=2, popsize=2, seed=0, polish_evals=0))
+    pol = search_settings(task, SearchBudget(maxiter=2, popsize=2, seed=0, polish_evals=300))
+    assert pol.reward > pop.reward
+    assert all(pol.outcome.run.metrics.satisfies.values())
+
+
+def test_compass_search_minimises_a_quadratic_within_the_box() -> None:
+    import numpy as np
+
+    from mk3s_gym.search import _compass
+
+    target = np.array([0.3, -0.7, 1.5])  # the last coordinate's optimum lies outside [-1, 1]
+    x, fx = _compass(lambda y: float(np.sum((y - target) ** 2)), np.zeros(3), float(np.sum(target**2)), 2000)
+    assert x == pytest.approx([0.3, -0.7, 1.0], abs=2e-4)
+    assert fx == pytest.approx(0.25, abs=1e-3)
