@@ -11,7 +11,8 @@ scores them (the env's reward):
   then the fastest poles of the chapter's family that keep the linear
   response within the constraints), then ``execute``.
 * ``search``: ``search_settings(task, SearchBudget(maxiter=--generations,
-  popsize=--popsize, seed=--seed))``, differential evolution over the env's
+  popsize=--popsize, seed=--seed, polish_evals=--polish-evals))``, differential
+  evolution then a compass search over the env's
   action space started from the analytical setting (it recomputes that
   setting itself, so its time includes it).
 
@@ -327,7 +328,8 @@ def _markdown(result: dict[str, Any]) -> str:
     lines = [
         "# Analytical vs search settings",
         "",
-        f"Budget: maxiter (generations) {b['maxiter']}, popsize {b['popsize']}, seed {b['seed']}.  "
+        f"Budget: maxiter (generations) {b['maxiter']}, popsize {b['popsize']}, seed {b['seed']}, "
+        f"compass polish {b.get('polish_evals', 0)} evaluations.  "
         f"Random tasks: seeds {result['first_seed']}..{result['first_seed'] + result['n_tasks'] - 1}.  "
         "Regret = (r_search - r_analytic) / |r_search|; ok = constraints (5)-(7) all kept; "
         "e = max contour error; sat = saturated fraction; v_t ratio = search / analytic per corner; "
@@ -446,6 +448,7 @@ def main() -> None:
     ap.add_argument("--generations", type=int, default=20, help="SearchBudget.maxiter (default 20)")
     ap.add_argument("--popsize", type=int, default=10, help="SearchBudget.popsize (default 10)")
     ap.add_argument("--seed", type=int, default=0, help="SearchBudget.seed (default 0)")
+    ap.add_argument("--polish-evals", type=int, default=600, help="SearchBudget.polish_evals (default 600)")
     ap.add_argument("--no-chapter", action="store_true", help="skip the chapter's task")
     ap.add_argument("--json", metavar="PATH", help="also write the JSON to PATH (atomically)")
     ap.add_argument("--markdown", metavar="PATH", help="write the markdown table to PATH (default: stderr at the end)")
@@ -466,7 +469,9 @@ def main() -> None:
     import_s = time.perf_counter() - t_import
     code = _code_version()
     try:
-        budget = SearchBudget(maxiter=args.generations, popsize=args.popsize, seed=args.seed)
+        budget = SearchBudget(
+            maxiter=args.generations, popsize=args.popsize, seed=args.seed, polish_evals=args.polish_evals
+        )
     except ValueError as exc:
         ap.error(str(exc))
 
@@ -521,7 +526,10 @@ def main() -> None:
             chapter_summary["search_error"] = chapter["search"]["exception"]
     result: dict[str, Any] = {
         "benchmark": "bench_tuners",
-        "budget": {"maxiter": budget.maxiter, "popsize": budget.popsize, "seed": budget.seed},
+        "budget": {
+            "maxiter": budget.maxiter, "popsize": budget.popsize, "seed": budget.seed,
+            "polish_evals": budget.polish_evals,
+        },  # fmt: skip
         "first_seed": args.first_seed,
         "n_tasks": args.tasks,
         "regret_definition": "(r_search - r_analytic) / |r_search|",

@@ -19,6 +19,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .analytic import Settings, reachable_corner_velocity
+from .arm import ik
 from .compensator import Poles
 from .config import ConfigError, Task, experiment_task, load_task, parse_task
 from .metrics import SPEED_RTOL
@@ -178,9 +179,10 @@ def encode_settings(
 
 
 def observe(task: Task, max_corners: int = K_MAX) -> NDArray[np.float32]:
-    """The observation of a task (float32): ``max_corners`` blocks of CORNER_FEATURES, then TASK_FEATURES."""
-    from .arm import ik
+    """The observation of a task (float32): ``max_corners`` blocks of CORNER_FEATURES, then TASK_FEATURES.
 
+    A collinear interior waypoint (no arc) is a corner with beta = pi and radius 0.
+    """
     wp = task.waypoints
     n = len(wp) - 2
     if n > max_corners:
