@@ -358,7 +358,9 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     | K+2     | gamma                      | ``-m``, m in [1, 1000]                       | 1/s  |
 
     (*) Entries past the task's corner count are ignored.
-    ``v_plan = v_r (1 - velocity_margin)``.  The poles are real and negative
+    ``v_plan = v_r (1 - velocity_margin)`` is the top of the range: no corner
+    may run faster than v_r (constraint 6), so at a shallow corner whose arc
+    allows more, the analytical v_t is the range's edge, f = 1.  The poles are real and negative
     by construction.  Repeated poles need no special case: the filter is
     built from the polynomial ``(s - mu1)(s - mu2)(s - gamma)``; mu1 and mu2
     enter symmetrically, so swapping them gives the same filter.  The
