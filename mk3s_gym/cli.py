@@ -195,7 +195,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
         "method": args.method,
         "task": where,
         "units": {"corner_velocity": "m/s", "poles": "1/s"},
-        **settings.to_dict(),
+        **tuned.executed.to_dict(),  # what the taught data was made with
         "reward": tuned.reward,
         "reward_terms": tuned.terms.to_dict(),
         "metrics": tuned.run.metrics.to_dict(),
