@@ -39,14 +39,12 @@ from __future__ import annotations
 import argparse
 import gc
 import json
-import os
-import platform
 import statistics
 import sys
 import time
-from typing import Any
 
 import numpy as np
+from _common import code_version, machine_info
 
 #: Target median step time (ms) per id.
 TARGETS_MS = {"mk3s_gym/ChapterPath-v0": 2.0, "mk3s_gym/RandomPath-v0": 5.0}
@@ -69,31 +67,6 @@ def _stats_ms(samples_s: list[float]) -> dict[str, float]:
         "min_ms": float(ms.min()),
         "n": int(ms.size),
     }
-
-
-def _code_version() -> dict[str, Any]:
-    """Which mk3s_gym ran: git HEAD, whether mk3s_gym/ had local changes, and a hash of its sources."""
-    import hashlib
-    import subprocess
-
-    import mk3s_gym
-
-    pkg = os.path.dirname(os.path.abspath(mk3s_gym.__file__))
-    h = hashlib.sha256()
-    for name in sorted(os.listdir(pkg)):
-        if name.endswith(".py"):
-            with open(os.path.join(pkg, name), "rb") as f:
-                h.update(name.encode() + b"\0" + f.read())
-    info: dict[str, Any] = {"package_dir": pkg, "sources_sha256": h.hexdigest()[:16]}
-    try:
-        git = ["git", "-C", pkg]
-        head = subprocess.run([*git, "rev-parse", "HEAD"], capture_output=True, text=True, check=True, timeout=10)
-        info["git_head"] = head.stdout.strip()
-        st = subprocess.run([*git, "status", "--porcelain", "--", "."], capture_output=True, text=True, timeout=10)
-        info["modified"] = [ln[3:] for ln in st.stdout.splitlines()]
-    except (OSError, subprocess.SubprocessError):
-        pass
-    return info
 
 
 def main() -> None:
@@ -122,7 +95,7 @@ def main() -> None:
     from mk3s_gym.pipeline import run_proposed, safe_corner_velocity
 
     import_s = time.perf_counter() - t_import
-    code = _code_version()
+    code = code_version()
 
     ids = list(args.ids) if args.ids else list(mk3s_gym.ENV_IDS)
     unknown = [i for i in ids if i not in mk3s_gym.ENV_IDS]
@@ -244,16 +217,7 @@ def main() -> None:
         "reference_n_samples": int(run_proposed(ref_task, ref_vt, compensator=ref_comp).t.size),
         "first_reference_including_jit_ms": first_ref_s * 1e3,
         "import_s": import_s,
-        "machine": {
-            "cpu_count": os.cpu_count(),
-            "platform": platform.platform(),
-            "processor": platform.processor() or platform.machine(),
-            "python": platform.python_version(),
-            "loadavg_1_5_15": list(os.getloadavg()),
-            "numpy": np.__version__,
-            "numba": numba.__version__,
-            "gymnasium": gym.__version__,
-        },
+        "machine": machine_info(numpy=np.__version__, numba=numba.__version__, gymnasium=gym.__version__),
     }
     print(json.dumps(result, indent=2))
 

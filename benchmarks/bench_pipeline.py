@@ -42,13 +42,12 @@ from __future__ import annotations
 import argparse
 import gc
 import json
-import os
-import platform
 import statistics
 import sys
 import time
 
 import numpy as np
+from _common import machine_info
 
 
 def _log(msg: str) -> None:
@@ -246,16 +245,7 @@ def main() -> None:
             "max_contour_error_m": float(res.metrics.max_contour_error_m),
             "cycle_time_s": float(res.metrics.cycle_time_s),
         },
-        "machine": {
-            "cpu_count": os.cpu_count(),
-            "platform": platform.platform(),
-            "processor": platform.processor() or platform.machine(),
-            "python": platform.python_version(),
-            "loadavg_1_5_15": list(os.getloadavg()),
-            "numpy": np.__version__,
-            "numba": numba.__version__,
-            "control": control.__version__,
-        },
+        "machine": machine_info(numpy=np.__version__, numba=numba.__version__, control=control.__version__),
     }
     print(json.dumps(result, indent=2))
 

@@ -47,7 +47,6 @@ import argparse
 import json
 import math
 import os
-import platform
 import statistics
 import sys
 import tempfile
@@ -55,6 +54,7 @@ import time
 from typing import Any
 
 import numpy as np
+from _common import code_version, machine_info
 
 #: Analytical constraint target: tasks keeping all constraints, per 100.
 ANALYTIC_KEPT_TARGET_PER_100 = 95
@@ -414,31 +414,6 @@ def _markdown(result: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _code_version() -> dict[str, Any]:
-    """Which mk3s_gym ran: git HEAD, whether mk3s_gym/ had local changes, and a hash of its sources."""
-    import hashlib
-    import subprocess
-
-    import mk3s_gym
-
-    pkg = os.path.dirname(os.path.abspath(mk3s_gym.__file__))
-    h = hashlib.sha256()
-    for name in sorted(os.listdir(pkg)):
-        if name.endswith(".py"):
-            with open(os.path.join(pkg, name), "rb") as f:
-                h.update(name.encode() + b"\0" + f.read())
-    info: dict[str, Any] = {"package_dir": pkg, "sources_sha256": h.hexdigest()[:16]}
-    try:
-        git = ["git", "-C", pkg]
-        head = subprocess.run([*git, "rev-parse", "HEAD"], capture_output=True, text=True, check=True, timeout=10)
-        info["git_head"] = head.stdout.strip()
-        st = subprocess.run([*git, "status", "--porcelain", "--", "."], capture_output=True, text=True, timeout=10)
-        info["modified"] = [ln[3:] for ln in st.stdout.splitlines()]
-    except (OSError, subprocess.SubprocessError):
-        pass
-    return info
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
@@ -467,7 +442,7 @@ def main() -> None:
     from mk3s_gym.tasks import random_task
 
     import_s = time.perf_counter() - t_import
-    code = _code_version()
+    code = code_version()
     try:
         budget = SearchBudget(
             maxiter=args.generations, popsize=args.popsize, seed=args.seed, polish_evals=args.polish_evals
@@ -542,16 +517,7 @@ def main() -> None:
         "wall_time_s": wall,
         "warmup_s": warmup_s,
         "import_s": import_s,
-        "machine": {
-            "cpu_count": os.cpu_count(),
-            "platform": platform.platform(),
-            "processor": platform.processor() or platform.machine(),
-            "python": platform.python_version(),
-            "loadavg_1_5_15": list(os.getloadavg()),
-            "numpy": np.__version__,
-            "scipy": scipy.__version__,
-            "numba": numba.__version__,
-        },
+        "machine": machine_info(numpy=np.__version__, scipy=scipy.__version__, numba=numba.__version__),
     }
     text = json.dumps(result, indent=2)
     if args.json:

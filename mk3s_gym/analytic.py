@@ -35,8 +35,8 @@ from . import _kin
 from .compensator import Poles, design
 from .config import Task
 from .metrics import polyline_distance
-from .pipeline import SETTLE_TIME_S, _grid
-from .planner import TrajectorySample, corner_speed_limit, line_reach_speed, plan, polyline_corners
+from .pipeline import SETTLE_TIME_S, _grid, kinematic_corner_limits
+from .planner import TrajectorySample, line_reach_speed, plan, polyline_corners
 from .servo import linear_response
 
 FloatArray = NDArray[np.float64]
@@ -141,15 +141,11 @@ def _whole_samples(length: float, v: float, ts: float) -> float:
 def kinematic_corner_velocity(task: Task) -> tuple[float, ...]:
     """Per corner, the largest arc speed (m/s) keeping every joint within its planning limit.
 
-    ``min(v_r plan, min over the arc (ends included) and joints of sqrt(a_j / |c_j|))``;
-    a collinear waypoint (no arc) gets the planned v_r.
+    ``min(v_r plan, min over the arc (ends included) and joints of sqrt(a_j / |c_j|))``
+    (:func:`~mk3s_gym.pipeline.kinematic_corner_limits`); a collinear waypoint (no arc)
+    gets the planned v_r.
     """
-    vmax = task.planning_rated_velocity
-    out = []
-    for g in polyline_corners(task.waypoints, task.tolerance, task.tolerance_margin):
-        lim = math.inf if g is None else corner_speed_limit(g, task.planning_accel_limit, task.arm).v_max
-        out.append(min(vmax, lim))
-    return tuple(out)
+    return tuple(min(task.planning_rated_velocity, v) for v in kinematic_corner_limits(task))
 
 
 def reachable_corner_velocity(task: Task, corner_velocity: tuple[float, ...]) -> tuple[float, ...]:
