@@ -181,13 +181,23 @@ def cmd_tune(args: argparse.Namespace) -> int:
         settings, sel = analytic_settings(task)
         if not sel.feasible:
             note = "no pole of the family keeps the constraints in the linear response; the closest is used"
+    elif args.method == "policy":
+        from .policy import load_policy
+
+        policy = load_policy(args.model)  # ValueError (one line) for a bad file
+        t1 = time.perf_counter()
+        settings = policy.settings(task)
+        seconds = time.perf_counter() - t1
+        src = "the shipped policy" if args.model is None else args.model
+        note = f"{src} ({policy.meta.get('algo', '?')} on {policy.env_id}, {policy.n_parameters} parameters)"
     else:
         res = search_settings(
             task, budget, progress=lambda g, best: _bar(g, budget.maxiter + 1, f"stages, best reward {best:.4f}")
         )
         settings = res.settings
         note = f"{res.evaluations} evaluations from the analytical start"
-    seconds = time.perf_counter() - t0
+    if args.method != "policy":
+        seconds = time.perf_counter() - t0
     tuned = execute(task, settings)
     hand = execute(task, Settings(task.corner_velocity, task.poles))
     runs: dict[str, RunResult] = {"conventional": run_conventional(task), "proposed": hand.run, "tuned": tuned.run}
@@ -270,7 +280,10 @@ def build_parser() -> argparse.ArgumentParser:
         "settings against the task's hand-picked ones (the chapter's 0.02 m/s and -60, -60, -200 by default).",
     )
     t.add_argument("task", nargs="?", default=None, metavar="TASK.yaml", help="task file (default: the chapter's)")
-    t.add_argument("--method", choices=("analytic", "search"), default="analytic", help="default: %(default)s")
+    t.add_argument("--method", choices=("analytic", "search", "policy"), default="analytic",
+                   help="default: %(default)s")  # fmt: skip
+    t.add_argument("--model", default=None, metavar="PATH",
+                   help="policy: a policy.npz or model.zip of 'mk3s train' (default: the shipped policy)")  # fmt: skip
     t.add_argument("--out", default="out/tune", metavar="DIR", help="output directory (default: %(default)s)")
     t.add_argument("--generations", type=_positive_int, default=20, metavar="N",
                    help="search: differential-evolution generations (default: %(default)s)")  # fmt: skip
@@ -278,7 +291,40 @@ def build_parser() -> argparse.ArgumentParser:
                    help="search: population per dimension (default: %(default)s)")  # fmt: skip
     t.add_argument("--seed", type=_seed, default=0, help="search: random seed (default: %(default)s)")
     t.set_defaults(func=cmd_tune)
+    from .agents import evaluate as _evaluate
+    from .agents import train as _train
+
+    tr = sub.add_parser(
+        "train",
+        help="train an SB3 agent (PPO, SAC, TD3) to choose the settings (needs the rl extra)",
+        description=(_train.__doc__ or "").split("\n\n")[0] + " Hyperparameters: configs/agents.yaml.",
+    )
+    _train.add_arguments(tr)
+    tr.set_defaults(func=_needs_rl(_train.run))
+    ev = sub.add_parser(
+        "evaluate",
+        help="set a policy's settings against the analytical and the search tuner's on held-out tasks",
+        description=(_evaluate.__doc__ or "").split("\n\n")[0],
+    )
+    _evaluate.add_arguments(ev)
+    ev.set_defaults(func=_evaluate.run)
     return p
+
+
+def _needs_rl(fn: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+    """Run ``fn``, or say in one line how to install torch and SB3 when they are missing."""
+
+    def wrapped(args: argparse.Namespace) -> int:
+        try:
+            import stable_baselines3  # noqa: F401
+            import torch  # noqa: F401
+        except ImportError as exc:
+            print(f"mk3s: error: {exc.name} is not installed; pip install -e '.[rl]' (CPU torch 2.13.0)",
+                  file=sys.stderr)  # fmt: skip
+            return EXIT_USAGE
+        return fn(args)
+
+    return wrapped
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -47,6 +47,13 @@ FloatArray = NDArray[np.float64]
 
 #: Largest corner count of the envs' fixed-size action and observation.
 K_MAX = 6
+#: Task seeds RandomPath-v0 trains on (its default ``task_seeds``): ``[low, high)``.
+TRAIN_TASK_SEEDS = (0, 1_000_000)
+#: Held-out tasks ``TEST_TASK_SEED + i`` of ``mk3s evaluate`` (disjoint from training).
+TEST_TASK_SEED = 1_000_000
+#: Held-out tasks ``VALIDATION_TASK_SEED + i`` of the periodic evaluation during training
+#: (disjoint from both the training and the test seeds).
+VALIDATION_TASK_SEED = 2_000_000
 
 
 @dataclass(frozen=True)

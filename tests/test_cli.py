@@ -155,7 +155,7 @@ def test_tune_prints_the_comparison_with_the_hand_picked_settings(tmp_path, caps
 
 
 @pytest.mark.parametrize(
-    "args", [["--method", "policy"], ["--generations", "0"], ["--popsize", "x"], ["--seed", "-1"]]
+    "args", [["--method", "learned"], ["--generations", "0"], ["--popsize", "x"], ["--seed", "-1"]]
 )
 def test_tune_bad_options_exit_2(tmp_path, capsys, args) -> None:
     with pytest.raises(SystemExit) as exc:

@@ -1,0 +1,62 @@
+"""Analytical settings of RandomPath tasks as (observation, action) pairs.
+
+They warm-start a policy by behaviour cloning (``--pretrain``): the analytical
+settings are a feasible, near-optimal target (docs/analytic.md) that costs
+~65 ms per task to derive, against < 1 ms for the policy that imitates them.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from mk3s_gym.analytic import analytic_settings
+from mk3s_gym.envs import ActionScaling, encode_settings, observe
+from mk3s_gym.tasks import K_MAX, RandomTaskParams, random_task
+
+
+@dataclass(frozen=True)
+class Dataset:
+    """Observations (n, 14 K + 13) float32, analytical actions (n, K + 3) float64, task seeds (n,)."""
+
+    obs: NDArray[np.float32]
+    actions: NDArray[np.float64]
+    seeds: NDArray[np.int64]
+
+
+def _label(args: tuple[int, RandomTaskParams, int, ActionScaling]) -> tuple[NDArray[np.float32], NDArray[np.float64]]:
+    seed, params, max_corners, scaling = args
+    task = random_task(seed, params)
+    settings, _ = analytic_settings(task)
+    return observe(task, max_corners), encode_settings(settings, task, max_corners, scaling, np.float64)
+
+
+def analytic_dataset(
+    seeds: Sequence[int],
+    params: RandomTaskParams = RandomTaskParams(),  # noqa: B008
+    max_corners: int = K_MAX,
+    scaling: ActionScaling = ActionScaling(),  # noqa: B008
+    workers: int = 1,
+    progress: Callable[[int, int], None] | None = None,
+) -> Dataset:
+    """Label ``seeds`` with their analytical settings (``workers`` processes; same result for any count)."""
+    jobs = [(int(s), params, max_corners, scaling) for s in seeds]
+    out: list[tuple[NDArray[np.float32], NDArray[np.float64]]] = []
+    if workers > 1:
+        with mp.get_context("spawn").Pool(workers) as pool:
+            for i, r in enumerate(pool.imap(_label, jobs, chunksize=8)):
+                out.append(r)
+                if progress is not None:
+                    progress(i + 1, len(jobs))
+    else:
+        for i, job in enumerate(jobs):
+            out.append(_label(job))
+            if progress is not None:
+                progress(i + 1, len(jobs))
+    obs = np.stack([o for o, _ in out]) if out else np.zeros((0, 14 * max_corners + 13), np.float32)
+    act = np.stack([a for _, a in out]) if out else np.zeros((0, max_corners + 3))
+    return Dataset(obs, act, np.asarray(list(seeds), dtype=np.int64))

@@ -1,0 +1,512 @@
+"""Train an SB3 agent (PPO, SAC or TD3) to choose the corner velocities and poles (``mk3s train``).
+
+A run directory ``runs/NAME`` gets:
+
+* ``config.yaml``: the resolved hyperparameters, env id, algorithm, seed and step count;
+* ``model.zip`` (SB3) and ``policy.npz`` (the numpy actor that ``mk3s tune --method policy`` loads);
+* ``checkpoints/``: every ``checkpoint_freq`` steps, and on Ctrl-C (``interrupted_*``);
+* ``evaluations.csv`` and ``training_curve.png``: the periodic held-out evaluation;
+* ``tb/``: TensorBoard logs; ``summary.json``: wall time and throughput (env steps/s).
+
+``--resume runs/NAME`` continues from the newest checkpoint to the same total step count.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import math
+import os
+import re
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from mk3s_gym import ENV_IDS
+from mk3s_gym.config import ConfigError
+from mk3s_gym.tasks import K_MAX, TRAIN_TASK_SEEDS, VALIDATION_TASK_SEED
+
+DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "agents.yaml"
+RANDOM_ENV = "mk3s_gym/RandomPath-v0"
+CHAPTER_ENV = "mk3s_gym/ChapterPath-v0"
+#: Exit code after Ctrl-C (128 + SIGINT), as a shell reports it.
+EXIT_INTERRUPTED = 130
+
+
+def _packaged_config() -> Path:
+    """configs/agents.yaml in a source tree, else the copy installed as package data."""
+    if DEFAULT_CONFIG.is_file():
+        return DEFAULT_CONFIG
+    from importlib.resources import files
+
+    return Path(str(files("mk3s_gym.configs") / "agents.yaml"))
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """Everything that defines a training run (saved as ``config.yaml``)."""
+
+    algo: str
+    env: str
+    seed: int
+    total_timesteps: int
+    hyperparams: dict[str, Any]
+
+    def to_yaml(self) -> str:
+        doc = {"algo": self.algo, "env": self.env, "seed": self.seed, "total_timesteps": self.total_timesteps,
+               "hyperparams": self.hyperparams}  # fmt: skip
+        return "# mk3s train: resolved config (units: steps are env steps = trajectories)\n" + yaml.safe_dump(
+            doc, sort_keys=False
+        )
+
+    @staticmethod
+    def from_yaml(path: Path) -> RunSpec:
+        from mk3s_gym.agents.config import defaults, parse_agents
+
+        try:
+            doc = yaml.safe_load(path.read_text())
+        except (OSError, yaml.YAMLError) as exc:
+            raise ConfigError(f"{path}: cannot read the run's config: {exc}") from None
+        if not isinstance(doc, dict) or set(doc) != {"algo", "env", "seed", "total_timesteps", "hyperparams"}:
+            raise ConfigError(f"{path}: not a config.yaml written by mk3s train")
+        hp = parse_agents({doc["env"]: {doc["algo"]: doc["hyperparams"]}}, str(path))[doc["env"]][doc["algo"]]
+        full = defaults(doc["algo"])
+        full.update(hp)
+        return RunSpec(doc["algo"], doc["env"], int(doc["seed"]), int(doc["total_timesteps"]), full)
+
+
+# --------------------------------------------------------------------------------------------
+# Held-out evaluation
+
+
+class HeldOut:
+    """Fixed held-out tasks with their analytical reference, scored by one batched policy call.
+
+    RandomPath: validation seeds ``VALIDATION_TASK_SEED + i`` (disjoint from the training
+    range ``TRAIN_TASK_SEEDS`` and from ``mk3s evaluate``'s test seeds); ChapterPath: its task.
+    """
+
+    def __init__(self, env_id: str, n_tasks: int, max_corners: int) -> None:
+        from mk3s_gym.analytic import analytic_settings
+        from mk3s_gym.config import experiment_task
+        from mk3s_gym.envs import execute, observe, reward_scales
+        from mk3s_gym.planner import path_geometry
+        from mk3s_gym.tasks import random_task
+
+        if env_id == RANDOM_ENV:
+            self.seeds: list[int | None] = [VALIDATION_TASK_SEED + i for i in range(n_tasks)]
+            self.tasks = [random_task(s) for s in self.seeds if s is not None]
+        else:
+            self.seeds, self.tasks = [None], [experiment_task()]
+        self.geometry = [path_geometry(t.planner_input()) for t in self.tasks]
+        self.scales = [reward_scales(t, geometry=g) for t, g in zip(self.tasks, self.geometry)]
+        self.obs = np.stack([observe(t, max_corners) for t in self.tasks])
+        self.analytic_reward = [
+            execute(t, analytic_settings(t)[0], geometry=g, scales=s).reward
+            for t, g, s in zip(self.tasks, self.geometry, self.scales)
+        ]
+
+    def score(self, actions: np.ndarray) -> dict[str, float]:
+        """Mean reward, constraints-kept fraction and median regret vs analytical of ``actions`` (n, K+3)."""
+        from mk3s_gym.envs import decode_action, execute
+
+        rewards, kept, regret = [], [], []
+        for t, g, s, a, ra in zip(self.tasks, self.geometry, self.scales, actions, self.analytic_reward):
+            out = execute(t, decode_action(a, t), geometry=g, scales=s)
+            tr = out.terms
+            rewards.append(out.reward)
+            kept.append(tr.saturation == 0 and tr.overspeed == 0 and tr.tube == 0 and tr.unplannable == 0)
+            regret.append((ra - out.reward) / abs(ra))
+        return {
+            "mean_reward": float(np.mean(rewards)),
+            "constraints_kept": float(np.mean(kept)),
+            "median_regret_vs_analytic": float(np.median(regret)),
+        }
+
+
+def _callbacks(run: Path, spec: RunSpec, held: HeldOut | None, progress: bool) -> list[Any]:
+    from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, ProgressBarCallback
+
+    hp = spec.hyperparams
+    n_envs = hp["n_envs"]
+
+    class HeldOutEval(BaseCallback):
+        """Every eval_freq steps: score the deterministic policy on the held-out tasks (CSV + TensorBoard)."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.next_at = 0
+
+        def _on_training_start(self) -> None:
+            freq = hp["eval_freq"]
+            self.next_at = (self.num_timesteps // freq + 1) * freq if freq else math.inf
+
+        def _on_step(self) -> bool:
+            if held is not None and self.num_timesteps >= self.next_at:
+                self.next_at += hp["eval_freq"]
+                evaluate_now(self.model, self.num_timesteps, held, run, self.logger)
+            return True
+
+    class Throughput(BaseCallback):
+        """Wall time and env steps of this session, for summary.json."""
+
+        def _on_training_start(self) -> None:
+            self.t0, self.n0 = time.perf_counter(), self.num_timesteps
+
+        def _on_step(self) -> bool:
+            return True
+
+    cbs: list[Any] = [
+        CheckpointCallback(
+            save_freq=max(hp["checkpoint_freq"] // n_envs, 1),
+            save_path=str(run / "checkpoints"),
+            save_replay_buffer=spec.algo != "ppo",
+        ),
+        HeldOutEval(),
+        Throughput(),
+    ]
+    if progress:
+        cbs.append(ProgressBarCallback())
+    return cbs
+
+
+def evaluate_now(model: Any, steps: int, held: HeldOut, run: Path, logger: Any = None) -> dict[str, float]:
+    """Score ``model`` on ``held``, append a row to evaluations.csv and log it to TensorBoard."""
+    actions, _ = model.predict(held.obs, deterministic=True)
+    row = {"timesteps": int(steps), **held.score(np.asarray(actions))}
+    path = run / "evaluations.csv"
+    new = not path.is_file()
+    with open(path, "a", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(row))
+        if new:
+            w.writeheader()
+        w.writerow(row)
+    if logger is not None:
+        for k, v in row.items():
+            if k != "timesteps":
+                logger.record(f"eval/{k}", v)
+        logger.dump(steps)
+    return row
+
+
+def training_curve(run: Path) -> bytes | None:
+    """PNG of the held-out evaluations against env steps, or None before the first one."""
+    path = run / "evaluations.csv"
+    if not path.is_file():
+        return None
+    with open(path) as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = [int(r["timesteps"]) for r in rows]
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.4))
+    for ax, key, label in zip(
+        axes,
+        ("mean_reward", "constraints_kept", "median_regret_vs_analytic"),
+        ("mean reward (held-out)", "constraints kept (fraction)", "median regret vs analytical"),
+    ):
+        ax.plot(x, [float(r[key]) for r in rows], "o-", ms=3)
+        ax.set_xlabel("env steps")
+        ax.set_title(label, fontsize=9)
+        ax.grid(alpha=0.3)
+    axes[2].axhline(0.0, color="k", lw=0.6)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    return buf.getvalue()
+
+
+# --------------------------------------------------------------------------------------------
+# Model construction
+
+
+def _env_kwargs(env_id: str) -> dict[str, Any]:
+    return {"task_seeds": TRAIN_TASK_SEEDS} if env_id == RANDOM_ENV else {}
+
+
+def make_env(spec: RunSpec) -> Any:
+    from stable_baselines3.common.env_util import make_vec_env
+
+    import mk3s_gym  # noqa: F401  (registers the ids)
+
+    return make_vec_env(spec.env, n_envs=spec.hyperparams["n_envs"], seed=spec.seed, env_kwargs=_env_kwargs(spec.env))
+
+
+def _training_seeds(spec: RunSpec, n: int, salt: int) -> list[int]:
+    rng = np.random.default_rng([spec.seed, salt])
+    return [int(s) for s in rng.choice(TRAIN_TASK_SEEDS[1] - TRAIN_TASK_SEEDS[0], n, replace=False)]
+
+
+def build_model(spec: RunSpec, env: Any, run: Path, log: Any) -> Any:
+    """A fresh SB3 model with the observation normaliser fixed on training tasks (and cloned if asked)."""
+    import torch as th
+    from mk3s_gym.agents.common import (
+        ACTIVATION_FNS,
+        ALGOS,
+        AffineExtractor,
+        behaviour_clone,
+        observation_stats,
+        random_observations,
+    )
+    from mk3s_gym.agents.dataset import analytic_dataset
+    from stable_baselines3.common.noise import NormalActionNoise
+
+    from mk3s_gym.config import experiment_task
+    from mk3s_gym.envs import observe
+
+    hp = spec.hyperparams
+    th.manual_seed(spec.seed)
+    data = None
+    if hp["pretrain_tasks"] and spec.env == RANDOM_ENV:
+        seeds = _training_seeds(spec, hp["pretrain_tasks"], 1)
+        log(f"labelling {len(seeds)} training tasks with their analytical settings ({hp['pretrain_workers']} workers)")
+        data = analytic_dataset(seeds, workers=hp["pretrain_workers"], progress=_bar_fn("labelled"))
+        obs = data.obs
+    elif spec.env == RANDOM_ENV:
+        obs = random_observations(_training_seeds(spec, hp["obs_stats_tasks"], 0), K_MAX)
+    else:
+        obs = observe(experiment_task(), K_MAX)[None]
+    shift, scale = observation_stats(obs)
+    arch = list(hp["net_arch"])
+    policy_kwargs: dict[str, Any] = {
+        "features_extractor_class": AffineExtractor,
+        "features_extractor_kwargs": {"shift": shift, "scale": scale},
+        "activation_fn": ACTIVATION_FNS[hp["activation"]],
+    }
+    skip = {"n_envs", "total_timesteps", "net_arch", "activation", "eval_freq", "eval_tasks", "checkpoint_freq",
+            "obs_stats_tasks", "pretrain_tasks", "pretrain_epochs", "pretrain_lr", "pretrain_workers",
+            "log_std_init", "action_noise_sigma"}  # fmt: skip
+    kwargs = {k: v for k, v in hp.items() if k not in skip}
+    if spec.algo == "ppo":
+        policy_kwargs["net_arch"] = {"pi": arch, "vf": arch}
+        policy_kwargs["log_std_init"] = hp["log_std_init"]
+    elif spec.algo == "sac":
+        policy_kwargs["net_arch"] = arch
+        policy_kwargs["log_std_init"] = hp["log_std_init"]
+    else:
+        policy_kwargs["net_arch"] = arch
+        n_act = env.action_space.shape[0]
+        kwargs["action_noise"] = NormalActionNoise(np.zeros(n_act), hp["action_noise_sigma"] * np.ones(n_act))
+    model = ALGOS[spec.algo](
+        "MlpPolicy", env, seed=spec.seed, device="cpu", verbose=0, tensorboard_log=str(run / "tb"),
+        policy_kwargs=policy_kwargs, **kwargs,
+    )  # fmt: skip
+    if data is not None:
+        losses = behaviour_clone(model, data.obs, data.actions, hp["pretrain_epochs"], hp["pretrain_lr"], 64, spec.seed)
+        log(f"behaviour cloning: {hp['pretrain_epochs']} epochs, final loss {losses[-1]:.5f}")
+    return model
+
+
+def _bar_fn(text: str) -> Any:
+    def bar(done: int, total: int) -> None:
+        if sys.stderr.isatty() or done == total or done % max(total // 20, 1) == 0:
+            n = 30 * done // max(total, 1)
+            sys.stderr.write(f"\r  [{'#' * n}{'.' * (30 - n)}] {done}/{total} {text}")
+            if done == total:
+                sys.stderr.write("\n")
+            sys.stderr.flush()
+
+    return bar
+
+
+_CKPT = re.compile(r"(?:rl_model|interrupted)_(\d+)_steps\.zip$")
+
+
+def latest_checkpoint(run: Path) -> tuple[Path, int] | None:
+    """The checkpoint with the most steps (periodic or interrupted), or None."""
+    found = []
+    for p in (run / "checkpoints").glob("*.zip"):
+        m = _CKPT.search(p.name)
+        if m:
+            found.append((int(m.group(1)), p.stat().st_mtime, p))
+    if not found:
+        return None
+    steps, _, path = max(found)
+    return path, steps
+
+
+def _replay_buffer_of(ckpt: Path) -> Path:
+    m = _CKPT.search(ckpt.name)
+    assert m is not None
+    prefix = "interrupted" if ckpt.name.startswith("interrupted") else "rl_model"
+    return ckpt.with_name(f"{prefix}_replay_buffer_{m.group(1)}_steps.pkl")
+
+
+# --------------------------------------------------------------------------------------------
+# The run
+
+
+def train(
+    spec: RunSpec, run: Path, resume: bool = False, progress: bool = True, command: str = ""
+) -> dict[str, Any]:
+    """Train (or resume) the run in ``run``; returns the summary that summary.json holds.
+
+    Raises KeyboardInterrupt after saving an ``interrupted_<steps>_steps`` checkpoint.
+    """
+    from mk3s_gym.agents.common import ALGOS, export_policy
+
+    def log(msg: str) -> None:
+        print(f"mk3s train: {msg}", file=sys.stderr, flush=True)
+
+    import torch as th
+
+    # The nets are small and the env is the bottleneck: more torch threads only contend
+    # with it (SAC ran at 18 env steps/s with the default threads beside another run).
+    th.set_num_threads(1)
+    run.mkdir(parents=True, exist_ok=True)
+    env = make_env(spec)
+    held = HeldOut(spec.env, spec.hyperparams["eval_tasks"], K_MAX) if spec.hyperparams["eval_freq"] else None
+    state_path = run / "state.json"
+    state = json.loads(state_path.read_text()) if resume and state_path.is_file() else {"wall_s": 0.0, "sessions": []}
+    if resume:
+        found = latest_checkpoint(run)
+        if found is None:
+            raise ConfigError(f"--resume {run}: no checkpoint in {run / 'checkpoints'}; start a new run instead")
+        ckpt, steps = found
+        log(f"resuming from {ckpt.name} ({steps} of {spec.total_timesteps} steps)")
+        model = ALGOS[spec.algo].load(ckpt, env=env, device="cpu", tensorboard_log=str(run / "tb"))
+        rb = _replay_buffer_of(ckpt)
+        if spec.algo != "ppo" and rb.is_file():
+            model.load_replay_buffer(rb)
+    else:
+        _atomic_write(run / "config.yaml", spec.to_yaml().encode())
+        model = build_model(spec, env, run, log)
+        if held is not None:
+            evaluate_now(model, 0, held, run)
+    remaining = spec.total_timesteps - model.num_timesteps
+    cbs = _callbacks(run, spec, held, progress)
+    t0, n0 = time.perf_counter(), model.num_timesteps
+    interrupted = False
+    try:
+        if remaining > 0:
+            model.learn(remaining, callback=cbs, reset_num_timesteps=not resume, tb_log_name="run",
+                        progress_bar=False)  # fmt: skip
+    except KeyboardInterrupt:
+        interrupted = True
+    wall = time.perf_counter() - t0
+    done = model.num_timesteps - n0
+    state["wall_s"] = float(state["wall_s"]) + wall
+    state["sessions"].append({"steps": int(done), "wall_s": wall, "interrupted": interrupted, "command": command})
+    if interrupted:
+        path = run / "checkpoints" / f"interrupted_{model.num_timesteps}_steps.zip"
+        model.save(path)
+        if spec.algo != "ppo":
+            model.save_replay_buffer(_replay_buffer_of(path))
+        _atomic_write(state_path, (json.dumps(state, indent=2) + "\n").encode())
+        log(f"interrupted at {model.num_timesteps} steps; saved {path}; continue with --resume {run}")
+        raise KeyboardInterrupt
+    final = evaluate_now(model, model.num_timesteps, held, run) if held is not None else {}
+    model.save(run / "model.zip")
+    meta = {"algo": spec.algo, "env": spec.env, "seed": spec.seed, "timesteps": int(model.num_timesteps),
+            "wall_s": round(state["wall_s"], 1), "command": command}  # fmt: skip
+    export_policy(model, spec.env, K_MAX, meta).save(run / "policy.npz")
+    curve = training_curve(run)
+    if curve is not None:
+        _atomic_write(run / "training_curve.png", curve)
+    steps_total = sum(s["steps"] for s in state["sessions"])
+    summary = {
+        "algo": spec.algo, "env": spec.env, "seed": spec.seed, "timesteps": int(model.num_timesteps),
+        "wall_s": state["wall_s"], "env_steps_per_s": steps_total / state["wall_s"] if state["wall_s"] else None,
+        "sessions": state["sessions"], "final_eval": final,
+    }  # fmt: skip
+    _atomic_write(state_path, (json.dumps(state, indent=2) + "\n").encode())
+    _atomic_write(run / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
+    return summary
+
+
+# --------------------------------------------------------------------------------------------
+# CLI
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from mk3s_gym.cli import _int_at_least
+
+    p.add_argument("--algo", choices=("ppo", "sac", "td3"), default="ppo", help="algorithm (default: ppo)")
+    p.add_argument("--env", default=CHAPTER_ENV, metavar="ID", help=f"env id (default: {CHAPTER_ENV}); one of {', '.join(ENV_IDS)}")  # noqa: E501
+    p.add_argument("--seed", type=_int_at_least(0), default=0, help="seed of the agent and the env (default: 0)")
+    p.add_argument("--total-timesteps", type=_int_at_least(1), default=None, metavar="N",
+                   help="env steps (one trajectory each); default: the config's total_timesteps")  # fmt: skip
+    p.add_argument("--config", type=Path, default=None, metavar="YAML",
+                   help="hyperparameters keyed by env id and algorithm (default: configs/agents.yaml)")  # fmt: skip
+    p.add_argument("--out", type=Path, default=None, metavar="DIR", help="run directory (default: runs/<env>-<algo>-<seed>)")  # noqa: E501
+    p.add_argument("--resume", type=Path, default=None, metavar="DIR", help="continue the run in DIR to its total step count")  # noqa: E501
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from mk3s_gym.agents.config import load_agents, resolve
+
+    command = "mk3s train " + " ".join(sys.argv[2:] if sys.argv[1:2] == ["train"] else sys.argv[1:])
+    try:
+        if args.resume is not None:
+            run_dir = args.resume
+            if not (run_dir / "config.yaml").is_file():
+                raise ConfigError(f"--resume {run_dir}: no config.yaml there (not a run directory of mk3s train)")
+            spec = RunSpec.from_yaml(run_dir / "config.yaml")
+            if not args.no_progress:
+                print(f"mk3s train: {spec.algo} on {spec.env}, {spec.total_timesteps} steps", file=sys.stderr)
+            summary = train(spec, run_dir, resume=True, progress=not args.no_progress, command=command)
+        else:
+            if args.env not in ENV_IDS:
+                raise ConfigError(f"--env {args.env!r} is not an env id; valid: {', '.join(ENV_IDS)}")
+            cfg = load_agents(args.config or _packaged_config())
+            hp = resolve(cfg, args.env, args.algo)
+            total = args.total_timesteps or hp["total_timesteps"]
+            spec = RunSpec(args.algo, args.env, args.seed, total, hp)
+            short = args.env.split("/")[-1].split("-")[0].lower()
+            run_dir = args.out or Path("runs") / f"{short}-{args.algo}-{args.seed}"
+            if (run_dir / "model.zip").exists() or latest_checkpoint(run_dir) is not None:
+                raise ConfigError(f"--out {run_dir} already holds a run; use --resume {run_dir} or another --out")
+            print(f"mk3s train: {spec.algo} on {spec.env}, {total} steps -> {run_dir}/", file=sys.stderr)
+            summary = train(spec, run_dir, progress=not args.no_progress, command=command)
+    except ConfigError as exc:
+        print(f"mk3s train: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return EXIT_INTERRUPTED
+    ev = summary["final_eval"]
+    print(
+        f"trained {summary['timesteps']} steps in {summary['wall_s']:.1f} s "
+        f"({summary['env_steps_per_s']:.0f} env steps/s)"
+        + (f"; held-out: mean reward {ev['mean_reward']:.4f}, constraints kept {100 * ev['constraints_kept']:.0f} %, "
+           f"median regret vs analytical {100 * ev['median_regret_vs_analytic']:.2f} %" if ev else "")
+        + f"\nwrote {run_dir}/model.zip and policy.npz"
+    )  # fmt: skip
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="mk3s train", description=(__doc__ or "").splitlines()[0])
+    add_arguments(p)
+    return run(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,65 @@
+# Hyperparameters of `mk3s train`, keyed by env id, then algorithm (rl-baselines3-zoo style).
+# Missing keys take the defaults of agents/config.py; unknown keys are rejected.
+# Steps are env steps: one step executes one whole trajectory (one-step episodes).
+# Floats are written as 1.0e-3: PyYAML reads 1e-3 as a string.
+
+mk3s_gym/ChapterPath-v0:
+  ppo:
+    n_envs: 1
+    total_timesteps: 20000
+    net_arch: [64, 64]
+    learning_rate: 1.0e-3
+    n_steps: 128
+    batch_size: 64
+    n_epochs: 10
+    log_std_init: -2.0
+    eval_freq: 1000
+    checkpoint_freq: 5000
+  sac:
+    total_timesteps: 10000
+    net_arch: [64, 64]
+    learning_starts: 200
+    batch_size: 128
+    log_std_init: -3.0
+    eval_freq: 1000
+    checkpoint_freq: 5000
+  td3:
+    total_timesteps: 10000
+    net_arch: [64, 64]
+    learning_starts: 200
+    batch_size: 128
+    action_noise_sigma: 0.05
+    eval_freq: 1000
+    checkpoint_freq: 5000
+
+mk3s_gym/RandomPath-v0:
+  ppo:
+    n_envs: 2
+    total_timesteps: 100000
+    net_arch: [64, 64]
+    learning_rate: 3.0e-4
+    n_steps: 512
+    batch_size: 128
+    n_epochs: 10
+    log_std_init: -2.5
+    eval_freq: 5000
+    eval_tasks: 50
+    checkpoint_freq: 10000
+    pretrain_tasks: 6000
+    pretrain_epochs: 60
+  sac:
+    total_timesteps: 50000
+    net_arch: [128, 128]
+    learning_starts: 1000
+    batch_size: 256
+    log_std_init: -3.0
+    eval_freq: 5000
+    checkpoint_freq: 10000
+  td3:
+    total_timesteps: 50000
+    net_arch: [128, 128]
+    learning_starts: 1000
+    batch_size: 256
+    action_noise_sigma: 0.05
+    eval_freq: 5000
+    checkpoint_freq: 10000

@@ -1,0 +1,238 @@
+"""agents/evaluate.py: held-out scoring of a policy against the analytical and search settings."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mk3s_gym.analytic import analytic_settings
+from mk3s_gym.envs import decode_action, encode_settings, execute
+from mk3s_gym.policy import MlpPolicy
+from mk3s_gym.search import SearchBudget
+from mk3s_gym.tasks import TEST_TASK_SEED, random_task
+
+ROOT = Path(__file__).resolve().parents[1]
+try:
+    from mk3s_gym.agents import evaluate as ev
+except ImportError:  # before the package maps mk3s_gym.agents to agents/
+    sys.path.insert(0, str(ROOT))
+    from agents import evaluate as ev  # type: ignore[no-redef]
+
+RANDOM = "mk3s_gym/RandomPath-v0"
+TINY = SearchBudget(maxiter=1, popsize=2, polish_evals=10)
+N_TASKS = 3
+K = 6
+N_OBS, N_ACT = 14 * K + 13, K + 3
+
+
+def random_policy(seed: int = 0) -> MlpPolicy:
+    rng = np.random.default_rng(seed)
+    return MlpPolicy(
+        env_id=RANDOM,
+        max_corners=K,
+        obs_shift=np.zeros(N_OBS),
+        obs_scale=np.ones(N_OBS),
+        weights=(0.1 * rng.standard_normal((16, N_OBS)), 0.1 * rng.standard_normal((N_ACT, 16))),
+        biases=(np.zeros(16), 0.1 * rng.standard_normal(N_ACT)),
+        meta={"algorithm": "random", "seed": seed},
+    )
+
+
+def constant_policy(action: np.ndarray) -> MlpPolicy:
+    """Outputs ``action`` for every observation: zero last-layer weights, the action as bias."""
+    return MlpPolicy(
+        env_id=RANDOM,
+        max_corners=K,
+        obs_shift=np.zeros(N_OBS),
+        obs_scale=np.ones(N_OBS),
+        weights=(np.zeros((4, N_OBS)), np.zeros((N_ACT, 4))),
+        biases=(np.zeros(4), np.clip(np.asarray(action, dtype=float), -1.0, 1.0)),
+        squash="clip",
+    )
+
+
+def strip(doc, drop=("timing",)):
+    """``doc`` without the keys in ``drop`` at any depth (timings differ run to run)."""
+    if isinstance(doc, dict):
+        return {k: strip(v, drop) for k, v in doc.items() if k not in drop}
+    if isinstance(doc, list):
+        return [strip(v, drop) for v in doc]
+    return doc
+
+
+@pytest.fixture(scope="module")
+def report() -> ev.Report:
+    return ev.evaluate(random_policy(), RANDOM, N_TASKS, TINY)
+
+
+@pytest.fixture(scope="module")
+def model(tmp_path_factory) -> Path:
+    return random_policy().save(tmp_path_factory.mktemp("model") / "p.npz")
+
+
+def test_tasks_are_the_held_out_seeds_in_order(report) -> None:
+    assert [r.seed for r in report.tasks] == [TEST_TASK_SEED + i for i in range(N_TASKS)]
+    for r in report.tasks:
+        assert r.n_corners == len(random_task(r.seed).corner_velocity)
+        for m in ev.METHODS:
+            assert len(r.method(m).corner_velocity_mps) == r.n_corners
+            assert all(p < 0 for p in r.method(m).poles_per_s)
+
+
+def test_search_never_worse_than_its_analytic_start(report) -> None:
+    for r in report.tasks:
+        assert r.search.reward >= r.analytic.reward
+        assert r.regret_analytic >= 0.0
+
+
+def test_regret_and_vt_ratio_follow_their_formulas(report) -> None:
+    doc = report.to_dict()
+    for r, d in zip(report.tasks, doc["tasks"]):
+        rs = d["search"]["reward"]
+        for m in ("learned", "analytic"):
+            assert d["regret_vs_search"][m] == pytest.approx((rs - d[m]["reward"]) / abs(rs), rel=1e-12)
+        ratio = np.array(d["learned"]["corner_velocity_mps"]) / np.array(d["analytic"]["corner_velocity_mps"])
+        assert d["vt_ratio_learned_over_analytic"] == pytest.approx(list(ratio), rel=1e-12)
+        # the record is the run of its settings: re-executing gives the same reward
+        task = random_task(r.seed)
+        assert execute(task, r.learned.settings).reward == pytest.approx(r.learned.reward, rel=1e-12)
+        assert execute(task, analytic_settings(task)[0]).reward == pytest.approx(r.analytic.reward, rel=1e-12)
+    s = doc["summary"]
+    assert s["tasks"] == N_TASKS
+    regrets = [d["regret_vs_search"]["learned"] for d in doc["tasks"]]
+    assert s["regret_vs_search"]["learned"]["median"] == pytest.approx(float(np.median(regrets)))
+    assert s["regret_vs_search"]["learned"]["max"] == pytest.approx(max(regrets))
+
+
+def test_constraints_kept_is_the_four_violation_terms(report) -> None:
+    keys = ("saturation", "overspeed", "tube", "unplannable")
+    for r in report.tasks:
+        for m in ev.METHODS:
+            res = r.method(m)
+            assert res.constraints_kept == all(res.reward_terms[k] == 0.0 for k in keys)
+    pct = 100.0 * np.mean([r.analytic.constraints_kept for r in report.tasks])
+    assert report.summary.constraints_kept_pct["analytic"] == pytest.approx(pct)
+
+
+def test_a_policy_that_outputs_the_analytic_action_matches_the_analytic_settings() -> None:
+    task = random_task(TEST_TASK_SEED)
+    action = encode_settings(analytic_settings(task)[0], task, K, dtype=np.float64)
+    rep = ev.evaluate(constant_policy(action), RANDOM, 1, TINY)
+    (r,) = rep.tasks
+    assert r.vt_ratio == pytest.approx([1.0] * r.n_corners, rel=1e-6)  # float32 action rounding
+    assert r.learned.poles_per_s == pytest.approx(r.analytic.poles_per_s, rel=1e-6)
+    assert r.learned.constraints_kept == r.analytic.constraints_kept
+    # The float32 action moves v_t by ~6e-8 relative, which can shift the settling sample (the
+    # cycle time is whole samples of ts): the regret agrees to that, not to the last digit...
+    assert r.regret_learned == pytest.approx(r.regret_analytic, abs=1e-3)
+    # ...and is exactly that of the settings the float32 action decodes to.
+    exact = execute(task, decode_action(action.astype(np.float32), task)).reward
+    assert r.learned.reward == exact
+    assert r.regret_learned == (r.search.reward - exact) / abs(r.search.reward)
+
+
+def test_workers_do_not_change_the_report(report) -> None:
+    two = ev.evaluate(random_policy(), RANDOM, N_TASKS, TINY, workers=2)
+    assert strip(two.to_dict()) == strip(report.to_dict())
+
+
+def test_reference_is_reused_when_the_budget_matches_and_recomputed_otherwise(report, monkeypatch) -> None:
+    ref = json.loads(json.dumps(report.to_dict()))["reference"]  # as loaded from report.json
+
+    def no_search(*args, **kwargs):
+        raise AssertionError("search_settings called for a cached task")
+
+    monkeypatch.setattr(ev, "search_settings", no_search)
+    cached = ev.evaluate(random_policy(), RANDOM, N_TASKS, TINY, reference=ref)
+    assert all(r.reference_cached for r in cached.tasks)
+    drop = ("timing", "reference_cached", "cached_tasks")
+    assert strip(cached.to_dict(), drop) == strip(report.to_dict(), drop)
+    # a different budget (here only its seed) is not the same reference: recompute
+    with pytest.raises(AssertionError, match="cached task"):
+        ev.evaluate(random_policy(), RANDOM, 1, SearchBudget(maxiter=1, popsize=2, polish_evals=10, seed=1),
+                    reference=ref)  # fmt: skip
+    # a task not in the reference is computed
+    monkeypatch.undo()
+    more = ev.evaluate(random_policy(), RANDOM, N_TASKS + 1, TINY, reference=ref)
+    assert [r.reference_cached for r in more.tasks] == [True] * N_TASKS + [False]
+
+
+def test_bad_arguments_raise_value_error() -> None:
+    for kw in ({"env_id": "mk3s_gym/Nope-v0"}, {"episodes": 0}, {"workers": 0}):
+        args = {"env_id": RANDOM, "episodes": 1, "budget": TINY, **kw}
+        with pytest.raises(ValueError):
+            ev.evaluate(random_policy(), **args)
+
+
+def _one_line_error(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("mk3s evaluate: error:"), err
+    return err[0]
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["--episodes", "0"], "--episodes"),
+        (["--episodes", "x"], "--episodes"),
+        (["--env", "mk3s_gym/Nope-v0"], "--env"),
+        (["--workers", "0"], "--workers"),
+        (["--search-polish", "-1"], "--search-polish"),
+    ],
+)
+def test_cli_bad_options_exit_2_with_one_line(tmp_path, capsys, model, args, needle) -> None:
+    out = tmp_path / "o"
+    assert ev.main(["--model", str(model), "--out", str(out), *args]) == 2
+    assert needle in _one_line_error(capsys)
+    assert not out.exists()
+
+
+def test_cli_missing_model_or_reference_exits_2(tmp_path, capsys, model) -> None:
+    out = tmp_path / "o"
+    assert ev.main(["--model", str(tmp_path / "nope.npz"), "--out", str(out)]) == 2
+    assert "nope.npz" in _one_line_error(capsys)
+    bad = tmp_path / "bad.json"
+    bad.write_text("{}")
+    assert ev.main(["--model", str(model), "--reference", str(bad), "--out", str(out)]) == 2
+    assert "bad.json" in _one_line_error(capsys)
+    assert not out.exists()
+
+
+def test_cli_writes_the_report_deterministically(tmp_path, capsys, model) -> None:
+    tiny = ["--search-generations", "1", "--search-popsize", "2", "--search-polish", "10"]
+    base = ["--model", str(model), "--episodes", str(N_TASKS), *tiny]
+    a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
+    assert ev.main([*base, "--out", str(a)]) == 0
+    printed = capsys.readouterr().out
+    assert "regret vs search" in printed and "constraints kept" in printed
+    for name in ev.REPORT_FILES:
+        assert (a / name).stat().st_size > 0
+    for png in ("vt_learned_vs_analytic.png", "regret.png", "speed_profile.png"):
+        assert (a / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    doc = json.loads((a / "report.json").read_text())
+    assert len(doc["tasks"]) == N_TASKS and doc["summary"]["tasks"] == N_TASKS
+    assert doc["budget"] == {"maxiter": 1, "popsize": 2, "seed": 0, "polish_evals": 10}
+    assert doc["policy"]["meta"] == {"algorithm": "random", "seed": 0}
+    assert set(doc["reference"]) == {str(TEST_TASK_SEED + i) for i in range(N_TASKS)}
+    assert "| constraints kept (%)" in (a / "report.md").read_text()
+    assert not [p for p in a.iterdir() if p.name.startswith(".")]  # no temporary files left
+    # same inputs, same report (timings aside); a cached reference changes nothing else either
+    assert ev.main([*base, "--out", str(b)]) == 0
+    assert strip(json.loads((b / "report.json").read_text())) == strip(doc)
+    assert ev.main([*base, "--out", str(c), "--reference", str(a / "report.json")]) == 0
+    drop = ("timing", "reference_cached", "cached_tasks")
+    cached = json.loads((c / "report.json").read_text())
+    assert all(t["reference_cached"] for t in cached["tasks"])
+    assert strip(cached, drop) == strip(doc, drop)
+
+
+def test_script_help() -> None:
+    res = subprocess.run([sys.executable, str(ROOT / "agents" / "evaluate.py"), "--help"],
+                         capture_output=True, text=True)  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    assert "--search-generations" in res.stdout and "--reference" in res.stdout
