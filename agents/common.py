@@ -41,7 +41,9 @@ class AffineExtractor(BaseFeaturesExtractor):
         self.register_buffer("scale", th.as_tensor(np.asarray(scale, dtype=np.float32)))
 
     def forward(self, observations: th.Tensor) -> th.Tensor:
-        return (observations.flatten(1) - self.shift) / self.scale
+        shift: th.Tensor = self.shift  # type: ignore[assignment]  # buffers, not Modules
+        scale: th.Tensor = self.scale  # type: ignore[assignment]
+        return (observations.flatten(1) - shift) / scale
 
 
 def observation_stats(obs: NDArray[Any]) -> tuple[list[float], list[float]]:
@@ -85,8 +87,8 @@ def export_policy(model: BaseAlgorithm, env_id: str, max_corners: int, meta: dic
     """
     fx, layers, act, squash = _actor_parts(model)
     if isinstance(fx, AffineExtractor):
-        shift = fx.shift.detach().cpu().numpy().astype(float)
-        scale = fx.scale.detach().cpu().numpy().astype(float)
+        shift = th.as_tensor(fx.shift).detach().cpu().numpy().astype(float)
+        scale = th.as_tensor(fx.scale).detach().cpu().numpy().astype(float)
     else:
         n = layers[0].in_features
         shift, scale = np.zeros(n), np.ones(n)
@@ -113,7 +115,7 @@ def load_sb3_policy(path: str | Path) -> MlpPolicy:
         except Exception as exc:  # noqa: BLE001 - SB3 raises many kinds for the wrong class
             errors.append(f"{algo.__name__}: {exc}")
             continue
-        n = int(np.prod(model.action_space.shape)) - 3
+        n = int(np.prod(model.action_space.shape or (3,))) - 3
         env_id = "mk3s_gym/RandomPath-v0"
         cfg = path.parent / "config.yaml"
         if cfg.is_file():
@@ -178,7 +180,7 @@ def behaviour_clone(
             opt.zero_grad()
             loss.backward()
             opt.step()
-            total += float(loss) * len(idx)
+            total += float(loss.item()) * len(idx)
         losses.append(total / max(len(x), 1))
     if isinstance(model, TD3):
         model.policy.actor_target.load_state_dict(model.policy.actor.state_dict())

@@ -7,6 +7,7 @@ mapping that ``mk3s train`` saves next to its model.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -95,7 +96,7 @@ def defaults(algo: str) -> dict[str, Any]:
 def _check(key: str, value: Any, default: Any, where: str) -> Any:
     if isinstance(default, bool) or isinstance(value, bool):
         raise ConfigError(f"{where}.{key} = {value!r}: booleans are not hyperparameters here")
-    if key == "ent_coef" and isinstance(value, str):
+    if key == "ent_coef" and isinstance(default, str) and isinstance(value, str):
         if value == "auto" or value.startswith("auto_"):
             return value
         raise ConfigError(f"{where}.{key} = {value!r} must be a number, 'auto' or 'auto_<init>'")
@@ -109,6 +110,8 @@ def _check(key: str, value: Any, default: Any, where: str) -> Any:
         if not isinstance(value, (int, float)):
             hint = " (write floats as 1.0e-3: PyYAML reads 1e-3 as a string)" if isinstance(value, str) else ""
             raise ConfigError(f"{where}.{key} = {value!r} must be a number{hint}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{where}.{key} = {value!r} must be finite")
         if key not in ("log_std_init",) and value < 0:
             raise ConfigError(f"{where}.{key} = {value} must be >= 0")
         return float(value)

@@ -156,7 +156,7 @@ def _callbacks(run: Path, spec: RunSpec, held: HeldOut | None, progress: bool) -
 
         def __init__(self) -> None:
             super().__init__()
-            self.next_at = 0
+            self.next_at: float = 0.0
 
         def _on_training_start(self) -> None:
             freq = hp["eval_freq"]
@@ -345,10 +345,11 @@ def latest_checkpoint(run: Path) -> tuple[Path, int] | None:
     for p in (run / "checkpoints").glob("*.zip"):
         m = _CKPT.search(p.name)
         if m:
-            found.append((int(m.group(1)), p.stat().st_mtime, p))
+            # On equal steps prefer the interrupted one: a periodic save may be the file cut short.
+            found.append((int(m.group(1)), p.name.startswith("interrupted"), p.stat().st_mtime, p))
     if not found:
         return None
-    steps, _, path = max(found)
+    steps, _, _, path = max(found)
     return path, steps
 
 
@@ -384,7 +385,9 @@ def train(
     env = make_env(spec)
     held = HeldOut(spec.env, spec.hyperparams["eval_tasks"], K_MAX) if spec.hyperparams["eval_freq"] else None
     state_path = run / "state.json"
-    state = json.loads(state_path.read_text()) if resume and state_path.is_file() else {"wall_s": 0.0, "sessions": []}
+    state: dict[str, Any] = (
+        json.loads(state_path.read_text()) if resume and state_path.is_file() else {"wall_s": 0.0, "sessions": []}
+    )
     if resume:
         found = latest_checkpoint(run)
         if found is None:
@@ -463,7 +466,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from mk3s_gym.agents.config import load_agents, resolve
 
-    command = "mk3s train " + " ".join(sys.argv[2:] if sys.argv[1:2] == ["train"] else sys.argv[1:])
+    argv = getattr(args, "argv", None)
+    if argv is None:
+        argv = sys.argv[2:] if sys.argv[1:2] == ["train"] else sys.argv[1:]
+    command = "mk3s train " + " ".join(argv)
     try:
         if args.resume is not None:
             run_dir = args.resume
@@ -505,7 +511,9 @@ def run(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="mk3s train", description=(__doc__ or "").splitlines()[0])
     add_arguments(p)
-    return run(p.parse_args(argv))
+    args = p.parse_args(argv)
+    args.argv = list(argv) if argv is not None else sys.argv[1:]
+    return run(args)
 
 
 if __name__ == "__main__":

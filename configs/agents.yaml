@@ -5,14 +5,17 @@
 
 mk3s_gym/ChapterPath-v0:
   ppo:
+    # One fixed task: the policy learns a constant action.  A small initial std (0.03 in
+    # action units) keeps the exploration inside the narrow feasible band of the poles;
+    # with -2.0 PPO retreated from the constraints and ended 7.8 % below the analytical reward.
     n_envs: 1
-    total_timesteps: 20000
+    total_timesteps: 15000
     net_arch: [64, 64]
     learning_rate: 1.0e-3
     n_steps: 128
     batch_size: 64
     n_epochs: 10
-    log_std_init: -2.0
+    log_std_init: -3.5
     eval_freq: 1000
     checkpoint_freq: 5000
   sac:

@@ -174,6 +174,10 @@ def cmd_tune(args: argparse.Namespace) -> int:
     task = experiment_task() if args.task is None else load_task(args.task)
     where = "the chapter's path" if args.task is None else args.task
     budget = SearchBudget(maxiter=args.generations, popsize=args.popsize, seed=args.seed)
+    if args.method == "policy":
+        from .policy import load_policy
+
+        policy = load_policy(args.model)  # ValueError (one line) for a bad file, before any output
     _progress(f"mk3s tune: {where}, method {args.method} (first run compiles the numba kernels, ~30 s)")
     t0 = time.perf_counter()
     note = ""
@@ -182,9 +186,6 @@ def cmd_tune(args: argparse.Namespace) -> int:
         if not sel.feasible:
             note = "no pole of the family keeps the constraints in the linear response; the closest is used"
     elif args.method == "policy":
-        from .policy import load_policy
-
-        policy = load_policy(args.model)  # ValueError (one line) for a bad file
         t1 = time.perf_counter()
         settings = policy.settings(task)
         seconds = time.perf_counter() - t1
@@ -330,6 +331,8 @@ def _needs_rl(fn: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Nam
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if argv is not None:
+        args.argv = list(argv)[1:]  # the subcommand's own arguments (mk3s train records them)
     if args.command is None:
         parser.print_help()
         return EXIT_USAGE

@@ -1,0 +1,477 @@
+"""agents/train.py (``mk3s train``): runs of PPO / SAC / TD3, export, cloning, config, resume after SIGINT."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+pytest.importorskip("torch")
+pytest.importorskip("stable_baselines3")
+
+import gymnasium as gym  # noqa: E402
+from mk3s_gym.agents import train as tr  # noqa: E402
+from mk3s_gym.agents.common import ALGOS, AffineExtractor, behaviour_clone, observation_stats  # noqa: E402
+from mk3s_gym.agents.config import defaults, load_agents, parse_agents, resolve  # noqa: E402
+
+import mk3s_gym  # noqa: E402,F401  (registers the env ids)
+from mk3s_gym import cli  # noqa: E402
+from mk3s_gym.config import ConfigError, experiment_task  # noqa: E402
+from mk3s_gym.envs import observe  # noqa: E402
+from mk3s_gym.policy import SHIPPED_POLICY, load_policy  # noqa: E402
+from mk3s_gym.tasks import random_task  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+CHAPTER, RANDOM = "mk3s_gym/ChapterPath-v0", "mk3s_gym/RandomPath-v0"
+ALGO_NAMES = ("ppo", "sac", "td3")
+TOTAL = 300
+_OFF = {"learning_starts": 50, "batch_size": 32, "buffer_size": 5000, "net_arch": [16, 16], "eval_freq": 100,
+        "checkpoint_freq": 100}  # fmt: skip
+SMALL = {
+    CHAPTER: {
+        "ppo": {
+            "n_steps": 32,
+            "batch_size": 32,
+            "n_epochs": 2,
+            "net_arch": [16, 16],
+            "eval_freq": 100,
+            "checkpoint_freq": 100,
+            "learning_rate": 1.0e-3,
+        },  # fmt: skip
+        "sac": dict(_OFF),
+        "td3": dict(_OFF),
+    }
+}
+
+
+def write_yaml(path: Path, doc: object) -> Path:
+    path.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return path
+
+
+def exit_code(argv: list[str]) -> int:
+    """train.main's return value, or argparse's SystemExit code."""
+    try:
+        return tr.main(argv)
+    except SystemExit as exc:
+        return int(exc.code or 0)
+
+
+def one_line_error(err: str, prefix: str) -> None:
+    assert "Traceback" not in err
+    lines = err.strip().splitlines()
+    assert lines and lines[-1].startswith(prefix), err
+
+
+@pytest.fixture(scope="module")
+def small_config(tmp_path_factory) -> Path:
+    return write_yaml(tmp_path_factory.mktemp("cfg") / "agents.yaml", SMALL)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory, small_config):
+    """trained(algo) -> (run dir, exit code) of a 300-step run on ChapterPath (each algo trained once)."""
+    cache: dict[str, tuple[Path, int]] = {}
+
+    def get(algo: str) -> tuple[Path, int]:
+        if algo not in cache:
+            run = tmp_path_factory.mktemp(f"run-{algo}") / "run"
+            rc = tr.main(["--algo", algo, "--env", CHAPTER, "--config", str(small_config), "--out", str(run),
+                          "--total-timesteps", str(TOTAL), "--no-progress"])  # fmt: skip
+            cache[algo] = (run, rc)
+        return cache[algo]
+
+    return get
+
+
+def test_packaged_config_loads() -> None:
+    cfg = load_agents(ROOT / "configs" / "agents.yaml")
+    assert set(cfg) == {CHAPTER, RANDOM}
+    for env_id in cfg:
+        assert set(cfg[env_id]) == set(ALGO_NAMES)
+        for algo in ALGO_NAMES:
+            hp = resolve(cfg, env_id, algo)
+            assert set(hp) == set(defaults(algo))
+
+
+# --------------------------------------------------------------------------------------------
+# 1. Smoke run per algorithm; 2. export equivalence
+
+
+@pytest.mark.parametrize("algo", ALGO_NAMES)
+def test_smoke_run_writes_every_output(trained, small_config, algo) -> None:
+    run, rc = trained(algo)
+    assert rc == 0
+    for name in ("config.yaml", "model.zip", "policy.npz", "evaluations.csv", "summary.json", "training_curve.png"):
+        assert (run / name).is_file(), name
+    assert (run / "training_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert any(p.is_file() for p in (run / "tb").rglob("*"))
+    assert (run / "checkpoints" / "rl_model_100_steps.zip").is_file()
+    if algo != "ppo":
+        assert (run / "checkpoints" / "rl_model_replay_buffer_100_steps.pkl").is_file()
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["algo"] == algo and summary["env"] == CHAPTER
+    assert summary["timesteps"] >= TOTAL and summary["env_steps_per_s"] > 0
+    assert len(summary["sessions"]) == 1 and not summary["sessions"][0]["interrupted"]
+    with open(run / "evaluations.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    steps = [int(r["timesteps"]) for r in rows]
+    assert steps[0] == 0 and steps[-1] == summary["timesteps"] and steps == sorted(steps) and len(steps) >= 4
+    assert all(np.isfinite(float(r["mean_reward"])) for r in rows)
+
+    spec = tr.RunSpec.from_yaml(run / "config.yaml")
+    assert (spec.algo, spec.env, spec.seed, spec.total_timesteps) == (algo, CHAPTER, 0, TOTAL)
+    overrides = SMALL[CHAPTER][algo]
+    assert {k: spec.hyperparams[k] for k in overrides} == overrides
+    assert spec.hyperparams == resolve(load_agents(small_config), CHAPTER, algo)
+
+
+def test_summary_records_the_command_of_main_argv(trained) -> None:
+    run, rc = trained("ppo")
+    assert rc == 0
+    command = json.loads((run / "summary.json").read_text())["sessions"][0]["command"]
+    assert command.startswith("mk3s train ") and f"--total-timesteps {TOTAL}" in command
+
+
+def observation_batch() -> np.ndarray:
+    """RandomPath tasks, the chapter's path and small perturbations of it (where the actions are not saturated)."""
+    chapter = observe(experiment_task())
+    rng = np.random.default_rng(0)
+    near = chapter + 0.01 * rng.standard_normal((6, chapter.size)).astype(np.float32)
+    return np.concatenate([np.stack([observe(random_task(k)) for k in range(6)]), chapter[None], near]).astype(
+        np.float32
+    )
+
+
+@pytest.mark.parametrize("algo", ALGO_NAMES)
+def test_exported_policy_acts_as_the_model(trained, algo) -> None:
+    run, rc = trained(algo)
+    assert rc == 0
+    obs = observation_batch()
+    model = ALGOS[algo].load(run / "model.zip", device="cpu")
+    expected = model.predict(obs, deterministic=True)[0]
+    assert np.abs(expected).max() <= 1.0
+    # the check is not trivial: some actions lie strictly inside (-1, 1) and they vary with the observation
+    assert np.any(np.abs(expected) < 0.99) and np.ptp(expected, axis=0).max() > 1e-3
+    npz = load_policy(run / "policy.npz")
+    assert npz.env_id == CHAPTER and npz.squash == ("clip" if algo == "ppo" else "tanh")
+    assert npz.meta["algo"] == algo and npz.meta["timesteps"] == model.num_timesteps
+    np.testing.assert_allclose(npz.act(obs), expected, atol=1e-5)
+    np.testing.assert_allclose(npz.act(obs[0]), expected[0], atol=1e-5)  # one observation
+    zipped = load_policy(run / "model.zip")
+    assert zipped.env_id == CHAPTER
+    np.testing.assert_allclose(zipped.act(obs), expected, atol=1e-5)
+
+
+# --------------------------------------------------------------------------------------------
+# 3. Behaviour cloning
+
+
+@pytest.mark.parametrize("algo", ALGO_NAMES)
+def test_behaviour_clone_fits_targets(algo) -> None:
+    import torch as th
+
+    obs = np.stack([observe(random_task(k)) for k in range(20)])
+    targets = np.random.default_rng(1).uniform(-0.7, 0.7, (20, 9)).astype(np.float32)
+    shift, scale = observation_stats(obs)
+    env = gym.make(RANDOM)
+    kw = {} if algo == "ppo" else {"buffer_size": 100, "learning_starts": 10}
+    th.manual_seed(0)
+    model = ALGOS[algo]("MlpPolicy", env, seed=0, device="cpu", verbose=0, policy_kwargs={
+        "features_extractor_class": AffineExtractor, "features_extractor_kwargs": {"shift": shift, "scale": scale},
+        "net_arch": [32, 32]}, **kw)  # fmt: skip
+
+    def mse() -> float:
+        return float(np.mean((model.predict(obs, deterministic=True)[0] - targets) ** 2))
+
+    before = mse()
+    losses = behaviour_clone(model, obs, targets, epochs=150, lr=3e-3, batch_size=10, seed=0)
+    after = mse()
+    assert len(losses) == 150 and losses[-1] < 0.1 * losses[0]
+    assert after < 0.1 * before, (before, after)
+    assert after == pytest.approx(losses[-1], rel=0.5, abs=1e-3)  # the loss is the deterministic actor's error
+    if algo == "td3":
+        for a, b in zip(model.policy.actor.parameters(), model.policy.actor_target.parameters()):
+            assert th.equal(a, b)
+
+
+# --------------------------------------------------------------------------------------------
+# 4. Config loader
+
+
+@pytest.mark.parametrize(
+    "doc, named",
+    [
+        ({"Foo-v0": {"ppo": {}}}, "Foo-v0"),
+        ({CHAPTER: {"a2c": {}}}, "a2c"),
+        ({CHAPTER: {"ppo": {"n_step": 32}}}, "n_step"),
+        ({CHAPTER: {"ppo": {"learning_rate": "1e-3"}}}, "learning_rate"),
+        ({CHAPTER: {"sac": {"gamma": "high"}}}, "gamma"),
+        ({CHAPTER: {"ppo": {"n_steps": -1}}}, "n_steps"),
+        ({CHAPTER: {"ppo": {"batch_size": 0}}}, "batch_size"),
+        ({CHAPTER: {"td3": {"checkpoint_freq": 0}}}, "checkpoint_freq"),
+        ({CHAPTER: {"ppo": {"n_epochs": 2.5}}}, "n_epochs"),
+        ({CHAPTER: {"ppo": {"n_epochs": True}}}, "n_epochs"),
+        ({CHAPTER: {"sac": {"learning_rate": True}}}, "learning_rate"),
+        ({CHAPTER: {"ppo": {"net_arch": []}}}, "net_arch"),
+        ({CHAPTER: {"ppo": {"net_arch": [16, 0]}}}, "net_arch"),
+        ({CHAPTER: {"ppo": {"activation": "gelu"}}}, "activation"),
+        ({CHAPTER: {"ppo": {"gamma": -0.5}}}, "gamma"),
+        ({CHAPTER: {"sac": {"ent_coef": "manual"}}}, "ent_coef"),
+        ({CHAPTER: {"ppo": [1, 2]}}, "ppo"),
+    ],
+)
+def test_bad_config_names_the_key(doc, named) -> None:
+    with pytest.raises(ConfigError, match=named):
+        parse_agents(doc, "cfg.yaml")
+
+
+def test_good_config_values_are_accepted() -> None:
+    cfg = parse_agents({CHAPTER: {"ppo": {"learning_rate": 1, "eval_freq": 0, "log_std_init": -2.0},
+                                  "sac": {"ent_coef": "auto_0.1"}, "td3": None}}, "cfg.yaml")  # fmt: skip
+    assert cfg[CHAPTER]["ppo"] == {"learning_rate": 1.0, "eval_freq": 0, "log_std_init": -2.0}
+    assert isinstance(cfg[CHAPTER]["ppo"]["learning_rate"], float)
+    assert cfg[CHAPTER]["sac"] == {"ent_coef": "auto_0.1"} and cfg[CHAPTER]["td3"] == {}
+
+
+def test_ppo_ent_coef_must_be_a_number() -> None:
+    with pytest.raises(ConfigError, match="ent_coef"):
+        parse_agents({CHAPTER: {"ppo": {"ent_coef": "auto"}}}, "cfg.yaml")
+
+
+def test_yaml_1e_minus_3_is_a_string_and_the_error_says_so(tmp_path) -> None:
+    p = tmp_path / "agents.yaml"
+    p.write_text(f"{CHAPTER}:\n  ppo:\n    learning_rate: 1e-3\n")
+    with pytest.raises(ConfigError, match=r"learning_rate.*1\.0e-3"):
+        load_agents(p)
+    p.write_text(f"{CHAPTER}:\n  ppo: [\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_agents(p)
+
+
+def test_bad_config_through_the_cli_exits_2_and_writes_nothing(tmp_path, capsys) -> None:
+    p = tmp_path / "agents.yaml"
+    p.write_text(f"{CHAPTER}:\n  ppo:\n    learning_rate: 1e-3\n")
+    out = tmp_path / "run"
+    rc = tr.main(["--config", str(p), "--out", str(out), "--total-timesteps", "10", "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert len(err.strip().splitlines()) == 1 and err.startswith("mk3s train: error:") and "learning_rate" in err
+    assert not out.exists() or not any(out.iterdir())
+    # the same through `mk3s train`
+    assert cli.main(["train", "--config", str(tmp_path / "missing.yaml"), "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and err.startswith("mk3s train: error:") and "missing.yaml" in err
+    assert not out.exists() or not any(out.iterdir())
+
+
+# --------------------------------------------------------------------------------------------
+# 5. Resume after SIGINT; refusals
+
+
+def test_latest_checkpoint_takes_the_most_steps(tmp_path) -> None:
+    assert tr.latest_checkpoint(tmp_path) is None
+    ck = tmp_path / "checkpoints"
+    ck.mkdir()
+    for name in ("rl_model_100_steps.zip", "interrupted_250_steps.zip", "rl_model_200_steps.zip", "other.zip",
+                 "rl_model_replay_buffer_300_steps.pkl"):  # fmt: skip
+        (ck / name).write_bytes(b"")
+    assert tr.latest_checkpoint(tmp_path) == (ck / "interrupted_250_steps.zip", 250)
+    (ck / "rl_model_1000_steps.zip").write_bytes(b"")
+    assert tr.latest_checkpoint(tmp_path) == (ck / "rl_model_1000_steps.zip", 1000)
+
+
+def _start(args: list[str], cwd: Path, log: Path) -> subprocess.Popen:
+    # SIGINT back to its default, so that Python installs its KeyboardInterrupt handler even when this
+    # test runs in a background job (where the shell ignores SIGINT and children inherit that).
+    with open(log, "wb") as fh:  # the child holds its own copy of the descriptor
+        return subprocess.Popen(
+            [sys.executable, "-m", "mk3s_gym.agents.train", *args],
+            cwd=cwd,
+            stdout=subprocess.DEVNULL,
+            stderr=fh,
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        )
+
+
+def interrupt_after_first_checkpoint(algo: str, tmp_path: Path, total: int, hp: dict) -> Path:
+    """Start a run in a subprocess, SIGINT it once the first periodic checkpoint is written; return its dir."""
+    cfg = write_yaml(tmp_path / "agents.yaml", {CHAPTER: {algo: hp}})
+    run = tmp_path / "run"
+    log = tmp_path / "stderr.txt"
+    proc = _start(["--algo", algo, "--env", CHAPTER, "--config", str(cfg), "--out", str(run),
+                   "--total-timesteps", str(total), "--no-progress"], tmp_path, log)  # fmt: skip
+    first = run / "checkpoints" / f"rl_model_{hp['checkpoint_freq']}_steps.zip"
+    try:
+        deadline = time.monotonic() + 60
+        while not first.is_file():
+            assert proc.poll() is None, f"exited {proc.returncode} before a checkpoint:\n{log.read_text()}"
+            assert time.monotonic() < deadline, f"no checkpoint after 60 s:\n{log.read_text()}"
+            time.sleep(0.05)
+        time.sleep(0.2)
+        proc.send_signal(signal.SIGINT)
+        rc = proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert rc == tr.EXIT_INTERRUPTED, log.read_text()
+    assert "Traceback" not in log.read_text()
+    return run
+
+
+def interrupted_steps(run: Path) -> int:
+    found = sorted((run / "checkpoints").glob("interrupted_*_steps.zip"))
+    assert len(found) == 1, found
+    return int(found[0].name.split("_")[1])
+
+
+def check_sessions(run: Path, final_steps: int, interrupted_at: int) -> None:
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["timesteps"] == final_steps
+    s = summary["sessions"]
+    assert [x["interrupted"] for x in s] == [True, False]
+    assert s[0]["steps"] == interrupted_at and s[0]["steps"] + s[1]["steps"] == final_steps
+
+
+def test_ppo_run_killed_with_sigint_resumes_and_finishes(tmp_path, capsys) -> None:
+    total, n_steps = 3000, 32
+    hp = {"n_steps": n_steps, "batch_size": 32, "n_epochs": 1, "net_arch": [16, 16], "eval_freq": 1000,
+          "checkpoint_freq": 200}  # fmt: skip
+    run = interrupt_after_first_checkpoint("ppo", tmp_path, total, hp)
+    n = interrupted_steps(run)
+    assert 200 <= n < total
+    assert not (run / "model.zip").exists() and not (run / "summary.json").exists()
+    config = (run / "config.yaml").read_text()
+
+    # a new run into the interrupted run's directory is refused, and leaves it as it was
+    assert tr.main(["--config", str(tmp_path / "agents.yaml"), "--out", str(run), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("mk3s train: error:") and "--resume" in err and len(err.strip().splitlines()) == 1
+    assert (run / "config.yaml").read_text() == config
+
+    assert tr.main(["--resume", str(run), "--no-progress"]) == 0
+    model = ALGOS["ppo"].load(run / "model.zip", device="cpu")
+    assert total <= model.num_timesteps < total + n_steps * 1  # whole rollouts of n_steps x n_envs
+    check_sessions(run, model.num_timesteps, n)
+    first = json.loads((run / "summary.json").read_text())["sessions"][0]["command"]
+    assert first.startswith("mk3s train --algo ppo") and f"--total-timesteps {total}" in first
+    assert load_policy(run / "policy.npz").meta["timesteps"] == model.num_timesteps
+    assert (run / "config.yaml").read_text() == config
+
+
+def test_sac_run_killed_with_sigint_resumes_with_its_replay_buffer(tmp_path, monkeypatch) -> None:
+    total = 800
+    hp = {**_OFF, "eval_freq": 1000, "checkpoint_freq": 200}
+    run = interrupt_after_first_checkpoint("sac", tmp_path, total, hp)
+    n = interrupted_steps(run)
+    assert 200 <= n < total
+    buffer = run / "checkpoints" / f"interrupted_replay_buffer_{n}_steps.pkl"
+    assert buffer.is_file()
+    assert not (run / "model.zip").exists()
+
+    sac = ALGOS["sac"]
+    loaded: list[tuple[str, int]] = []
+    original = sac.load_replay_buffer
+
+    def spy(self, path, *args, **kwargs):
+        original(self, path, *args, **kwargs)
+        loaded.append((str(path), self.replay_buffer.size()))
+
+    monkeypatch.setattr(sac, "load_replay_buffer", spy)
+    assert tr.main(["--resume", str(run), "--no-progress"]) == 0
+    assert loaded == [(str(buffer), n)]
+    model = sac.load(run / "model.zip", device="cpu")
+    assert model.num_timesteps == total
+    check_sessions(run, total, n)
+
+
+def test_resume_needs_a_run_directory(tmp_path, capsys) -> None:
+    assert tr.main(["--resume", str(tmp_path), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and err.startswith("mk3s train: error:") and "config.yaml" in err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_new_run_into_a_finished_run_is_refused(trained, small_config, capsys) -> None:
+    run, rc = trained("ppo")
+    assert rc == 0
+    before = {p.name: p.stat().st_mtime_ns for p in run.iterdir()}
+    rc = tr.main(["--config", str(small_config), "--out", str(run), "--total-timesteps", "10", "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("mk3s train: error:") and "already holds a run" in err
+    assert {p.name: p.stat().st_mtime_ns for p in run.iterdir()} == before
+
+
+# --------------------------------------------------------------------------------------------
+# 6. Bad CLI input
+
+
+@pytest.mark.parametrize(
+    "args, named",
+    [
+        (["--algo", "a2c"], "a2c"),
+        (["--env", "Foo-v0"], "Foo-v0"),
+        (["--total-timesteps", "0"], "--total-timesteps"),
+        (["--total-timesteps", "many"], "--total-timesteps"),
+        (["--seed", "-1"], "--seed"),
+    ],
+)
+def test_bad_cli_input_exits_2_with_one_error_line(tmp_path, capsys, args, named) -> None:
+    out = tmp_path / "run"
+    assert exit_code([*args, "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    one_line_error(err, "mk3s train: error:")
+    assert named in err.strip().splitlines()[-1]
+    assert not out.exists()
+
+
+# --------------------------------------------------------------------------------------------
+# 7. mk3s tune --method policy
+
+
+def test_tune_with_a_trained_policy(trained, tmp_path) -> None:
+    run, rc = trained("ppo")
+    assert rc == 0
+    path = run / "policy.npz"
+    out = tmp_path / "tune"
+    assert cli.main(["tune", "--method", "policy", "--model", str(path), "--out", str(out)]) == 0
+    doc = json.loads((out / "settings.json").read_text())
+    want = load_policy(path).settings(experiment_task()).to_dict()
+    assert doc["method"] == "policy"
+    np.testing.assert_allclose(doc["corner_velocity"], want["corner_velocity"], rtol=1e-9)
+    assert doc["poles"] == pytest.approx(want["poles"], rel=1e-9)
+    assert str(path) in doc["note"]
+    with open(out / "taught_data.csv", newline="") as f:
+        rows = list(csv.reader(f))
+    assert len(rows) > 10 and all(len(r) == len(rows[0]) for r in rows)
+
+
+def test_tune_with_a_missing_model_exits_2(tmp_path, capsys) -> None:
+    out = tmp_path / "tune"
+    missing = tmp_path / "nope.npz"
+    assert cli.main(["tune", "--method", "policy", "--model", str(missing), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    one_line_error(err, "mk3s: error:")  # after the command's progress line
+    assert err.count("error:") == 1 and "nope.npz" in err.strip().splitlines()[-1]
+    assert not out.exists()
+
+
+@pytest.mark.skipif(not SHIPPED_POLICY.is_file(), reason="the shipped policy is not trained yet")
+def test_tune_with_the_shipped_policy(tmp_path) -> None:
+    out = tmp_path / "tune"
+    assert cli.main(["tune", "--method", "policy", "--out", str(out)]) == 0
+    doc = json.loads((out / "settings.json").read_text())
+    assert doc["method"] == "policy" and "shipped policy" in doc["note"]
+    want = load_policy().settings(experiment_task()).to_dict()
+    assert doc["poles"] == pytest.approx(want["poles"], rel=1e-9)
