@@ -19,7 +19,7 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
 from mk3s_gym.envs import observe
-from mk3s_gym.policy import MlpPolicy
+from mk3s_gym.policy import MlpPolicy, prior_action
 from mk3s_gym.tasks import random_task
 
 ALGOS: dict[str, type[BaseAlgorithm]] = {"ppo": PPO, "sac": SAC, "td3": TD3}
@@ -44,6 +44,48 @@ class AffineExtractor(BaseFeaturesExtractor):
         shift: th.Tensor = self.shift  # type: ignore[assignment]  # buffers, not Modules
         scale: th.Tensor = self.scale  # type: ignore[assignment]
         return (observations.flatten(1) - shift) / scale
+
+
+class ArcPriorWrapper(gym.Wrapper):  # type: ignore[type-arg]
+    """Residual-policy glue: the agent sees the observation plus the ``"arc"`` prior's K v_t
+    entries, and its action is added to the prior (then clipped to [-1, 1]) before the env.
+
+    The prior (:func:`mk3s_gym.policy.prior_action`) puts each corner at the arc's
+    kinematic speed limit, computed from the observation; the agent learns the
+    poles and a per-corner correction.  :class:`~mk3s_gym.policy.MlpPolicy` with
+    ``prior="arc"`` does the same at inference.
+    """
+
+    def __init__(self, env: gym.Env[Any, Any], accel_fraction: float = 0.8, velocity_margin: float = 0.01) -> None:
+        super().__init__(env)
+        self.k = int(env.unwrapped.max_corners)  # type: ignore[attr-defined]
+        self.accel_fraction, self.velocity_margin = accel_fraction, velocity_margin
+        base = env.observation_space
+        assert isinstance(base, gym.spaces.Box)
+        low = np.concatenate([base.low, -np.ones(self.k, np.float32)])
+        high = np.concatenate([base.high, np.ones(self.k, np.float32)])
+        self.observation_space = gym.spaces.Box(low, high, dtype=np.float32)
+        self._prior = np.zeros(self.k + 3)
+
+    def _augment(self, obs: NDArray[Any]) -> NDArray[np.float32]:
+        self._prior = prior_action(obs, self.k, self.accel_fraction, self.velocity_margin)
+        return np.concatenate([obs, self._prior[: self.k]]).astype(np.float32)
+
+    def reset(self, **kwargs: Any) -> tuple[NDArray[np.float32], dict[str, Any]]:
+        obs, info = self.env.reset(**kwargs)
+        return self._augment(obs), info
+
+    def step(self, action: NDArray[Any]) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
+        full = np.clip(np.asarray(action, dtype=np.float64) + self._prior, -1.0, 1.0).astype(np.float32)
+        obs, reward, terminated, truncated, info = self.env.step(full)
+        return self._augment(obs), float(reward), terminated, truncated, info
+
+
+def augment_observations(obs: NDArray[Any], max_corners: int, accel_fraction: float) -> NDArray[np.float32]:
+    """Observations (n, d) followed by the arc prior's K v_t entries, as :class:`ArcPriorWrapper` gives them."""
+    o = np.atleast_2d(np.asarray(obs, dtype=np.float64))
+    pr = np.stack([prior_action(row, max_corners, accel_fraction, 0.01)[:max_corners] for row in o])
+    return np.concatenate([o, pr], axis=1).astype(np.float32)
 
 
 def observation_stats(obs: NDArray[Any]) -> tuple[list[float], list[float]]:
@@ -80,10 +122,19 @@ def _act_name(fn: type[nn.Module]) -> str:
     raise ValueError(f"activation {fn!r} cannot be exported; valid: {sorted(ACTIVATION_FNS)}")
 
 
-def export_policy(model: BaseAlgorithm, env_id: str, max_corners: int, meta: dict[str, Any] | None = None) -> MlpPolicy:
+def export_policy(
+    model: BaseAlgorithm,
+    env_id: str,
+    max_corners: int,
+    meta: dict[str, Any] | None = None,
+    prior: str = "none",
+    prior_accel_fraction: float = 0.8,
+) -> MlpPolicy:
     """The deterministic actor of an SB3 PPO / SAC / TD3 model as a numpy :class:`MlpPolicy`.
 
-    Its ``act`` equals ``model.predict(obs, deterministic=True)`` (to float32 rounding).
+    Its network output equals ``model.predict(obs, deterministic=True)`` (to float32
+    rounding); with ``prior="arc"`` (a model trained through :class:`ArcPriorWrapper`)
+    ``act`` adds the prior as the wrapper does.
     """
     fx, layers, act, squash = _actor_parts(model)
     if isinstance(fx, AffineExtractor):
@@ -101,6 +152,8 @@ def export_policy(model: BaseAlgorithm, env_id: str, max_corners: int, meta: dic
         biases=tuple(lin.bias.detach().cpu().numpy().astype(float) for lin in layers),
         activation=act,
         squash=squash,
+        prior=prior,
+        prior_accel_fraction=prior_accel_fraction,
         meta=dict(meta or {}),
     )
 
@@ -116,13 +169,19 @@ def load_sb3_policy(path: str | Path) -> MlpPolicy:
             errors.append(f"{algo.__name__}: {exc}")
             continue
         n = int(np.prod(model.action_space.shape or (3,))) - 3
-        env_id = "mk3s_gym/RandomPath-v0"
+        env_id, prior, frac = "mk3s_gym/RandomPath-v0", "none", 0.8
         cfg = path.parent / "config.yaml"
         if cfg.is_file():
             import yaml
 
-            env_id = str((yaml.safe_load(cfg.read_text()) or {}).get("env", env_id))
-        return export_policy(model, env_id, n, {"source": str(path), "algo": algo.__name__.lower()})
+            doc = yaml.safe_load(cfg.read_text()) or {}
+            hp = doc.get("hyperparams", {}) or {}
+            env_id = str(doc.get("env", env_id))
+            prior, frac = str(hp.get("prior", prior)), float(hp.get("prior_accel_fraction", frac))
+        elif int(np.prod(model.observation_space.shape or (0,))) == 15 * n + 13:
+            raise ValueError(f"{path}: a residual (prior 'arc') model needs its run's config.yaml beside it")
+        meta = {"source": str(path), "algo": algo.__name__.lower()}
+        return export_policy(model, env_id, n, meta, prior, frac)
     raise ValueError(f"{path}: not a PPO, SAC or TD3 model ({'; '.join(errors)[:200]})")
 
 

@@ -33,6 +33,9 @@ _COMMON: dict[str, Any] = {
     "pretrain_epochs": 100,
     "pretrain_lr": 1.0e-3,
     "pretrain_workers": 2,
+    # "arc": residual policy on the arc-speed prior (mk3s_gym.policy.prior_action); "none": plain
+    "prior": "none",
+    "prior_accel_fraction": 0.8,  # share of the joint limits the prior's arcs use (RandomPath plans with 0.8)
 }
 _DEFAULTS: dict[str, dict[str, Any]] = {
     "ppo": {
@@ -112,6 +115,8 @@ def _check(key: str, value: Any, default: Any, where: str) -> Any:
             raise ConfigError(f"{where}.{key} = {value!r} must be a number{hint}")
         if not math.isfinite(value):
             raise ConfigError(f"{where}.{key} = {value!r} must be finite")
+        if key == "prior_accel_fraction" and not 0 < value <= 1:
+            raise ConfigError(f"{where}.{key} = {value} must be in (0, 1]")
         if key not in ("log_std_init",) and value < 0:
             raise ConfigError(f"{where}.{key} = {value} must be >= 0")
         return float(value)
@@ -120,6 +125,10 @@ def _check(key: str, value: Any, default: Any, where: str) -> Any:
                                                          for x in value)):  # fmt: skip
             raise ConfigError(f"{where}.{key} = {value!r} must be a non-empty list of positive integers")
         return list(value)
+    if key == "prior":
+        if value not in ("none", "arc"):
+            raise ConfigError(f"{where}.{key} = {value!r}; valid: 'none', 'arc'")
+        return value
     if key == "activation":
         if value not in ("tanh", "relu"):
             raise ConfigError(f"{where}.{key} = {value!r}; valid: 'tanh', 'relu'")

@@ -165,7 +165,7 @@ def _callbacks(run: Path, spec: RunSpec, held: HeldOut | None, progress: bool) -
         def _on_step(self) -> bool:
             if held is not None and self.num_timesteps >= self.next_at:
                 self.next_at += hp["eval_freq"]
-                evaluate_now(self.model, self.num_timesteps, held, run, self.logger)
+                evaluate_now(self.model, spec, self.num_timesteps, held, run, self.logger)
             return True
 
     class Throughput(BaseCallback):
@@ -191,9 +191,14 @@ def _callbacks(run: Path, spec: RunSpec, held: HeldOut | None, progress: bool) -
     return cbs
 
 
-def evaluate_now(model: Any, steps: int, held: HeldOut, run: Path, logger: Any = None) -> dict[str, float]:
-    """Score ``model`` on ``held``, append a row to evaluations.csv and log it to TensorBoard."""
-    actions, _ = model.predict(held.obs, deterministic=True)
+def evaluate_now(
+    model: Any, spec: RunSpec, steps: int, held: HeldOut, run: Path, logger: Any = None
+) -> dict[str, float]:
+    """Score ``model`` on ``held``, append a row to evaluations.csv and log it to TensorBoard.
+
+    The actions come from the exported numpy policy, prior included: what ships is what is scored.
+    """
+    actions = to_policy(model, spec).act(held.obs)
     row = {"timesteps": int(steps), **held.score(np.asarray(actions))}
     path = run / "evaluations.csv"
     new = not path.is_file()
@@ -256,7 +261,24 @@ def make_env(spec: RunSpec) -> Any:
 
     import mk3s_gym  # noqa: F401  (registers the ids)
 
-    return make_vec_env(spec.env, n_envs=spec.hyperparams["n_envs"], seed=spec.seed, env_kwargs=_env_kwargs(spec.env))
+    hp = spec.hyperparams
+    wrapper: Any = None
+    if hp["prior"] == "arc":
+        from mk3s_gym.agents.common import ArcPriorWrapper
+
+        wrapper = ArcPriorWrapper
+    return make_vec_env(
+        spec.env, n_envs=hp["n_envs"], seed=spec.seed, env_kwargs=_env_kwargs(spec.env), wrapper_class=wrapper,
+        wrapper_kwargs={"accel_fraction": hp["prior_accel_fraction"]} if wrapper else None,
+    )  # fmt: skip
+
+
+def to_policy(model: Any, spec: RunSpec, meta: dict[str, Any] | None = None) -> Any:
+    """The run's model as a numpy :class:`~mk3s_gym.policy.MlpPolicy` (with its prior)."""
+    from mk3s_gym.agents.common import export_policy
+
+    hp = spec.hyperparams
+    return export_policy(model, spec.env, K_MAX, meta, hp["prior"], hp["prior_accel_fraction"])
 
 
 def _training_seeds(spec: RunSpec, n: int, salt: int) -> list[int]:
@@ -271,6 +293,7 @@ def build_model(spec: RunSpec, env: Any, run: Path, log: Any) -> Any:
         ACTIVATION_FNS,
         ALGOS,
         AffineExtractor,
+        augment_observations,
         behaviour_clone,
         observation_stats,
         random_observations,
@@ -284,6 +307,8 @@ def build_model(spec: RunSpec, env: Any, run: Path, log: Any) -> Any:
     hp = spec.hyperparams
     th.manual_seed(spec.seed)
     data = None
+    if hp["pretrain_tasks"] and hp["prior"] != "none":
+        raise ConfigError("pretrain_tasks clones absolute actions; it cannot be combined with prior 'arc'")
     if hp["pretrain_tasks"] and spec.env == RANDOM_ENV:
         seeds = _training_seeds(spec, hp["pretrain_tasks"], 1)
         log(f"labelling {len(seeds)} training tasks with their analytical settings ({hp['pretrain_workers']} workers)")
@@ -293,6 +318,8 @@ def build_model(spec: RunSpec, env: Any, run: Path, log: Any) -> Any:
         obs = random_observations(_training_seeds(spec, hp["obs_stats_tasks"], 0), K_MAX)
     else:
         obs = observe(experiment_task(), K_MAX)[None]
+    if hp["prior"] == "arc":
+        obs = augment_observations(obs, K_MAX, hp["prior_accel_fraction"])
     shift, scale = observation_stats(obs)
     arch = list(hp["net_arch"])
     policy_kwargs: dict[str, Any] = {
@@ -302,7 +329,7 @@ def build_model(spec: RunSpec, env: Any, run: Path, log: Any) -> Any:
     }
     skip = {"n_envs", "total_timesteps", "net_arch", "activation", "eval_freq", "eval_tasks", "checkpoint_freq",
             "obs_stats_tasks", "pretrain_tasks", "pretrain_epochs", "pretrain_lr", "pretrain_workers",
-            "log_std_init", "action_noise_sigma"}  # fmt: skip
+            "log_std_init", "action_noise_sigma", "prior", "prior_accel_fraction"}  # fmt: skip
     kwargs = {k: v for k, v in hp.items() if k not in skip}
     if spec.algo == "ppo":
         policy_kwargs["net_arch"] = {"pi": arch, "vf": arch}
@@ -371,7 +398,7 @@ def train(
 
     Raises KeyboardInterrupt after saving an ``interrupted_<steps>_steps`` checkpoint.
     """
-    from mk3s_gym.agents.common import ALGOS, export_policy
+    from mk3s_gym.agents.common import ALGOS
 
     def log(msg: str) -> None:
         print(f"mk3s train: {msg}", file=sys.stderr, flush=True)
@@ -381,6 +408,7 @@ def train(
     # The nets are small and the env is the bottleneck: more torch threads only contend
     # with it (SAC ran at 18 env steps/s with the default threads beside another run).
     th.set_num_threads(1)
+    t_setup = time.perf_counter()
     run.mkdir(parents=True, exist_ok=True)
     env = make_env(spec)
     held = HeldOut(spec.env, spec.hyperparams["eval_tasks"], K_MAX) if spec.hyperparams["eval_freq"] else None
@@ -402,7 +430,9 @@ def train(
         _atomic_write(run / "config.yaml", spec.to_yaml().encode())
         model = build_model(spec, env, run, log)
         if held is not None:
-            evaluate_now(model, 0, held, run)
+            evaluate_now(model, spec, 0, held, run)
+    # Labelling, the normaliser and the held-out reference: part of the command's wall time.
+    state["setup_s"] = float(state.get("setup_s", 0.0)) + time.perf_counter() - t_setup
     remaining = spec.total_timesteps - model.num_timesteps
     cbs = _callbacks(run, spec, held, progress)
     t0, n0 = time.perf_counter(), model.num_timesteps
@@ -425,11 +455,11 @@ def train(
         _atomic_write(state_path, (json.dumps(state, indent=2) + "\n").encode())
         log(f"interrupted at {model.num_timesteps} steps; saved {path}; continue with --resume {run}")
         raise KeyboardInterrupt
-    final = evaluate_now(model, model.num_timesteps, held, run) if held is not None else {}
+    final = evaluate_now(model, spec, model.num_timesteps, held, run) if held is not None else {}
     model.save(run / "model.zip")
     meta = {"algo": spec.algo, "env": spec.env, "seed": spec.seed, "timesteps": int(model.num_timesteps),
             "wall_s": round(state["wall_s"], 1), "command": command}  # fmt: skip
-    export_policy(model, spec.env, K_MAX, meta).save(run / "policy.npz")
+    to_policy(model, spec, meta).save(run / "policy.npz")
     curve = training_curve(run)
     if curve is not None:
         _atomic_write(run / "training_curve.png", curve)
@@ -437,6 +467,7 @@ def train(
     summary = {
         "algo": spec.algo, "env": spec.env, "seed": spec.seed, "timesteps": int(model.num_timesteps),
         "wall_s": state["wall_s"], "env_steps_per_s": steps_total / state["wall_s"] if state["wall_s"] else None,
+        "setup_s": state["setup_s"], "total_wall_s": state["wall_s"] + state["setup_s"],
         "sessions": state["sessions"], "final_eval": final,
     }  # fmt: skip
     _atomic_write(state_path, (json.dumps(state, indent=2) + "\n").encode())

@@ -8,6 +8,7 @@ copies the deterministic actor of an SB3 model (PPO, SAC or TD3) into an
 
 from __future__ import annotations
 
+import functools
 import io
 import json
 import os
@@ -20,13 +21,96 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .analytic import Settings
-from .config import Task
-from .envs import ActionScaling, decode_action, observe
+from .arm import ArmParams, jacobian, jdot_qd
+from .config import Task, experiment_task
+from .envs import CORNER_FEATURES, CORNER_SCALES, TASK_SCALES, ActionScaling, _unlerp_log, decode_action, observe
 
 #: The policy shipped inside the package (trained on RandomPath-v0; see the README).
 SHIPPED_POLICY = Path(__file__).with_name("policies") / "randompath_v0.npz"
 ACTIVATIONS = ("tanh", "relu")
 SQUASHES = ("clip", "tanh")
+PRIORS = ("none", "arc")
+#: Arc points per corner at which the prior evaluates the joint demand (ends included).
+PRIOR_ARC_POINTS = 9
+_NF = len(CORNER_FEATURES)
+
+
+@functools.lru_cache(maxsize=1)
+def _default_arm() -> ArmParams:
+    """The chapter's arm (frozen), which every env task uses; read once."""
+    return experiment_task().arm
+
+
+def arc_speed_limit(obs: NDArray[Any], max_corners: int, accel_fraction: float, arm: ArmParams) -> NDArray[np.float64]:
+    """Per corner, the largest arc speed (m/s) keeping every joint within ``accel_fraction`` of its limit.
+
+    Computed from the observation alone (the physics of ERRATA §5, as in
+    :func:`mk3s_gym.pipeline.kinematic_corner_limits`, but cheap): on the arc of
+    radius r from the incoming to the outgoing direction, at speed v, the joints
+    need ``qdd = v^2 J^-1 (n(phi) / r - Jdot(q, J^-1 t(phi)) J^-1 t(phi))``, with
+    J taken at the corner waypoint (the arc is millimetres long).  The minimum over
+    ``PRIOR_ARC_POINTS`` points and the joints of ``sqrt(a_j / |c_j|)`` is within
+    ~1 % of the exact limit on RandomPath tasks (the exact one refines a 257-point
+    grid and takes ~25 ms).  Padding corners and straight ones get ``inf``.
+
+    Parameters
+    ----------
+    obs : ndarray, shape (14 K + 13,)
+    max_corners : int
+        K.
+    accel_fraction : float
+        Share of each joint limit the arc may use (a task's ``1 - accel_margin``).
+    arm : ArmParams
+
+    Returns
+    -------
+    ndarray, shape (K,)
+    """
+    o = np.asarray(obs, dtype=float)
+    blk = o[: _NF * max_corners].reshape(max_corners, _NF) * np.asarray(CORNER_SCALES)
+    a = o[_NF * max_corners + 1 : _NF * max_corners + 4] * np.asarray(TASK_SCALES[1:4]) * accel_fraction
+    out = np.full(max_corners, np.inf)
+    din = blk[:, 7:10]
+    dout = blk[:, 10:13]
+    e = dout - np.sum(dout * din, axis=1, keepdims=True) * din
+    ne = np.linalg.norm(e, axis=1)
+    live = np.flatnonzero((blk[:, 13] > 0.5) & (blk[:, 1] > 0) & (ne > 1e-9))
+    if live.size == 0:
+        return out
+    din, e, r, q = din[live], e[live] / ne[live, None], blk[live, 1], blk[live, 4:7]
+    turn = np.pi - blk[live, 0]
+    phi = np.linspace(0.0, 1.0, PRIOR_ARC_POINTS)[None, :, None] * turn[:, None, None]  # (n, P, 1)
+    t = np.cos(phi) * din[:, None] + np.sin(phi) * e[:, None]
+    nrm = -np.sin(phi) * din[:, None] + np.cos(phi) * e[:, None]
+    jinv = np.linalg.inv(jacobian(q, arm))  # (n, 3, 3)
+    qd = np.einsum("nij,npj->npi", jinv, t)  # per unit speed
+    qq = np.broadcast_to(q[:, None], qd.shape)
+    c = np.einsum("nij,npj->npi", jinv, nrm / r[:, None, None] - jdot_qd(qq, qd, arm))
+    demand = np.max(np.abs(c), axis=1)  # (n, 3)
+    out[live] = np.sqrt(np.min(a / np.maximum(demand, 1e-300), axis=1))
+    return out
+
+
+def prior_action(
+    obs: NDArray[Any],
+    max_corners: int,
+    accel_fraction: float,
+    velocity_margin: float,
+    scaling: ActionScaling = ActionScaling(),  # noqa: B008
+    arm: ArmParams | None = None,
+) -> NDArray[np.float64]:
+    """The ``"arc"`` prior: v_t at :func:`arc_speed_limit` (capped at v_plan) in action units; poles 0.
+
+    Shape (K + 3,).  A residual policy adds its output to this and clips to [-1, 1].
+    """
+    arm = arm or _default_arm()
+    vr = float(obs[_NF * max_corners]) * TASK_SCALES[0]
+    v_plan = vr * (1.0 - velocity_margin)
+    lo, hi = scaling.vt_fraction
+    f = np.clip(arc_speed_limit(obs, max_corners, accel_fraction, arm) / v_plan, lo, hi)
+    prior = np.zeros(max_corners + 3)
+    prior[:max_corners] = _unlerp_log(f, lo, hi)
+    return prior
 
 
 @dataclass(frozen=True)
@@ -49,6 +133,12 @@ class MlpPolicy:
         Layer i maps ``weights[i].shape[1]`` inputs to ``weights[i].shape[0]`` outputs.
     activation : {"tanh", "relu"}
     squash : {"clip", "tanh"}
+    prior : {"none", "arc"}
+        "arc": a residual policy.  The network sees the observation followed by the
+        prior's K v_t entries (:func:`prior_action`) and its output is added to
+        the prior, then clipped to [-1, 1].
+    prior_accel_fraction, prior_velocity_margin : float
+        The prior's share of the joint limits and v_r margin (RandomPath's 0.8 and 0.01).
     meta : dict
         How it was trained (algorithm, steps, command, wall time); JSON-serialisable.
     """
@@ -61,6 +151,9 @@ class MlpPolicy:
     biases: tuple[NDArray[np.float64], ...]
     activation: str = "tanh"
     squash: str = "clip"
+    prior: str = "none"
+    prior_accel_fraction: float = 0.8
+    prior_velocity_margin: float = 0.01
     meta: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -68,7 +161,9 @@ class MlpPolicy:
             raise ValueError(f"activation = {self.activation!r}; valid: {ACTIVATIONS}")
         if self.squash not in SQUASHES:
             raise ValueError(f"squash = {self.squash!r}; valid: {SQUASHES}")
-        n_obs = 14 * self.max_corners + 13
+        if self.prior not in PRIORS:
+            raise ValueError(f"prior = {self.prior!r}; valid: {PRIORS}")
+        n_obs = 14 * self.max_corners + 13 + (self.max_corners if self.prior == "arc" else 0)
         if self.weights[0].shape[1] != n_obs or self.weights[-1].shape[0] != self.max_corners + 3:
             raise ValueError(
                 f"layer shapes {[w.shape for w in self.weights]} do not map {n_obs} observations "
@@ -79,16 +174,43 @@ class MlpPolicy:
     def n_parameters(self) -> int:
         return int(sum(w.size + b.size for w, b in zip(self.weights, self.biases)))
 
+    def prior_of(self, obs: NDArray[Any]) -> NDArray[np.float64]:
+        """The prior actions, shape (n, K + 3), of observations (n, 14 K + 13); zeros for ``prior="none"``."""
+        o = np.atleast_2d(np.asarray(obs, dtype=np.float64))
+        if self.prior == "none":
+            return np.zeros((o.shape[0], self.max_corners + 3))
+        return np.stack([
+            prior_action(row, self.max_corners, self.prior_accel_fraction, self.prior_velocity_margin) for row in o
+        ])  # fmt: skip
+
+    def network_input(self, obs: NDArray[Any], prior: NDArray[Any] | None = None) -> NDArray[np.float64]:
+        """What the network sees: the observation, then (residual policies) the prior's v_t entries."""
+        o = np.asarray(obs, dtype=np.float64)
+        if self.prior == "none":
+            return o
+        pr = self.prior_of(o) if prior is None else np.atleast_2d(prior)
+        x = np.concatenate([np.atleast_2d(o), pr[:, : self.max_corners]], axis=1)
+        return x if o.ndim == 2 else x[0]
+
     def act(self, obs: NDArray[Any]) -> NDArray[np.float32]:
         """Actions in [-1, 1], shape (..., K + 3) float32, for observations of shape (..., 14 K + 13)."""
-        x = (np.asarray(obs, dtype=np.float64) - self.obs_shift) / self.obs_scale
+        o = np.asarray(obs, dtype=np.float64)
+        prior = self.prior_of(o)
+        raw = self.network_output(self.network_input(o, prior))
+        if self.prior == "none":
+            return raw.astype(np.float32)
+        out = np.clip(np.atleast_2d(raw) + prior, -1.0, 1.0)
+        return (out if o.ndim == 2 else out[0]).astype(np.float32)
+
+    def network_output(self, x: NDArray[Any]) -> NDArray[np.float64]:
+        """The network's squashed output (in [-1, 1]) for its input x (normalised here)."""
+        x = (np.asarray(x, dtype=np.float64) - self.obs_shift) / self.obs_scale
         last = len(self.weights) - 1
         for i, (w, b) in enumerate(zip(self.weights, self.biases)):
             x = x @ w.T + b
             if i < last:
                 x = np.tanh(x) if self.activation == "tanh" else np.maximum(x, 0.0)
-        x = np.tanh(x) if self.squash == "tanh" else np.clip(x, -1.0, 1.0)
-        return x.astype(np.float32)
+        return np.tanh(x) if self.squash == "tanh" else np.clip(x, -1.0, 1.0)
 
     def settings(self, task: Task, scaling: ActionScaling = ActionScaling()) -> Settings:  # noqa: B008
         """The policy's settings for ``task`` (v_t in m/s, poles in 1/s)."""
@@ -104,6 +226,8 @@ class MlpPolicy:
         header = {
             "format": "mk3s-policy-1", "env_id": self.env_id, "max_corners": self.max_corners,
             "layers": len(self.weights), "activation": self.activation, "squash": self.squash, "meta": self.meta,
+            "prior": self.prior, "prior_accel_fraction": self.prior_accel_fraction,
+            "prior_velocity_margin": self.prior_velocity_margin,
         }  # fmt: skip
         arrays["header"] = np.frombuffer(json.dumps(header, sort_keys=True).encode(), dtype=np.uint8)
         buf = io.BytesIO()
@@ -149,6 +273,9 @@ def load_policy(path: str | Path | None = None) -> MlpPolicy:
                 biases=tuple(np.asarray(z[f"b{i}"], dtype=float) for i in range(n)),
                 activation=str(header["activation"]),
                 squash=str(header["squash"]),
+                prior=str(header.get("prior", "none")),
+                prior_accel_fraction=float(header.get("prior_accel_fraction", 0.8)),
+                prior_velocity_margin=float(header.get("prior_velocity_margin", 0.01)),
                 meta=dict(header.get("meta", {})),
             )
     except (OSError, KeyError, ValueError, json.JSONDecodeError) as exc:
