@@ -170,7 +170,9 @@ def load_sb3_policy(path: str | Path) -> MlpPolicy:
             continue
         n = int(np.prod(model.action_space.shape or (3,))) - 3
         env_id, prior, frac = "mk3s_gym/RandomPath-v0", "none", 0.8
-        cfg = path.parent / "config.yaml"
+        # the run's config: beside model.zip / best_model.zip, or one up from checkpoints/
+        cfg = next((c for c in (path.parent / "config.yaml", path.parent.parent / "config.yaml") if c.is_file()),
+                   path.parent / "config.yaml")  # fmt: skip
         if cfg.is_file():
             import yaml
 

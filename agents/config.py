@@ -51,6 +51,9 @@ _DEFAULTS: dict[str, dict[str, Any]] = {
         "vf_coef": 0.5,
         "max_grad_norm": 0.5,
         "log_std_init": -1.0,
+        # Initial log std of the three pole entries (the v_t entries use log_std_init): the
+        # reward falls off a cliff just above the best v_t, but the poles need a wide search.
+        "pole_log_std_init": -1.0,
     },
     "sac": {
         **_COMMON,
@@ -117,7 +120,7 @@ def _check(key: str, value: Any, default: Any, where: str) -> Any:
             raise ConfigError(f"{where}.{key} = {value!r} must be finite")
         if key == "prior_accel_fraction" and not 0 < value <= 1:
             raise ConfigError(f"{where}.{key} = {value} must be in (0, 1]")
-        if key not in ("log_std_init",) and value < 0:
+        if key not in ("log_std_init", "pole_log_std_init") and value < 0:
             raise ConfigError(f"{where}.{key} = {value} must be >= 0")
         return float(value)
     if isinstance(default, list):

@@ -4,6 +4,8 @@ A run directory ``runs/NAME`` gets:
 
 * ``config.yaml``: the resolved hyperparameters, env id, algorithm, seed and step count;
 * ``model.zip`` (SB3) and ``policy.npz`` (the numpy actor that ``mk3s tune --method policy`` loads);
+* ``best_policy.npz`` / ``best_model.zip`` / ``best.json``: the periodic evaluation with the highest
+  held-out mean reward;
 * ``checkpoints/``: every ``checkpoint_freq`` steps, and on Ctrl-C (``interrupted_*``);
 * ``evaluations.csv`` and ``training_curve.png``: the periodic held-out evaluation;
 * ``tb/``: TensorBoard logs; ``summary.json``: wall time and throughput (env steps/s).
@@ -198,8 +200,18 @@ def evaluate_now(
 
     The actions come from the exported numpy policy, prior included: what ships is what is scored.
     """
-    actions = to_policy(model, spec).act(held.obs)
-    row = {"timesteps": int(steps), **held.score(np.asarray(actions))}
+    policy = to_policy(model, spec)
+    row = {"timesteps": int(steps), **held.score(np.asarray(policy.act(held.obs)))}
+    # Keep the best evaluation's policy (validation tasks, disjoint from the test tasks):
+    # PPO's mean drifts back from the constraints as it keeps exploring near them.
+    best_path = run / "best.json"
+    best = json.loads(best_path.read_text()) if best_path.is_file() else None
+    if best is None or row["mean_reward"] > best["mean_reward"]:
+        meta = {"algo": spec.algo, "env": spec.env, "seed": spec.seed, "timesteps": int(steps),
+                "selected": "best held-out mean reward"}  # fmt: skip
+        to_policy(model, spec, meta).save(run / "best_policy.npz")
+        model.save(run / "best_model.zip")
+        _atomic_write(best_path, (json.dumps(row, indent=2) + "\n").encode())
     path = run / "evaluations.csv"
     new = not path.is_file()
     with open(path, "a", newline="") as f:
@@ -329,7 +341,7 @@ def build_model(spec: RunSpec, env: Any, run: Path, log: Any) -> Any:
     }
     skip = {"n_envs", "total_timesteps", "net_arch", "activation", "eval_freq", "eval_tasks", "checkpoint_freq",
             "obs_stats_tasks", "pretrain_tasks", "pretrain_epochs", "pretrain_lr", "pretrain_workers",
-            "log_std_init", "action_noise_sigma", "prior", "prior_accel_fraction"}  # fmt: skip
+            "log_std_init", "action_noise_sigma", "prior", "prior_accel_fraction", "pole_log_std_init"}  # fmt: skip
     kwargs = {k: v for k, v in hp.items() if k not in skip}
     if spec.algo == "ppo":
         policy_kwargs["net_arch"] = {"pi": arch, "vf": arch}
@@ -345,6 +357,9 @@ def build_model(spec: RunSpec, env: Any, run: Path, log: Any) -> Any:
         "MlpPolicy", env, seed=spec.seed, device="cpu", verbose=0, tensorboard_log=str(run / "tb"),
         policy_kwargs=policy_kwargs, **kwargs,
     )  # fmt: skip
+    if spec.algo == "ppo":
+        with th.no_grad():
+            model.policy.log_std[-3:] = hp["pole_log_std_init"]  # type: ignore[index]
     if data is not None:
         losses = behaviour_clone(model, data.obs, data.actions, hp["pretrain_epochs"], hp["pretrain_lr"], 64, spec.seed)
         log(f"behaviour cloning: {hp['pretrain_epochs']} epochs, final loss {losses[-1]:.5f}")
@@ -469,6 +484,7 @@ def train(
         "wall_s": state["wall_s"], "env_steps_per_s": steps_total / state["wall_s"] if state["wall_s"] else None,
         "setup_s": state["setup_s"], "total_wall_s": state["wall_s"] + state["setup_s"],
         "sessions": state["sessions"], "final_eval": final,
+        "best_eval": json.loads((run / "best.json").read_text()) if (run / "best.json").is_file() else None,
     }  # fmt: skip
     _atomic_write(state_path, (json.dumps(state, indent=2) + "\n").encode())
     _atomic_write(run / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())

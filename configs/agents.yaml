@@ -37,6 +37,11 @@ mk3s_gym/ChapterPath-v0:
 
 mk3s_gym/RandomPath-v0:
   ppo:
+    # The shipped policy (mk3s_gym/policies/randompath_v0.npz is this run's best_policy.npz).
+    # A residual policy on the arc-speed prior: the prior puts each corner at its kinematic
+    # arc limit, the network learns the poles and a per-corner correction of v_t.  The v_t
+    # entries explore with a std of 0.011 (about 2.5 % of v_t: the reward falls off a cliff
+    # just above the best v_t), the poles with 0.135 (about 60 %).
     n_envs: 2
     total_timesteps: 100000
     net_arch: [64, 64]
@@ -44,12 +49,12 @@ mk3s_gym/RandomPath-v0:
     n_steps: 512
     batch_size: 128
     n_epochs: 10
-    log_std_init: -2.5
+    log_std_init: -4.5
+    pole_log_std_init: -2.0
     eval_freq: 5000
-    eval_tasks: 50
+    eval_tasks: 200
     checkpoint_freq: 10000
-    pretrain_tasks: 6000
-    pretrain_epochs: 60
+    prior: arc
   sac:
     total_timesteps: 50000
     net_arch: [128, 128]

@@ -275,14 +275,16 @@ def build_parser() -> argparse.ArgumentParser:
         "tune",
         help="choose the corner velocities and compensator poles of a task (default: the chapter's path)",
         description="Tune the corner tangential velocities v_t (m/s) and the compensator poles (1/s) of a task "
-        "file, or of the chapter's path when none is given. 'analytic' derives them (docs/analytic.md); 'search' "
+        "file, or of the chapter's path when none is given. 'policy' (the default) runs the policy shipped in the "
+        "package (PPO on RandomPath-v0; well under 1 ms); 'analytic' derives them (docs/analytic.md); 'search' "
         "maximises the env's reward by differential evolution from the analytical start. Writes settings.json, "
         "taught_data.csv (t, u1, u2, u3: s, rad) and the outputs of 'mk3s simulate', and prints the tuned "
         "settings against the task's hand-picked ones (the chapter's 0.02 m/s and -60, -60, -200 by default).",
     )
     t.add_argument("task", nargs="?", default=None, metavar="TASK.yaml", help="task file (default: the chapter's)")
-    t.add_argument("--method", choices=("analytic", "search", "policy"), default="analytic",
-                   help="default: %(default)s")  # fmt: skip
+    t.add_argument("--method", choices=("policy", "analytic", "search"), default="policy",
+                   help="default: %(default)s (the shipped policy: it meets the issue-4 targets on 200 held-out "
+                        "RandomPath tasks)")  # fmt: skip
     t.add_argument("--model", default=None, metavar="PATH",
                    help="policy: a policy.npz or model.zip of 'mk3s train' (default: the shipped policy)")  # fmt: skip
     t.add_argument("--out", default="out/tune", metavar="DIR", help="output directory (default: %(default)s)")

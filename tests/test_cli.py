@@ -110,7 +110,7 @@ def test_console_script_help() -> None:
 @pytest.fixture(scope="module")
 def tuned(tmp_path_factory):
     out = {}
-    for method, extra in (("analytic", []), ("search", ["--generations", "2", "--popsize", "2"])):
+    for method, extra in (("analytic", []), ("search", ["--generations", "2", "--popsize", "2"]), ("policy", [])):
         d = tmp_path_factory.mktemp(method)
         assert main(["tune", "--method", method, "--out", str(d), *extra]) == 0
         out[method] = d
@@ -149,9 +149,10 @@ def test_tune_writes_settings_taught_data_and_the_simulate_outputs(tuned) -> Non
 
 
 def test_tune_prints_the_comparison_with_the_hand_picked_settings(tmp_path, capsys) -> None:
-    assert main(["tune", "--out", str(tmp_path)]) == 0
+    assert main(["tune", "--out", str(tmp_path)]) == 0  # the default method is the shipped policy
     out = capsys.readouterr().out
-    assert "hand-picked" in out and "analytic" in out and "0.02000 0.02000" in out
+    assert "hand-picked" in out and "policy" in out and "0.02000 0.02000" in out
+    assert json.loads((tmp_path / "settings.json").read_text())["method"] == "policy"
 
 
 @pytest.mark.parametrize(

@@ -104,10 +104,10 @@ def test_wrong_layer_shapes_and_bad_files_are_rejected(tmp_path) -> None:
 
 def test_residual_export_equals_the_wrapped_sb3_model(tmp_path) -> None:
     """ArcPriorWrapper (training) and MlpPolicy(prior='arc') (inference) give the same env action."""
+    from mk3s_gym.agents.common import AffineExtractor, ArcPriorWrapper, augment_observations, export_policy
     from stable_baselines3 import PPO
 
     import mk3s_gym  # noqa: F401
-    from mk3s_gym.agents.common import AffineExtractor, ArcPriorWrapper, augment_observations, export_policy
     from mk3s_gym.envs import Mk3sEnv
 
     env = ArcPriorWrapper(Mk3sEnv(random_tasks=True), 0.8)

@@ -27,7 +27,7 @@ import mk3s_gym  # noqa: E402,F401  (registers the env ids)
 from mk3s_gym import cli  # noqa: E402
 from mk3s_gym.config import ConfigError, experiment_task  # noqa: E402
 from mk3s_gym.envs import observe  # noqa: E402
-from mk3s_gym.policy import SHIPPED_POLICY, load_policy  # noqa: E402
+from mk3s_gym.policy import load_policy  # noqa: E402
 from mk3s_gym.tasks import random_task  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -467,7 +467,6 @@ def test_tune_with_a_missing_model_exits_2(tmp_path, capsys) -> None:
     assert not out.exists()
 
 
-@pytest.mark.skipif(not SHIPPED_POLICY.is_file(), reason="the shipped policy is not trained yet")
 def test_tune_with_the_shipped_policy(tmp_path) -> None:
     out = tmp_path / "tune"
     assert cli.main(["tune", "--method", "policy", "--out", str(out)]) == 0
@@ -475,3 +474,33 @@ def test_tune_with_the_shipped_policy(tmp_path) -> None:
     assert doc["method"] == "policy" and "shipped policy" in doc["note"]
     want = load_policy().settings(experiment_task()).to_dict()
     assert doc["poles"] == pytest.approx(want["poles"], rel=1e-9)
+
+
+def test_shipped_policy_is_a_small_randompath_policy_that_keeps_the_chapter_constraints() -> None:
+    from mk3s_gym.envs import execute
+
+    pol = load_policy()
+    assert pol.env_id == RANDOM and pol.meta["algo"] == "ppo" and pol.n_parameters < 20_000
+    out = execute(experiment_task(), pol.settings(experiment_task()))
+    t = out.terms
+    assert t.saturation == 0 and t.overspeed == 0 and t.tube == 0 and t.unplannable == 0, t
+
+
+def test_best_policy_is_the_best_evaluation(trained) -> None:
+    run, rc = trained("ppo")
+    assert rc == 0
+    with open(run / "evaluations.csv") as f:
+        rows = list(csv.DictReader(f))
+    best = json.loads((run / "best.json").read_text())
+    assert best["mean_reward"] == pytest.approx(max(float(r["mean_reward"]) for r in rows))
+    assert load_policy(run / "best_policy.npz").meta["timesteps"] == best["timesteps"]
+
+
+def test_pole_log_std_init_sets_the_pole_entries_only(tmp_path) -> None:
+    cfg = write_yaml(tmp_path / "a.yaml", {CHAPTER: {"ppo": {"log_std_init": -4.0, "pole_log_std_init": -1.5,
+                                                             "net_arch": [8], "eval_freq": 0}}})  # fmt: skip
+    spec = tr.RunSpec("ppo", CHAPTER, 0, 64, resolve(load_agents(cfg), CHAPTER, "ppo"))
+    model = tr.build_model(spec, tr.make_env(spec), tmp_path, lambda m: None)
+    ls = model.policy.log_std.detach().numpy()
+    np.testing.assert_allclose(ls[:-3], -4.0)
+    np.testing.assert_allclose(ls[-3:], -1.5)
