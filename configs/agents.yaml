@@ -16,6 +16,7 @@ mk3s_gym/ChapterPath-v0:
     batch_size: 64
     n_epochs: 10
     log_std_init: -3.5
+    pole_log_std_init: -3.5
     eval_freq: 1000
     checkpoint_freq: 5000
   sac:
