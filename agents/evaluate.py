@@ -1043,6 +1043,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+class _PlainBar:
+    """The two methods of tqdm that ``run`` uses, drawn as a plain text bar on stderr."""
+
+    def __init__(self, total: int, desc: str) -> None:
+        self.total, self.desc, self.n = total, desc, 0
+
+    def update(self, k: int) -> None:
+        self.n += k
+        w = 30 * self.n // max(self.total, 1)
+        sys.stderr.write(f"\r{self.desc}: [{'#' * w}{'.' * (30 - w)}] {self.n}/{self.total} tasks")
+        sys.stderr.flush()
+
+    def close(self) -> None:
+        sys.stderr.write("\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The parser of ``mk3s evaluate`` (one-line usage errors, exit code 2)."""
     p = _Parser(
@@ -1069,10 +1085,13 @@ def run(args: argparse.Namespace) -> int:
         )
         if args.env not in ENV_IDS:
             raise ValueError(f"env id {args.env!r} is not one of {', '.join(ENV_IDS)}")
-        from tqdm import tqdm
-
         n = 1 if args.env == CHAPTER_ENV else args.episodes
-        bar = tqdm(total=n, desc=prog, unit="task", file=sys.stderr, dynamic_ncols=True)
+        try:
+            from tqdm import tqdm
+        except ImportError:  # the core install (no rl extra) has no tqdm: a plain bar instead
+            bar: Any = _PlainBar(n, prog)
+        else:
+            bar = tqdm(total=n, desc=prog, unit="task", file=sys.stderr, dynamic_ncols=True)
         t0 = time.perf_counter()
         try:
             report = evaluate(
