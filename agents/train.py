@@ -22,8 +22,10 @@ import json
 import math
 import os
 import re
+import signal
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -450,14 +452,34 @@ def train(
     state["setup_s"] = float(state.get("setup_s", 0.0)) + time.perf_counter() - t_setup
     remaining = spec.total_timesteps - model.num_timesteps
     cbs = _callbacks(run, spec, held, progress)
+    # Ctrl-C sets a flag that a callback turns into a clean stop after the current env step.
+    # A KeyboardInterrupt raised wherever the signal lands can come out of numba's dispatcher
+    # as a SystemError, and would leave no checkpoint.  A second Ctrl-C aborts at once.
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    stop = {"requested": False}
+
+    def on_sigint(signum: int, frame: Any) -> None:
+        if stop["requested"]:
+            raise KeyboardInterrupt
+        stop["requested"] = True
+        log("Ctrl-C: stopping after this step to save a checkpoint (Ctrl-C again aborts without one)")
+
+    class StopOnRequest(BaseCallback):
+        def _on_step(self) -> bool:
+            return not stop["requested"]
+
+    in_main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, on_sigint) if in_main else None
     t0, n0 = time.perf_counter(), model.num_timesteps
-    interrupted = False
     try:
         if remaining > 0:
-            model.learn(remaining, callback=cbs, reset_num_timesteps=not resume, tb_log_name="run",
-                        progress_bar=False)  # fmt: skip
-    except KeyboardInterrupt:
-        interrupted = True
+            model.learn(remaining, callback=[*cbs, StopOnRequest()], reset_num_timesteps=not resume,
+                        tb_log_name="run", progress_bar=False)  # fmt: skip
+    finally:
+        if in_main and previous is not None:
+            signal.signal(signal.SIGINT, previous)
+    interrupted = stop["requested"]
     wall = time.perf_counter() - t0
     done = model.num_timesteps - n0
     state["wall_s"] = float(state["wall_s"]) + wall

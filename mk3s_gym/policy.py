@@ -50,8 +50,9 @@ def arc_speed_limit(obs: NDArray[Any], max_corners: int, accel_fraction: float, 
     need ``qdd = v^2 J^-1 (n(phi) / r - Jdot(q, J^-1 t(phi)) J^-1 t(phi))``, with
     J taken at the corner waypoint (the arc is millimetres long).  The minimum over
     ``PRIOR_ARC_POINTS`` points and the joints of ``sqrt(a_j / |c_j|)`` is within
-    ~1 % of the exact limit on RandomPath tasks (the exact one refines a 257-point
-    grid and takes ~25 ms).  Padding corners and straight ones get ``inf``.
+    1 % of the exact limit on 98 % of RandomPath corners (-1.6 % to +3.3 % on all
+    1402 corners of 400 tasks; the exact one refines a 257-point grid and takes ~25 ms).
+    Padding corners and straight ones get ``inf``.
 
     Parameters
     ----------

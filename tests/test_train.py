@@ -390,7 +390,9 @@ def test_sac_run_killed_with_sigint_resumes_with_its_replay_buffer(tmp_path, mon
 
     monkeypatch.setattr(sac, "load_replay_buffer", spy)
     assert tr.main(["--resume", str(run), "--no-progress"]) == 0
-    assert loaded == [(str(buffer), n)]
+    # Ctrl-C stops through a callback: SB3 counts the step on which the callback says stop but
+    # does not store its transition, so the buffer holds one fewer (the run loses one sample).
+    assert loaded == [(str(buffer), n - 1)]
     model = sac.load(run / "model.zip", device="cpu")
     assert model.num_timesteps == total
     check_sessions(run, total, n)
