@@ -78,7 +78,10 @@ class ArcPriorWrapper(gym.Wrapper):  # type: ignore[type-arg]
     def step(self, action: NDArray[Any]) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
         full = np.clip(np.asarray(action, dtype=np.float64) + self._prior, -1.0, 1.0).astype(np.float32)
         obs, reward, terminated, truncated, info = self.env.step(full)
-        return self._augment(obs), float(reward), terminated, truncated, info
+        # Mk3sEnv's step returns the same task's observation as its reset, so the prior is
+        # unchanged: reuse it rather than recompute it on every step.
+        out = np.concatenate([obs, self._prior[: self.k]]).astype(np.float32)
+        return out, float(reward), terminated, truncated, info
 
 
 def augment_observations(obs: NDArray[Any], max_corners: int, accel_fraction: float) -> NDArray[np.float32]:

@@ -43,6 +43,7 @@ import numpy as np
 import mk3s_gym
 from mk3s_gym import ENV_IDS
 from mk3s_gym.analytic import Settings, analytic_settings
+from mk3s_gym.cli import _int_at_least
 from mk3s_gym.compensator import Poles
 from mk3s_gym.config import Task, experiment_task
 from mk3s_gym.envs import Outcome, RewardParams, execute, reward_scales
@@ -956,19 +957,6 @@ def write_report(report: Report, out_dir: str | Path) -> list[Path]:
 # --------------------------------------------------------------------------------------
 # Command line
 # --------------------------------------------------------------------------------------
-
-
-def _int_at_least(lo: int) -> Callable[[str], int]:
-    def parse(text: str) -> int:
-        try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-        if v < lo:
-            raise argparse.ArgumentTypeError(f"{v} must be an integer >= {lo}")
-        return v
-
-    return parse
 
 
 class _Parser(argparse.ArgumentParser):

@@ -20,11 +20,9 @@ import csv
 import io
 import json
 import math
-import os
 import re
 import signal
 import sys
-import tempfile
 import threading
 import time
 from collections.abc import Sequence
@@ -37,6 +35,7 @@ import yaml
 
 from mk3s_gym import ENV_IDS
 from mk3s_gym.config import ConfigError
+from mk3s_gym.io import atomic_write_bytes
 from mk3s_gym.tasks import K_MAX, TRAIN_TASK_SEEDS, VALIDATION_TASK_SEED
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "agents.yaml"
@@ -53,18 +52,6 @@ def _packaged_config() -> Path:
     from importlib.resources import files
 
     return Path(str(files("mk3s_gym.configs") / "agents.yaml"))
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 @dataclass(frozen=True)
@@ -213,7 +200,7 @@ def evaluate_now(
                 "selected": "best held-out mean reward"}  # fmt: skip
         to_policy(model, spec, meta).save(run / "best_policy.npz")
         model.save(run / "best_model.zip")
-        _atomic_write(best_path, (json.dumps(row, indent=2) + "\n").encode())
+        atomic_write_bytes(best_path, (json.dumps(row, indent=2) + "\n").encode())
     path = run / "evaluations.csv"
     new = not path.is_file()
     with open(path, "a", newline="") as f:
@@ -444,7 +431,7 @@ def train(
         if spec.algo != "ppo" and rb.is_file():
             model.load_replay_buffer(rb)
     else:
-        _atomic_write(run / "config.yaml", spec.to_yaml().encode())
+        atomic_write_bytes(run / "config.yaml", spec.to_yaml().encode())
         model = build_model(spec, env, run, log)
         if held is not None:
             evaluate_now(model, spec, 0, held, run)
@@ -489,7 +476,7 @@ def train(
         model.save(path)
         if spec.algo != "ppo":
             model.save_replay_buffer(_replay_buffer_of(path))
-        _atomic_write(state_path, (json.dumps(state, indent=2) + "\n").encode())
+        atomic_write_bytes(state_path, (json.dumps(state, indent=2) + "\n").encode())
         log(f"interrupted at {model.num_timesteps} steps; saved {path}; continue with --resume {run}")
         raise KeyboardInterrupt
     final = evaluate_now(model, spec, model.num_timesteps, held, run) if held is not None else {}
@@ -499,7 +486,7 @@ def train(
     to_policy(model, spec, meta).save(run / "policy.npz")
     curve = training_curve(run)
     if curve is not None:
-        _atomic_write(run / "training_curve.png", curve)
+        atomic_write_bytes(run / "training_curve.png", curve)
     steps_total = sum(s["steps"] for s in state["sessions"])
     summary = {
         "algo": spec.algo, "env": spec.env, "seed": spec.seed, "timesteps": int(model.num_timesteps),
@@ -508,8 +495,8 @@ def train(
         "sessions": state["sessions"], "final_eval": final,
         "best_eval": json.loads((run / "best.json").read_text()) if (run / "best.json").is_file() else None,
     }  # fmt: skip
-    _atomic_write(state_path, (json.dumps(state, indent=2) + "\n").encode())
-    _atomic_write(run / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
+    atomic_write_bytes(state_path, (json.dumps(state, indent=2) + "\n").encode())
+    atomic_write_bytes(run / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
     return summary
 
 

@@ -11,8 +11,6 @@ from __future__ import annotations
 import functools
 import io
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,6 +22,7 @@ from .analytic import Settings
 from .arm import ArmParams, jacobian, jdot_qd
 from .config import Task, experiment_task
 from .envs import CORNER_FEATURES, CORNER_SCALES, TASK_SCALES, ActionScaling, _unlerp_log, decode_action, observe
+from .io import atomic_write_bytes
 
 #: The policy shipped inside the package (trained on RandomPath-v0; see the README).
 SHIPPED_POLICY = Path(__file__).with_name("policies") / "randompath_v0.npz"
@@ -220,7 +219,6 @@ class MlpPolicy:
     def save(self, path: str | Path) -> Path:
         """Write the policy as ``.npz``, whole or not at all (temporary file, then rename)."""
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         arrays: dict[str, Any] = {"obs_shift": self.obs_shift, "obs_scale": self.obs_scale}
         for i, (w, b) in enumerate(zip(self.weights, self.biases)):
             arrays[f"w{i}"], arrays[f"b{i}"] = w, b
@@ -233,14 +231,7 @@ class MlpPolicy:
         arrays["header"] = np.frombuffer(json.dumps(header, sort_keys=True).encode(), dtype=np.uint8)
         buf = io.BytesIO()
         np.savez(buf, **arrays)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                f.write(buf.getvalue())
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        atomic_write_bytes(path, buf.getvalue())
         return path
 
 
