@@ -45,8 +45,8 @@ from mk3s_gym import ENV_IDS
 from mk3s_gym.analytic import Settings, analytic_settings
 from mk3s_gym.cli import _int_at_least
 from mk3s_gym.compensator import Poles
-from mk3s_gym.config import Task, experiment_task
-from mk3s_gym.envs import Outcome, RewardParams, execute, reward_scales
+from mk3s_gym.config import Task
+from mk3s_gym.envs import Outcome, RewardParams, chapter_task_v0, execute, reward_scales
 from mk3s_gym.io import atomic_write_bytes
 from mk3s_gym.planner import path_geometry
 from mk3s_gym.policy import SHIPPED_POLICY, MlpPolicy, load_policy
@@ -538,7 +538,7 @@ def held_out_tasks(env_id: str, episodes: int) -> list[tuple[str, int | None]]:
 
 def task_of(seed: int | None) -> Task:
     """The held-out task: ``random_task(seed)``, or the chapter's for None."""
-    return experiment_task() if seed is None else random_task(seed)
+    return chapter_task_v0() if seed is None else random_task(seed)
 
 
 @dataclass(frozen=True)

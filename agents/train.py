@@ -100,8 +100,7 @@ class HeldOut:
 
     def __init__(self, env_id: str, n_tasks: int, max_corners: int) -> None:
         from mk3s_gym.analytic import analytic_settings
-        from mk3s_gym.config import experiment_task
-        from mk3s_gym.envs import execute, observe, reward_scales
+        from mk3s_gym.envs import chapter_task_v0, execute, observe, reward_scales
         from mk3s_gym.planner import path_geometry
         from mk3s_gym.tasks import random_task
 
@@ -109,7 +108,7 @@ class HeldOut:
             self.seeds: list[int | None] = [VALIDATION_TASK_SEED + i for i in range(n_tasks)]
             self.tasks = [random_task(s) for s in self.seeds if s is not None]
         else:
-            self.seeds, self.tasks = [None], [experiment_task()]
+            self.seeds, self.tasks = [None], [chapter_task_v0()]
         self.geometry = [path_geometry(t.planner_input()) for t in self.tasks]
         self.scales = [reward_scales(t, geometry=g) for t, g in zip(self.tasks, self.geometry)]
         self.obs = np.stack([observe(t, max_corners) for t in self.tasks])

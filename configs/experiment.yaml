@@ -23,5 +23,5 @@ tolerance_margin: 0.2
 conventional_velocity: 0.05
 # Fractions of the joint acceleration limit and of v_r the planner leaves free for the
 # compensated servo's transient (T(s) overshoots, ERRATA §2; held taught data adds ripple).
-accel_margin: 0.1
+accel_margin: auto               # or a fixed fraction in [0, 1)
 velocity_margin: 0.01

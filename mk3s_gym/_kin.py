@@ -263,8 +263,9 @@ def sample_pieces(
     untouched): the env's hot path needs no more.
 
     ``kind[i]``: 0 via piece (intervals ``voff[i]:voff[i+1]`` of vstart/vq/vqd/vqdd,
-    starts relative to ``t0[i]``), 1 line, 2 arc; ``cart[i]`` = start(3), direction(3),
-    center(3), e1(3), e2(3), radius, speed.  Times at or past ``duration`` hold the end
+    starts relative to ``t0[i]``), 1 line, 2 arc, 3 profiled line (intervals as for
+    kind 0, with vq rows holding arc length, speed and path acceleration);
+    ``cart[i]`` = start(3), direction(3), center(3), e1(3), e2(3), radius, speed.  Times at or past ``duration`` hold the end
     at rest.  Returns the first unreachable sample index or -1.
     """
     n = t.shape[0]
@@ -312,7 +313,18 @@ def sample_pieces(
                     pd[k, c] = J[c, 0] * qd[k, 0] + J[c, 1] * qd[k, 1] + J[c, 2] * qd[k, 2]
             continue
         v = cart[i, 16]
-        if kind[i] == 2:
+        if kind[i] == 3:
+            lo, hi = voff[i], voff[i + 1]
+            r = lo + np.searchsorted(vstart[lo:hi], tau, side="right") - 1
+            r = min(max(r, lo), hi - 1)
+            dt = tau - vstart[r]
+            sd = vq[r, 1] + vq[r, 2] * dt
+            sp = vq[r, 0] + vq[r, 1] * dt + 0.5 * vq[r, 2] * dt * dt
+            for c in range(3):
+                p[k, c] = cart[i, c] + sp * cart[i, 3 + c]
+                w[c] = sd * cart[i, 3 + c]
+                pdd[c] = vq[r, 2] * cart[i, 3 + c]
+        elif kind[i] == 2:
             radius = cart[i, 15]
             phi = v * tau / radius
             cs, sn = math.cos(phi), math.sin(phi)

@@ -16,6 +16,7 @@ with a one-line message.
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 from collections.abc import Mapping
@@ -30,7 +31,8 @@ from numpy.typing import NDArray
 
 from .arm import ArmParams
 from .compensator import Poles
-from .planner import PlannerInput
+from .headroom import Headroom, fixed_headroom, physics_headroom
+from .planner import PlannerInput, check_polyline, path_points, polyline_corners
 from .servo import ServoParams
 
 FloatArray = NDArray[np.float64]
@@ -121,16 +123,21 @@ class Task:
     tolerance_margin : float
         Fraction of rho kept free for the servo's own error (arcs use
         ``rho (1 - tolerance_margin)``).
-    accel_margin : float
-        Fraction of each joint acceleration limit the planner leaves free for
-        the compensated servo's transient: T(s) overshoots an acceleration step
-        (ERRATA §2) and the held taught data adds a ripple of
-        ``Kp Kv |qd| ts`` per sample.  The planner uses ``a (1 - accel_margin)``.
+    accel_margin : float or None
+        None (the default, ``accel_margin: auto`` in a task file): the planning
+        limits follow from the servo's physics (:func:`~mk3s_gym.headroom.physics_headroom`:
+        the compensator's transient gain and the ripple of the held taught data).
+        A number: a fixed fraction of each joint limit left free; the planner then
+        uses ``a (1 - accel_margin)``.
     velocity_margin : float
         Fraction of v_r left free for T's velocity overshoot at the end of a
         forward piece; the planner uses ``v_r (1 - velocity_margin)``.
     conventional_velocity : float
         Speed (m/s) of the conventional baseline.
+    corner_velocity_given : bool
+        False when the task file gave no ``corner_velocity`` (``corner_velocity``
+        then holds the defaults' placeholder; ``mk3s simulate`` uses each
+        corner's analytical v_t instead).
     """
 
     waypoints: FloatArray
@@ -141,16 +148,27 @@ class Task:
     poles: Poles = field(default_factory=Poles)
     arm: ArmParams = field(default_factory=ArmParams)
     tolerance_margin: float = 0.2
-    accel_margin: float = 0.1
+    accel_margin: float | None = None
     velocity_margin: float = 0.01
     conventional_velocity: float = 0.05
+    corner_velocity_given: bool = True
+
+    @functools.cached_property
+    def headroom(self) -> Headroom:
+        """The planning limits and where they come from (computed once per task)."""
+        if self.accel_margin is not None:
+            return fixed_headroom(self.servo.accel_limit, self.accel_margin)
+        check_polyline(self.waypoints, self.arm)  # repeated or unreachable waypoints: the planner's own errors
+        pts, tan = path_points(self.waypoints, polyline_corners(self.waypoints, self.tolerance, self.tolerance_margin))
+        return physics_headroom(
+            self.servo.accel_limit, self.servo.kp, self.servo.kv, self.servo.ts, self.poles,
+            pts, tan, self.arm, self.rated_velocity,
+        )  # fmt: skip
 
     @property
     def planning_accel_limit(self) -> tuple[float, float, float]:
         """Joint acceleration limits the planner uses (rad/s^2)."""
-        a = self.servo.accel_limit
-        f = 1.0 - self.accel_margin
-        return (a[0] * f, a[1] * f, a[2] * f)
+        return self.headroom.accel_limit
 
     @property
     def planning_rated_velocity(self) -> float:
@@ -184,7 +202,7 @@ class Task:
             "sample_time": self.servo.ts,
             "robot": {"links": list(self.arm.links)},
             "tolerance_margin": self.tolerance_margin,
-            "accel_margin": self.accel_margin,
+            "accel_margin": "auto" if self.accel_margin is None else self.accel_margin,
             "velocity_margin": self.velocity_margin,
             "conventional_velocity": self.conventional_velocity,
         }
@@ -260,13 +278,22 @@ def parse_task(
     _check_keys(robot_raw, {"links"}, f"{where}: robot")
     links = _per(robot_raw.get("links", robot["links"]), 3, "robot.links", where, "m", "link")
 
-    margins = {}
-    for key, default in (("tolerance_margin", 0.2), ("accel_margin", 0.1), ("velocity_margin", 0.01)):
-        m = _number(merged.get(key, default), key, where)
+    margins: dict[str, float | None] = {}
+    for key, default in (("tolerance_margin", 0.2), ("accel_margin", "auto"), ("velocity_margin", 0.01)):
+        raw = merged.get(key, default)
+        if key == "accel_margin" and raw == "auto":
+            margins[key] = None  # from the servo's physics (mk3s_gym.headroom)
+            continue
+        try:
+            m = _number(raw, key, where)
+        except ConfigError:
+            if key != "accel_margin":
+                raise
+            raise ConfigError(f"{where}: accel_margin = {raw!r} must be 'auto' or a number in [0, 1)") from None
         if not 0.0 <= m < 1.0:
             raise ConfigError(f"{where}: {key} = {m!r} must lie in [0, 1)")
         margins[key] = m
-    vplan = rated * (1.0 - margins["velocity_margin"])
+    vplan = rated * (1.0 - float(margins["velocity_margin"] or 0.0))
     for i, v in enumerate(vt):
         if v > vplan:
             raise ConfigError(
@@ -283,7 +310,8 @@ def parse_task(
         poles=Poles(**pv),
         arm=ArmParams(links=links),  # type: ignore[arg-type]
         conventional_velocity=conv,
-        **margins,
+        corner_velocity_given="corner_velocity" in data,
+        **margins,  # type: ignore[arg-type]
     )
 
 

@@ -8,6 +8,7 @@ the last run, and calls them.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -315,6 +316,21 @@ def execute(
     return Outcome(settings, executed, run, terms, error)
 
 
+#: The fixed planning margin of the v0 envs (the first planner's default): a v0 task that
+#: leaves ``accel_margin`` to the physics gets this instead, so the v0 ids keep their behaviour.
+V0_ACCEL_MARGIN = 0.1
+
+
+def v0_task(task: Task) -> Task:
+    """``task`` with the v0 envs' fixed planning margin where it has none of its own."""
+    return task if task.accel_margin is not None else dataclasses.replace(task, accel_margin=V0_ACCEL_MARGIN)
+
+
+def chapter_task_v0() -> Task:
+    """The task of ``ChapterPath-v0``: the chapter's experiment with the v0 margin."""
+    return v0_task(experiment_task())
+
+
 def resolve_task(task: str | Path | Mapping[str, Any] | Task | None) -> Task:
     """A Task from a task file path, a task mapping (the task file's schema), a Task or None (the chapter's)."""
     if task is None:
@@ -478,7 +494,7 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self.observation_space = gym.spaces.Box(-OBS_LIMIT, OBS_LIMIT, (n_obs,), np.float32)
         self.task_seed: int | None = None
         self._where = str(task) if isinstance(task, (str, Path)) else ("RandomPath task" if random_tasks else "task")
-        self.task: Task = experiment_task() if random_tasks else resolve_task(task)
+        self.task: Task = experiment_task() if random_tasks else v0_task(resolve_task(task))
         self.last: Outcome | None = None
         self._set_task(self.task, None)
 

@@ -27,14 +27,14 @@ import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numba
 import numpy as np
 import scipy.optimize
 from numpy.typing import NDArray
 
-from . import _kin
+from . import _kin, line_profile
 from .arm import ArmParams, ik, jacobian, jdot_qd, solve3
 
 FloatArray = NDArray[np.float64]
@@ -45,6 +45,8 @@ COLLINEAR_TURN_RAD = 1e-7
 MIN_INTERIOR_ANGLE_RAD = math.radians(1.0)
 #: Waypoints closer than this (m) count as repeated.
 MIN_SEGMENT_M = 1e-9
+#: Share of a segment that its two arcs take when at the full clearance they would not fit.
+ARC_FIT_SHARE = 0.9
 
 RadiusRule = Literal["errata", "chapter"]
 
@@ -158,6 +160,10 @@ class CornerGeometry:
         ``center + r (cos(phi) e1 + sin(phi) e2)`` for phi in [0, angle].
     angle : float
         Swept angle ``pi - beta`` (rad).
+    deviation : float
+        Distance (m) of the arc's midpoint from the legs: the clearance it was
+        built for (errata rule), or twice it (chapter rule).  Below the
+        tolerance where the arc was shrunk to fit its legs.
     """
 
     index: int
@@ -169,6 +175,7 @@ class CornerGeometry:
     e1: FloatArray
     e2: FloatArray
     angle: float
+    deviation: float = math.nan
 
     @property
     def start(self) -> FloatArray:
@@ -219,7 +226,7 @@ def corner_geometry(
     start = b + ua * tl
     e1 = (start - center) / r
     e2 = -ua
-    return CornerGeometry(index, b.copy(), beta, r, tl, center, e1, e2, math.pi - beta)
+    return CornerGeometry(index, b.copy(), beta, r, tl, center, e1, e2, math.pi - beta, k * rho)
 
 
 def arc_accel_coefficients(geom: CornerGeometry, phi: FloatArray, arm: ArmParams) -> FloatArray:
@@ -518,6 +525,64 @@ class CartesianPiece(_Evaluates):
         _raise_unreachable(p, bad, arm)
 
 
+@dataclass(frozen=True)
+class ProfiledLinePiece(_Evaluates):
+    """A straight line run on a time-optimal speed profile (a line the joints cannot hold at v_r).
+
+    ``p = start + s(t) direction`` with constant path acceleration on each via
+    interval (:mod:`~mk3s_gym.line_profile`); the speed ``s'`` never exceeds v_r.
+
+    Attributes
+    ----------
+    label : str
+        ``"profile"``.
+    t0 : float
+        Start time (s).
+    starts, dt : ndarray, shape (m,)
+        Interval start times relative to t0, and durations (s).
+    s0, sd0, sdd : ndarray, shape (m,)
+        Arc length (m), speed (m/s) at each interval start, and the interval's
+        constant path acceleration (m/s^2).
+    start, direction : ndarray, shape (3,)
+        The line's start point (m) and unit direction.
+    """
+
+    label: str
+    t0: float
+    starts: FloatArray
+    dt: FloatArray
+    s0: FloatArray
+    sd0: FloatArray
+    sdd: FloatArray
+    start: FloatArray
+    direction: FloatArray
+
+    @property
+    def duration(self) -> float:
+        return float(self.starts[-1] + self.dt[-1]) if self.dt.size else 0.0
+
+    @property
+    def peak_speed(self) -> float:
+        """Highest speed on the line (m/s); x = s'^2 is linear within an interval, so a grid point."""
+        return float(max(np.max(self.sd0), self.sd0[-1] + self.sdd[-1] * self.dt[-1]))
+
+    def path_state(self, t: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """s (m), s' (m/s) and s'' (m/s^2) at absolute times t (s)."""
+        tau = np.asarray(t, dtype=float) - self.t0
+        i = np.clip(np.searchsorted(self.starts, tau, side="right") - 1, 0, self.starts.size - 1)
+        h = tau - self.starts[i]
+        return self.s0[i] + self.sd0[i] * h + 0.5 * self.sdd[i] * h * h, self.sd0[i] + self.sdd[i] * h, self.sdd[i]
+
+    def evaluate_into(self, t: FloatArray, arm: ArmParams, q: FloatArray, qd: FloatArray, qdd: FloatArray,
+                      p: FloatArray, pd: FloatArray) -> None:  # fmt: skip
+        """:meth:`evaluate` writing into the given (N, 3) arrays."""
+        s, sd, sdd = self.path_state(t)
+        d = self.direction
+        p[:] = self.start + s[:, None] * d
+        pd[:] = sd[:, None] * d
+        q[:], qd[:], qdd[:] = joint_motion(p, pd, sdd[:, None] * d, arm)
+
+
 def _raise_unreachable(p: FloatArray, bad: int, arm: ArmParams) -> None:
     if bad >= 0:
         pt = np.atleast_2d(p)[bad]
@@ -549,7 +614,7 @@ def joint_motion(
     return q, qd, qdd
 
 
-Piece = ViaPiece | CartesianPiece
+Piece = ViaPiece | CartesianPiece | ProfiledLinePiece
 
 
 @dataclass(frozen=True)
@@ -637,6 +702,16 @@ class RealizableTrajectory:
                 vqdd.append(pc.qdd)
                 voff[i + 1] = voff[i] + pc.starts.size
                 continue
+            if isinstance(pc, ProfiledLinePiece):  # kind 3: vq rows hold (s, s', s'') per interval
+                kind[i] = 3
+                m_i = pc.starts.size
+                vs.append(pc.starts)
+                vq.append(np.column_stack((pc.s0, pc.sd0, pc.sdd)))
+                vqd.append(np.zeros((m_i, 3)))
+                vqdd.append(np.zeros((m_i, 3)))
+                voff[i + 1] = voff[i] + m_i
+                cart[i, 0:3], cart[i, 3:6] = pc.start, pc.direction
+                continue
             voff[i + 1] = voff[i]
             g = pc.corner
             if g is None:
@@ -709,23 +784,83 @@ class RealizableTrajectory:
 # --------------------------------------------------------------------------- planning
 
 
-LinePrep = tuple[float, FloatArray, int, FloatArray, FloatArray, FloatArray, FloatArray]
+class LinePrep(NamedTuple):
+    """The speed-independent part of one line's plan (:func:`_line_prep`)."""
+
+    length: float  # m
+    direction: FloatArray  # unit vector
+    n: int  # via intervals
+    s: FloatArray  # via arc lengths (m), shape (n + 1,)
+    q: FloatArray  # joint angles at the via points (rad), shape (n + 1, 3)
+    J: FloatArray  # Jacobians at the via points, shape (n + 1, 3, 3)
+    cl: FloatArray  # peak |J^-1 (-Jdot q' q')| per joint (rad/m^2), shape (3,)
+    holds_rated: bool  # v_r^2 cl <= the limits: the chapter's pieces apply
+    q1: FloatArray | None  # q'(s) at via points and midpoints (rad/m), shape (2 n + 1, 3); profile lines only
+    q2: FloatArray | None  # q''(s) likewise (rad/m^2)
 
 
 def _line_prep(a: FloatArray, b: FloatArray, inp: PlannerInput) -> LinePrep:
     """Length L (m), direction, via count n, via arc lengths s (m), and per via point the
     joint angles and Jacobian, plus the middle piece's demand: its qdd is v_r^2 c(s) with
-    c = J^-1 (-Jdot q' q') for unit speed (ERRATA §5 with zero curvature).  Independent
-    of the speeds, so :class:`PathGeometry` computes it once per path."""
+    c = J^-1 (-Jdot q' q') for unit speed (ERRATA §5 with zero curvature).  A line whose
+    demand at v_r exceeds a limit also gets q'(s) and q''(s) for its time-optimal profile
+    (:mod:`~mk3s_gym.line_profile`).  Independent of the speeds, so :class:`PathGeometry`
+    computes it once per path."""
     L = float(np.linalg.norm(b - a))
     d = (b - a) / L
     n = max(1, int(math.ceil(L / inp.via_spacing)))
     s = np.arange(n + 1, dtype=np.float64) * (L / n)
     s[-1] = L
-    q, J, cl, bad = _kin.line_prep(a, d, s, np.asarray(inp.arm.links, dtype=float))
+    links = np.asarray(inp.arm.links, dtype=float)
+    q, J, cl, bad = _kin.line_prep(a, d, s, links)
     if bad >= 0:
         _raise_unreachable(a + s[bad] * d, 0, inp.arm)
-    return L, d, n, s, q, J, cl
+    vr = inp.rated_velocity
+    holds = bool(np.all(vr * vr * cl <= np.asarray(inp.accel_limit)))
+    q1 = q2 = None
+    if not holds:
+        fine = np.empty(2 * n + 1)
+        fine[0::2] = s
+        fine[1::2] = 0.5 * (s[:-1] + s[1:])
+        q1, q2, bad = line_profile.line_coefficients(a, d, fine, links)
+        if bad >= 0:
+            _raise_unreachable(a + fine[bad] * d, 0, inp.arm)
+    return LinePrep(L, d, n, s, q, J, cl, holds, q1, q2)
+
+
+def _too_short(seg: int, v_start: float, v_end: float, slow: bool) -> ValueError:
+    what = f"slow from {v_start:.6g} m/s to" if slow else f"speed up from {v_start:.6g} m/s to"
+    return ValueError(
+        f"segment {seg} (waypoints {seg}-{seg + 1}) is too short to {what} {v_end:.6g} m/s "
+        "within the joint acceleration limits; lower the corner velocity"
+    )
+
+
+def _profile(prep: LinePrep, v_start: float, v_end_lo: float, v_end_hi: float,
+             inp: PlannerInput, clamp_start: bool = False) -> tuple[FloatArray, FloatArray, int]:  # fmt: skip
+    """:func:`~mk3s_gym.line_profile.profile_kernel` on a prepared line: (x, u, status)."""
+    assert prep.q1 is not None and prep.q2 is not None
+    ds = np.diff(prep.s)
+    vr = inp.rated_velocity
+    return line_profile.profile_kernel(
+        ds, prep.q1, prep.q2, np.asarray(inp.accel_limit), vr * vr, v_start * v_start,
+        v_end_lo * v_end_lo, v_end_hi * v_end_hi, clamp_start,
+    )  # fmt: skip
+
+
+def _profile_piece(a: FloatArray, prep: LinePrep, v_start: float, v_end: float, inp: PlannerInput,
+                   t0: float, seg: int) -> ProfiledLinePiece:  # fmt: skip
+    """The time-optimal line of a line the joints cannot hold at v_r (docs/deviations.md §7)."""
+    x, u, status = _profile(prep, v_start, v_end, v_end, inp)
+    if status == line_profile.TOO_FAST_AT_START:
+        raise _too_short(seg, v_start, v_end, slow=True)
+    if status != line_profile.OK:
+        raise _too_short(seg, v_start, v_end, slow=False)
+    ds = np.diff(prep.s)
+    dt = line_profile.interval_times(ds, x)
+    starts = np.concatenate(([0.0], np.cumsum(dt)[:-1]))
+    return ProfiledLinePiece("profile", t0, starts, dt, prep.s[:-1].copy(), np.sqrt(x[:-1]), u,
+                             np.asarray(a, dtype=float).copy(), prep.direction.copy())  # fmt: skip
 
 
 def _line_pieces(
@@ -741,18 +876,12 @@ def _line_pieces(
     """Forward, middle and reverse pieces of the line a -> b (m), speeds in m/s."""
     amax = np.asarray(inp.accel_limit)
     vr = inp.rated_velocity
-    L, d, n, s, q, J, cl = prep if prep is not None else _line_prep(a, b, inp)
+    prep = prep if prep is not None else _line_prep(a, b, inp)
+    if not prep.holds_rated:
+        return [_profile_piece(a, prep, v_start, v_end, inp, t0, seg)]
+    L, d, n, s, q, J = prep[:6]
     qd_a = _kin.solve_one(J[0], d * v_start)
     qd_b = _kin.solve_one(J[-1], d * v_end)
-    need = vr * vr * cl
-    if np.any(need > amax):
-        vmax = float(np.min(np.sqrt(amax / np.maximum(cl, 1e-300))))
-        j = int(np.argmax(need / amax))
-        raise ValueError(
-            f"the planned rated velocity {vr:.6g} m/s is infeasible on segment {seg} (waypoints {seg}-{seg + 1}): "
-            f"joint {j + 1} would need {need[j]:.4g} rad/s^2 against its limit {amax[j]:.4g}; "
-            f"the largest feasible rated velocity there is {vmax:.6g} m/s"
-        )
     Kf, dtf, qddf, qdf, vf = _via_pass(q, J, qd_a, amax, vr)
     Kr, dtr, qddr, qdr, vr_rev = _via_pass(q[::-1].copy(), J[::-1].copy(), -qd_b, amax, vr)
     kf = Kf  # forward reaches v_r at via point kf (or kf = n)
@@ -766,15 +895,9 @@ def _line_pieces(
         join_f, target_f, mid = kf, vr, True
     else:
         if not vb[0] >= v_start * (1 - 1e-9) and kb == 0:
-            raise ValueError(
-                f"segment {seg} (waypoints {seg}-{seg + 1}) is too short to slow from {v_start:.6g} m/s "
-                f"to {v_end:.6g} m/s within the joint acceleration limits; lower the corner velocity"
-            )
+            raise _too_short(seg, v_start, v_end, slow=True)
         if not vfx[n] >= v_end * (1 - 1e-9) and kf == n:
-            raise ValueError(
-                f"segment {seg} (waypoints {seg}-{seg + 1}) is too short to speed up from {v_start:.6g} m/s "
-                f"to {v_end:.6g} m/s within the joint acceleration limits; lower the corner velocity"
-            )
+            raise _too_short(seg, v_start, v_end, slow=False)
         kc = kb + int(np.argmax(vfx[kb : kf + 1] >= vb[kb : kf + 1]))
         join_f, target_f, mid = kc, float(vb[kc]), False
     # Forward intervals [0, join_f); the last is retimed to end at target_f.
@@ -835,21 +958,18 @@ def line_reach_speed(a: FloatArray, b: FloatArray, v_start: float, inp: PlannerI
     corner speeds beyond it ("too short to speed up / slow").
     """
     a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
-    L, d, n, s, q, J, _ = _line_prep(a, b, inp)
+    prep = _line_prep(a, b, inp)
+    if not prep.holds_rated:  # the time-optimal profile with a free end speed
+        x, _, status = _profile(prep, v_start, 0.0, inp.rated_velocity, inp, clamp_start=True)
+        return float(min(math.sqrt(x[-1]), inp.rated_velocity)) if status == line_profile.OK else 0.0
+    L, d, n, s, q, J = prep[:6]
     qd0 = _kin.solve_one(J[0], d * v_start)
     k, _, _, _, v = _via_pass(q, J, qd0, np.asarray(inp.accel_limit), inp.rated_velocity)
     return float(min(v[k], inp.rated_velocity)) if k == n else float(inp.rated_velocity)
 
 
-def polyline_corners(
-    wp: FloatArray, tolerance: float, tolerance_margin: float, rule: RadiusRule = "errata"
-) -> list[CornerGeometry | None]:
-    """The arc at each interior waypoint (None where collinear), as the planner builds it.
-
-    The errata rule uses ``rho_c = tolerance (1 - tolerance_margin)``; the chapter rule
-    uses the tolerance itself (eq. 8).  Raises ValueError for a reversal corner.
-    """
-    rho_c = tolerance * (1.0 - tolerance_margin) if rule == "errata" else tolerance
+def _full_corners(wp: FloatArray, rho_c: float, rule: RadiusRule) -> list[CornerGeometry | None]:
+    """The arc at each interior waypoint at the full clearance ``rho_c`` (None where collinear)."""
     out: list[CornerGeometry | None] = []
     for i in range(1, len(wp) - 1):
         beta = interior_angle(wp[i - 1], wp[i], wp[i + 1])
@@ -863,6 +983,86 @@ def polyline_corners(
             )
         out.append(corner_geometry(wp[i - 1], wp[i], wp[i + 1], rho_c, i, rule))
     return out
+
+
+def _clearance(tolerance: float, tolerance_margin: float, rule: RadiusRule) -> float:
+    return tolerance * (1.0 - tolerance_margin) if rule == "errata" else tolerance
+
+
+def _arc_use(wp: FloatArray, corners: Sequence[CornerGeometry | None]) -> tuple[FloatArray, FloatArray]:
+    """Per segment: its length (m) and the length its two end arcs take from it (m)."""
+    seglen = np.linalg.norm(np.diff(wp, axis=0), axis=1)
+    used = np.zeros(len(wp) - 1)
+    for g in corners:
+        if g is not None:
+            used[g.index - 1] += g.tangent_length
+            used[g.index] += g.tangent_length
+    return seglen, used
+
+
+def polyline_corners(
+    wp: FloatArray, tolerance: float, tolerance_margin: float, rule: RadiusRule = "errata"
+) -> list[CornerGeometry | None]:
+    """The arc at each interior waypoint (None where collinear), as the planner builds it.
+
+    The errata rule uses the clearance ``rho_c = tolerance (1 - tolerance_margin)``; the
+    chapter rule uses the tolerance itself (eq. 8).  Where the arcs at that clearance
+    would need all of a segment or more (a nearly straight corner, or two corners close
+    together), both arcs on it are shrunk so that together they take ``ARC_FIT_SHARE`` of
+    it: the tolerance is a bound, not a target.  The tangent length is proportional to
+    the clearance, so an arc's clearance shrinks by the factor of its tighter leg.
+    Raises ValueError for a reversal corner.
+    """
+    rho_c = _clearance(tolerance, tolerance_margin, rule)
+    full = _full_corners(wp, rho_c, rule)
+    seglen, used = _arc_use(wp, full)
+    scale = np.where(used >= seglen, ARC_FIT_SHARE * seglen / np.maximum(used, 1e-300), 1.0)
+    out: list[CornerGeometry | None] = []
+    for g in full:
+        if g is None or min(scale[g.index - 1], scale[g.index]) >= 1.0:
+            out.append(g)
+            continue
+        f = float(min(scale[g.index - 1], scale[g.index]))
+        i = g.index
+        out.append(corner_geometry(wp[i - 1], wp[i], wp[i + 1], rho_c * f, i, rule))
+    return out
+
+
+def arcs_fit_at_full_tolerance(wp: FloatArray, tolerance: float, tolerance_margin: float,
+                               rule: RadiusRule = "errata") -> bool:  # fmt: skip
+    """True when no arc needed shrinking: at the full clearance, the arcs leave part of every segment."""
+    seglen, used = _arc_use(wp, _full_corners(wp, _clearance(tolerance, tolerance_margin, rule), rule))
+    return bool(np.all(used < seglen))
+
+
+def path_points(
+    wp: FloatArray, corners: Sequence[CornerGeometry | None], step: float = 2.0e-3
+) -> tuple[FloatArray, FloatArray]:
+    """Points (m) every ``step`` (m) or closer along the rounded path, and its unit tangents there.
+
+    Lines between the arcs of ``corners`` (:func:`polyline_corners`), then each arc;
+    both ends of every piece are included.  Shapes (N, 3).
+    """
+    pts, tans = [], []
+    p_from = np.asarray(wp[0], dtype=float)
+    ends = [g for g in corners if g is not None]
+
+    def line(a: FloatArray, b: FloatArray) -> None:
+        L = float(np.linalg.norm(b - a))
+        if L <= 0.0:
+            return
+        n = max(1, int(math.ceil(L / step)))
+        pts.append(a + np.linspace(0.0, 1.0, n + 1)[:, None] * (b - a))
+        tans.append(np.broadcast_to((b - a) / L, (n + 1, 3)))
+
+    for g in ends:
+        line(p_from, g.start)
+        phi = np.linspace(0.0, g.angle, max(2, int(math.ceil(g.length / step)) + 1))
+        pts.append(g.point(phi))
+        tans.append(g.tangent(phi))
+        p_from = g.end
+    line(p_from, np.asarray(wp[-1], dtype=float))
+    return np.concatenate(pts), np.ascontiguousarray(np.concatenate(tans))
 
 
 def check_polyline(wp: FloatArray, arm: ArmParams) -> tuple[FloatArray, FloatArray]:
@@ -918,17 +1118,6 @@ def path_geometry(inp: PlannerInput) -> PathGeometry:
     wp = inp.waypoints
     seglen, q_wp = check_polyline(wp, inp.arm)
     corners = tuple(g for g in polyline_corners(wp, inp.tolerance, inp.tolerance_margin, inp.radius_rule) if g)
-    # Overlap check, segment by segment, on the waypoints of the real corners.
-    used = np.zeros(len(wp) - 1)
-    for g in corners:
-        used[g.index - 1] += g.tangent_length
-        used[g.index] += g.tangent_length
-    for i, L in enumerate(seglen):
-        if used[i] >= L:
-            raise ValueError(
-                f"corner arcs overlap on segment {i} (waypoints {i}-{i + 1}): the arcs need "
-                f"{used[i]:.6g} m of its {L:.6g} m; lengthen the segment or lower the tolerance"
-            )
     ends = [wp[0]] + [p for g in corners for p in (g.start, g.end)] + [wp[-1]]
     lines = tuple(_line_prep(ends[2 * k], ends[2 * k + 1], inp) for k in range(len(corners) + 1))
     return PathGeometry(_geometry_key(inp), seglen, q_wp, corners, lines)

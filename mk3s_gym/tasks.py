@@ -40,7 +40,7 @@ from numpy.typing import NDArray
 from .arm import ArmParams, workspace_margin
 from .compensator import Poles
 from .config import Task, experiment_task
-from .planner import plan
+from .planner import arcs_fit_at_full_tolerance, path_geometry, plan
 from .servo import ServoParams
 
 FloatArray = NDArray[np.float64]
@@ -178,9 +178,30 @@ def random_task(seed: int, params: RandomTaskParams | None = None) -> Task:
             velocity_margin=base.velocity_margin,
             conventional_velocity=base.conventional_velocity,
         )
-        try:
-            plan(task.planner_input())
-        except ValueError:
-            continue  # overlapping arcs, or v_r not holdable on a line
-        return task
+        if plannable_as_v0(task):
+            return task
     raise RuntimeError(f"no random task accepted for seed {seed} in {prm.max_draws} draws")
+
+
+def plannable_as_v0(task: Task) -> bool:
+    """The acceptance rule of the v0 distribution, kept so that its tasks stay the same.
+
+    The first planner rejected paths whose arcs did not fit their legs at the
+    full tolerance and lines the joints could not hold at v_r; the planner now
+    runs both (shrunk arcs, time-optimal lines), but RandomPath-v0 draws only
+    from the paths the first one accepted (and whose placeholder corner speeds
+    it could plan).
+    """
+    if not arcs_fit_at_full_tolerance(task.waypoints, task.tolerance, task.tolerance_margin):
+        return False
+    try:
+        inp = task.planner_input()
+        geometry = path_geometry(inp)
+        if not all(line.holds_rated for line in geometry.lines):
+            return False
+        plan(inp, geometry)
+    except ValueError:
+        return False
+    return True
+
+

@@ -10,7 +10,6 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mk3s_gym import experiment_task
 from mk3s_gym.analytic import (
     analytic_corner_velocity,
     analytic_settings,
@@ -21,11 +20,13 @@ from mk3s_gym.analytic import (
     select_poles,
 )
 from mk3s_gym.compensator import compensator_tf, q_coefficient
+from mk3s_gym.envs import chapter_task_v0
 from mk3s_gym.pipeline import run_proposed
 from mk3s_gym.planner import plan
 from mk3s_gym.tasks import random_task
 
-TASK = experiment_task()
+# The analytical selection on the chapter's path with the fixed 0.1 margin of ChapterPath-v0.
+TASK = chapter_task_v0()
 
 
 @pytest.fixture(scope="module")

@@ -16,10 +16,13 @@ from mk3s_gym.planner import (
     CartesianPiece,
     PlannerInput,
     ViaPiece,
+    arcs_fit_at_full_tolerance,
     corner_geometry,
     corner_speed_limit,
     interior_angle,
+    path_geometry,
     plan,
+    polyline_corners,
 )
 
 ARM = ArmParams()
@@ -249,7 +252,6 @@ def test_collinear_waypoint_is_passed_straight_through() -> None:
     [
         ([[0.35, 0, 0.1], [0.35, 0, 0.1], [0.4, 0.05, 0.2]], (0.01,), "repeat"),
         ([[0.30, 0, 0.1], [0.40, 0, 0.1], [0.30, 0.0001, 0.1]], (0.01,), "reversal"),
-        ([[0.30, 0, 0.1], [0.40, 0, 0.1], [0.401, 0.001, 0.1], [0.3, 0.05, 0.1]], (0.01, 0.01), "overlap"),
         ([[0.35, 0, 0.1], [0.9, 0.0, 0.1]], (), "unreachable"),
         ([[0.35, 0, 0.1], [0.0, 0.0, 0.3]], (), "base axis"),
     ],
@@ -285,6 +287,34 @@ def test_bad_planner_input_raises(kw, match) -> None:
         PlannerInput(**base)
 
 
-def test_infeasible_rated_velocity_names_the_largest_feasible_one() -> None:
-    with pytest.raises(ValueError, match="largest feasible rated velocity"):
-        plan(PlannerInput(CHAPTER, 0.15, (0.01, 0.01), (0.3,) * 3, 1e-3))
+def test_lines_the_joints_cannot_hold_at_v_r_run_slower_within_the_limits() -> None:
+    """At 0.3 rad/s^2 no line of the chapter's path holds 0.15 m/s: each runs a time-optimal
+    profile instead, never above v_r and with every joint within its limit."""
+    inp = PlannerInput(CHAPTER, 0.15, (0.008, 0.008), (0.3,) * 3, 1e-3)  # both arcs below their limits
+    geometry = path_geometry(inp)
+    assert not any(line.holds_rated for line in geometry.lines)
+    traj = plan(inp, geometry)
+    assert [pc.label for pc in traj.pieces] == ["profile", "corner-1", "profile", "corner-2", "profile"]
+    s = traj.sample(np.linspace(0.0, traj.duration, 40001))
+    assert np.max(np.abs(s.qdd)) <= 0.3 * (1 + 1e-9)
+    assert s.speed.max() <= 0.15 * (1 + 1e-12)
+    # Finite differences of the sampled motion, not the kernel's own derivatives: q and qd agree,
+    # and the mean acceleration over any two samples keeps the limit too.
+    h = s.t[1] - s.t[0]
+    assert np.max(np.abs((s.q[2:] - s.q[:-2]) / (2 * h) - s.qd[1:-1])) < 0.3 * h  # h |jump in qdd| / 4
+    assert np.max(np.abs((s.qd[2:] - s.qd[:-2]) / (2 * h))) <= 0.3 * (1 + 1e-6)
+
+
+def test_arcs_that_do_not_fit_their_legs_are_shrunk_to_fit() -> None:
+    """Two corners 1.4 mm apart at rho = 1 mm would overlap; both arcs shrink to share 90 % of the
+    short segment, with a deviation below the tolerance, and the path plans."""
+    wp = np.array([[0.30, 0, 0.1], [0.40, 0, 0.1], [0.401, 0.001, 0.1], [0.3, 0.05, 0.1]])
+    inp = PlannerInput(wp, 0.1, (0.01, 0.01), (0.7,) * 3, 1e-3)
+    assert not arcs_fit_at_full_tolerance(wp, 1e-3, inp.tolerance_margin)
+    corners = [g for g in polyline_corners(wp, 1e-3, inp.tolerance_margin) if g is not None]
+    short = float(np.linalg.norm(wp[2] - wp[1]))
+    assert corners[0].tangent_length + corners[1].tangent_length == pytest.approx(0.9 * short, rel=1e-9)
+    assert all(0.0 < g.deviation < 1e-3 * (1 - inp.tolerance_margin) for g in corners)
+    traj = plan(PlannerInput(wp, 0.1, (1e-3, 1e-3), (0.7,) * 3, 1e-3))
+    s = traj.sample(np.linspace(0.0, traj.duration, 20001))
+    assert np.max(polyline_distance(np.ascontiguousarray(s.p), wp)) <= 1e-3

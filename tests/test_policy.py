@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mk3s_gym.config import experiment_task
-from mk3s_gym.envs import decode_action, observe
+from mk3s_gym.envs import chapter_task_v0, decode_action, observe
 from mk3s_gym.pipeline import kinematic_corner_limits
 from mk3s_gym.policy import MlpPolicy, arc_speed_limit, load_policy, prior_action
 from mk3s_gym.tasks import K_MAX, random_task
@@ -45,7 +45,7 @@ def test_prior_is_within_1_percent_of_the_exact_limit_on_most_corners() -> None:
 
 
 def test_prior_matches_the_exact_kinematic_limit_on_the_chapter_path() -> None:
-    _check_prior_against_exact(experiment_task())
+    _check_prior_against_exact(chapter_task_v0())
 
 
 @settings(max_examples=25, deadline=None)

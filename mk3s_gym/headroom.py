@@ -1,0 +1,229 @@
+"""Planning headroom from the servo's physics: how much of each joint limit the plan may use.
+
+The planner drives at least one joint at its planning limit ``a_plan_j``.  The
+servo then sees two things on top of that plan (derivation: ``docs/analytic.md``,
+"Planning headroom"):
+
+* **The compensator's transient.**  In the linear region the commanded
+  acceleration is ``T(s)`` applied to the planned acceleration (the compensated
+  servo C G is T).  For any input bounded by ``a_plan`` the output is bounded by
+  ``||h_T||_1 a_plan``, the L1 norm of T's impulse response, which equals the
+  total variation of its step response: ``1 + 2 overshoot`` when the step
+  response overshoots once.  The planner's acceleration jumps from +a to -a at
+  some piece boundaries, so the whole factor, not ``1 + overshoot``, is needed.
+* **The ripple of the held taught data.**  The taught data is held for one
+  sample time ts while the joint moves at ``thd``, so the command
+  ``Kv (Kp (u - th) - thd)`` drifts by ``Kp Kv |thd| ts`` over the period, i.e.
+  ``Kp Kv |thd| ts / 2`` either side of the linear response.
+
+So the plan keeps the real limit ``a_j`` when
+``||h_T||_1 a_plan_j + Kp_j Kv_j max|thd_j| ts / 2 <= a_j``; :func:`physics_headroom`
+solves this for ``a_plan_j``, with ``max|thd_j|`` bounded from the path and v_r.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from typing import Literal
+
+import numba
+import numpy as np
+import scipy.linalg
+from numpy.typing import NDArray
+
+from . import _kin
+from .arm import ArmParams
+from .compensator import Poles, q_coefficient
+
+FloatArray = NDArray[np.float64]
+
+#: Below this share of a joint limit left to the plan there is no usable headroom: the plan
+#: still runs at this share (so results can be written and shown), and the task is reported
+#: as one that no setting can run within its limits.
+MIN_PLAN_FRACTION = 0.05
+#: Step-response samples per slowest time constant, and the time constants simulated.
+_STEP_SAMPLES_PER_TAU = 400
+_STEP_TAUS = 40.0
+
+HeadroomSource = Literal["physics", "fixed"]
+
+
+@dataclass(frozen=True)
+class Headroom:
+    """The planning limits of one task and where they come from.
+
+    Attributes
+    ----------
+    accel_limit : tuple of float
+        Planning acceleration limit per joint (rad/s^2).
+    margin : tuple of float
+        Share of each joint limit left free, ``1 - accel_limit / limit``.
+    source : {"physics", "fixed"}
+        ``"physics"``: from :func:`physics_headroom`; ``"fixed"``: a fixed margin
+        of the task file (``accel_margin``).
+    transient_gain : tuple of float
+        ``||h_T||_1`` per joint (dimensionless, >= 1); 1 for a fixed margin.
+    ripple : tuple of float
+        Ripple bound ``Kp Kv max|thd| ts / 2`` per joint (rad/s^2); 0 for a fixed margin.
+    joint_speed_bound : tuple of float
+        Bound on ``|thd_j|`` (rad/s) used for the ripple; 0 for a fixed margin.
+    feasible : bool
+        False when the ripple leaves less than ``MIN_PLAN_FRACTION`` of a joint
+        limit to the plan: no corner velocity or pole setting can then keep the
+        servo out of saturation.
+    reason : str or None
+        One line saying why it is infeasible and what to change.
+    """
+
+    accel_limit: tuple[float, float, float]
+    margin: tuple[float, float, float]
+    source: HeadroomSource
+    transient_gain: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    ripple: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    joint_speed_bound: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    feasible: bool = True
+    reason: str | None = None
+
+    def to_dict(self) -> dict[str, object]:
+        return {
+            "source": self.source,
+            "planning_accel_limit_radps2": list(self.accel_limit),
+            "margin": list(self.margin),
+            "transient_gain": list(self.transient_gain),
+            "ripple_radps2": list(self.ripple),
+            "joint_speed_bound_radps": list(self.joint_speed_bound),
+            "feasible": self.feasible,
+            "reason": self.reason,
+        }
+
+
+@functools.lru_cache(maxsize=1024)
+def transient_gain(kv: float, poles: Poles) -> float:
+    """``||h_T||_1``: the L1 norm of the impulse response of the compensated servo T(s).
+
+    Computed as the total variation of T's step response, simulated exactly
+    (matrix exponential of the controllable canonical form) over
+    ``_STEP_TAUS`` slowest time constants.  Dimensionless, >= 1 (T(0) = 1).
+    """
+    m1, m2, g = poles.as_tuple()
+    q = q_coefficient(kv, poles)
+    den = np.poly([m1, m2, g])  # s^3 + d2 s^2 + d1 s + d0
+    num0 = -m1 * m2 * g  # T = (q s + num0) / den
+    a = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [-den[3], -den[2], -den[1]]])
+    c = np.array([num0, q, 0.0])
+    tau = 1.0 / min(abs(m1), abs(m2), abs(g))
+    h = tau / _STEP_SAMPLES_PER_TAU
+    n = int(_STEP_TAUS * _STEP_SAMPLES_PER_TAU)
+    # x_{k+1} = Ad x_k + Bd (unit step held), from the augmented exponential.
+    aug = np.zeros((4, 4))
+    aug[:3, :3] = a
+    aug[2, 3] = 1.0
+    e = scipy.linalg.expm(aug * h)
+    ad, bd = e[:3, :3], e[:3, 3]
+    return float(max(1.0, _step_variation(np.ascontiguousarray(ad), np.ascontiguousarray(bd), c, n)))
+
+
+@numba.njit(cache=True)
+def _step_variation(ad: FloatArray, bd: FloatArray, c: FloatArray, n: int) -> float:
+    """Total variation of ``y_k = c x_k`` with ``x_{k+1} = ad x_k + bd``, x_0 = 0, over n steps."""
+    x = np.zeros(3)
+    xn = np.empty(3)
+    y_prev = 0.0
+    tv = 0.0
+    for _ in range(n):
+        for i in range(3):
+            xn[i] = ad[i, 0] * x[0] + ad[i, 1] * x[1] + ad[i, 2] * x[2] + bd[i]
+        x[:] = xn
+        y = c[0] * x[0] + c[1] * x[1] + c[2] * x[2]
+        tv += abs(y - y_prev)
+        y_prev = y
+    return tv
+
+
+def joint_speed_bound(points: FloatArray, tangents: FloatArray, arm: ArmParams, speed: float) -> FloatArray:
+    """Bound (rad/s) on each joint's speed along a path run at up to ``speed`` (m/s).
+
+    ``|thd_j| = |row_j(J^-1) t| s'`` with ``s' <= speed``, maximised over the
+    given points of the path and their unit tangents (:func:`~mk3s_gym.planner.path_points`).
+
+    Returns
+    -------
+    ndarray, shape (3,)
+    """
+    _, J, bad = _kin.ik_jac_batch(np.ascontiguousarray(points, dtype=float), np.asarray(arm.links, dtype=float))
+    n = points.shape[0] if bad < 0 else bad  # the planner names unreachable points; bound the rest
+    if n == 0:
+        return np.zeros(3)
+    qd = np.linalg.solve(J[:n], np.asarray(tangents, dtype=float)[:n, :, None])[..., 0]
+    return speed * np.max(np.abs(qd), axis=0)
+
+
+def physics_headroom(
+    accel_limit: tuple[float, float, float],
+    kp: tuple[float, float, float],
+    kv: tuple[float, float, float],
+    ts: float,
+    poles: Poles,
+    points: FloatArray,
+    tangents: FloatArray,
+    arm: ArmParams,
+    rated_velocity: float,
+) -> Headroom:
+    """Planning limits ``a_plan_j = (a_j - ripple_j) / ||h_T,j||_1`` (module docstring).
+
+    Parameters
+    ----------
+    accel_limit : tuple of float
+        Joint acceleration limits a_j (rad/s^2).
+    kp, kv : tuple of float
+        Servo gains per joint (1/s).
+    ts : float
+        Sample time (s).
+    poles : Poles
+        The compensator poles the taught data is made with (1/s).
+    points, tangents : ndarray, shape (N, 3)
+        Points of the rounded path (m) and its unit tangents there.
+    arm : ArmParams
+    rated_velocity : float
+        v_r (m/s), the top speed of the plan.
+    """
+    w = joint_speed_bound(points, tangents, arm, rated_velocity)
+    plan, margin, gain, ripple = [], [], [], []
+    reason = None
+    for j in range(3):
+        gj = transient_gain(kv[j], poles)
+        rj = kp[j] * kv[j] * float(w[j]) * ts / 2.0
+        aj = (accel_limit[j] - rj) / gj
+        if aj < MIN_PLAN_FRACTION * accel_limit[j] and reason is None:
+            reason = (
+                f"joint {j + 1}: the held taught data's ripple Kp Kv |thd| ts / 2 = {rj:.4g} rad/s^2 "
+                f"(|thd| up to {w[j]:.4g} rad/s at v_r) and the compensator's transient (x{gj:.3f}) leave "
+                f"less than {MIN_PLAN_FRACTION:.0%} of its limit {accel_limit[j]:.4g} rad/s^2 to the plan; "
+                "use a shorter sample time, lower gains or a lower rated velocity"
+            )
+        aj = max(aj, MIN_PLAN_FRACTION * accel_limit[j])
+        plan.append(aj)
+        margin.append(1.0 - aj / accel_limit[j])
+        gain.append(gj)
+        ripple.append(rj)
+    return Headroom(
+        accel_limit=(plan[0], plan[1], plan[2]),
+        margin=(margin[0], margin[1], margin[2]),
+        source="physics",
+        transient_gain=(gain[0], gain[1], gain[2]),
+        ripple=(ripple[0], ripple[1], ripple[2]),
+        joint_speed_bound=(float(w[0]), float(w[1]), float(w[2])),
+        feasible=reason is None,
+        reason=reason,
+    )
+
+
+def fixed_headroom(accel_limit: tuple[float, float, float], accel_margin: float) -> Headroom:
+    """Planning limits ``a_j (1 - accel_margin)`` (a fixed margin from the task file)."""
+    f = 1.0 - accel_margin
+    return Headroom(
+        accel_limit=(accel_limit[0] * f, accel_limit[1] * f, accel_limit[2] * f),
+        margin=(accel_margin,) * 3,  # type: ignore[arg-type]
+        source="fixed",
+    )
