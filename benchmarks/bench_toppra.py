@@ -2,7 +2,15 @@
 
 What it measures
 ----------------
-For the chapter's experiment task, two corner-velocity settings:
+On ``--tasks`` random tasks of the wide distribution (``mk3s_gym.tasks.WIDE_TASK_PARAMS``:
+1-15 corners of 10-179 deg, segments of 1-25 cm, v_r 0.05-0.3 m/s, per-joint limits
+0.3-2 rad/s^2, so many lines the joints cannot hold at v_r and arcs that must shrink),
+each at its analytical corner velocities: does it plan, and how does its duration compare
+with toppra's time-optimal retiming of the same rounded path under the same limits?
+Median and maximum of ``ratio = realizable / toppra`` are reported, with each task's
+own limit checks.
+
+For the chapter's experiment task, in more detail, two corner-velocity settings:
 
 * ``safe``: ``safe_corner_velocity(task)`` (each v_t lowered to its kinematic limit);
 * ``chapter``: ``task.corner_velocity`` (0.02 m/s, above the kinematic limit).
@@ -50,6 +58,7 @@ import argparse
 import importlib.metadata
 import json
 import logging
+import math
 import os
 import platform
 import statistics
@@ -373,6 +382,49 @@ def run_case(name: str, task, vt, n_grid: int, repeats: int) -> dict:  # type: i
     }
 
 
+def run_random_task(seed: int, n_grid: int) -> dict:  # type: ignore[type-arg]
+    """One task of the wide distribution at its analytical corner velocities against toppra."""
+    from mk3s_gym.analytic import analytic_corner_velocity
+    from mk3s_gym.planner import ProfiledLinePiece, path_geometry, plan
+    from mk3s_gym.tasks import WIDE_TASK_PARAMS, random_task
+
+    task = random_task(seed, WIDE_TASK_PARAMS)
+    row: dict = {"seed": seed, "corners": len(task.waypoints) - 2}  # type: ignore[type-arg]
+    try:
+        vt = analytic_corner_velocity(task)
+        geometry = path_geometry(task.planner_input())
+        traj = plan(task.planner_input(vt), geometry)
+    except ValueError as exc:
+        row.update(planned=False, error=str(exc))
+        return row
+    alim = task.planning_accel_limit
+    rp = RoundedPath(traj, task.waypoints, task.arm, task.planning_rated_velocity)
+    grid = rp.gridpoints(max(n_grid, int(rp.length / 5e-4)))
+    out, el = solve(make_exact_path(rp), rp, alim, grid)
+    real = verify_realizable(traj, rp, alim)
+    top = verify_toppra(out, rp, alim)
+    betas = [math.degrees(g.beta) for g in traj.corners]
+    row.update(
+        planned=True,
+        rated_velocity_mps=task.rated_velocity,
+        accel_limit_radps2=list(task.servo.accel_limit),
+        interior_angle_deg_range=[min(betas), max(betas)] if betas else None,
+        shrunk_arcs=sum(g.deviation < task.tolerance * (1 - task.tolerance_margin) * (1 - 1e-9) for g in traj.corners),
+        profile_lines=sum(not line.holds_rated for line in geometry.lines),
+        lines=len(geometry.lines),
+        profile_pieces=sum(isinstance(pc, ProfiledLinePiece) for pc in traj.pieces),
+        realizable_duration_s=traj.duration,
+        toppra_duration_s=float(out.duration),
+        ratio=traj.duration / float(out.duration),
+        realizable_max_qdd_over_limit=real["max_abs_qdd_over_limit"],
+        realizable_max_speed_over_limit=real["max_speed_over_limit"],
+        toppra_max_qdd_over_limit=top["max_abs_qdd_over_limit"],
+        toppra_gridpoints=int(grid.size),
+        toppra_solve_s=el,
+    )
+    return row
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
@@ -383,9 +435,11 @@ def main() -> None:
     ap.add_argument(
         "--gridpoints", type=int, default=3000, help="uniform toppra gridpoints before adding arc points (default 3000)"
     )
+    ap.add_argument("--tasks", type=int, default=100, help="random tasks of the wide distribution (default 100)")
+    ap.add_argument("--seed", type=int, default=0, help="first task seed (default 0)")
     args = ap.parse_args()
-    if args.repeats < 1 or args.gridpoints < 10:
-        ap.error("--repeats must be >= 1 and --gridpoints >= 10")
+    if args.repeats < 1 or args.gridpoints < 10 or args.tasks < 0 or args.seed < 0:
+        ap.error("--repeats must be >= 1, --gridpoints >= 10, --tasks and --seed >= 0")
     logging.getLogger("toppra").setLevel(logging.ERROR)
 
     from mk3s_gym.config import experiment_task
@@ -398,12 +452,39 @@ def main() -> None:
         "safe": run_case("safe", task, safe_corner_velocity(task), args.gridpoints, args.repeats),
         "chapter": run_case("chapter", task, task.corner_velocity, args.gridpoints, args.repeats),
     }
+    rows = []
+    for i in range(args.tasks):
+        rows.append(run_random_task(args.seed + i, args.gridpoints))
+        r = rows[-1]
+        _log(f"[random {i + 1}/{args.tasks}] seed {r['seed']}: "
+             + (f"ratio {r['ratio']:.4f}" if r["planned"] else f"NOT PLANNED: {r['error']}"))  # fmt: skip
+    planned = [r for r in rows if r["planned"]]
+    ratios = [r["ratio"] for r in planned]
+    summary = {
+        "tasks": len(rows),
+        "planned": len(planned),
+        "ratio_median": statistics.median(ratios) if ratios else None,
+        "ratio_max": max(ratios) if ratios else None,
+        "ratio_min": min(ratios) if ratios else None,
+        "tasks_with_profile_lines": sum(r["profile_lines"] > 0 for r in planned),
+        "profile_lines": sum(r["profile_lines"] for r in planned),
+        "lines": sum(r["lines"] for r in planned),
+        "tasks_with_shrunk_arcs": sum(r["shrunk_arcs"] > 0 for r in planned),
+        "interior_angle_deg_range": [
+            min(r["interior_angle_deg_range"][0] for r in planned if r["interior_angle_deg_range"]),
+            max(r["interior_angle_deg_range"][1] for r in planned if r["interior_angle_deg_range"]),
+        ] if planned else None,
+        "realizable_max_qdd_over_limit": max((r["realizable_max_qdd_over_limit"] for r in planned), default=None),
+        "realizable_max_speed_over_limit": max((r["realizable_max_speed_over_limit"] for r in planned), default=None),
+    }  # fmt: skip
     result = {
         "benchmark": "bench_toppra",
         "task": "experiment_task() (configs/experiment.yaml)",
         "kinematic_corner_limits_mps": [float(v) for v in kinematic_corner_limits(task)],
         "repeats": args.repeats,
         "cases": cases,
+        "random_tasks": {"distribution": "mk3s_gym.tasks.WIDE_TASK_PARAMS", "first_seed": args.seed,
+                         "summary": summary, "rows": rows},  # fmt: skip
         "toppra_settings": {
             "algorithm": "TOPPRA, parametrizer=ParametrizeConstAccel, compute_trajectory(0, 0)",
             "path": "exact analytic [q1,q2,q3,s](s) via mk3s_gym.planner.joint_motion; spline cross-check",

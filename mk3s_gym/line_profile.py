@@ -35,8 +35,9 @@ from ._kin import _ik_trig, _jac_trig, _jdot_trig, _solve_into
 FloatArray = NDArray[np.float64]
 
 #: Relative slack on the joint limits inside the profile: the constraints hold exactly at
-#: three points per interval; this covers the (second-order) variation of q' and q'' between them.
-PROFILE_SLACK = 1.0e-6
+#: three points per interval; this covers the (higher-order) variation of q' and q'' between
+#: them, measured at up to 1.3e-6 of the limit on the wide test tasks.
+PROFILE_SLACK = 1.0e-4
 #: |coefficient of u| below this (rad/m) counts as zero in the elimination.
 _ZERO = 1.0e-12
 

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -77,8 +78,35 @@ class RandomTaskParams:
     box_high_m: tuple[float, float, float] = (0.48, 0.25, 0.40)
     min_workspace_margin_m: float = 0.04
     min_radius_m: float = 0.2
-    accel_margin: float = 0.2
+    accel_margin: float | None = 0.2
     max_draws: int = 10_000
+    #: None: the chapter's servo.  A range: per-joint gains (1/s) drawn log-uniform in it.
+    gain_range_per_s: tuple[float, float] | None = None
+    #: None: the chapter's 1 ms.  A range: the sample time (s), log-uniform.
+    sample_time_s: tuple[float, float] | None = None
+    #: False: one limit for all joints (v0).  True: each joint's limit drawn on its own.
+    per_joint_limits: bool = False
+    #: "v0": only what the first planner accepted (see :func:`plannable_as_v0`);
+    #: "reachable": every path the planner plans.
+    acceptance: Literal["v0", "reachable"] = "v0"
+
+
+#: Wide ranges for benchmarks and property tests: up to 15 corners from 10 to 179 deg, short
+#: and long segments, v_r up to 0.3 m/s, per-joint limits 0.3-2 rad/s^2, per-joint gains
+#: 5-40 1/s, sample times 0.5-2 ms, margins from the physics; every plannable path is kept
+#: (lines the joints cannot hold at v_r, arcs that must shrink to fit).
+WIDE_TASK_PARAMS = RandomTaskParams(
+    max_corners=15,
+    rated_velocity_mps=(0.05, 0.30),
+    accel_limit_radps2=(0.3, 2.0),
+    segment_length_m=(0.01, 0.25),
+    interior_angle_deg=(10.0, 179.0),
+    accel_margin=None,
+    gain_range_per_s=(5.0, 40.0),
+    sample_time_s=(0.5e-3, 2.0e-3),
+    per_joint_limits=True,
+    acceptance="reachable",
+)
 
 
 #: Redraws of one segment before the path is restarted from a new start point.
@@ -159,12 +187,23 @@ def random_task(seed: int, params: RandomTaskParams | None = None) -> Task:
     lo_t, hi_t = prm.tolerance_m
     for _ in range(prm.max_draws):
         vr = float(rng.uniform(*prm.rated_velocity_mps))
-        a = float(rng.uniform(*prm.accel_limit_radps2))
+        if prm.per_joint_limits:
+            amax = tuple(float(x) for x in rng.uniform(*prm.accel_limit_radps2, size=3))
+        else:
+            a = float(rng.uniform(*prm.accel_limit_radps2))
+            amax = (a, a, a)
         tol = float(math.exp(rng.uniform(math.log(lo_t), math.log(hi_t))))
         w = _draw_path(rng, n, prm, arm, b_lo, b_hi)
         if w is None:
             continue
-        servo = ServoParams(kp=base.servo.kp, kv=base.servo.kv, accel_limit=(a, a, a), ts=base.servo.ts)
+        kp, kv, ts = base.servo.kp, base.servo.kv, base.servo.ts
+        if prm.gain_range_per_s is not None:  # drawn after the path: the v0 draws stay as they were
+            g_lo, g_hi = (math.log(x) for x in prm.gain_range_per_s)
+            kp = tuple(float(x) for x in np.exp(rng.uniform(g_lo, g_hi, size=3)))
+            kv = tuple(float(x) for x in np.exp(rng.uniform(g_lo, g_hi, size=3)))
+        if prm.sample_time_s is not None:
+            ts = float(math.exp(rng.uniform(*(math.log(x) for x in prm.sample_time_s))))
+        servo = ServoParams(kp=kp, kv=kv, accel_limit=amax, ts=ts)  # type: ignore[arg-type]
         task = Task(
             waypoints=w,
             rated_velocity=vr,
@@ -178,9 +217,18 @@ def random_task(seed: int, params: RandomTaskParams | None = None) -> Task:
             velocity_margin=base.velocity_margin,
             conventional_velocity=base.conventional_velocity,
         )
-        if plannable_as_v0(task):
+        if plannable_as_v0(task) if prm.acceptance == "v0" else plannable(task):
             return task
     raise RuntimeError(f"no random task accepted for seed {seed} in {prm.max_draws} draws")
+
+
+def plannable(task: Task) -> bool:
+    """True when the planner plans the task (its placeholder corner speeds included)."""
+    try:
+        plan(task.planner_input())
+    except ValueError:
+        return False
+    return True
 
 
 def plannable_as_v0(task: Task) -> bool:
