@@ -33,6 +33,14 @@ keep all constraints per method (target for the analytical: >= 95 of 100),
 median / max regret, whether search >= analytic on every task (and which
 did not), median and range of the v_t ratios, median seconds per task.
 
+Other servos (``--servos N``, default 100): N tasks of the wide distribution
+(``mk3s_gym.tasks.WIDE_TASK_PARAMS``: per-joint kp, kv in 5-40 1/s, per-joint limits
+in 0.3-2 rad/s^2, sample times 0.5-2 ms, v_r up to 0.3 m/s, up to 15 corners, margins
+from the physics).  On each, the analytical settings are executed and judged as
+``mk3s tune --method analytic`` judges them (``mk3s_gym.verdict.judge``): kept
+(exit 0) or broken (exit 3, with its one-line reason).  The counts of each and the
+reasons are reported; no search runs there.
+
 Output
 ------
 One JSON object on stdout (``--json PATH`` also writes it, atomically); a
@@ -187,6 +195,64 @@ def _run_task(task_id: str | int, task: Any, budget: Any) -> dict[str, Any]:
         search_minus_analytic=rs - ra,
     )
     return rec
+
+
+def _run_servo_task(seed: int) -> dict[str, Any]:
+    """The analytical settings on one wide-distribution task, judged as ``mk3s tune`` does."""
+    from mk3s_gym.analytic import analytic_settings
+    from mk3s_gym.envs import execute
+    from mk3s_gym.tasks import WIDE_TASK_PARAMS, random_task
+    from mk3s_gym.verdict import TUNE_ADVICE, judge
+
+    task = random_task(seed, WIDE_TASK_PARAMS)
+    t0 = time.perf_counter()
+    settings, sel = analytic_settings(task)
+    seconds = time.perf_counter() - t0
+    out = execute(task, settings)
+    m = out.run.metrics
+    verdict = judge(task, m, TUNE_ADVICE)
+    return {
+        "seed": seed,
+        "corners": len(task.waypoints) - 2,
+        "kp": list(task.servo.kp),
+        "kv": list(task.servo.kv),
+        "sample_time_s": task.servo.ts,
+        "accel_limit_radps2": list(task.servo.accel_limit),
+        "rated_velocity_mps": task.rated_velocity,
+        "headroom": task.headroom.to_dict(),
+        "lam": sel.lam,
+        "pole_family_feasible": sel.feasible,
+        "satisfies": dict(m.satisfies),
+        "saturated_fraction": m.saturated_fraction,
+        "max_command_over_limit": max(c / a for c, a in zip(m.max_command_accel_radps2, task.servo.accel_limit)),
+        "max_speed_over_vr": m.max_speed_mps / task.rated_velocity,
+        "max_contour_over_rho": m.max_contour_error_m / task.tolerance,
+        "exit_code": 0 if verdict.ok else 3,
+        "reason": verdict.message,
+        "analytic_seconds": seconds,
+    }
+
+
+def _servo_summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    ok = [r for r in rows if r.get("exit_code") == 0]
+    three = [r for r in rows if r.get("exit_code") == 3]
+    errors = [r for r in rows if "error" in r]
+    broken: dict[str, int] = {}
+    for r in three:
+        for k, v in r["satisfies"].items():
+            broken[k] = broken.get(k, 0) + (not v)
+        if not r["headroom"]["feasible"]:
+            broken["headroom"] = broken.get("headroom", 0) + 1
+    return {
+        "tasks": len(rows),
+        "kept_exit_0": len(ok),
+        "exit_3": len(three),
+        "errors": len(errors),
+        "exit_3_seeds": [r["seed"] for r in three],
+        "exit_3_by_constraint": broken,
+        "analytic_seconds_median": statistics.median(r["analytic_seconds"] for r in rows if "error" not in r)
+        if len(errors) < len(rows) else None,
+    }  # fmt: skip
 
 
 def _fmt(x: float | None, spec: str) -> str:
@@ -425,12 +491,14 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0, help="SearchBudget.seed (default 0)")
     ap.add_argument("--polish-evals", type=int, default=600, help="SearchBudget.polish_evals (default 600)")
     ap.add_argument("--no-chapter", action="store_true", help="skip the chapter's task")
+    ap.add_argument("--servos", type=int, default=100,
+                    help="wide-distribution tasks (other servos), analytical settings only (default 100)")  # fmt: skip
     ap.add_argument("--json", metavar="PATH", help="also write the JSON to PATH (atomically)")
     ap.add_argument("--markdown", metavar="PATH", help="write the markdown table to PATH (default: stderr at the end)")
     args = ap.parse_args()
-    if args.tasks < 0 or args.first_seed < 0:
-        ap.error("--tasks and --first-seed must be >= 0")
-    if args.tasks == 0 and args.no_chapter:
+    if args.tasks < 0 or args.first_seed < 0 or args.servos < 0:
+        ap.error("--tasks, --first-seed and --servos must be >= 0")
+    if args.tasks == 0 and args.no_chapter and args.servos == 0:
         ap.error("nothing to run: --tasks 0 with --no-chapter")
 
     t_import = time.perf_counter()
@@ -477,6 +545,16 @@ def main() -> None:
 
     chapter = None if args.no_chapter else one("chapter", mk3s_gym.experiment_task)
     recs = [one(k, lambda k=k: random_task(k)) for k in range(args.first_seed, args.first_seed + args.tasks)]
+    servo_rows: list[dict[str, Any]] = []
+    for k in range(args.first_seed, args.first_seed + args.servos):
+        try:
+            servo_rows.append(_run_servo_task(k))
+        except Exception as exc:  # keep the other tasks' results
+            servo_rows.append({"seed": k, "error": f"{type(exc).__name__}: {exc}"})
+        r = servo_rows[-1]
+        _log(f"[servos {len(servo_rows)}/{args.servos}] seed {k}: "
+             + (f"ERROR {r['error']}" if "error" in r else f"exit {r['exit_code']}"
+                + (f" ({r['reason']})" if r["exit_code"] else "")))  # fmt: skip
     wall = time.perf_counter() - t_start
 
     summary = _summary(recs, args.tasks)
@@ -510,6 +588,8 @@ def main() -> None:
         "regret_definition": "(r_search - r_analytic) / |r_search|",
         "summary": summary,
         "chapter_summary": chapter_summary,
+        "servo_summary": _servo_summary(servo_rows) if servo_rows else None,
+        "servo_tasks": servo_rows,
         "search_ge_analytic_all_including_chapter": all(r["search_ge_analytic"] for r in every),
         "code": code,
         "chapter": chapter,

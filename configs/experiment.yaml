@@ -21,7 +21,9 @@ sample_time: 1.0e-3             # s
 tolerance_margin: 0.2
 # Conventional baseline of §4.1: uniform speed along the sharp polyline (m/s).
 conventional_velocity: 0.05
-# Fractions of the joint acceleration limit and of v_r the planner leaves free for the
-# compensated servo's transient (T(s) overshoots, ERRATA §2; held taught data adds ripple).
-accel_margin: auto               # or a fixed fraction in [0, 1)
-velocity_margin: 0.01
+# Fractions of the joint acceleration limits and of v_r the planner leaves free for the
+# compensated servo's transient (T(s) overshoots; the held taught data adds a ripple).
+# auto: derived from the servo's gains, sample time and poles (docs/analytic.md);
+# a number in [0, 1): a fixed fraction.
+accel_margin: auto
+velocity_margin: auto

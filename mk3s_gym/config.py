@@ -129,9 +129,11 @@ class Task:
         the compensator's transient gain and the ripple of the held taught data).
         A number: a fixed fraction of each joint limit left free; the planner then
         uses ``a (1 - accel_margin)``.
-    velocity_margin : float
-        Fraction of v_r left free for T's velocity overshoot at the end of a
-        forward piece; the planner uses ``v_r (1 - velocity_margin)``.
+    velocity_margin : float or None
+        Fraction of v_r left free for the servo's speed overshoot at the end of a
+        forward piece; the planner uses ``v_r (1 - velocity_margin)``.  None (the
+        default, ``velocity_margin: auto``): derived from the servo's physics with
+        the planning limits (:func:`~mk3s_gym.headroom.physics_headroom`).
     conventional_velocity : float
         Speed (m/s) of the conventional baseline.
     corner_velocity_given : bool
@@ -149,20 +151,20 @@ class Task:
     arm: ArmParams = field(default_factory=ArmParams)
     tolerance_margin: float = 0.2
     accel_margin: float | None = None
-    velocity_margin: float = 0.01
+    velocity_margin: float | None = None
     conventional_velocity: float = 0.05
     corner_velocity_given: bool = True
 
     @functools.cached_property
     def headroom(self) -> Headroom:
         """The planning limits and where they come from (computed once per task)."""
-        if self.accel_margin is not None:
+        if self.accel_margin is not None and self.velocity_margin is not None:
             return fixed_headroom(self.servo.accel_limit, self.accel_margin)
         check_polyline(self.waypoints, self.arm)  # repeated or unreachable waypoints: the planner's own errors
         pts, tan = path_points(self.waypoints, polyline_corners(self.waypoints, self.tolerance, self.tolerance_margin))
         return physics_headroom(
             self.servo.accel_limit, self.servo.kp, self.servo.kv, self.servo.ts, self.poles,
-            pts, tan, self.arm, self.rated_velocity,
+            pts, tan, self.arm, self.rated_velocity, self.accel_margin,
         )  # fmt: skip
 
     @property
@@ -173,7 +175,8 @@ class Task:
     @property
     def planning_rated_velocity(self) -> float:
         """Rated velocity the planner uses (m/s)."""
-        return self.rated_velocity * (1.0 - self.velocity_margin)
+        vm = self.velocity_margin if self.velocity_margin is not None else self.headroom.velocity_margin
+        return self.rated_velocity * (1.0 - float(vm or 0.0))
 
     def planner_input(self, corner_velocity: tuple[float, ...] | None = None, **kw: Any) -> PlannerInput:
         """The planner's input for this task, optionally with other corner velocities (m/s)."""
@@ -203,7 +206,7 @@ class Task:
             "robot": {"links": list(self.arm.links)},
             "tolerance_margin": self.tolerance_margin,
             "accel_margin": "auto" if self.accel_margin is None else self.accel_margin,
-            "velocity_margin": self.velocity_margin,
+            "velocity_margin": "auto" if self.velocity_margin is None else self.velocity_margin,
             "conventional_velocity": self.conventional_velocity,
         }
 
@@ -279,21 +282,22 @@ def parse_task(
     links = _per(robot_raw.get("links", robot["links"]), 3, "robot.links", where, "m", "link")
 
     margins: dict[str, float | None] = {}
-    for key, default in (("tolerance_margin", 0.2), ("accel_margin", "auto"), ("velocity_margin", 0.01)):
+    for key, default in (("tolerance_margin", 0.2), ("accel_margin", "auto"), ("velocity_margin", "auto")):
         raw = merged.get(key, default)
-        if key == "accel_margin" and raw == "auto":
+        auto_ok = key != "tolerance_margin"
+        if auto_ok and raw == "auto":
             margins[key] = None  # from the servo's physics (mk3s_gym.headroom)
             continue
         try:
             m = _number(raw, key, where)
         except ConfigError:
-            if key != "accel_margin":
+            if not auto_ok:
                 raise
-            raise ConfigError(f"{where}: accel_margin = {raw!r} must be 'auto' or a number in [0, 1)") from None
+            raise ConfigError(f"{where}: {key} = {raw!r} must be 'auto' or a number in [0, 1)") from None
         if not 0.0 <= m < 1.0:
             raise ConfigError(f"{where}: {key} = {m!r} must lie in [0, 1)")
         margins[key] = m
-    vplan = rated * (1.0 - float(margins["velocity_margin"] or 0.0))
+    vplan = rated * (1.0 - float(margins["velocity_margin"] or 0.0))  # 'auto': checked by the planner
     for i, v in enumerate(vt):
         if v > vplan:
             raise ConfigError(

@@ -26,7 +26,7 @@ from .config import ConfigError, Task, experiment_task, load_task, parse_task
 from .metrics import SPEED_RTOL
 from .pipeline import RunResult, _grid, run_proposed
 from .planner import PathGeometry, path_geometry, plan, polyline_corners
-from .tasks import K_MAX, RandomTaskParams, random_task
+from .tasks import K_MAX, V0_VELOCITY_MARGIN, RandomTaskParams, random_task
 
 FloatArray = NDArray[np.float64]
 
@@ -316,14 +316,16 @@ def execute(
     return Outcome(settings, executed, run, terms, error)
 
 
-#: The fixed planning margin of the v0 envs (the first planner's default): a v0 task that
-#: leaves ``accel_margin`` to the physics gets this instead, so the v0 ids keep their behaviour.
+#: The fixed planning margins of the v0 envs (the first planner's defaults): a v0 task that
+#: leaves a margin to the physics gets these instead, so the v0 ids keep their behaviour.
 V0_ACCEL_MARGIN = 0.1
 
 
 def v0_task(task: Task) -> Task:
-    """``task`` with the v0 envs' fixed planning margin where it has none of its own."""
-    return task if task.accel_margin is not None else dataclasses.replace(task, accel_margin=V0_ACCEL_MARGIN)
+    """``task`` with the v0 envs' fixed planning margins where it has none of its own."""
+    am = V0_ACCEL_MARGIN if task.accel_margin is None else task.accel_margin
+    vm = V0_VELOCITY_MARGIN if task.velocity_margin is None else task.velocity_margin
+    return dataclasses.replace(task, accel_margin=am, velocity_margin=vm)
 
 
 def chapter_task_v0() -> Task:

@@ -24,6 +24,7 @@ solves this for ``a_plan_j``, with ``max|thd_j|`` bounded from the path and v_r.
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -42,6 +43,8 @@ FloatArray = NDArray[np.float64]
 #: still runs at this share (so results can be written and shown), and the task is reported
 #: as one that no setting can run within its limits.
 MIN_PLAN_FRACTION = 0.05
+#: Above this share of v_r taken by the servo's speed overshoot the task has no usable headroom.
+MAX_VELOCITY_MARGIN = 0.5
 #: Step-response samples per slowest time constant, and the time constants simulated.
 _STEP_SAMPLES_PER_TAU = 400
 _STEP_TAUS = 40.0
@@ -62,6 +65,9 @@ class Headroom:
     source : {"physics", "fixed"}
         ``"physics"``: from :func:`physics_headroom`; ``"fixed"``: a fixed margin
         of the task file (``accel_margin``).
+    velocity_margin : float or None
+        Share of v_r left free for the servo's speed overshoot (physics only;
+        None for a fixed margin, where the task's own ``velocity_margin`` applies).
     transient_gain : tuple of float
         ``||h_T||_1`` per joint (dimensionless, >= 1); 1 for a fixed margin.
     ripple : tuple of float
@@ -79,6 +85,7 @@ class Headroom:
     accel_limit: tuple[float, float, float]
     margin: tuple[float, float, float]
     source: HeadroomSource
+    velocity_margin: float | None = None
     transient_gain: tuple[float, float, float] = (1.0, 1.0, 1.0)
     ripple: tuple[float, float, float] = (0.0, 0.0, 0.0)
     joint_speed_bound: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -90,6 +97,7 @@ class Headroom:
             "source": self.source,
             "planning_accel_limit_radps2": list(self.accel_limit),
             "margin": list(self.margin),
+            "velocity_margin": self.velocity_margin,
             "transient_gain": list(self.transient_gain),
             "ripple_radps2": list(self.ripple),
             "joint_speed_bound_radps": list(self.joint_speed_bound),
@@ -98,13 +106,24 @@ class Headroom:
         }
 
 
-@functools.lru_cache(maxsize=1024)
 def transient_gain(kv: float, poles: Poles) -> float:
     """``||h_T||_1``: the L1 norm of the impulse response of the compensated servo T(s).
 
-    Computed as the total variation of T's step response, simulated exactly
-    (matrix exponential of the controllable canonical form) over
-    ``_STEP_TAUS`` slowest time constants.  Dimensionless, >= 1 (T(0) = 1).
+    The total variation of T's step response (:func:`step_characteristics`).
+    Dimensionless, >= 1 (T(0) = 1).
+    """
+    return step_characteristics(kv, poles)[0]
+
+
+@functools.lru_cache(maxsize=1024)
+def step_characteristics(kv: float, poles: Poles) -> tuple[float, float]:
+    """T's step response, simulated exactly (matrix exponential of the controllable canonical
+    form) over ``_STEP_TAUS`` slowest time constants: ``(||h_T||_1, overshoot area)``.
+
+    The overshoot area ``P = int (y - 1)^+ dt`` (s) is how far a joint's speed
+    overshoots, per unit of the acceleration that brought it to a constant speed:
+    ``T`` applied to a ramp of slope a that then holds exceeds the held value by at
+    most ``a P``.
     """
     m1, m2, g = poles.as_tuple()
     q = q_coefficient(kv, poles)
@@ -121,27 +140,32 @@ def transient_gain(kv: float, poles: Poles) -> float:
     aug[2, 3] = 1.0
     e = scipy.linalg.expm(aug * h)
     ad, bd = e[:3, :3], e[:3, 3]
-    return float(max(1.0, _step_variation(np.ascontiguousarray(ad), np.ascontiguousarray(bd), c, n)))
+    tv, area = _step_stats(np.ascontiguousarray(ad), np.ascontiguousarray(bd), c, n, h)
+    return float(max(1.0, tv)), float(area)
 
 
 @numba.njit(cache=True)
-def _step_variation(ad: FloatArray, bd: FloatArray, c: FloatArray, n: int) -> float:
-    """Total variation of ``y_k = c x_k`` with ``x_{k+1} = ad x_k + bd``, x_0 = 0, over n steps."""
+def _step_stats(ad: FloatArray, bd: FloatArray, c: FloatArray, n: int, h: float) -> tuple[float, float]:
+    """Total variation and overshoot area (s) of ``y_k = c x_k``, ``x_{k+1} = ad x_k + bd``, x_0 = 0."""
     x = np.zeros(3)
     xn = np.empty(3)
     y_prev = 0.0
     tv = 0.0
+    area = 0.0
     for _ in range(n):
         for i in range(3):
             xn[i] = ad[i, 0] * x[0] + ad[i, 1] * x[1] + ad[i, 2] * x[2] + bd[i]
         x[:] = xn
         y = c[0] * x[0] + c[1] * x[1] + c[2] * x[2]
         tv += abs(y - y_prev)
+        area += max(y - 1.0, 0.0) * h
         y_prev = y
-    return tv
+    return tv, area
 
 
-def joint_speed_bound(points: FloatArray, tangents: FloatArray, arm: ArmParams, speed: float) -> FloatArray:
+def joint_speed_bound(
+    points: FloatArray, tangents: FloatArray, arm: ArmParams, speed: float
+) -> tuple[FloatArray, float]:
     """Bound (rad/s) on each joint's speed along a path run at up to ``speed`` (m/s).
 
     ``|thd_j| = |row_j(J^-1) t| s'`` with ``s' <= speed``, maximised over the
@@ -149,14 +173,17 @@ def joint_speed_bound(points: FloatArray, tangents: FloatArray, arm: ArmParams, 
 
     Returns
     -------
-    ndarray, shape (3,)
+    bound : ndarray, shape (3,)
+    sigma_max : float
+        The largest singular value of J over the points (m/rad): a joint-speed
+        error of norm e moves the end-effector at most ``sigma_max e`` (m/s).
     """
     _, J, bad = _kin.ik_jac_batch(np.ascontiguousarray(points, dtype=float), np.asarray(arm.links, dtype=float))
     n = points.shape[0] if bad < 0 else bad  # the planner names unreachable points; bound the rest
     if n == 0:
-        return np.zeros(3)
+        return np.zeros(3), 0.0
     qd = np.linalg.solve(J[:n], np.asarray(tangents, dtype=float)[:n, :, None])[..., 0]
-    return speed * np.max(np.abs(qd), axis=0)
+    return speed * np.max(np.abs(qd), axis=0), float(np.max(np.linalg.svd(J[:n], compute_uv=False)))
 
 
 def physics_headroom(
@@ -169,8 +196,9 @@ def physics_headroom(
     tangents: FloatArray,
     arm: ArmParams,
     rated_velocity: float,
+    accel_margin: float | None = None,
 ) -> Headroom:
-    """Planning limits ``a_plan_j = (a_j - ripple_j) / ||h_T,j||_1`` (module docstring).
+    """Planning limits ``a_plan_j = (a_j - ripple_j) / ||h_T,j||_1`` and the speed margin (module docstring).
 
     Parameters
     ----------
@@ -187,12 +215,16 @@ def physics_headroom(
     arm : ArmParams
     rated_velocity : float
         v_r (m/s), the top speed of the plan.
+    accel_margin : float, optional
+        A fixed share of each joint limit to leave free instead of the derived one
+        (the speed margin is still derived, from these limits).
     """
-    w = joint_speed_bound(points, tangents, arm, rated_velocity)
+    w, sigma = joint_speed_bound(points, tangents, arm, rated_velocity)
     plan, margin, gain, ripple = [], [], [], []
+    speed_error2 = 0.0
     reason = None
     for j in range(3):
-        gj = transient_gain(kv[j], poles)
+        gj, area = step_characteristics(kv[j], poles)
         rj = kp[j] * kv[j] * float(w[j]) * ts / 2.0
         aj = (accel_limit[j] - rj) / gj
         if aj < MIN_PLAN_FRACTION * accel_limit[j] and reason is None:
@@ -203,14 +235,27 @@ def physics_headroom(
                 "use a shorter sample time, lower gains or a lower rated velocity"
             )
         aj = max(aj, MIN_PLAN_FRACTION * accel_limit[j])
+        if accel_margin is not None:
+            aj, reason = accel_limit[j] * (1.0 - accel_margin), None
+        # The joint's speed overshoots a held value by up to aj P (T's overshoot area), and the
+        # held taught data adds a_j ts / 2 within each period.
+        speed_error2 += (aj * area + accel_limit[j] * ts / 2.0) ** 2
         plan.append(aj)
         margin.append(1.0 - aj / accel_limit[j])
         gain.append(gj)
         ripple.append(rj)
+    vm = sigma * math.sqrt(speed_error2) / rated_velocity
+    if vm > MAX_VELOCITY_MARGIN and reason is None:
+        reason = (
+            f"the servo's speed overshoot ({vm * rated_velocity:.4g} m/s) leaves less than "
+            f"{1 - MAX_VELOCITY_MARGIN:.0%} of the rated velocity {rated_velocity:.4g} m/s to the plan; "
+            "use faster compensator poles, a shorter sample time or a higher rated velocity"
+        )
     return Headroom(
         accel_limit=(plan[0], plan[1], plan[2]),
         margin=(margin[0], margin[1], margin[2]),
-        source="physics",
+        source="physics" if accel_margin is None else "fixed",
+        velocity_margin=min(vm, MAX_VELOCITY_MARGIN),
         transient_gain=(gain[0], gain[1], gain[2]),
         ripple=(ripple[0], ripple[1], ripple[2]),
         joint_speed_bound=(float(w[0]), float(w[1]), float(w[2])),

@@ -817,15 +817,8 @@ def _line_prep(a: FloatArray, b: FloatArray, inp: PlannerInput) -> LinePrep:
         _raise_unreachable(a + s[bad] * d, 0, inp.arm)
     vr = inp.rated_velocity
     holds = bool(np.all(vr * vr * cl <= np.asarray(inp.accel_limit)))
-    q1 = q2 = None
-    if not holds:
-        fine = np.empty(2 * n + 1)
-        fine[0::2] = s
-        fine[1::2] = 0.5 * (s[:-1] + s[1:])
-        q1, q2, bad = line_profile.line_coefficients(a, d, fine, links)
-        if bad >= 0:
-            _raise_unreachable(a + fine[bad] * d, 0, inp.arm)
-    return LinePrep(L, d, n, s, q, J, cl, holds, q1, q2)
+    prep = LinePrep(L, d, n, s, q, J, cl, holds, None, None)
+    return prep if holds else _with_profile(prep, a, inp)
 
 
 def _too_short(seg: int, v_start: float, v_end: float, slow: bool) -> ValueError:
@@ -946,7 +939,47 @@ def _line_pieces(
     if join_r < n:
         starts = np.concatenate(([0.0], np.cumsum(rdt)[:-1]))
         pieces.append(ViaPiece("reverse", t, starts, rdt, q[join_r:n].copy(), rqd, rqdd, rret))
+    if not _joins_continuous(pieces, qd_a, qd_b, J, d, vr, join_f, join_r, ds, amax):
+        # The chapter's pieces failed to meet (a retiming with no feasible time left a jump in
+        # the joint velocity): this line is not feasible their way, so it runs the profile.
+        return [_profile_piece(a, _with_profile(prep, a, inp), v_start, v_end, inp, t0, seg)]
     return pieces
+
+
+def _joins_continuous(pieces: Sequence[Piece], qd_a: FloatArray, qd_b: FloatArray, J: FloatArray, d: FloatArray,
+                      vr: float, join_f: int, join_r: int, ds: float, amax: FloatArray) -> bool:  # fmt: skip
+    """Do the joint velocities of a line's pieces meet, at the line's ends and between pieces?
+
+    A join may differ by what one adjacent interval's acceleration limit allows (the via
+    pieces meet at via points, to one interval), no more.
+    """
+    ends: list[tuple[FloatArray, FloatArray, float]] = []  # (start velocity, end velocity, edge interval)
+    for pc in pieces:
+        if isinstance(pc, ViaPiece):
+            end = pc.qd[-1] + pc.qdd[-1] * pc.dt[-1]
+            ends.append((pc.qd[0], end, float(max(pc.dt[0], pc.dt[-1]))))
+        else:
+            ends.append((_kin.solve_one(J[join_f], d * vr), _kin.solve_one(J[join_r], d * vr), ds / vr))
+    prev_v, prev_dt = qd_a, 0.0
+    for v0, v1, dt in ends:
+        if np.any(np.abs(v0 - prev_v) > amax * max(prev_dt, dt) + 1e-9):
+            return False
+        prev_v, prev_dt = v1, dt
+    return bool(np.all(np.abs(qd_b - prev_v) <= amax * prev_dt + 1e-9))
+
+
+def _with_profile(prep: LinePrep, a: FloatArray, inp: PlannerInput) -> LinePrep:
+    """``prep`` with q'(s) and q''(s) for the profile (computed here for a line that holds v_r)."""
+    if prep.q1 is not None:
+        return prep
+    s = prep.s
+    fine = np.empty(2 * prep.n + 1)
+    fine[0::2] = s
+    fine[1::2] = 0.5 * (s[:-1] + s[1:])
+    q1, q2, bad = line_profile.line_coefficients(a, prep.direction, fine, np.asarray(inp.arm.links, dtype=float))
+    if bad >= 0:
+        _raise_unreachable(a + fine[bad] * prep.direction, 0, inp.arm)
+    return prep._replace(q1=q1, q2=q2)
 
 
 def line_reach_speed(a: FloatArray, b: FloatArray, v_start: float, inp: PlannerInput) -> float:

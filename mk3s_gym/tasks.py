@@ -57,6 +57,10 @@ TEST_TASK_SEED = 1_000_000
 VALIDATION_TASK_SEED = 2_000_000
 
 
+#: The speed margin of the v0 distribution and envs (the first planner's default).
+V0_VELOCITY_MARGIN = 0.01
+
+
 @dataclass(frozen=True)
 class RandomTaskParams:
     """Ranges of the random task distribution (SI units in the names).
@@ -79,6 +83,7 @@ class RandomTaskParams:
     min_workspace_margin_m: float = 0.04
     min_radius_m: float = 0.2
     accel_margin: float | None = 0.2
+    velocity_margin: float | None = V0_VELOCITY_MARGIN
     max_draws: int = 10_000
     #: None: the chapter's servo.  A range: per-joint gains (1/s) drawn log-uniform in it.
     gain_range_per_s: tuple[float, float] | None = None
@@ -102,6 +107,7 @@ WIDE_TASK_PARAMS = RandomTaskParams(
     segment_length_m=(0.01, 0.25),
     interior_angle_deg=(10.0, 179.0),
     accel_margin=None,
+    velocity_margin=None,
     gain_range_per_s=(5.0, 40.0),
     sample_time_s=(0.5e-3, 2.0e-3),
     per_joint_limits=True,
@@ -207,14 +213,14 @@ def random_task(seed: int, params: RandomTaskParams | None = None) -> Task:
         task = Task(
             waypoints=w,
             rated_velocity=vr,
-            corner_velocity=(0.1 * vr * (1.0 - base.velocity_margin),) * n,
+            corner_velocity=(0.1 * vr * (1.0 - (prm.velocity_margin or V0_VELOCITY_MARGIN)),) * n,
             tolerance=tol,
             servo=servo,
             poles=Poles(),
             arm=arm,
             tolerance_margin=base.tolerance_margin,
             accel_margin=prm.accel_margin,
-            velocity_margin=base.velocity_margin,
+            velocity_margin=prm.velocity_margin,
             conventional_velocity=base.conventional_velocity,
         )
         if plannable_as_v0(task) if prm.acceptance == "v0" else plannable(task):

@@ -75,6 +75,24 @@ def test_minimal_file_loads_with_defaults(tmp_path):
     )
 
 
+def test_margins_default_to_the_physics_and_a_number_fixes_them(tmp_path):
+    """accel_margin / velocity_margin: 'auto' (the default) derives the planning limits from the
+    servo (docs/analytic.md); a number is a fixed share, as before."""
+    auto = load_task(write(tmp_path, WAYPOINTS_YAML))
+    assert (auto.accel_margin, auto.velocity_margin) == (None, None)
+    assert auto.headroom.source == "physics"
+    a = np.asarray(auto.servo.accel_limit)
+    h = auto.headroom
+    # a_plan = (a - ripple) / gain, each factor reported
+    assert np.asarray(h.accel_limit) == pytest.approx((a - np.asarray(h.ripple)) / np.asarray(h.transient_gain))
+    assert 0.0 < h.velocity_margin < 0.5
+    assert auto.planning_rated_velocity == pytest.approx(auto.rated_velocity * (1 - h.velocity_margin))
+    fixed = load_task(write(tmp_path, WAYPOINTS_YAML + "accel_margin: 0.1\nvelocity_margin: 0.01\n"))
+    assert fixed.headroom.source == "fixed"
+    assert fixed.planning_accel_limit == pytest.approx(tuple(0.9 * x for x in fixed.servo.accel_limit))
+    assert fixed.to_dict()["accel_margin"] == 0.1 and auto.to_dict()["accel_margin"] == "auto"
+
+
 def test_two_waypoints_have_no_corners(tmp_path):
     t = load_task(write(tmp_path, "waypoints: [[0.35, 0, 0.1], [0.35, 0, 0.3]]\n"))
     assert t.corner_velocity == ()
@@ -192,7 +210,10 @@ BAD = [
         ["corner_velocity", "0.2", "rated_velocity"],
     ),
     # Between the planned rated velocity v_r (1 - velocity_margin) = 0.1485 m/s and v_r.
-    ("corner-above-planned-rated", "corner_velocity: 0.149\n", ["corner_velocity", "0.149", "velocity_margin"]),
+    ("corner-above-planned-rated", "velocity_margin: 0.01\ncorner_velocity: 0.149\n",
+     ["corner_velocity", "0.149", "velocity_margin"]),  # fmt: skip
+    ("accel-margin-word", "accel_margin: big\n", ["accel_margin", "big", "auto"]),
+    ("velocity-margin-word", "velocity_margin: fixed\n", ["velocity_margin", "fixed", "auto"]),
     ("servo-not-mapping", "servo: 15\n", ["servo"]),
     ("poles-not-mapping", "poles: [-60, -60, -200]\n", ["poles"]),
     ("robot-not-mapping", "robot: [0.1, 0.25, 0.25]\n", ["robot"]),
