@@ -47,6 +47,14 @@ POLE_RATIO = 200.0 / 60.0
 #: gamma = POLE_RATIO lam = 667 1/s inside the envs' action range (poles down to -1000 1/s).
 LAMBDA_RANGE = (1.0, 200.0)
 LAMBDA_GRID = 47
+#: Pole shapes ``(r2, r3)`` of ``(-lam, -r2 lam, -r3 lam)`` tried in order when no lam of the
+#: chapter's shape keeps the constraints: a faster observer pole, then a slower second
+#: regulator pole (found on the wide-distribution servos of ``bench_tuners.py``).
+FALLBACK_SHAPES: tuple[tuple[float, float], ...] = (
+    (1.0, 6.0), (1.0, 10.0), (0.3, 3.33), (0.3, 2.0), (0.3, 6.0), (0.1, 3.33), (0.3, 1.0),
+)
+#: The fastest pole magnitude (1/s) the fallback shapes use: the envs' action range.
+POLE_LIMIT = 1000.0
 #: Bisection steps between the fastest feasible grid point and the next one.
 BISECTION_STEPS = 24
 #: The selection keeps the linear command, speed and contour error within ``(1 - MARGIN)``
@@ -120,12 +128,16 @@ class PoleSelection:
         the grid lam with the smallest :meth:`LinearCheck.excess`.
     check : LinearCheck
         The linear response at ``lam``.
+    shape : tuple of float
+        ``(r2, r3)``: the poles are ``(-lam, -r2 lam, -r3 lam)``; the chapter's
+        ``(1, POLE_RATIO)`` unless a fallback shape was needed.
     """
 
     poles: Poles
     lam: float
     feasible: bool
     check: LinearCheck
+    shape: tuple[float, float] = (1.0, POLE_RATIO)
 
 
 def pole_family(lam: float) -> Poles:
@@ -233,37 +245,63 @@ def linear_check(task: Task, ref: TrajectorySample, poles: Poles) -> LinearCheck
     return LinearCheck(ratio, speed, contour, ok)
 
 
-def select_poles(task: Task, corner_velocity: tuple[float, ...]) -> PoleSelection:
-    """The fastest poles of the family whose linear response keeps (5)-(7).
+def shaped_poles(lam: float, shape: tuple[float, float]) -> Poles:
+    """``(-lam, -r2 lam, -r3 lam)`` (1/s) for ``shape = (r2, r3)``."""
+    return Poles(-lam, -shape[0] * lam, -shape[1] * lam)
 
-    Scans ``LAMBDA_GRID`` log-spaced lam from the fast end of ``LAMBDA_RANGE``
-    and takes the first that passes :func:`linear_check`, then bisects
-    between it and the faster grid neighbour that failed.
-    """
-    ref = reference_sample(task, corner_velocity)
-    grid = np.geomspace(LAMBDA_RANGE[1], LAMBDA_RANGE[0], LAMBDA_GRID)
+
+def _select_in_shape(
+    task: Task, ref: TrajectorySample, shape: tuple[float, float], lam_range: tuple[float, float]
+) -> tuple[PoleSelection, list[LinearCheck]]:
+    """The fastest lam of one pole shape whose linear response keeps (5)-(7): a log grid of
+    ``LAMBDA_GRID`` points from the fast end, then bisection towards the failing neighbour."""
+    grid = np.geomspace(lam_range[1], lam_range[0], LAMBDA_GRID)
     checks: list[LinearCheck] = []
     first: int | None = None
     for k, lam in enumerate(grid):
-        checks.append(linear_check(task, ref, pole_family(float(lam))))
+        checks.append(linear_check(task, ref, shaped_poles(float(lam), shape)))
         if checks[-1].ok:
             first = k
             break
     if first is None:
         best = int(np.argmin([c.excess(task) for c in checks]))
         lam = float(grid[best])
-        return PoleSelection(pole_family(lam), lam, False, checks[best])
+        return PoleSelection(shaped_poles(lam, shape), lam, False, checks[best], shape), checks
     lo, best_check = float(grid[first]), checks[first]
     if first > 0:  # refine between the fastest feasible grid point and its faster neighbour
         hi = float(grid[first - 1])
         for _ in range(BISECTION_STEPS):
             mid = math.sqrt(lo * hi)
-            cm = linear_check(task, ref, pole_family(mid))
+            cm = linear_check(task, ref, shaped_poles(mid, shape))
             if cm.ok:
                 lo, best_check = mid, cm
             else:
                 hi = mid
-    return PoleSelection(pole_family(lo), lo, True, best_check)
+    return PoleSelection(shaped_poles(lo, shape), lo, True, best_check, shape), checks
+
+
+def select_poles(task: Task, corner_velocity: tuple[float, ...]) -> PoleSelection:
+    """The fastest poles of the family whose linear response keeps (5)-(7).
+
+    Scans ``LAMBDA_GRID`` log-spaced lam from the fast end of ``LAMBDA_RANGE``
+    and takes the first that passes :func:`linear_check`, then bisects
+    between it and the faster grid neighbour that failed.  When no lam of the
+    chapter's shape passes (a servo whose T overshoots too much for the
+    tolerance's lag budget), the shapes of ``FALLBACK_SHAPES`` are tried in
+    order, each with lam up to where its fastest pole reaches ``POLE_LIMIT``;
+    the first that passes is taken.  If none does, the result is infeasible
+    with the chapter shape's closest lam.
+    """
+    ref = reference_sample(task, corner_velocity)
+    primary, _ = _select_in_shape(task, ref, (1.0, POLE_RATIO), LAMBDA_RANGE)
+    if primary.feasible:
+        return primary
+    for shape in FALLBACK_SHAPES:
+        top = POLE_LIMIT / max(1.0, *shape)
+        sel, _ = _select_in_shape(task, ref, shape, (LAMBDA_RANGE[0], top))
+        if sel.feasible:
+            return sel
+    return primary
 
 
 def analytic_settings(task: Task) -> tuple[Settings, PoleSelection]:
