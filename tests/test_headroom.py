@@ -1,0 +1,105 @@
+"""Planning headroom from the servo's physics, cross-checked with python-control."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import control
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from mk3s_gym.analytic import POLE_RATIO, analytic_settings, linear_check, pole_family, reference_sample
+from mk3s_gym.compensator import Poles, closed_loop_tf
+from mk3s_gym.config import experiment_task
+from mk3s_gym.headroom import MIN_PLAN_FRACTION, step_characteristics, transient_gain
+from mk3s_gym.pipeline import run_proposed
+from mk3s_gym.servo import ServoParams
+from mk3s_gym.tasks import WIDE_TASK_PARAMS, random_task
+
+SETTINGS = settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+POLE = st.floats(5.0, 600.0)
+
+
+def _step(kv: float, poles: Poles) -> tuple[np.ndarray, np.ndarray]:
+    tau = 1.0 / min(abs(p) for p in poles.as_tuple())
+    t = np.linspace(0.0, 40.0 * tau, 40_001)
+    return t, np.squeeze(control.step_response(closed_loop_tf(kv, poles), t).outputs)
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(kv=st.floats(5.0, 40.0), m1=POLE, m2=POLE, g=POLE)
+def test_transient_gain_and_overshoot_area_match_python_controls_step_response(kv, m1, m2, g) -> None:
+    poles = Poles(-m1, -m2, -g)
+    t, y = _step(kv, poles)
+    gain, area = step_characteristics(kv, poles)
+    assert gain == pytest.approx(max(1.0, np.sum(np.abs(np.diff(y)))), rel=2e-3)
+    assert area == pytest.approx(np.trapezoid(np.maximum(y - 1.0, 0.0), t), rel=2e-2, abs=1e-6)
+
+
+@SETTINGS
+@given(kv=st.floats(5.0, 40.0), lam=st.floats(10.0, 200.0), seed=st.integers(0, 2**16))
+def test_transient_gain_bounds_the_response_to_any_bounded_acceleration(kv, lam, seed) -> None:
+    """|T * a| <= ||h_T||_1 max|a| for piecewise-constant a with steps between +-1 (the plan's kind)."""
+    poles = pole_family(lam)
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0.0, 2.0, 40_001)
+    a = np.repeat(rng.choice([-1.0, 0.0, 1.0], size=40), 1000)
+    a = np.concatenate((a, [a[-1]]))
+    y = control.forced_response(closed_loop_tf(kv, poles), T=t, U=a).outputs
+    assert np.max(np.abs(y)) <= transient_gain(kv, poles) * (1 + 1e-6)
+
+
+@pytest.mark.parametrize(
+    "servo",
+    [dict(kp=(30.0,) * 3, kv=(30.0,) * 3), dict(ts=2.0e-3)],
+    ids=["kp-kv-30", "ts-2ms"],
+)
+def test_stiffer_or_slower_servos_keep_the_constraints_on_the_chapters_path(servo) -> None:
+    """With the fixed 10 % margin these servos saturated 4.6 % and 8.6 % of the periods under the
+    analytical settings: the ripple Kp Kv |qd| ts / 2 outgrew it.  The derived headroom holds."""
+    base = experiment_task()
+    task = dataclasses.replace(base, servo=dataclasses.replace(base.servo, **servo))
+    assert task.headroom.source == "physics" and task.headroom.feasible
+    s, sel = analytic_settings(task)
+    assert sel.feasible
+    r = run_proposed(task, s.corner_velocity, poles=s.poles)
+    assert all(r.metrics.satisfies.values()), r.metrics.satisfies
+    # the premise: with the fixed margins of the first planner the same servo saturates
+    fixed = dataclasses.replace(task, accel_margin=0.1, velocity_margin=0.01)
+    s10, _ = analytic_settings(fixed)
+    r10 = run_proposed(fixed, s10.corner_velocity, poles=s10.poles)
+    assert not r10.metrics.satisfies["acceleration"]
+
+
+def test_the_tasks_own_poles_keep_the_command_within_the_limit_in_the_linear_response() -> None:
+    """The headroom is sized for the task's poles: their linear response never commands more
+    than the joint limit, whatever the corner speeds within the planning limits."""
+    task = experiment_task()
+    from mk3s_gym.analytic import analytic_corner_velocity
+
+    ref = reference_sample(task, analytic_corner_velocity(task))
+    assert linear_check(task, ref, task.poles).command_ratio <= 1.0
+
+
+def test_no_headroom_is_reported_with_its_reason() -> None:
+    """kp = kv = 40 at 5 ms: the ripple alone exceeds the limits."""
+    base = experiment_task()
+    task = dataclasses.replace(base, servo=ServoParams(kp=(40.0,) * 3, kv=(40.0,) * 3, accel_limit=(0.72,) * 3,
+                                                       ts=5e-3))  # fmt: skip
+    h = task.headroom
+    assert not h.feasible
+    assert "ripple" in h.reason and "sample time" in h.reason
+    assert min(a / b for a, b in zip(h.accel_limit, task.servo.accel_limit)) == pytest.approx(MIN_PLAN_FRACTION)
+
+
+def test_fallback_pole_shape_keeps_the_constraints_where_the_chapters_shape_cannot() -> None:
+    task = random_task(20, WIDE_TASK_PARAMS)
+    s, sel = analytic_settings(task)
+    ref = reference_sample(task, s.corner_velocity)
+    # the premise: no lam of the chapter's shape passes on this servo
+    assert not any(linear_check(task, ref, pole_family(lam)).ok for lam in np.geomspace(200.0, 1.0, 47))
+    assert sel.feasible and sel.shape != (1.0, POLE_RATIO)
+    r = run_proposed(task, s.corner_velocity, poles=s.poles)
+    assert all(r.metrics.satisfies.values())
