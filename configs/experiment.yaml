@@ -1,5 +1,5 @@
 # The chapter's experiment (§4.1).  Units: m, s, rad.
-# ERRATA.md §4: v_r and v_t are in m/s (the chapter prints m/s^2).
+# docs/deviations.md §4: v_r and v_t are in m/s (the chapter prints m/s^2).
 waypoints:                      # start, corner 1, corner 2, end (m)
   - [0.35, 0.0, 0.10]
   - [0.41, 0.1, 0.15]

@@ -2,7 +2,7 @@
 
 The derivation is in ``docs/analytic.md``; in short:
 
-Corner velocity (ERRATA §5)
+Corner velocity (deviations §5)
     On an arc of radius r at constant speed v the joints need
     ``qdd = J^-1 (v^2 kappa n - Jdot qd) = v^2 c(phi)``, so the largest v_t
     keeping every joint within its (planning) limit is
@@ -11,7 +11,7 @@ Corner velocity (ERRATA §5)
     from 0 to 1/r, and the arc's one-sided demand at phi = 0 and phi = end is
     what the joints meet on entry and exit.  It is capped at the planned v_r.
 Poles
-    In the linear region the compensated servo is T(s) (ERRATA §2), so the
+    In the linear region the compensated servo is T(s) (deviations §2), so the
     command is T applied to the planned acceleration, plus the ripple of the
     held taught data within each period.  In the family
     ``(mu1, mu2, gamma) = (-lam, -lam, -POLE_RATIO lam)`` (the chapter's

@@ -2,7 +2,7 @@
 
 All functions are pure and work on arrays with a trailing axis of 3: joint
 angles ``q`` (rad) of shape ``(..., 3)`` and positions ``p`` (m) of shape
-``(..., 3)``.  The link lengths are not published anywhere; ERRATA.md §5 fixes
+``(..., 3)``.  The link lengths are not published anywhere; docs/deviations.md §5 fixes
 the assumed values L1 = 0.10 m, L2 = L3 = 0.25 m, which live in
 ``configs/robot.yaml``, not here.
 """
@@ -197,7 +197,7 @@ def solve3(J: FloatArray, b: FloatArray) -> FloatArray:
     """Solve ``J x = b`` for batches of 3x3 systems by Cramer's rule.
 
     Much faster than ``np.linalg.solve`` for many small systems; the arm's
-    Jacobian is well conditioned on the paths we plan (ERRATA §5: smallest
+    Jacobian is well conditioned on the paths we plan (deviations §5: smallest
     singular value 0.113 m on the experiment's path).
 
     Parameters

@@ -1,10 +1,10 @@
-"""The feed-forward delay compensator (chapter eq. 16, read as ERRATA.md §2).
+"""The feed-forward delay compensator (chapter eq. 16, read as docs/deviations.md §2).
 
-ERRATA §2: eq. (16) prints a leading minus sign (DC gain -1); we drop it.
+deviations §2: eq. (16) prints a leading minus sign (DC gain -1); we drop it.
 The compensator then factors exactly as ``C(s) = G(s)^-1 T(s)`` with
 
 * ``G(s) = Kp Kv / (s^2 + Kv s + Kp Kv)``, the servo's linear part (eq. 4,
-  ERRATA §1, not eq. 3's ``2 Kv``);
+  deviations §1, not eq. 3's ``2 Kv``);
 * ``T(s) = (Q s - mu1 mu2 gamma) / ((s - mu1)(s - mu2)(s - gamma))`` with
   ``Q = (Kv + gamma)(mu1 + mu2) + Kv^2 + mu1 mu2 + Kv gamma``; T(0) = 1.
 
@@ -55,7 +55,7 @@ class Poles:
 
 
 def q_coefficient(kv: float, poles: Poles) -> float:
-    """``Q = (Kv + gamma)(mu1 + mu2) + Kv^2 + mu1 mu2 + Kv gamma`` (ERRATA §2)."""
+    """``Q = (Kv + gamma)(mu1 + mu2) + Kv^2 + mu1 mu2 + Kv gamma`` (deviations §2)."""
     m1, m2, g = poles.as_tuple()
     return (kv + g) * (m1 + m2) + kv * kv + m1 * m2 + kv * g
 

@@ -356,7 +356,7 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     each corner at the chosen tangential velocity v_t, the feed-forward
     compensator with the chosen poles (mu1, mu2, gamma) turns the realizable
     trajectory into taught data, and the saturating servo executes it
-    (Munasinghe & Nakamura, read with ERRATA.md).  The reward trades cycle
+    (Munasinghe & Nakamura, read with docs/deviations.md).  The reward trades cycle
     time and contour error against constraints (5) no saturation, (6) speed
     <= v_r and (7) contour error <= rho.
 

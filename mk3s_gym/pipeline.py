@@ -11,7 +11,7 @@ Methods of the chapter's experiment (§4.1):
     The same realizable trajectory sent to the servo as taught data directly.
 ``proposed_safe``
     ``proposed`` with each corner's v_t lowered to its kinematic limit where
-    the requested value exceeds it (ERRATA §5).
+    the requested value exceeds it (deviations §5).
 """
 
 from __future__ import annotations
@@ -186,7 +186,7 @@ def kinematic_corner_limits(task: Task) -> list[float]:
 
     The largest constant arc speed that keeps every joint within its planning
     acceleration limit (``task.planning_accel_limit``) on the arc the planner
-    builds (ERRATA §5).
+    builds (deviations §5).
     """
     corners = polyline_corners(task.waypoints, task.tolerance, task.tolerance_margin)
     return [

@@ -1,11 +1,11 @@
-"""The realizable-trajectory planner (chapter §3, with ERRATA.md §3-§4).
+"""The realizable-trajectory planner (chapter §3, with docs/deviations.md §3-§4).
 
 A polyline of waypoints goes in (:class:`PlannerInput`); a
 :class:`RealizableTrajectory` comes out, with ``.duration`` (s) and
 ``sample(t)`` returning joint positions, velocities and accelerations.
 
 * Corners are circular arcs tangent to both legs with radius
-  ``rho_c / (1 - sin(beta/2))`` (ERRATA §3: the chapter's eq. (8) radius
+  ``rho_c / (1 - sin(beta/2))`` (deviations §3: the chapter's eq. (8) radius
   ``2 rho / (1 - sin(beta/2))`` puts the arc 2 rho from the legs, breaking the
   tolerance by a factor of two; it is kept as ``radius_rule="chapter"`` for
   comparison only).  ``rho_c = rho * (1 - tolerance_margin)`` leaves part of
@@ -13,12 +13,18 @@ A polyline of waypoints goes in (:class:`PlannerInput`); a
   with the sample-count rounding of eq. (9).
 * Straight lines have a forward piece (eqs. 10-14 from the line's start), a
   middle piece at the rated velocity in Cartesian space (eq. 15 with the
-  missing ``t`` restored, ERRATA §4) and a reverse piece (eqs. 10-14 run
+  missing ``t`` restored, deviations §4) and a reverse piece (eqs. 10-14 run
   backwards from the line's end).  The via-point interval time is the
   smallest time at which *every* joint stays within its limit, not eq. (11)'s
-  max of per-joint accelerating times (ERRATA §4: eq. 12 can otherwise put a
+  max of per-joint accelerating times (deviations §4: eq. 12 can otherwise put a
   decelerating joint above its limit).  Short lines take the lower of the
   forward and reverse profiles.
+* A line the joints cannot hold at v_r (or whose chapter pieces fail to meet)
+  runs a time-optimal speed profile capped at v_r instead
+  (:class:`ProfiledLinePiece`, :mod:`~mk3s_gym.line_profile`; deviations §7).
+* Arcs that would need more of a segment than it has are shrunk to fit
+  (:func:`polyline_corners`; deviations §8).  Only repeated waypoints and
+  reversals are errors.
 """
 
 from __future__ import annotations
@@ -211,7 +217,7 @@ def corner_geometry(
     """Arc tangent to legs AB and BC at corner B.
 
     ``rho`` is the clearance the arc midpoint keeps from the legs (m) for the
-    errata rule; the chapter rule uses ``2 rho`` (ERRATA §3).
+    errata rule; the chapter rule uses ``2 rho`` (deviations §3).
     """
     beta = interior_angle(a, b, c)
     half = 0.5 * beta
@@ -233,7 +239,7 @@ def arc_accel_coefficients(geom: CornerGeometry, phi: FloatArray, arm: ArmParams
     """Joint accelerations per unit squared speed on an arc, ``c(phi)``.
 
     At constant speed v the joint accelerations on the arc are ``v^2 c(phi)``
-    with ``c = J^-1 (n / r - Jdot(q, q') q')`` and ``q' = J^-1 t`` (ERRATA §5).
+    with ``c = J^-1 (n / r - Jdot(q, q') q')`` and ``q' = J^-1 t`` (deviations §5).
 
     Returns
     -------
@@ -802,7 +808,7 @@ class LinePrep(NamedTuple):
 def _line_prep(a: FloatArray, b: FloatArray, inp: PlannerInput) -> LinePrep:
     """Length L (m), direction, via count n, via arc lengths s (m), and per via point the
     joint angles and Jacobian, plus the middle piece's demand: its qdd is v_r^2 c(s) with
-    c = J^-1 (-Jdot q' q') for unit speed (ERRATA §5 with zero curvature).  A line whose
+    c = J^-1 (-Jdot q' q') for unit speed (deviations §5 with zero curvature).  A line whose
     demand at v_r exceeds a limit also gets q'(s) and q''(s) for its time-optimal profile
     (:mod:`~mk3s_gym.line_profile`).  Independent of the speeds, so :class:`PathGeometry`
     computes it once per path."""

@@ -43,7 +43,7 @@ def _default_arm() -> ArmParams:
 def arc_speed_limit(obs: NDArray[Any], max_corners: int, accel_fraction: float, arm: ArmParams) -> NDArray[np.float64]:
     """Per corner, the largest arc speed (m/s) keeping every joint within ``accel_fraction`` of its limit.
 
-    Computed from the observation alone (the physics of ERRATA §5, as in
+    Computed from the observation alone (the physics of deviations §5, as in
     :func:`mk3s_gym.pipeline.kinematic_corner_limits`, but cheap): on the arc of
     radius r from the incoming to the outgoing direction, at speed v, the joints
     need ``qdd = v^2 J^-1 (n(phi) / r - Jdot(q, J^-1 t(phi)) J^-1 t(phi))``, with

@@ -1,7 +1,7 @@
 """The decoupled, saturating P/velocity-loop joint servo (chapter eq. 4).
 
 Per joint ``thdd = sat(Kv * (Kp * (u - th) - thd))`` with the taught data
-``u`` held constant over each sample period (zero-order hold).  ERRATA.md §1:
+``u`` held constant over each sample period (zero-order hold).  docs/deviations.md §1:
 the chapter's eq. (3) prints ``s^2 + 2 Kv s + Kp Kv``, which does not follow
 from eq. (4); we use eq. (4), whose linear part is
 ``Kp Kv / (s^2 + Kv s + Kp Kv)``.

@@ -67,7 +67,7 @@ class RandomTaskParams:
 
     ``accel_margin`` is 0.2 rather than the chapter experiment's 0.1: at
     v_r up to 0.2 m/s the held taught data's ripple ``Kp Kv |qd| ts / 2``
-    (ERRATA §2; ``docs/analytic.md``) alone can reach 0.1 of a 0.5 rad/s^2
+    (deviations §2; ``docs/analytic.md``) alone can reach 0.1 of a 0.5 rad/s^2
     limit, and a task no setting can run without saturation would be no test
     of the settings.
     """
