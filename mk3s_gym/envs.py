@@ -459,7 +459,12 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
 
     ## Version History
 
-    * v0: initial version.
+    * v0: initial version.  It keeps the first planner's fixed planning margins
+      (``accel_margin`` 0.1, RandomPath tasks 0.2; ``velocity_margin`` 0.01) where
+      a task leaves them to the physics (:func:`v0_task`), and RandomPath-v0 draws
+      only paths whose arcs fit at the full tolerance and whose lines hold v_r
+      (:func:`~mk3s_gym.tasks.plannable_as_v0`), so its tasks, observations and
+      rewards are those it shipped with.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 1}
