@@ -1,10 +1,19 @@
-"""Output files: written whole or not at all (temporary file, then rename)."""
+"""Output files: written whole or not at all (temporary file, then rename).
+
+An output directory is checked before any work (:func:`prepare_output_dir`)
+and keeps a manifest of the files each run wrote (:func:`write_outputs`), so
+that after a run it holds no output of an earlier run that this one did not
+rewrite.
+"""
 
 from __future__ import annotations
 
-import io
+import hashlib
+import json
 import os
 import tempfile
+from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -43,16 +52,165 @@ def run_csv(run: RunResult) -> str:
     cols = np.column_stack(
         (run.t, run.q_ref, run.u, run.response.th, run.p, run.p_ref, run.response.saturated.astype(float))
     )
-    buf = io.StringIO()
-    buf.write(",".join(CSV_COLUMNS) + "\n")
-    fmt = ["%.6f"] + ["%.10e"] * 15 + ["%d"]
-    np.savetxt(buf, cols, delimiter=",", fmt=fmt)
-    return buf.getvalue()
+    return _csv(CSV_COLUMNS, cols, ["%.6f"] + ["%.10e"] * 15 + ["%d"])
+
+
+def _csv(header: tuple[str, ...], cols: np.ndarray, fmt: list[str]) -> str:
+    """The text np.savetxt writes (header row first), byte for byte, formatted by one ``%``
+    over all the rows at once rather than row by row (a quarter faster; the CSVs are a tenth of
+    a CLI run)."""
+    row = ",".join(fmt) + "\n"
+    return ",".join(header) + "\n" + (row * cols.shape[0]) % tuple(cols.ravel().tolist())
 
 
 def taught_data_csv(run: RunResult) -> str:
     """Columns t (s), u1, u2, u3 (rad): what is sent to the servo."""
-    buf = io.StringIO()
-    buf.write("t,u1,u2,u3\n")
-    np.savetxt(buf, np.column_stack((run.t, run.u)), delimiter=",", fmt=["%.6f"] + ["%.10e"] * 3)
-    return buf.getvalue()
+    return _csv(("t", "u1", "u2", "u3"), np.column_stack((run.t, run.u)), ["%.6f"] + ["%.10e"] * 3)
+
+
+# --------------------------------------------------------------------------- output directories
+
+#: The manifest of an output directory: the files the last mk3s run wrote there.
+MANIFEST = ".mk3s-manifest.json"
+_MANIFEST_FORMAT = "mk3s-manifest-1"
+
+
+class OutputDirError(ValueError):
+    """``--out`` cannot hold the outputs; the message is one line naming the path and why."""
+
+
+@dataclass(frozen=True)
+class OutputDir:
+    """An output directory checked before any work (:func:`prepare_output_dir`).
+
+    Attributes
+    ----------
+    path : Path
+    created : tuple of Path
+        Directories the check created, outermost first (removed again by
+        :meth:`discard` when the run fails before writing).
+    """
+
+    path: Path
+    created: tuple[Path, ...] = ()
+
+    def discard(self) -> None:
+        """Remove the directories the check created, if they are still empty (never anything else)."""
+        for d in reversed(self.created):
+            try:
+                d.rmdir()  # rmdir only removes an empty directory: nothing written is lost
+            except OSError:
+                return
+
+
+def prepare_output_dir(path: str | Path, option: str = "--out") -> OutputDir:
+    """Check that ``path`` is, or can be made, a writable directory; create it.
+
+    Raises :class:`OutputDirError` (one line, naming the path and what would
+    be valid) when it is an existing file, lies under a file, or cannot be
+    created or written; anything it created is removed again before raising.
+    """
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise OutputDirError(f"{option} {p}: is an existing file; give a directory (existing or new)")
+    missing: list[Path] = []
+    q = p
+    while not q.exists():  # exists() is False under a file (ENOTDIR) as for a missing path
+        missing.append(q)
+        if q.parent == q:
+            break
+        q = q.parent
+    if q.exists() and not q.is_dir():
+        raise OutputDirError(f"{option} {p}: {q} is a file, so no directory can be made under it; give another path")
+    created: list[Path] = []
+    for d in reversed(missing):
+        try:
+            d.mkdir()
+        except FileExistsError:
+            continue  # made meanwhile by someone else: not ours to remove
+        except OSError as exc:
+            OutputDir(p, tuple(created)).discard()
+            raise OutputDirError(
+                f"{option} {p}: cannot create {d} ({exc.strerror}); give a writable directory"
+            ) from None
+        created.append(d)
+    out = OutputDir(p, tuple(created))
+    try:
+        fd, tmp = tempfile.mkstemp(dir=p, prefix=".mk3s-write-test.", suffix=".tmp")
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as exc:
+        out.discard()
+        raise OutputDirError(f"{option} {p}: cannot write in it ({exc.strerror}); give a writable directory") from None
+    return out
+
+
+@dataclass(frozen=True)
+class WriteReport:
+    """What :func:`write_outputs` did.
+
+    Attributes
+    ----------
+    written : tuple of Path
+        The files of this run.
+    removed : tuple of Path
+        Outputs of an earlier mk3s run that this run did not rewrite, deleted.
+    """
+
+    written: tuple[Path, ...]
+    removed: tuple[Path, ...]
+
+
+def _digest(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def read_manifest(directory: Path) -> dict[str, str]:
+    """File name -> sha256 of the outputs the last mk3s run wrote into ``directory`` ({} if none)."""
+    try:
+        doc = json.loads((Path(directory) / MANIFEST).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    files = doc.get("files") if isinstance(doc, dict) and doc.get("format") == _MANIFEST_FORMAT else None
+    if not isinstance(files, dict):
+        return {}
+    # Plain names in this directory only: a damaged or hand-edited manifest must not reach elsewhere.
+    return {
+        k: v for k, v in files.items()
+        if isinstance(k, str) and isinstance(v, str) and k == Path(k).name and k not in ("", ".", "..", MANIFEST)
+    }  # fmt: skip
+
+
+def _write_manifest(directory: Path, files: dict[str, str], command: str) -> None:
+    doc = {"format": _MANIFEST_FORMAT, "command": command, "files": dict(sorted(files.items()))}
+    atomic_write_bytes(directory / MANIFEST, (json.dumps(doc, indent=2) + "\n").encode())
+
+
+def write_outputs(directory: str | Path, files: Mapping[str, bytes], command: str) -> WriteReport:
+    """Write ``files`` (name -> bytes) into ``directory``, each whole, and remove stale outputs.
+
+    The directory's manifest (:data:`MANIFEST`) lists the files each mk3s run
+    wrote, with their sha256.  Files the previous manifest lists that this
+    run does not write are deleted, unless they changed since (then they are
+    someone's own now); files the manifest never listed are not touched.  The
+    manifest is first widened to the union of both runs, so that a run that
+    stops half-way still leaves every mk3s output listed for the next one.
+    """
+    d = Path(directory)
+    new = {name: _digest(data) for name, data in files.items()}
+    old = read_manifest(d)
+    _write_manifest(d, {**old, **new}, command)
+    for name, data in files.items():
+        atomic_write_bytes(d / name, data)
+    removed = []
+    for name in sorted(set(old) - set(new)):
+        f = d / name
+        try:
+            if not f.is_file() or f.is_symlink() or _digest(f.read_bytes()) != old[name]:
+                continue
+            f.unlink()
+        except OSError:
+            continue  # a stale file that cannot be removed is left, not an error of this run
+        removed.append(f)
+    _write_manifest(d, new, command)
+    return WriteReport(tuple(d / name for name in files), tuple(removed))
