@@ -1,14 +1,22 @@
-"""Performance metrics of one executed trajectory (chapter §2.3, constraints 5-7)."""
+"""Performance metrics of one executed trajectory (chapter §2.3, constraints 5-7).
+
+:func:`compute_metrics` scores a whole run; :func:`segment_reports` breaks a
+planned run down per corner (requested and run arc speed, deviation, contour
+error) and per line (planned and simulated peak speed, profile or not).
+"""
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numba
 import numpy as np
 from numpy.typing import NDArray
+
+if TYPE_CHECKING:  # the planner imports nothing from here, but keep this module at the bottom of the graph
+    from .planner import RealizableTrajectory
 
 FloatArray = NDArray[np.float64]
 
@@ -193,3 +201,142 @@ def compute_metrics(
             "tolerance": max_e <= tolerance,
         },
     )
+
+
+# --------------------------------------------------------------------------- per corner and per line
+
+
+@dataclass(frozen=True)
+class CornerReport:
+    """One interior waypoint of a planned run.
+
+    Attributes
+    ----------
+    index : int
+        Waypoint index (the planner's piece ``corner-<index>``).
+    requested_vt_mps : float
+        The v_t the plan was asked for (m/s).
+    arc_speed_mps : float or None
+        The speed the arc is run at (m/s): the request rounded down to whole
+        samples on the arc (eq. 9).  None where the waypoint is collinear (no arc).
+    deviation_m : float or None
+        Distance of the arc's midpoint from the legs (m).
+    max_contour_error_m : float or None
+        Largest contour error (m) over the samples whose reference lies on
+        this corner's arc.
+    """
+
+    index: int
+    requested_vt_mps: float
+    arc_speed_mps: float | None
+    deviation_m: float | None
+    max_contour_error_m: float | None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+@dataclass(frozen=True)
+class LineReport:
+    """The pieces between two corners (or a path end and a corner) of a planned run.
+
+    Attributes
+    ----------
+    index : int
+        0 for the line from the first waypoint, counting up.
+    start, end : str
+        ``"start"``, ``"corner-<k>"`` or ``"end"``.
+    pieces : list of str
+        The planner's labels, in order: the chapter's ``forward`` / ``middle`` /
+        ``reverse``, or ``profile``.
+    profile : bool
+        True when the line runs on a time-optimal speed profile (its speed
+        limited by the joints, not by v_r).
+    peak_planned_speed_mps, peak_simulated_speed_mps : float
+        Highest reference and simulated end-effector speed (m/s) over the
+        samples whose reference lies on the line (the last line includes the
+        settling samples after the plan ends).
+    """
+
+    index: int
+    start: str
+    end: str
+    pieces: list[str]
+    profile: bool
+    peak_planned_speed_mps: float
+    peak_simulated_speed_mps: float
+
+    def to_dict(self) -> dict[str, Any]:
+        d = {k: getattr(self, k) for k in self.__dataclass_fields__}
+        d["pieces"] = list(self.pieces)
+        return d
+
+
+def segment_reports(
+    trajectory: RealizableTrajectory,
+    t: FloatArray,
+    p: FloatArray,
+    v: FloatArray,
+    waypoints: FloatArray,
+    corner_velocity: tuple[float, ...],
+) -> tuple[tuple[CornerReport, ...], tuple[LineReport, ...]]:
+    """Per corner and per line: requested and run speeds, deviation, contour error.
+
+    Parameters
+    ----------
+    trajectory : RealizableTrajectory
+        The plan of the run.
+    t : ndarray, shape (N,)
+        Sample times (s), sorted.
+    p, v : ndarray, shape (N, 3)
+        Simulated end-effector position (m) and velocity (m/s).
+    waypoints : ndarray, shape (n, 3)
+        The objective polyline (m).
+    corner_velocity : tuple of float
+        v_t requested per interior waypoint (m/s).
+    """
+    from .planner import CartesianPiece, ProfiledLinePiece  # here: the planner is not needed to score a run
+
+    ref = trajectory.sample(t)
+    piece = ref.piece  # samples after the plan's end belong to the last piece (the servo still settles there)
+    sim_speed = np.sqrt(np.einsum("ni,ni->n", v, v))
+    pieces = trajectory.pieces
+    arcs = {
+        pc.corner.index: (i, pc, pc.corner)
+        for i, pc in enumerate(pieces) if isinstance(pc, CartesianPiece) and pc.corner is not None
+    }  # fmt: skip
+    corners = []
+    for k, vt in enumerate(corner_velocity):
+        idx = k + 1
+        if idx not in arcs:
+            corners.append(CornerReport(idx, float(vt), None, None, None))
+            continue
+        i, arc, g = arcs[idx]
+        on = piece == i
+        err = float(np.max(polyline_distance(np.ascontiguousarray(p[on]), waypoints))) if on.any() else None
+        corners.append(CornerReport(idx, float(vt), float(arc.speed), float(g.deviation), err))
+    lines: list[LineReport] = []
+    run: list[int] = []
+    start = "start"
+
+    def close(end: str) -> None:
+        on = np.isin(piece, run)
+        labels = [pieces[i].label for i in run]
+        planned = float(np.max(ref.speed[on])) if on.any() else 0.0
+        for i in run:  # the profile's exact peak can fall between samples
+            pc = pieces[i]
+            if isinstance(pc, ProfiledLinePiece):
+                planned = max(planned, pc.peak_speed)
+        simulated = float(np.max(sim_speed[on])) if on.any() else 0.0
+        lines.append(LineReport(len(lines), start, end, labels, "profile" in labels, planned, simulated))
+
+    for i, pc in enumerate(pieces):
+        if pc.label.startswith("corner-"):
+            if run:
+                close(pc.label)
+            run, start = [], pc.label
+        else:
+            run.append(i)
+    if run:
+        close("end")
+    return tuple(corners), tuple(lines)

@@ -1,0 +1,135 @@
+"""Does a run keep constraints (5)-(7)?  The judgement behind the CLI's exit code 3.
+
+:func:`judge` turns a task and the metrics of the run whose settings are
+written (``proposed`` for ``mk3s simulate``, ``tuned`` for ``mk3s tune``) into
+a :class:`Verdict`: ``ok``, or one line that names each broken constraint, by
+how much it is broken, and what to change.  It is pure: nothing is printed or
+run here.
+
+Constraints (chapter §2.3):
+
+(5) acceleration
+    No joint command beyond its limit (no saturated sample).
+(6) velocity
+    End-effector speed <= v_r.
+(7) tolerance
+    Contour error <= rho.
+
+A task whose planning headroom is infeasible (``task.headroom.feasible`` is
+False: the held taught data's ripple alone leaves no usable share of a joint
+limit) is judged broken whatever the simulation shows, with the headroom's
+own reason: no setting of v_t or poles can keep the constraints there, so a
+run that happens to pass says nothing about the next one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+from .config import Task
+from .metrics import Metrics
+
+#: The constraints in the chapter's order, with their numbers.
+CONSTRAINTS = (("acceleration", 5), ("velocity", 6), ("tolerance", 7))
+
+#: What to change for each broken constraint after tuning (the settings are already the tuner's).
+TUNE_ADVICE: Mapping[str, str] = {
+    "acceleration": "a shorter sample_time or lower servo gains (kp, kv), or lower corner velocities",
+    "velocity": "lower corner velocities or a higher rated_velocity",
+    "tolerance": "a looser tolerance or lower corner velocities",
+}
+
+#: For ``mk3s simulate`` (``{task}``: the task file): the settings are the file's own, so tuning
+#: them is the first step.
+SIMULATE_ADVICE = "run `mk3s tune {task}` to choose the corner velocities and poles"
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """The judgement of one run.
+
+    Attributes
+    ----------
+    ok : bool
+        True when the run keeps (5)-(7) and the task's headroom is feasible.
+    message : str or None
+        None when ``ok``; otherwise one line (no newline): each broken
+        constraint with its size, then what to change.
+    broken : tuple of str
+        Keys of the broken constraints (``acceleration``, ``velocity``,
+        ``tolerance``), plus ``headroom`` for an infeasible task.
+    """
+
+    ok: bool
+    message: str | None
+    broken: tuple[str, ...] = ()
+
+
+def _excess(value: float, limit: float) -> str:
+    """How far ``value`` is above ``limit``, in per cent of the limit."""
+    pct = 100.0 * (value / limit - 1.0)
+    return f"+{pct:.0f} %" if pct >= 10.0 else f"+{pct:.2g} %"
+
+
+def _acceleration(task: Task, m: Metrics) -> str:
+    limit = task.servo.accel_limit
+    over = [
+        f"joint {j + 1} {c:.4g} vs {a:.4g} rad/s^2"
+        for j, (c, a) in enumerate(zip(m.max_command_accel_radps2, limit))
+        if c > a
+    ]
+    peak = "; peak command " + ", ".join(over) if over else ""
+    return f"(5) joint acceleration: {100 * m.saturated_fraction:.2f} % of samples saturate{peak}"
+
+
+def _velocity(task: Task, m: Metrics) -> str:
+    vr = task.rated_velocity
+    return f"(6) speed: peak {m.max_speed_mps:.5g} m/s vs v_r {vr:.5g} m/s ({_excess(m.max_speed_mps, vr)})"
+
+
+def _tolerance(task: Task, m: Metrics) -> str:
+    rho = task.tolerance
+    e = m.max_contour_error_m
+    return f"(7) tolerance: max contour error {1e3 * e:.4g} mm vs rho {1e3 * rho:.4g} mm ({_excess(e, rho)})"
+
+
+_DESCRIBE = {"acceleration": _acceleration, "velocity": _velocity, "tolerance": _tolerance}
+
+
+def judge(task: Task, metrics: Metrics, advice: str | Mapping[str, str]) -> Verdict:
+    """Judge the run whose settings are written.
+
+    Parameters
+    ----------
+    task : Task
+    metrics : Metrics
+        Of the run whose settings are written.
+    advice : str or mapping
+        What to change: one text for any broken constraint, or one per
+        constraint key (:data:`TUNE_ADVICE`); a mapping's texts for the broken
+        constraints are joined.
+
+    Returns
+    -------
+    Verdict
+    """
+    broken = tuple(k for k, _ in CONSTRAINTS if not metrics.satisfies[k])
+    what = "; ".join(_DESCRIBE[k](task, metrics) for k in broken)
+    h = task.headroom
+    if not h.feasible:
+        # The reason already says what to change (sample time, gains, rated velocity).
+        run = f"; this run: {what}" if broken else ""
+        return Verdict(
+            False,
+            f"no setting can keep the constraints ((5) joint acceleration): {h.reason}{run}",
+            ("headroom", *broken),
+        )
+    if not broken:
+        return Verdict(True, None)
+    if isinstance(advice, str):
+        fix = advice
+    else:
+        fix = "; or ".join(dict.fromkeys(advice[k] for k in broken if k in advice))  # unique, in order
+    head = "broken constraint" if len(broken) == 1 else "broken constraints"
+    return Verdict(False, f"{head} {what}; to keep {'it' if len(broken) == 1 else 'them'}: {fix}", broken)
