@@ -108,14 +108,17 @@ def search_settings(
         start = analytic_settings(task)[0]
     geometry = path_geometry(task.planner_input())
     scales = reward_scales(task, scaling, geometry)
-    x0 = encode_settings(start, task, K_MAX, scaling, dtype=np.float64)
-    x0 = np.concatenate([x0[:n], x0[K_MAX:]])
+    # The envs' action holds K_MAX corners; the search is not bound to the envs, so a longer
+    # path gets an action of its own size (decode_action reads the poles from the end).
+    k = max(K_MAX, n)
+    x0 = encode_settings(start, task, k, scaling, dtype=np.float64)
+    x0 = np.concatenate([x0[:n], x0[k:]])
     count = 0
 
     def full(x: np.ndarray) -> np.ndarray:
-        a = np.zeros(K_MAX + 3)
+        a = np.zeros(k + 3)
         a[:n] = x[:n]
-        a[K_MAX:] = x[n:]
+        a[k:] = x[n:]
         return a
 
     def cost(x: np.ndarray) -> float:
