@@ -4,32 +4,88 @@
     The chapter's experiment (configs/experiment.yaml) for the four methods.
 ``mk3s simulate TASK.yaml [--out DIR]``
     The proposed pipeline (and the conventional baseline) on a user's task.
-``mk3s tune [TASK.yaml] --method analytic|search [--out DIR]``
+``mk3s tune [TASK.yaml] --method policy|analytic|search [--out DIR]``
     Corner velocities and poles for a task (default: the chapter's path).
 
-Bad input gets a one-line error and exit code 2; outputs are written only
-after every run succeeded, each file whole (temporary file, then rename).
+Exit codes (:data:`EXIT_OK`, :data:`EXIT_USAGE`, :data:`EXIT_CONSTRAINT`; README, "Exit codes"):
+0, done and the written settings keep constraints (5)-(7) in the simulation;
+2, bad input: one line ``mk3s: error: ...``, nothing written; 3, done and the
+files written, but the result breaks a constraint: one line on stderr names
+it, by how much, and what to change (:mod:`mk3s_gym.verdict`).  ``simulate``
+is judged on its ``proposed`` run, ``tune`` on its ``tuned`` run (what
+taught_data.csv holds); ``reproduce`` shows the chapter's violations on
+purpose and exits 0.
+
+``--out`` is checked before any work (an existing file, a path under a file,
+or a directory that cannot be created or written is bad input).  Outputs are
+written only after every run succeeded, each file whole (temporary file, then
+rename); the directory's manifest (``.mk3s-manifest.json``) lists what each
+run wrote, and outputs of an earlier run that this one did not rewrite are
+removed (a user's own files are never touched).
+
+metrics.json
+    ``command``; ``units``; ``kinematic_corner_limit_mps`` (per interior waypoint, null
+    where collinear); ``headroom`` (the planning limits: ``source`` "physics"
+    or "fixed", ``planning_accel_limit_radps2``, ``margin``,
+    ``transient_gain``, ``ripple_radps2``, ``joint_speed_bound_radps``,
+    ``feasible``, ``reason``); ``verdict`` (simulate and tune: ``run`` judged,
+    ``ok``, ``broken``, ``message``, ``exit_code``); and ``methods``, per run:
+    the metrics (:class:`~mk3s_gym.metrics.Metrics`), ``corner_velocity_mps``,
+    ``corner_velocity_source`` (simulate and tune: "task file"; "analytic" for
+    simulate on a task file without ``corner_velocity``; "defaults" for tune's
+    hand-picked run then; the method for the tuned run) and, for planned runs,
+    ``corners`` (per interior waypoint: ``index``,
+    ``requested_vt_mps``, ``arc_speed_mps``, ``deviation_m``,
+    ``max_contour_error_m`` over the samples of that corner's arc; null arc
+    fields where collinear) and ``lines`` (per line between corners:
+    ``index``, ``start``, ``end``, ``pieces``, ``profile`` (true: a
+    time-optimal line whose speed the joints limit; false: the chapter's
+    forward / middle / reverse), ``peak_planned_speed_mps``,
+    ``peak_simulated_speed_mps``).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import dataclasses
 import json
 import math
 import sys
 import time
-from collections.abc import Callable, Mapping, Sequence
-from pathlib import Path
-from typing import TYPE_CHECKING
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from typing import TYPE_CHECKING, Any
 
 import yaml
 
 from .config import ConfigError, Task, experiment_task, load_task
 
 if TYPE_CHECKING:  # the pipeline (numba, scipy) is imported only when a command runs
+    from .io import OutputDir
     from .pipeline import RunResult
+    from .verdict import Verdict
 
+EXIT_OK = 0
 EXIT_USAGE = 2
+EXIT_CONSTRAINT = 3
+
+_EXIT_CODES = """\
+exit codes:
+  0  done; the settings written keep constraints (5) no saturation, (6) speed <= v_r
+     and (7) contour error <= rho in the simulation
+  2  bad input: one line on stderr (mk3s: error: ...) names the bad value and what
+     would be valid; nothing is written
+  3  done and the files are written, but the result breaks a constraint: one line on
+     stderr names the constraint, by how much it is broken, and what to change"""
+
+_OUTPUTS = """\
+metrics.json holds, besides each run's metrics: headroom (the planning limits and
+whether any setting can keep the constraints), and per planned run 'corners'
+(requested v_t, arc speed run, arc deviation, max contour error on the arc) and
+'lines' (peak planned and simulated speed, profile or forward/middle/reverse);
+keys: python -m pydoc mk3s_gym.cli.  Outputs of an earlier mk3s run in DIR that
+this run does not rewrite are removed (listed in DIR/.mk3s-manifest.json); other
+files are not touched."""
 
 
 def _progress(msg: str) -> None:
@@ -58,24 +114,62 @@ def metrics_table(runs: Mapping[str, RunResult]) -> str:
     return "\n".join(lines)
 
 
+@contextlib.contextmanager
+def _output_dir(path: str) -> Iterator[OutputDir]:
+    """Check ``--out`` before any work (a bad one raises OutputDirError: exit 2); if the run then
+    fails, remove the directories the check created (only while they are still empty)."""
+    from .io import prepare_output_dir
+
+    out = prepare_output_dir(path)
+    try:
+        yield out
+    except BaseException:
+        out.discard()
+        raise
+
+
+def _run_doc(task: Task, r: RunResult, source: str | None) -> dict[str, Any]:
+    from .metrics import segment_reports
+
+    d: dict[str, Any] = {**r.metrics.to_dict(), "corner_velocity_mps": list(r.corner_velocity)}
+    if source is not None:
+        d["corner_velocity_source"] = source
+    if r.trajectory is not None:
+        corners, lines = segment_reports(r.trajectory, r.t, r.p, r.v, task.waypoints, r.corner_velocity)
+        d["corners"] = [c.to_dict() for c in corners]
+        d["lines"] = [ln.to_dict() for ln in lines]
+    return d
+
+
 def _write_outputs(
-    out: Path, task: Task, runs: Mapping[str, RunResult], command: str, extra: Mapping[str, bytes] | None = None
-) -> list[Path]:
+    out: OutputDir,
+    task: Task,
+    runs: Mapping[str, RunResult],
+    command: str,
+    extra: Mapping[str, bytes] | None = None,
+    info: Mapping[str, Any] | None = None,
+    sources: Mapping[str, str] | None = None,
+    figures: Sequence[str] = ("conventional", "proposed", "proposed_safe", "tuned"),
+) -> str:
+    """Render and write every output; returns the summary line (files written, stale ones removed).
+
+    ``figures``: the runs drawn in fig6 and fig7, of those in ``runs`` (each costs a column of
+    four panels in fig6, the larger part of drawing).
+    """
     from . import plots
-    from .io import atomic_write_bytes, run_csv
+    from .io import run_csv, write_outputs
     from .pipeline import kinematic_corner_limits
 
     doc = {
         "command": command,
         "units": {"time": "s", "length": "m", "angle": "rad", "speed": "m/s", "acceleration": "rad/s^2"},
+        **(info or {}),
         # null where a waypoint is collinear (no corner, no limit)
         "kinematic_corner_limit_mps": [v if math.isfinite(v) else None for v in kinematic_corner_limits(task)],
-        "methods": {
-            name: {**r.metrics.to_dict(), "corner_velocity_mps": list(r.corner_velocity)}
-            for name, r in runs.items()
-        },
+        "headroom": task.headroom.to_dict(),
+        "methods": {name: _run_doc(task, r, (sources or {}).get(name)) for name, r in runs.items()},
     }
-    fig_runs = {k: runs[k] for k in ("conventional", "proposed", "proposed_safe", "tuned") if k in runs}
+    fig_runs = {k: runs[k] for k in figures if k in runs}
     # Everything is rendered before the first file is written: a failure leaves no partial output.
     files: dict[str, bytes] = {
         "metrics.json": (json.dumps(doc, indent=2, allow_nan=False) + "\n").encode(),
@@ -87,9 +181,38 @@ def _write_outputs(
         "fig7_paths.png": plots.fig_paths(fig_runs, task),
         **(extra or {}),
     }
-    for name, data in files.items():
-        atomic_write_bytes(out / name, data)
-    return [out / name for name in files]
+    rep = write_outputs(out.path, files, command)
+    line = f"wrote {len(rep.written)} files to {out.path}/"
+    if rep.removed:
+        line += f"; removed {len(rep.removed)} outputs of an earlier run: " + ", ".join(p.name for p in rep.removed)
+    return line
+
+
+def _verdict_doc(run: str, v: Verdict) -> dict[str, Any]:
+    return {
+        "verdict": {
+            "run": run, "ok": v.ok, "broken": list(v.broken), "message": v.message,
+            "exit_code": EXIT_OK if v.ok else EXIT_CONSTRAINT,
+        }
+    }  # fmt: skip
+
+
+def _finish(v: Verdict) -> int:
+    """The exit code of a judged run; a broken one says why in one stderr line."""
+    if v.ok:
+        return EXIT_OK
+    _progress(f"mk3s: {v.message}")
+    return EXIT_CONSTRAINT
+
+
+def _check_path(task: Task) -> Task:
+    """Reject a path the planner cannot run (repeated, unreachable or reversal waypoints) before any
+    output directory is made: these are bad input, found in milliseconds."""
+    from .planner import polyline_corners
+
+    polyline_corners(task.waypoints, task.tolerance, task.tolerance_margin)
+    task.headroom  # noqa: B018  (checks the polyline; computed once, used by every run)
+    return task
 
 
 def _run_methods(task: Task, names: Sequence[str]) -> dict[str, RunResult]:
@@ -113,24 +236,48 @@ def _run_methods(task: Task, names: Sequence[str]) -> dict[str, RunResult]:
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
     task = experiment_task()
-    _progress("mk3s reproduce: the chapter's experiment (first run compiles the numba kernels, ~30 s)")
-    from .pipeline import METHODS
+    with _output_dir(args.out) as out:
+        _progress("mk3s reproduce: the chapter's experiment")
+        from .pipeline import METHODS
 
-    runs = _run_methods(task, METHODS)
-    written = _write_outputs(Path(args.out), task, runs, "reproduce")
+        runs = _run_methods(task, METHODS)
+        summary = _write_outputs(out, task, runs, "reproduce")
     print(metrics_table(runs))
-    print(f"\nwrote {len(written)} files to {args.out}/")
-    return 0
+    print(f"\n{summary}")
+    return EXIT_OK  # the chapter's violations are the point of this command, not a failure
+
+
+def _vt_text(vt: Sequence[float]) -> str:
+    return ", ".join(f"{v:.5g}" for v in vt) + " m/s"
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    task = load_task(args.task)
-    _progress(f"mk3s simulate: {args.task}")
-    runs = _run_methods(task, ("conventional", "proposed"))
-    written = _write_outputs(Path(args.out), task, runs, f"simulate {args.task}")
+    from .verdict import SIMULATE_ADVICE, judge
+
+    task = _check_path(load_task(args.task))
+    with _output_dir(args.out) as out:
+        _progress(f"mk3s simulate: {args.task}")
+        source = "task file"
+        if not task.corner_velocity_given:
+            from .analytic import analytic_corner_velocity
+
+            # The defaults' placeholder is the chapter's 0.02 m/s, meaningless on another path:
+            # each corner's own analytical v_t is a setting the arc can actually run.
+            task = dataclasses.replace(task, corner_velocity=analytic_corner_velocity(task))
+            source = "analytic"
+            _progress(
+                f"mk3s simulate: {args.task} gives no corner_velocity; using each corner's analytical v_t "
+                f"({_vt_text(task.corner_velocity)})"
+            )
+        runs = _run_methods(task, ("conventional", "proposed"))
+        verdict = judge(task, runs["proposed"].metrics, SIMULATE_ADVICE.format(task=args.task))
+        summary = _write_outputs(
+            out, task, runs, f"simulate {args.task}",
+            info=_verdict_doc("proposed", verdict), sources={"proposed": source},
+        )  # fmt: skip
     print(metrics_table(runs))
-    print(f"\nwrote {len(written)} files to {args.out}/")
-    return 0
+    print(f"\n{summary}")
+    return _finish(verdict)
 
 
 def _bar(done: int, total: int, text: str) -> None:
@@ -170,59 +317,78 @@ def cmd_tune(args: argparse.Namespace) -> int:
     from .io import taught_data_csv
     from .pipeline import run_conventional
     from .search import SearchBudget, search_settings
+    from .verdict import TUNE_ADVICE, judge
 
-    task = experiment_task() if args.task is None else load_task(args.task)
+    task = _check_path(experiment_task() if args.task is None else load_task(args.task))
     where = "the chapter's path" if args.task is None else args.task
     budget = SearchBudget(maxiter=args.generations, popsize=args.popsize, seed=args.seed)
     if args.method == "policy":
         from .policy import load_policy
 
         policy = load_policy(args.model)  # ValueError (one line) for a bad file, before any output
-    _progress(f"mk3s tune: {where}, method {args.method} (first run compiles the numba kernels, ~30 s)")
-    t0 = time.perf_counter()
-    note = ""
-    if args.method == "analytic":
-        settings, sel = analytic_settings(task)
-        if not sel.feasible:
-            note = "no pole of the family keeps the constraints in the linear response; the closest is used"
-    elif args.method == "policy":
-        t1 = time.perf_counter()
-        settings = policy.settings(task)
-        seconds = time.perf_counter() - t1
-        src = "the shipped policy" if args.model is None else args.model
-        note = f"{src} ({policy.meta.get('algo', '?')} on {policy.env_id}, {policy.n_parameters} parameters)"
-    else:
-        res = search_settings(
-            task, budget, progress=lambda g, best: _bar(g, budget.maxiter + 1, f"stages, best reward {best:.4f}")
-        )
-        settings = res.settings
-        note = f"{res.evaluations} evaluations from the analytical start"
-    if args.method != "policy":
-        seconds = time.perf_counter() - t0
-    tuned = execute(task, settings)
-    hand = execute(task, Settings(task.corner_velocity, task.poles))
-    runs: dict[str, RunResult] = {"conventional": run_conventional(task), "proposed": hand.run, "tuned": tuned.run}
-    doc = {
-        "method": args.method,
-        "task": where,
-        "units": {"corner_velocity": "m/s", "poles": "1/s"},
-        **tuned.executed.to_dict(),  # what the taught data was made with
-        "reward": tuned.reward,
-        "reward_terms": tuned.terms.to_dict(),
-        "metrics": tuned.run.metrics.to_dict(),
-        "note": note,
-        "hand_picked": {**Settings(task.corner_velocity, task.poles).to_dict(), "reward": hand.reward},
-    }
-    extra = {
-        "settings.json": (json.dumps(doc, indent=2, allow_nan=False) + "\n").encode(),
-        "taught_data.csv": taught_data_csv(tuned.run).encode(),
-    }
-    written = _write_outputs(Path(args.out), task, runs, f"tune {where} --method {args.method}", extra)
+        n = len(task.corner_velocity)
+        if n > policy.max_corners:
+            raise ConfigError(
+                f"{where}: {n} corners, but the policy takes at most {policy.max_corners}; "
+                "use --method analytic (or --method search) for this path"
+            )
+    with _output_dir(args.out) as out:
+        _progress(f"mk3s tune: {where}, method {args.method}")
+        t0 = time.perf_counter()
+        note = ""
+        if args.method == "analytic":
+            settings, sel = analytic_settings(task)
+            if not sel.feasible:
+                note = "no pole of the family keeps the constraints in the linear response; the closest is used"
+        elif args.method == "policy":
+            t1 = time.perf_counter()
+            settings = policy.settings(task)
+            seconds = time.perf_counter() - t1
+            src = "the shipped policy" if args.model is None else args.model
+            note = f"{src} ({policy.meta.get('algo', '?')} on {policy.env_id}, {policy.n_parameters} parameters)"
+        else:
+            res = search_settings(
+                task, budget, progress=lambda g, best: _bar(g, budget.maxiter + 1, f"stages, best reward {best:.4f}")
+            )
+            settings = res.settings
+            note = f"{res.evaluations} evaluations from the analytical start"
+        if args.method != "policy":
+            seconds = time.perf_counter() - t0
+        tuned = execute(task, settings)
+        hand = execute(task, Settings(task.corner_velocity, task.poles))
+        runs: dict[str, RunResult] = {"conventional": run_conventional(task), "proposed": hand.run, "tuned": tuned.run}
+        # The tuned run is what taught_data.csv holds, so it is what the exit code speaks for.
+        advice = TUNE_ADVICE if args.method == "search" else {
+            k: f"--method search, or {v}" for k, v in TUNE_ADVICE.items()
+        }  # fmt: skip
+        verdict = judge(task, tuned.run.metrics, advice)
+        doc = {
+            "method": args.method,
+            "task": where,
+            "units": {"corner_velocity": "m/s", "poles": "1/s"},
+            **tuned.executed.to_dict(),  # what the taught data was made with
+            "reward": tuned.reward,
+            "reward_terms": tuned.terms.to_dict(),
+            "metrics": tuned.run.metrics.to_dict(),
+            "note": note,
+            "hand_picked": {**Settings(task.corner_velocity, task.poles).to_dict(), "reward": hand.reward},
+            **_verdict_doc("tuned", verdict),
+        }
+        extra = {
+            "settings.json": (json.dumps(doc, indent=2, allow_nan=False) + "\n").encode(),
+            "taught_data.csv": taught_data_csv(tuned.run).encode(),
+        }
+        summary = _write_outputs(
+            out, task, runs, f"tune {where} --method {args.method}", extra,
+            info=_verdict_doc("tuned", verdict),
+            sources={"proposed": "task file" if task.corner_velocity_given else "defaults", "tuned": args.method},
+            figures=("proposed", "tuned"),  # the comparison tune prints; conventional.csv still has the baseline
+        )  # fmt: skip
     print(comparison_table({"hand-picked": hand, args.method: tuned}))
     if note:
         print(f"\nnote: {note}")
-    print(f"\n{args.method} took {seconds:.2f} s; wrote {len(written)} files to {args.out}/")
-    return 0
+    print(f"\n{args.method} took {seconds:.2f} s; {summary}")
+    return _finish(verdict)
 
 
 def _int_at_least(lo: int) -> Callable[[str], int]:
@@ -244,11 +410,33 @@ _positive_int = _int_at_least(1)
 _seed = _int_at_least(0)
 
 
+class _HelpFormatter(argparse.HelpFormatter):
+    """Wraps one-line paragraphs as argparse does; keeps paragraphs written on several lines
+    (the exit-code tables) as they are."""
+
+    def _fill_text(self, text: str, width: int, indent: str) -> str:
+        out = []
+        for para in text.split("\n\n"):
+            if "\n" in para:
+                out.append("\n".join(indent + ln for ln in para.splitlines()))
+            else:
+                out.append(super()._fill_text(para, width, indent))
+        return "\n\n".join(out)
+
+
+_REPRODUCE_EXIT = """\
+exit codes:
+  0  done (the chapter's violations are shown on purpose, not judged)
+  2  bad input (--out): one line on stderr (mk3s: error: ...); nothing is written"""
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="mk3s",
         description="Realizable trajectories, feed-forward compensation and a saturating servo "
         "for the Performer MK-3s arm (Munasinghe & Nakamura). Units: m, s, rad.",
+        epilog=_EXIT_CODES,
+        formatter_class=_HelpFormatter,
     )
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     r = sub.add_parser(
@@ -256,7 +444,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="run the chapter's experiment for the four methods",
         description="Run the chapter's experiment (configs/experiment.yaml) for conventional, proposed, "
         "proposed_uncompensated and proposed_safe; print a table; write metrics.json, one CSV per method, "
-        "config.yaml and the figures fig6_velocity_acceleration.png and fig7_paths.png.",
+        "config.yaml and the figures fig6_velocity_acceleration.png and fig7_paths.png (a zoom on every corner).",
+        epilog=_REPRODUCE_EXIT + "\n\n" + _OUTPUTS,
+        formatter_class=_HelpFormatter,
     )
     r.add_argument("--out", default="out/reproduce", metavar="DIR", help="output directory (default: %(default)s)")
     r.set_defaults(func=cmd_reproduce)
@@ -266,7 +456,11 @@ def build_parser() -> argparse.ArgumentParser:
         description="Plan, compensate and simulate a task file (YAML: waypoints (m), rated_velocity (m/s), "
         "corner_velocity (m/s, one or per corner), max_joint_acceleration (rad/s^2, one or per joint), "
         "tolerance (m), servo {kp, kv} (1/s), poles {mu1, mu2, gamma} (1/s), sample_time (s), robot {links} (m)). "
-        "Missing keys default to the chapter's experiment.",
+        "Missing keys default to the chapter's experiment, but for corner_velocity: without it each corner "
+        "runs at its analytical v_t (the largest arc speed the joints allow; 'mk3s tune --method analytic'). "
+        "The exit code judges the proposed run.",
+        epilog=_EXIT_CODES + "\n\n" + _OUTPUTS,
+        formatter_class=_HelpFormatter,
     )
     s.add_argument("task", metavar="TASK.yaml", help="task file")
     s.add_argument("--out", default="out/simulate", metavar="DIR", help="output directory (default: %(default)s)")
@@ -279,12 +473,16 @@ def build_parser() -> argparse.ArgumentParser:
         "package (PPO on RandomPath-v0; well under 1 ms); 'analytic' derives them (docs/analytic.md); 'search' "
         "maximises the env's reward by differential evolution from the analytical start. Writes settings.json, "
         "taught_data.csv (t, u1, u2, u3: s, rad) and the outputs of 'mk3s simulate', and prints the tuned "
-        "settings against the task's hand-picked ones (the chapter's 0.02 m/s and -60, -60, -200 by default).",
+        "settings against the task's hand-picked ones (the chapter's 0.02 m/s and -60, -60, -200 by default). "
+        "The exit code judges the tuned run (what taught_data.csv holds).",
+        epilog=_EXIT_CODES + "\n\n" + _OUTPUTS,
+        formatter_class=_HelpFormatter,
     )
     t.add_argument("task", nargs="?", default=None, metavar="TASK.yaml", help="task file (default: the chapter's)")
     t.add_argument("--method", choices=("policy", "analytic", "search"), default="policy",
-                   help="default: %(default)s (the shipped policy: it meets the issue-4 targets on 200 held-out "
-                        "RandomPath tasks)")  # fmt: skip
+                   help="default: %(default)s (the shipped policy's settings keep the constraints on 99.0 %% "
+                        "of 200 held-out RandomPath tasks, with a median regret of 2.82 %% against the search "
+                        "tuner's reward; it takes paths of up to 6 corners)")  # fmt: skip
     t.add_argument("--model", default=None, metavar="PATH",
                    help="policy: a policy.npz or model.zip of 'mk3s train' (default: the shipped policy)")  # fmt: skip
     t.add_argument("--out", default="out/tune", metavar="DIR", help="output directory (default: %(default)s)")
@@ -330,6 +528,33 @@ def _needs_rl(fn: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Nam
     return wrapped
 
 
+COMPILE_NOTICE = "mk3s: compiling the numba kernels (first run only: about 30 s; later runs load them from the cache)"
+
+
+@contextlib.contextmanager
+def compile_notice() -> Iterator[None]:
+    """Print :data:`COMPILE_NOTICE` once if, and when, numba actually compiles a kernel.
+
+    numba fires its ``numba:compile`` event only on a real compilation, not when it
+    loads a kernel from its on-disk cache, so a warm run prints nothing.
+    """
+    from numba.core import event
+
+    class Notice(event.Listener):
+        shown = False
+
+        def on_start(self, ev: event.Event) -> None:
+            if not self.shown:
+                self.shown = True
+                _progress(COMPILE_NOTICE)
+
+        def on_end(self, ev: event.Event) -> None:
+            pass
+
+    with event.install_listener("numba:compile", Notice()):
+        yield
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -339,9 +564,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return EXIT_USAGE
     try:
-        return int(args.func(args))
+        with compile_notice():
+            return int(args.func(args))
     except (ConfigError, ValueError) as exc:
-        # User mistakes (bad task file, infeasible path): one line, no traceback.
+        # User mistakes (bad task file, bad --out, infeasible path): one line, no traceback.
         print(f"mk3s: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
 

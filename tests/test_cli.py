@@ -1,4 +1,7 @@
-"""The mk3s command line: outputs, --help and bad input (exit code 2, one line, nothing written)."""
+"""The mk3s command line: outputs, --help and bad input (exit code 2, one line, nothing written).
+
+Exit code 3, --out, stale outputs, long paths: test_cli_verdict.py and test_cli_outputs.py.
+"""
 
 from __future__ import annotations
 
@@ -62,9 +65,13 @@ def test_simulate_a_user_task(tmp_path, capsys) -> None:
         "rated_velocity: 0.1\ncorner_velocity: 0.01\ntolerance: 2.0e-3\n"
     )
     out = tmp_path / "out"
-    assert main(["simulate", str(task), "--out", str(out)]) == 0
+    assert main(["simulate", str(task), "--out", str(out)]) == 0  # exit 0: the proposed run keeps (5)-(7)
+    err = capsys.readouterr().err
+    assert not [ln for ln in err.splitlines() if ln.startswith("mk3s: ")]  # no error, no broken constraint
     doc = json.loads((out / "metrics.json").read_text())
     assert {"proposed", "conventional"} <= set(doc["methods"])
+    assert all(doc["methods"]["proposed"]["satisfies"].values()) and doc["verdict"]["ok"]
+    assert doc["methods"]["proposed"]["corner_velocity_source"] == "task file"
     assert (out / "proposed.csv").exists() and (out / "fig7_paths.png").exists()
 
 
@@ -98,13 +105,16 @@ def test_missing_task_file_exits_2(tmp_path, capsys) -> None:
     assert "cannot read" in capsys.readouterr().err
 
 
-def test_console_script_help() -> None:
-    for args in (["--help"], ["reproduce", "--help"], ["simulate", "--help"], ["tune", "--help"]):
-        res = subprocess.run([sys.executable, "-m", "mk3s_gym.cli", *args], capture_output=True, text=True)
-        assert res.returncode == 0, res.stderr
-        assert "usage:" in res.stdout
-    res = subprocess.run([sys.executable, "-m", "mk3s_gym.cli", "fly"], capture_output=True, text=True)
-    assert res.returncode == 2
+def test_console_script_help(capsys) -> None:
+    res = subprocess.run([sys.executable, "-m", "mk3s_gym.cli", "--help"], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert "usage:" in res.stdout and "exit codes:" in res.stdout
+    # The subcommands in-process: each python -m start costs seconds (imports), the parser is the same.
+    for args in (["reproduce", "--help"], ["simulate", "--help"], ["tune", "--help"], ["fly"]):
+        with pytest.raises(SystemExit) as exc:
+            main(args)
+        assert exc.value.code == (2 if args == ["fly"] else 0)
+        assert "usage:" in capsys.readouterr().out or args == ["fly"]
 
 
 @pytest.fixture(scope="module")
