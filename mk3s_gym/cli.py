@@ -456,7 +456,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Plan, compensate and simulate a task file (YAML: waypoints (m), rated_velocity (m/s), "
         "corner_velocity (m/s, one or per corner), max_joint_acceleration (rad/s^2, one or per joint), "
         "tolerance (m), servo {kp, kv} (1/s), poles {mu1, mu2, gamma} (1/s), sample_time (s), robot {links} (m)). "
-        "Missing keys default to the chapter's experiment, but for corner_velocity: without it each corner "
+        "Missing keys default to the chapter's experiment, except corner_velocity: without it each corner "
         "runs at its analytical v_t (the largest arc speed the joints allow; 'mk3s tune --method analytic'). "
         "The exit code judges the proposed run.",
         epilog=_EXIT_CODES + "\n\n" + _OUTPUTS,

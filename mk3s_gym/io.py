@@ -165,8 +165,11 @@ def _digest(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def read_manifest(directory: Path) -> dict[str, str]:
-    """File name -> sha256 of the outputs the last mk3s run wrote into ``directory`` ({} if none)."""
+def read_manifest(directory: Path) -> dict[str, tuple[str, ...]]:
+    """File name -> sha256 digests of the outputs the last mk3s run wrote into ``directory`` ({} if none).
+
+    A name has two digests while a run is under way (its earlier and its new content).
+    """
     try:
         doc = json.loads((Path(directory) / MANIFEST).read_text(encoding="utf-8"))
     except (OSError, ValueError):
@@ -175,14 +178,17 @@ def read_manifest(directory: Path) -> dict[str, str]:
     if not isinstance(files, dict):
         return {}
     # Plain names in this directory only: a damaged or hand-edited manifest must not reach elsewhere.
-    return {
-        k: v for k, v in files.items()
-        if isinstance(k, str) and isinstance(v, str) and k == Path(k).name and k not in ("", ".", "..", MANIFEST)
-    }  # fmt: skip
+    out: dict[str, tuple[str, ...]] = {}
+    for k, v in files.items():
+        digests = (v,) if isinstance(v, str) else tuple(v) if isinstance(v, list) else ()
+        if isinstance(k, str) and k == Path(k).name and k not in ("", ".", "..", MANIFEST) and digests:
+            out[k] = tuple(str(x) for x in digests)
+    return out
 
 
-def _write_manifest(directory: Path, files: dict[str, str], command: str) -> None:
-    doc = {"format": _MANIFEST_FORMAT, "command": command, "files": dict(sorted(files.items()))}
+def _write_manifest(directory: Path, files: Mapping[str, tuple[str, ...]], command: str) -> None:
+    entries = {k: v[0] if len(v) == 1 else list(v) for k, v in sorted(files.items())}
+    doc = {"format": _MANIFEST_FORMAT, "command": command, "files": entries}
     atomic_write_bytes(directory / MANIFEST, (json.dumps(doc, indent=2) + "\n").encode())
 
 
@@ -197,16 +203,17 @@ def write_outputs(directory: str | Path, files: Mapping[str, bytes], command: st
     stops half-way still leaves every mk3s output listed for the next one.
     """
     d = Path(directory)
-    new = {name: _digest(data) for name, data in files.items()}
+    new = {name: (_digest(data),) for name, data in files.items()}
     old = read_manifest(d)
-    _write_manifest(d, {**old, **new}, command)
+    both = {k: tuple(dict.fromkeys(old.get(k, ()) + new.get(k, ()))) for k in {**old, **new}}
+    _write_manifest(d, both, command)
     for name, data in files.items():
         atomic_write_bytes(d / name, data)
     removed = []
     for name in sorted(set(old) - set(new)):
         f = d / name
         try:
-            if not f.is_file() or f.is_symlink() or _digest(f.read_bytes()) != old[name]:
+            if not f.is_file() or f.is_symlink() or _digest(f.read_bytes()) not in old[name]:
                 continue
             f.unlink()
         except OSError:

@@ -56,6 +56,25 @@ def test_write_outputs_removes_what_the_previous_run_wrote_and_nothing_else(tmp_
     assert not list(tmp_path.glob(".*.tmp"))
 
 
+def test_outputs_of_a_run_that_stopped_half_way_are_removed_by_the_next(tmp_path, monkeypatch) -> None:
+    import mk3s_gym.io
+
+    write_outputs(tmp_path, {"a.csv": b"1"}, "first")
+    real = mk3s_gym.io.atomic_write_bytes
+
+    def dies_on_a(path: Path, data: bytes) -> None:
+        if path.name == "a.csv":
+            raise KeyboardInterrupt
+        real(path, data)
+
+    monkeypatch.setattr(mk3s_gym.io, "atomic_write_bytes", dies_on_a)
+    with pytest.raises(KeyboardInterrupt):
+        write_outputs(tmp_path, {"a.csv": b"2", "b.csv": b"3"}, "second")  # a.csv still holds b"1"
+    monkeypatch.setattr(mk3s_gym.io, "atomic_write_bytes", real)
+    write_outputs(tmp_path, {"c.csv": b"4"}, "third")
+    assert sorted(p.name for p in tmp_path.iterdir()) == [MANIFEST, "c.csv"]
+
+
 def test_a_manifest_cannot_reach_outside_its_directory(tmp_path) -> None:
     d = tmp_path / "out"
     d.mkdir()
