@@ -3,8 +3,10 @@
 Drawing is most of a CLI run's own time, so the figures are built for speed
 without losing what a reader checks: long signals are decimated to a min/max
 envelope (every peak and every saturation spike stays visible), the layout is
-fixed rather than computed (``tight_layout`` alone took a second), and legends
-have fixed places (``loc="best"`` searches).
+fixed rather than computed (``tight_layout`` measures every tick label, and cost
+as much as drawing), titles sit at a fixed height, and legends have fixed
+places (``loc="best"`` searches).  Each panel still costs some 60 ms here, so
+the CLI draws only the runs it compares.
 """
 
 from __future__ import annotations
