@@ -19,7 +19,6 @@ import math
 from dataclasses import dataclass
 from typing import Any, Literal
 
-import control
 import numba
 import numpy as np
 from numpy.typing import NDArray
@@ -78,6 +77,8 @@ def _den(poles: Poles) -> FloatArray:
 def closed_loop_tf(kv: float, poles: Poles) -> Any:
     """``T(s)``, the compensated servo's transfer function (python-control)."""
     m1, m2, g = poles.as_tuple()
+    import control  # only here: importing python-control costs ~0.75 s of a CLI run
+
     return control.tf([q_coefficient(kv, poles), -m1 * m2 * g], _den(poles))
 
 
@@ -88,6 +89,8 @@ def compensator_tf(kp: float, kv: float, poles: Poles) -> Any:
     is formed exactly rather than by cancelling G's poles numerically.
     """
     a0, a1, a2, a3 = chapter_coefficients(kp, kv, poles)
+    import control
+
     return control.tf([a3, a2, a1, a0], _den(poles))
 
 
@@ -182,6 +185,8 @@ def design(
             if method == "tustin":
                 n, d = _bilinear3(cn, poly, ts)
             else:
+                import control
+
                 sysd = control.sample_system(control.tf(cn, poly), ts, method=method)
                 n, d = np.ravel(sysd.num[0][0]), np.ravel(sysd.den[0][0])
                 n = np.pad(np.atleast_1d(n), (4 - np.size(n), 0))
