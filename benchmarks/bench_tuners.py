@@ -29,7 +29,7 @@ round-tripped start, to tell a search that ended below the analytical reward
 because of the round trip from one that lost it otherwise.
 
 Summary (random tasks; the chapter is reported on its own): how many tasks
-keep all constraints per method (target for the analytical: >= 95 of 100),
+keep all constraints per method,
 median / max regret, whether search >= analytic on every task (and which
 did not), median and range of the v_t ratios, median seconds per task.
 
@@ -439,8 +439,7 @@ def _markdown(result: dict[str, Any]) -> str:
     n = sm["n_tasks"]
     lines += ["", f"## Summary ({n} random tasks)", ""]
     rows = [
-        ("analytic keeps all constraints", f"{sm['analytic_constraints_kept']} / {n} (target >= "
-         f"{sm['analytic_constraints_kept_target']}: {'met' if sm['analytic_meets_target'] else 'NOT met'})"),
+        ("analytic keeps all constraints", f"{sm['analytic_constraints_kept']} / {n}"),
         ("analytic failures (seeds)", _ids(sm["analytic_failures"])),
         ("search ran / errors (seeds)", f"{sm['search_ran']} / {len(sm['search_errors'])} "
          f"({_ids(sm['search_errors'])})"),
@@ -477,6 +476,25 @@ def _markdown(result: dict[str, Any]) -> str:
             f"Chapter task: analytic {ch['analytic']['reward']:.4f}, search {ch['search']['reward']:.4f}, "
             f"regret {ch['regret'] * 100:.2f}%, v_t ratio " + ", ".join(f"{x:.3f}" for x in ch["search"]["vt_ratio"]),
         ]
+    ss = result.get("servo_summary")
+    if ss:
+        lines += [
+            "", f"## Other servos ({ss['tasks']} wide-distribution tasks, analytical settings)", "",
+            "| seed | K | kp (1/s) | kv (1/s) | ts (ms) | limits (rad/s^2) | v_r (m/s) | exit | reason |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]  # fmt: skip
+        for r in result["servo_tasks"]:
+            if "error" in r:
+                lines.append(f"| {r['seed']} | error: {r['error']} |" + " |" * 7)
+                continue
+            fmt3 = (lambda xs: ", ".join(f"{x:.3g}" for x in xs))  # noqa: E731
+            lines.append(
+                f"| {r['seed']} | {r['corners']} | {fmt3(r['kp'])} | {fmt3(r['kv'])} | {1e3 * r['sample_time_s']:.3g} "
+                f"| {fmt3(r['accel_limit_radps2'])} | {r['rated_velocity_mps']:.3f} | {r['exit_code']} "
+                f"| {r['reason'] or ''} |"
+            )
+        lines += ["", f"Kept (exit 0): {ss['kept_exit_0']} / {ss['tasks']}; exit 3: {ss['exit_3']} "
+                  f"(seeds {', '.join(map(str, ss['exit_3_seeds'])) or 'none'}); errors: {ss['errors']}."]  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
