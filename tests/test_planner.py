@@ -15,6 +15,7 @@ from mk3s_gym.metrics import polyline_distance
 from mk3s_gym.planner import (
     CartesianPiece,
     PlannerInput,
+    ProfiledLinePiece,
     ViaPiece,
     arcs_fit_at_full_tolerance,
     corner_geometry,
@@ -59,9 +60,9 @@ def tasks(draw: st.DrawFn) -> PlannerInput:
 def _plan_or_reject(inp: PlannerInput):
     try:
         return plan(inp)
-    except ValueError as exc:  # documented infeasibility only; anything else fails the test
+    except ValueError as exc:  # corner speeds a line cannot connect; anything else fails the test
         msg = str(exc)
-        assert any(k in msg for k in ("rated velocity", "too short", "overlap")), msg
+        assert "too short" in msg, msg
         assume(False)
 
 
@@ -95,6 +96,8 @@ def test_forward_and_reverse_pieces_run_a_joint_at_its_limit(inp: PlannerInput) 
     traj = _plan_or_reject(inp)
     amax = np.asarray(inp.accel_limit)
     via = [pc for pc in traj.pieces if isinstance(pc, ViaPiece)]
+    # Lines the joints cannot hold at v_r run a profile instead (tests/test_planner_wide.py).
+    assume(not any(isinstance(pc, ProfiledLinePiece) for pc in traj.pieces))
     assert via, "every line has a forward or a reverse piece"
     for pc in via:
         ratio = np.max(np.abs(pc.qdd) / amax, axis=1)
