@@ -222,6 +222,7 @@ def _run_servo_task(seed: int) -> dict[str, Any]:
         "headroom": task.headroom.to_dict(),
         "lam": sel.lam,
         "pole_family_feasible": sel.feasible,
+        "pole_shape": list(sel.shape),
         "satisfies": dict(m.satisfies),
         "saturated_fraction": m.saturated_fraction,
         "max_command_over_limit": max(c / a for c, a in zip(m.max_command_accel_radps2, task.servo.accel_limit)),
