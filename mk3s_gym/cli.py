@@ -208,10 +208,11 @@ def _finish(v: Verdict) -> int:
 def _check_path(task: Task) -> Task:
     """Reject a path the planner cannot run (repeated, unreachable or reversal waypoints) before any
     output directory is made: these are bad input, found in milliseconds."""
-    from .planner import polyline_corners
+    from .planner import check_polyline, polyline_corners
 
-    polyline_corners(task.waypoints, task.tolerance, task.tolerance_margin)
-    task.headroom  # noqa: B018  (checks the polyline; computed once, used by every run)
+    check_polyline(task.waypoints, task.arm)  # repeated or unreachable waypoints
+    polyline_corners(task.waypoints, task.tolerance, task.tolerance_margin)  # reversals
+    task.headroom  # noqa: B018  (computed once here, used by every run)
     return task
 
 
