@@ -202,13 +202,16 @@ def random_task(seed: int, params: RandomTaskParams | None = None) -> Task:
         w = _draw_path(rng, n, prm, arm, b_lo, b_hi)
         if w is None:
             continue
-        kp, kv, ts = base.servo.kp, base.servo.kv, base.servo.ts
+        kp: tuple[float, ...] = base.servo.kp
+        kv: tuple[float, ...] = base.servo.kv
+        ts = base.servo.ts
         if prm.gain_range_per_s is not None:  # drawn after the path: the v0 draws stay as they were
             g_lo, g_hi = (math.log(x) for x in prm.gain_range_per_s)
             kp = tuple(float(x) for x in np.exp(rng.uniform(g_lo, g_hi, size=3)))
             kv = tuple(float(x) for x in np.exp(rng.uniform(g_lo, g_hi, size=3)))
         if prm.sample_time_s is not None:
-            ts = float(math.exp(rng.uniform(*(math.log(x) for x in prm.sample_time_s))))
+            t_lo, t_hi = (math.log(x) for x in prm.sample_time_s)
+            ts = float(math.exp(rng.uniform(t_lo, t_hi)))
         servo = ServoParams(kp=kp, kv=kv, accel_limit=amax, ts=ts)  # type: ignore[arg-type]
         task = Task(
             waypoints=w,
