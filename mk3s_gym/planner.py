@@ -1175,8 +1175,10 @@ def plan(inp: PlannerInput, geometry: PathGeometry | None = None) -> RealizableT
     Raises
     ------
     ValueError
-        With the reason: repeated waypoints, a reversal corner, overlapping
-        corner arcs, an unreachable point, or a speed the joints cannot meet.
+        With the reason: repeated waypoints, a reversal corner, an unreachable
+        point, or corner speeds a line is too short to connect.  Lines the joints
+        cannot hold at v_r and arcs that do not fit their legs are not errors
+        (module docstring).
     """
     if geometry is None:
         geometry = path_geometry(inp)

@@ -17,14 +17,17 @@ just another range of seeds.  The draw, with the ranges of
    box, at least ``min_workspace_margin`` inside the arm's reachable shell and
    at least ``min_radius`` from the base axis; it is redrawn up to 50 times,
    then the draw restarts from item 2.  A finished draw is kept when the
-   planner accepts it (arcs do not overlap, the joints can hold v_r on every
-   line); otherwise it restarts from item 2.  Every redraw continues the same
+   first planner accepted it (:func:`plannable_as_v0`: arcs fit at the full
+   tolerance, the joints can hold v_r on every line); otherwise it restarts
+   from item 2.  Every redraw continues the same
    generator, so the distribution is the one above conditioned on a plannable
    task (it leans to lower v_r / a ratios than the ranges alone).
 
 Servo gains, sample time, links and margins are the chapter's
-(``configs/robot.yaml``), except ``accel_margin`` (see
-:class:`RandomTaskParams`).  The task's own ``corner_velocity`` and ``poles``
+(``configs/robot.yaml``; margins fixed at 0.2 and 0.01, see
+:class:`RandomTaskParams`).  Other parameters (``WIDE_TASK_PARAMS``) draw
+per-joint limits, gains and sample times too (after the path, so the v0 draws
+are unchanged) and keep every task the planner plans (:func:`plannable`).  The task's own ``corner_velocity`` and ``poles``
 are placeholders (0.1 v_r and the chapter's poles): choosing them is the
 agent's job.
 """
