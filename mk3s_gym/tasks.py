@@ -27,9 +27,9 @@ Servo gains, sample time, links and margins are the chapter's
 (``configs/robot.yaml``; margins fixed at 0.2 and 0.01, see
 :class:`RandomTaskParams`).  Other parameters (``WIDE_TASK_PARAMS``) draw
 per-joint limits, gains and sample times too (after the path, so the v0 draws
-are unchanged) and keep every task the planner plans (:func:`plannable`).  The task's own ``corner_velocity`` and ``poles``
-are placeholders (0.1 v_r and the chapter's poles): choosing them is the
-agent's job.
+are unchanged) and keep every task the planner plans (:func:`plannable`).
+The task's own ``corner_velocity`` and ``poles`` are placeholders (0.1 v_r
+and the chapter's poles): choosing them is the agent's job.
 """
 
 from __future__ import annotations
