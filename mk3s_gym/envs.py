@@ -151,17 +151,22 @@ def encode_settings(
     max_corners: int = K_MAX,
     scaling: ActionScaling = ActionScaling(),  # noqa: B008
     dtype: type[np.floating[Any]] = np.float32,
+    clip: bool = False,
 ) -> NDArray[Any]:
     """The action (shape (max_corners + 3,), float32 as the action space) that decodes to ``settings``.
 
     ``dtype=np.float64`` keeps the settings exact (float32 rounds them by ~6e-8
-    relative).  Raises ValueError if a setting lies outside the action's range.
+    relative).  Raises ValueError if a setting lies outside the action's range,
+    unless ``clip`` is True: the nearest action in the range is returned then (the
+    search tuner starts from it; it decodes to other settings).
     """
     n = len(task.corner_velocity)
     if len(settings.corner_velocity) != n:
         raise ValueError(f"{len(settings.corner_velocity)} corner velocities for a task with {n} corners")
     f = np.asarray(settings.corner_velocity, dtype=float) / task.planning_rated_velocity
     lo, hi = scaling.vt_fraction
+    if clip:
+        f = np.clip(f, lo, hi)
     for i, x in enumerate(f):
         if not lo * (1 - 1e-9) <= x <= hi * (1 + 1e-9):
             raise ValueError(
@@ -170,6 +175,8 @@ def encode_settings(
             )
     m = -np.asarray(settings.poles.as_tuple())
     plo, phi = scaling.pole_magnitude
+    if clip:
+        m = np.clip(m, plo, phi)
     for name, x in zip(("mu1", "mu2", "gamma"), m):
         if not plo * (1 - 1e-9) <= x <= phi * (1 + 1e-9):
             raise ValueError(f"pole {name} = {-x!r} 1/s is outside the action range [{-phi:g}, {-plo:g}] 1/s")

@@ -111,7 +111,9 @@ def search_settings(
     # The envs' action holds K_MAX corners; the search is not bound to the envs, so a longer
     # path gets an action of its own size (decode_action reads the poles from the end).
     k = max(K_MAX, n)
-    x0 = encode_settings(start, task, k, scaling, dtype=np.float64)
+    # A start outside the action range (a corner slower than 1 % of v_r) enters at the range's
+    # edge; the start itself is still kept if nothing beats it (below).
+    x0 = encode_settings(start, task, k, scaling, dtype=np.float64, clip=True)
     x0 = np.concatenate([x0[:n], x0[k:]])
     count = 0
 

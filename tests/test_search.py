@@ -66,3 +66,15 @@ def test_compass_search_minimises_a_quadratic_within_the_box() -> None:
     x, fx = _compass(lambda y: float(np.sum((y - target) ** 2)), np.zeros(3), float(np.sum(target**2)), 2000)
     assert x == pytest.approx([0.3, -0.7, 1.0], abs=2e-4)
     assert fx == pytest.approx(0.25, abs=1e-3)
+
+
+def test_an_analytical_start_below_the_action_range_still_searches() -> None:
+    """At rho = 1 um the arcs are tiny and their analytical v_t lies below 1 % of v_r, the bottom of
+    the action range: the search enters at the range's edge and never returns worse than the start."""
+    import dataclasses
+
+    task = dataclasses.replace(experiment_task(), tolerance=1.0e-6)
+    start, _ = analytic_settings(task)
+    assert min(start.corner_velocity) < 0.01 * task.planning_rated_velocity  # the premise
+    res = search_settings(task, SearchBudget(maxiter=1, popsize=1, seed=0, polish_evals=10))
+    assert res.reward >= execute(task, start).reward
