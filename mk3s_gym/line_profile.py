@@ -72,7 +72,7 @@ def line_coefficients(a: FloatArray, d: FloatArray, s: FloatArray, links: FloatA
 @numba.njit(cache=True)
 def _rows(i: int, ds: float, q1: FloatArray, q2: FloatArray, amax: FloatArray, xcap: float,
           lo_next: float, hi_next: float, gx: FloatArray, gu: FloatArray, h: FloatArray) -> None:  # fmt: skip
-    """The 24 constraints ``gx x + gu u <= h`` of interval i in (x = x_i, u = u_i)."""
+    """The 22 constraints ``gx x + gu u <= h`` of interval i in (x = x_i, u = u_i)."""
     m = 0
     for p in range(3):  # start, middle, end of the interval
         c = 0.5 * p
@@ -88,9 +88,6 @@ def _rows(i: int, ds: float, q1: FloatArray, q2: FloatArray, amax: FloatArray, x
     gx[m + 1], gu[m + 1], h[m + 1] = 1.0, 2.0 * ds, min(xcap, hi_next)  # x_{i+1} <= min(cap, hi)
     gx[m + 2], gu[m + 2], h[m + 2] = -1.0, 0.0, 0.0  # x_i >= 0
     gx[m + 3], gu[m + 3], h[m + 3] = -1.0, -2.0 * ds, -max(0.0, lo_next)  # x_{i+1} >= lo
-    # two spare rows keep the count fixed (always true)
-    gx[m + 4], gu[m + 4], h[m + 4] = 0.0, 0.0, 1.0
-    gx[m + 5], gu[m + 5], h[m + 5] = 0.0, 0.0, 1.0
 
 
 @numba.njit(cache=True)
@@ -172,7 +169,7 @@ def profile_kernel(ds: FloatArray, q1: FloatArray, q2: FloatArray, amax: FloatAr
     lo = np.empty(n + 1)
     hi = np.empty(n + 1)
     lo[n], hi[n] = max(0.0, x_end_lo), min(xcap, x_end_hi)
-    gx, gu, h = np.empty(24), np.empty(24), np.empty(24)
+    gx, gu, h = np.empty(22), np.empty(22), np.empty(22)
     x = np.zeros(n + 1)
     u = np.zeros(n)
     for i in range(n - 1, -1, -1):
@@ -180,7 +177,8 @@ def profile_kernel(ds: FloatArray, q1: FloatArray, q2: FloatArray, amax: FloatAr
         a, b = _x_range(gx, gu, h)
         if a > b * (1.0 + 1e-12) + 1e-15:
             return x, u, EMPTY
-        lo[i], hi[i] = max(0.0, a), max(0.0, min(a, b) if a > b else b)
+        # a set empty only by rounding (a just above b) is the single point a
+        lo[i], hi[i] = max(0.0, a), max(0.0, a, b)
     tol = 1e-9 * max(x0, hi[0], 1e-12)
     if clamp_start:
         x0 = min(max(x0, lo[0]), hi[0])
