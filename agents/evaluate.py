@@ -42,7 +42,8 @@ import numpy as np
 
 import mk3s_gym
 from mk3s_gym import ENV_IDS
-from mk3s_gym.analytic import Settings, analytic_settings
+from mk3s_gym.analytic import analytic_settings
+from mk3s_gym.core import Settings
 from mk3s_gym.cli import _int_at_least
 from mk3s_gym.compensator import Poles
 from mk3s_gym.config import Task

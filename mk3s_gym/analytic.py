@@ -33,6 +33,7 @@ from numpy.typing import NDArray
 
 from . import _kin
 from .compensator import Poles, design
+from .core.settings import Settings
 from .config import Task
 from .metrics import polyline_distance
 from .pipeline import SETTLE_TIME_S, _grid, kinematic_corner_limits
@@ -62,28 +63,6 @@ BISECTION_STEPS = 24
 #: and the rounding differences between this response and the saturating servo; without it
 #: the bisection lands exactly on a constraint's boundary.
 MARGIN = 1.0e-4
-
-
-@dataclass(frozen=True)
-class Settings:
-    """The tunable settings of one task.
-
-    Attributes
-    ----------
-    corner_velocity : tuple of float
-        v_t per corner (m/s).
-    poles : Poles
-        Compensator poles (1/s).
-    """
-
-    corner_velocity: tuple[float, ...]
-    poles: Poles
-
-    def to_dict(self) -> dict[str, object]:
-        return {
-            "corner_velocity": list(self.corner_velocity),
-            "poles": {"mu1": self.poles.mu1, "mu2": self.poles.mu2, "gamma": self.poles.gamma},
-        }
 
 
 @dataclass(frozen=True)

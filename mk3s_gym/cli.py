@@ -313,7 +313,8 @@ def comparison_table(rows: Mapping[str, object]) -> str:
 
 
 def cmd_tune(args: argparse.Namespace) -> int:
-    from .analytic import Settings, analytic_settings
+    from .analytic import analytic_settings
+    from .core import Settings
     from .envs import execute
     from .io import taught_data_csv
     from .pipeline import run_conventional

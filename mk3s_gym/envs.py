@@ -19,7 +19,8 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .analytic import Settings, reachable_corner_velocity
+from .analytic import reachable_corner_velocity
+from .core import Settings
 from .arm import ik
 from .compensator import Poles
 from .config import ConfigError, Task, experiment_task, load_task, parse_task

@@ -27,7 +27,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.optimize
 
-from .analytic import Settings, analytic_settings
+from .analytic import analytic_settings
+from .core import Settings
 from .config import Task
 from .envs import ActionScaling, Outcome, RewardParams, decode_action, encode_settings, execute, reward_scales
 from .planner import path_geometry
