@@ -43,10 +43,10 @@ import numpy as np
 import mk3s_gym
 from mk3s_gym import ENV_IDS
 from mk3s_gym.analytic import analytic_settings
-from mk3s_gym.core import Settings
 from mk3s_gym.cli import _int_at_least
 from mk3s_gym.compensator import Poles
 from mk3s_gym.config import Task
+from mk3s_gym.core import Settings
 from mk3s_gym.envs import Outcome, RewardParams, chapter_task_v0, execute, reward_scales
 from mk3s_gym.io import atomic_write_bytes
 from mk3s_gym.planner import path_geometry

@@ -33,8 +33,8 @@ from numpy.typing import NDArray
 
 from . import _kin
 from .compensator import Poles, design
-from .core.settings import Settings
 from .config import Task
+from .core.settings import Settings
 from .metrics import polyline_distance
 from .pipeline import SETTLE_TIME_S, _grid, kinematic_corner_limits
 from .planner import TrajectorySample, line_reach_speed, plan, polyline_corners

@@ -20,10 +20,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .analytic import reachable_corner_velocity
-from .core import Settings
 from .arm import ik
 from .compensator import Poles
 from .config import ConfigError, Task, experiment_task, load_task, parse_task
+from .core import Settings
 from .metrics import SPEED_RTOL
 from .pipeline import RunResult, _grid, run_proposed
 from .planner import PathGeometry, path_geometry, plan, polyline_corners

@@ -18,9 +18,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .core import Settings
 from .arm import ArmParams, jacobian, jdot_qd
 from .config import Task, experiment_task
+from .core import Settings
 from .envs import CORNER_FEATURES, CORNER_SCALES, TASK_SCALES, ActionScaling, _unlerp_log, decode_action, observe
 from .io import atomic_write_bytes
 

@@ -28,8 +28,8 @@ import numpy as np
 import scipy.optimize
 
 from .analytic import analytic_settings
-from .core import Settings
 from .config import Task
+from .core import Settings
 from .envs import ActionScaling, Outcome, RewardParams, decode_action, encode_settings, execute, reward_scales
 from .planner import path_geometry
 from .tasks import K_MAX

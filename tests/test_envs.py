@@ -26,9 +26,9 @@ from hypothesis import strategies as st
 
 import mk3s_gym
 from mk3s_gym.analytic import analytic_settings, reachable_corner_velocity
-from mk3s_gym.core import Settings
 from mk3s_gym.compensator import Poles
 from mk3s_gym.config import ConfigError, Task, experiment_task, parse_task
+from mk3s_gym.core import Settings
 from mk3s_gym.envs import (
     CORNER_FEATURES,
     TASK_FEATURES,

@@ -6,8 +6,8 @@ import pytest
 
 from mk3s_gym import experiment_task
 from mk3s_gym.analytic import analytic_settings
-from mk3s_gym.core import Settings
 from mk3s_gym.compensator import Poles
+from mk3s_gym.core import Settings
 from mk3s_gym.envs import execute
 from mk3s_gym.search import SearchBudget, search_settings
 from mk3s_gym.tasks import random_task
