@@ -393,8 +393,25 @@ def cmd_tune(args: argparse.Namespace) -> int:
     return _finish(verdict)
 
 
-def _int_at_least(lo: int) -> Callable[[str], int]:
-    """An argparse type: an integer >= lo (a bad value exits 2 with a one-line error)."""
+def int_at_least(lo: int) -> Callable[[str], int]:
+    """An argparse ``type``: parse an integer that is at least ``lo``.
+
+    Parameters
+    ----------
+    lo : int
+        The smallest value accepted.
+
+    Returns
+    -------
+    callable
+        ``parse(text: str) -> int``; it raises :class:`argparse.ArgumentTypeError`
+        (argparse then exits 2 with a one-line error naming the value) for text
+        that is not an integer or is below ``lo``.
+
+    Examples
+    --------
+    >>> parser.add_argument("--workers", type=int_at_least(1))  # doctest: +SKIP
+    """
 
     def parse(text: str) -> int:
         try:
@@ -408,8 +425,8 @@ def _int_at_least(lo: int) -> Callable[[str], int]:
     return parse
 
 
-_positive_int = _int_at_least(1)
-_seed = _int_at_least(0)
+_positive_int = int_at_least(1)
+_seed = int_at_least(0)
 
 
 class _HelpFormatter(argparse.HelpFormatter):
