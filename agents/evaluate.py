@@ -43,7 +43,7 @@ import numpy as np
 import mk3s_gym
 from mk3s_gym import ENV_IDS
 from mk3s_gym.analytic import analytic_settings
-from mk3s_gym.cli import _int_at_least
+from mk3s_gym.cli import int_at_least as _int_at_least
 from mk3s_gym.compensator import Poles
 from mk3s_gym.config import Task
 from mk3s_gym.core import Settings

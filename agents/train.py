@@ -504,7 +504,7 @@ def train(
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from mk3s_gym.cli import _int_at_least
+    from mk3s_gym.cli import int_at_least as _int_at_least
 
     p.add_argument("--algo", choices=("ppo", "sac", "td3"), default="ppo", help="algorithm (default: ppo)")
     p.add_argument("--env", default=CHAPTER_ENV, metavar="ID", help=f"env id (default: {CHAPTER_ENV}); one of {', '.join(ENV_IDS)}")  # noqa: E501
