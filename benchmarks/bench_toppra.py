@@ -255,7 +255,7 @@ def solve(path, rp: RoundedPath, alim, grid):  # type: ignore[no-untyped-def]
 
 def verify_toppra(out, rp: RoundedPath, alim, dt: float = 1e-4) -> dict:  # type: ignore[no-untyped-def]
     """Check a toppra trajectory against the exact path and the limits."""
-    from mk3s_gym import _kin
+    from mk3s_gym import kinematics
 
     T = float(out.duration)
     t = np.linspace(0.0, T, int(np.ceil(T / dt)) + 1)
@@ -267,7 +267,7 @@ def verify_toppra(out, rp: RoundedPath, alim, dt: float = 1e-4) -> dict:  # type
     a = np.asarray(alim)
     ratio_exact = np.max(np.abs(qdd_exact), axis=0) / a
     ratio_self = np.max(np.abs(xdd[:, :3]), axis=0) / a
-    _, v = _kin.fk_velocity(
+    _, v = kinematics.fk_velocity(
         np.ascontiguousarray(x[:, :3]), np.ascontiguousarray(xd[:, :3]), np.asarray(rp.arm.links, float)
     )
     speed = np.linalg.norm(v, axis=1)

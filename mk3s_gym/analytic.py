@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from . import _kin
+from . import kinematics
 from .compensator import Poles, design
 from .config import Task
 from .core.settings import Settings
@@ -216,7 +216,7 @@ def linear_check(task: Task, ref: TrajectorySample, poles: Poles) -> LinearCheck
     lin = linear_response(comp.apply(ref.q), task.servo, th0=ref.q[0])
     amax = np.asarray(task.servo.accel_limit)
     ratio = float(max(np.max(np.abs(lin.z) / amax), np.max(np.abs(lin.z_end) / amax)))
-    p, v = _kin.fk_velocity(lin.th, lin.thd, np.asarray(task.arm.links, dtype=float))
+    p, v = kinematics.fk_velocity(lin.th, lin.thd, np.asarray(task.arm.links, dtype=float))
     speed = float(np.sqrt(np.max(np.einsum("ni,ni->n", v, v))))
     contour = float(np.max(polyline_distance(p, np.ascontiguousarray(task.waypoints))))
     keep = 1.0 - MARGIN

@@ -33,7 +33,7 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
 
-from . import _kin
+from . import kinematics
 from .arm import ArmParams
 from .compensator import Poles, q_coefficient
 
@@ -178,7 +178,7 @@ def joint_speed_bound(
         The largest singular value of J over the points (m/rad): a joint-speed
         error of norm e moves the end-effector at most ``sigma_max e`` (m/s).
     """
-    _, J, bad = _kin.ik_jac_batch(np.ascontiguousarray(points, dtype=float), np.asarray(arm.links, dtype=float))
+    _, J, bad = kinematics.ik_jac_batch(np.ascontiguousarray(points, dtype=float), np.asarray(arm.links, dtype=float))
     n = points.shape[0] if bad < 0 else bad  # the planner names unreachable points; bound the rest
     if n == 0:
         return np.zeros(3), 0.0

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from . import _kin
+from . import kinematics
 from .compensator import DiscreteCompensator, DiscretisationMethod, Poles, design
 from .config import Task
 from .metrics import Metrics, compute_metrics
@@ -97,7 +97,7 @@ def _execute(
     trajectory: RealizableTrajectory | None,
 ) -> RunResult:
     resp = simulate(u, task.servo, th0=q_ref[0])
-    p, v = _kin.fk_velocity(resp.th, resp.thd, np.asarray(task.arm.links, dtype=float))
+    p, v = kinematics.fk_velocity(resp.th, resp.thd, np.asarray(task.arm.links, dtype=float))
     m = compute_metrics(
         t, p, v, p_ref, resp.thdd, resp.z, resp.saturated, task.waypoints, duration,
         task.rated_velocity, task.tolerance, z_end=resp.z_end,

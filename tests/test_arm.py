@@ -1,4 +1,4 @@
-"""Tests for mk3s_gym.arm (kinematics, eqs. 1-2) and its compiled mirrors in mk3s_gym._kin.
+"""Tests for mk3s_gym.arm (kinematics, eqs. 1-2) and its compiled mirrors (kinematics, planner.kernels).
 
 Independent references: central finite differences of fk, numpy.linalg.solve,
 the law of cosines, and the IK angles of the experiment's waypoints that
@@ -14,8 +14,9 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from mk3s_gym import _kin
+from mk3s_gym import kinematics
 from mk3s_gym.arm import ArmParams, fk, ik, jacobian, jdot_qd, solve3, workspace_margin
+from mk3s_gym.planner import kernels
 
 SETTINGS = settings(max_examples=60, deadline=None, derandomize=True, database=None)
 
@@ -298,7 +299,7 @@ def test_kin_ik_jac_batch_matches_numpy(data, arm):
     q = data.draw(_configs(arm, 8))
     p = np.ascontiguousarray(fk(q, arm))
     links = np.array(arm.links, dtype=np.float64)
-    qk, Jk, bad = _kin.ik_jac_batch(p, links)
+    qk, Jk, bad = kinematics.ik_jac_batch(p, links)
     assert bad == -1
     np.testing.assert_allclose(qk, ik(p, arm), atol=1e-12)
     np.testing.assert_allclose(Jk, jacobian(ik(p, arm), arm), atol=1e-12)
@@ -311,9 +312,9 @@ def test_kin_kernels_report_first_unreachable_index(bad_point, k):
     p[k] = bad_point
     p[3] = (0.9, 0.9, 0.9)  # also unreachable, later
     links = np.array([0.1, 0.25, 0.25])
-    assert _kin.ik_jac_batch(p, links)[2] == k
+    assert kinematics.ik_jac_batch(p, links)[2] == k
     z = np.zeros_like(p)
-    assert _kin.cartesian_to_joint(p, z, z, links)[3] == k
+    assert kinematics.cartesian_to_joint(p, z, z, links)[3] == k
 
 
 @SETTINGS
@@ -325,7 +326,7 @@ def test_kin_cartesian_to_joint_matches_numpy(data, arm):
     pd, pdd = rng.uniform(-0.2, 0.2, (n, 3)), rng.uniform(-1.0, 1.0, (n, 3))
     p = np.ascontiguousarray(fk(q, arm))
     links = np.array(arm.links, dtype=np.float64)
-    qk, qdk, qddk, bad = _kin.cartesian_to_joint(p, pd, pdd, links)
+    qk, qdk, qddk, bad = kinematics.cartesian_to_joint(p, pd, pdd, links)
     assert bad == -1
     qr = ik(p, arm)
     J = jacobian(qr, arm)
@@ -348,7 +349,7 @@ def test_kin_fk_velocity_matches_numpy(data, arm):
     q = rng.uniform(-3.0, 3.0, (n, 3))
     qd = rng.uniform(-2.0, 2.0, (n, 3))
     links = np.array(arm.links, dtype=np.float64)
-    p, v = _kin.fk_velocity(q, qd, links)
+    p, v = kinematics.fk_velocity(q, qd, links)
     np.testing.assert_allclose(p, fk(q, arm), atol=1e-14)
     np.testing.assert_allclose(v, np.einsum("nij,nj->ni", jacobian(q, arm), qd), atol=1e-14)
 
@@ -376,7 +377,7 @@ def test_kin_line_prep_matches_numpy(data, arm):
     d = (b - a) / L
     s = np.linspace(0.0, L, 15)
     links = np.array(arm.links, dtype=np.float64)
-    q, J, cmax, bad = _kin.line_prep(a, d, s, links)
+    q, J, cmax, bad = kernels.line_prep(a, d, s, links)
     assert bad == -1
     p = a + s[:, None] * d
     qr = ik(p, arm)
@@ -418,11 +419,11 @@ def test_kin_constant_speed_motion_matches_numpy(data, arm, v, arc):
         pd = np.broadcast_to(v * d, p.shape).copy()
         pdd = np.zeros_like(p)
         geo = (False, a, d, zero, zero, zero, 1.0)
-    q, qd, qdd, pk, pdk, bad = _kin.constant_speed_motion(*geo, v, tau, links)
+    q, qd, qdd, pk, pdk, bad = kernels.constant_speed_motion(*geo, v, tau, links)
     assert bad == -1
     np.testing.assert_allclose(pk, p, atol=1e-13)
     np.testing.assert_allclose(pdk, pd, atol=1e-13)
-    qr, qdr, qddr, badr = _kin.cartesian_to_joint(p, pd, pdd, links)
+    qr, qdr, qddr, badr = kinematics.cartesian_to_joint(p, pd, pdd, links)
     assert badr == -1
     np.testing.assert_allclose(q, ik(p, arm), atol=1e-12)
     np.testing.assert_allclose(qd, qdr, rtol=1e-8, atol=1e-10)

@@ -1,0 +1,170 @@
+# ruff: noqa: E501
+"""Compiled (numba) kinematics of the arm, point by point, for the hot paths.
+
+These mirror :func:`mk3s_gym.arm.fk`, :func:`~mk3s_gym.arm.jacobian`,
+:func:`~mk3s_gym.arm.ik` and :func:`~mk3s_gym.arm.jdot_qd` point by point;
+the test suite checks them against those numpy references.  ``links`` is
+``(L1, L2, L3)`` in m as a float64 array.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+
+@numba.njit(cache=True, inline="always")
+def trig_q(t1: float, t2: float, t3: float, tr: FloatArray) -> None:
+    """tr = (s1, c1, s2, c2, s23, c23) of joint angles."""
+    tr[0], tr[1] = math.sin(t1), math.cos(t1)
+    tr[2], tr[3] = math.sin(t2), math.cos(t2)
+    tr[4], tr[5] = math.sin(t2 + t3), math.cos(t2 + t3)
+
+
+@numba.njit(cache=True, inline="always")
+def jac_trig(tr: FloatArray, links: FloatArray, J: FloatArray) -> None:
+    L1, L2, L3 = links[0], links[1], links[2]
+    s1, c1, s2, c2, s23, c23 = tr[0], tr[1], tr[2], tr[3], tr[4], tr[5]
+    R = L1 + L2 * s2 + L3 * s23
+    Z = L2 * c2 + L3 * c23
+    J[0, 0] = -s1 * R
+    J[0, 1] = c1 * Z
+    J[0, 2] = L3 * c1 * c23
+    J[1, 0] = c1 * R
+    J[1, 1] = s1 * Z
+    J[1, 2] = L3 * s1 * c23
+    J[2, 0] = 0.0
+    J[2, 1] = -L2 * s2 - L3 * s23
+    J[2, 2] = -L3 * s23
+
+
+@numba.njit(cache=True, inline="always")
+def solve_into(a: FloatArray, b0: float, b1: float, b2: float, x: FloatArray) -> None:
+    m00 = a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1]
+    m01 = a[1, 2] * a[2, 0] - a[1, 0] * a[2, 2]
+    m02 = a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]
+    inv = 1.0 / (a[0, 0] * m00 + a[0, 1] * m01 + a[0, 2] * m02)
+    x[0] = inv * (m00 * b0 + (a[0, 2] * a[2, 1] - a[0, 1] * a[2, 2]) * b1 + (a[0, 1] * a[1, 2] - a[0, 2] * a[1, 1]) * b2)
+    x[1] = inv * (m01 * b0 + (a[0, 0] * a[2, 2] - a[0, 2] * a[2, 0]) * b1 + (a[0, 2] * a[1, 0] - a[0, 0] * a[1, 2]) * b2)
+    x[2] = inv * (m02 * b0 + (a[0, 1] * a[2, 0] - a[0, 0] * a[2, 1]) * b1 + (a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]) * b2)
+
+
+@numba.njit(cache=True, inline="always")
+def ik_trig(x: float, y: float, z: float, links: FloatArray, q: FloatArray, tr: FloatArray) -> bool:
+    """IK on the elbow branch theta3 > 0; also fills tr = (s1, c1, s2, c2, s23, c23)
+    algebraically, without further sin/cos calls.  False if unreachable."""
+    L1, L2, L3 = links[0], links[1], links[2]
+    rxy = math.hypot(x, y)
+    r = rxy - L1
+    d2 = r * r + z * z
+    c3 = (d2 - L2 * L2 - L3 * L3) / (2.0 * L2 * L3)
+    if not (abs(c3) < 1.0) or not (rxy > 0.0):
+        return False
+    s3 = math.sqrt(1.0 - c3 * c3)
+    d = math.sqrt(d2)
+    q[0] = math.atan2(y, x)
+    q[1] = math.atan2(r, z) - math.atan2(L3 * s3, L2 + L3 * c3)
+    q[2] = math.acos(c3)
+    # theta2 = alpha - beta with alpha = atan2(r, z), beta = atan2(L3 s3, L2 + L3 c3); both radii are d.
+    sa, ca = r / d, z / d
+    sb, cb = L3 * s3 / d, (L2 + L3 * c3) / d
+    s2 = sa * cb - ca * sb
+    c2 = ca * cb + sa * sb
+    tr[0], tr[1] = y / rxy, x / rxy
+    tr[2], tr[3] = s2, c2
+    tr[4], tr[5] = s2 * c3 + c2 * s3, c2 * c3 - s2 * s3
+    return True
+
+
+@numba.njit(cache=True, inline="always")
+def jdot_trig(tr: FloatArray, w1: float, w2: float, w3: float, links: FloatArray, out: FloatArray) -> None:
+    L1, L2, L3 = links[0], links[1], links[2]
+    s1, c1, s2, c2, s23, c23 = tr[0], tr[1], tr[2], tr[3], tr[4], tr[5]
+    w23 = w2 + w3
+    R = L1 + L2 * s2 + L3 * s23
+    Rd = L2 * c2 * w2 + L3 * c23 * w23
+    Rdd0 = -L2 * s2 * w2 * w2 - L3 * s23 * w23 * w23
+    out[0] = -2.0 * s1 * w1 * Rd - R * c1 * w1 * w1 + c1 * Rdd0
+    out[1] = 2.0 * c1 * w1 * Rd - R * s1 * w1 * w1 + s1 * Rdd0
+    out[2] = -L2 * c2 * w2 * w2 - L3 * c23 * w23 * w23
+
+
+@numba.njit(cache=True)
+def ik_jac_batch(p: FloatArray, links: FloatArray) -> tuple[FloatArray, FloatArray, int]:
+    """IK and Jacobian of each point; the third value is the first unreachable index or -1."""
+    n = p.shape[0]
+    q = np.empty((n, 3))
+    J = np.empty((n, 3, 3))
+    tr = np.empty(6)
+    for k in range(n):
+        if not ik_trig(p[k, 0], p[k, 1], p[k, 2], links, q[k], tr):
+            return q, J, k
+        jac_trig(tr, links, J[k])
+    return q, J, -1
+
+
+@numba.njit(cache=True)
+def cartesian_to_joint(p: FloatArray, pd: FloatArray, pdd: FloatArray,
+                       links: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, int]:  # fmt: skip
+    """Joint position, velocity and acceleration along a Cartesian motion.
+
+    ``qd = J^-1 pd`` and ``qdd = J^-1 (pdd - Jdot qd)``.  The last value is
+    the first unreachable index or -1.
+    """
+    n = p.shape[0]
+    q = np.empty((n, 3))
+    qd = np.empty((n, 3))
+    qdd = np.empty((n, 3))
+    J = np.empty((3, 3))
+    h = np.empty(3)
+    tr = np.empty(6)
+    for k in range(n):
+        if not ik_trig(p[k, 0], p[k, 1], p[k, 2], links, q[k], tr):
+            return q, qd, qdd, k
+        jac_trig(tr, links, J)
+        solve_into(J, pd[k, 0], pd[k, 1], pd[k, 2], qd[k])
+        jdot_trig(tr, qd[k, 0], qd[k, 1], qd[k, 2], links, h)
+        solve_into(J, pdd[k, 0] - h[0], pdd[k, 1] - h[1], pdd[k, 2] - h[2], qdd[k])
+    return q, qd, qdd, -1
+
+
+@numba.njit(cache=True)
+def fk_velocity(q: FloatArray, qd: FloatArray, links: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """End-effector position (m) and Cartesian velocity ``J qd`` (m/s) of each sample."""
+    n = q.shape[0]
+    p = np.empty((n, 3))
+    v = np.empty((n, 3))
+    fk_velocity_into(q, qd, links, p, v)
+    return p, v
+
+
+@numba.njit(cache=True)
+def fk_velocity_into(q: FloatArray, qd: FloatArray, links: FloatArray, p: FloatArray, v: FloatArray) -> None:
+    """:func:`fk_velocity` writing into ``p`` and ``v``."""
+    n = q.shape[0]
+    J = np.empty((3, 3))
+    tr = np.empty(6)
+    L1, L2, L3 = links[0], links[1], links[2]
+    for k in range(n):
+        trig_q(q[k, 0], q[k, 1], q[k, 2], tr)
+        jac_trig(tr, links, J)
+        R = L1 + L2 * tr[2] + L3 * tr[4]
+        p[k, 0] = R * tr[1]
+        p[k, 1] = R * tr[0]
+        p[k, 2] = L2 * tr[3] + L3 * tr[5]
+        for i in range(3):
+            v[k, i] = J[i, 0] * qd[k, 0] + J[i, 1] * qd[k, 1] + J[i, 2] * qd[k, 2]
+
+
+@numba.njit(cache=True)
+def solve_one(J: FloatArray, b: FloatArray) -> FloatArray:
+    """x with J x = b for one 3x3 system."""
+    x = np.empty(3)
+    solve_into(J, b[0], b[1], b[2], x)
+    return x
+

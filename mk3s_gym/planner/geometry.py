@@ -1,0 +1,235 @@
+"""Corners, arcs and path validation: the speed-independent geometry of a rounded polyline."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .. import kinematics
+from ..arm import ArmParams, ik
+
+FloatArray = NDArray[np.float64]
+
+#: Turning angles (pi - beta, rad) below this are collinear: passed straight through.
+COLLINEAR_TURN_RAD = 1e-7
+#: Interior angles (rad) below this are reversals and rejected (1 degree).
+MIN_INTERIOR_ANGLE_RAD = math.radians(1.0)
+#: Waypoints closer than this (m) count as repeated.
+MIN_SEGMENT_M = 1e-9
+#: Share of a segment that its two arcs take when at the full clearance they would not fit.
+ARC_FIT_SHARE = 0.9
+
+RadiusRule = Literal["errata", "chapter"]
+
+
+@dataclass(frozen=True)
+class CornerGeometry:
+    """A rounded corner: arc tangent to both legs at waypoint ``index``.
+
+    Attributes
+    ----------
+    index : int
+        Index of the corner's waypoint in the polyline.
+    vertex : ndarray, shape (3,)
+        The sharp corner B (m).
+    beta : float
+        Interior angle (rad); pi is straight, 0 a reversal.
+    radius : float
+        Arc radius r (m).
+    tangent_length : float
+        Distance (m) from the vertex to each tangent point, ``r / tan(beta/2)``.
+    center, e1, e2 : ndarray, shape (3,)
+        Arc centre (m) and the in-plane unit vectors: the arc is
+        ``center + r (cos(phi) e1 + sin(phi) e2)`` for phi in [0, angle].
+    angle : float
+        Swept angle ``pi - beta`` (rad).
+    deviation : float
+        Distance (m) of the arc's midpoint from the legs: the clearance it was
+        built for (errata rule), or twice it (chapter rule).  Below the
+        tolerance where the arc was shrunk to fit its legs.
+    """
+
+    index: int
+    vertex: FloatArray
+    beta: float
+    radius: float
+    tangent_length: float
+    center: FloatArray
+    e1: FloatArray
+    e2: FloatArray
+    angle: float
+    deviation: float = math.nan
+
+    @property
+    def start(self) -> FloatArray:
+        return self.center + self.radius * self.e1
+
+    @property
+    def end(self) -> FloatArray:
+        return self.point(self.angle)
+
+    @property
+    def length(self) -> float:
+        return self.radius * self.angle
+
+    def point(self, phi: FloatArray | float) -> FloatArray:
+        phi = np.asarray(phi, dtype=float)[..., None]
+        return self.center + self.radius * (np.cos(phi) * self.e1 + np.sin(phi) * self.e2)
+
+    def tangent(self, phi: FloatArray | float) -> FloatArray:
+        phi = np.asarray(phi, dtype=float)[..., None]
+        return -np.sin(phi) * self.e1 + np.cos(phi) * self.e2
+
+
+def interior_angle(a: FloatArray, b: FloatArray, c: FloatArray) -> float:
+    """Interior angle ABC (rad) at b: pi for a straight line, 0 for a reversal."""
+    u, w = a - b, c - b
+    cosb = float(np.dot(u, w) / (np.linalg.norm(u) * np.linalg.norm(w)))
+    return math.acos(min(1.0, max(-1.0, cosb)))
+
+
+def corner_geometry(
+    a: FloatArray, b: FloatArray, c: FloatArray, rho: float, index: int, rule: RadiusRule = "errata"
+) -> CornerGeometry:
+    """Arc tangent to legs AB and BC at corner B.
+
+    ``rho`` is the clearance the arc midpoint keeps from the legs (m) for the
+    errata rule; the chapter rule uses ``2 rho`` (deviations §3).
+    """
+    beta = interior_angle(a, b, c)
+    half = 0.5 * beta
+    k = 1.0 if rule == "errata" else 2.0
+    r = k * rho / (1.0 - math.sin(half))
+    ua = (a - b) / np.linalg.norm(a - b)
+    uc = (c - b) / np.linalg.norm(c - b)
+    bis = ua + uc
+    bis /= np.linalg.norm(bis)
+    center = b + bis * (r / math.sin(half))
+    tl = r / math.tan(half)
+    start = b + ua * tl
+    e1 = (start - center) / r
+    e2 = -ua
+    return CornerGeometry(index, b.copy(), beta, r, tl, center, e1, e2, math.pi - beta, k * rho)
+
+
+def raise_unreachable(p: FloatArray, bad: int, arm: ArmParams) -> None:
+    if bad >= 0:
+        pt = np.atleast_2d(p)[bad]
+        ik(pt, arm)  # raises with the message that names the point
+        raise ValueError(f"point {tuple(pt)} m is unreachable")  # pragma: no cover
+
+
+def full_corners(wp: FloatArray, rho_c: float, rule: RadiusRule) -> list[CornerGeometry | None]:
+    """The arc at each interior waypoint at the full clearance ``rho_c`` (None where collinear)."""
+    out: list[CornerGeometry | None] = []
+    for i in range(1, len(wp) - 1):
+        beta = interior_angle(wp[i - 1], wp[i], wp[i + 1])
+        if math.pi - beta < COLLINEAR_TURN_RAD:
+            out.append(None)
+            continue
+        if beta < MIN_INTERIOR_ANGLE_RAD:
+            raise ValueError(
+                f"waypoint {i} is a reversal corner: interior angle {math.degrees(beta):.4g} deg, "
+                f"below the minimum {math.degrees(MIN_INTERIOR_ANGLE_RAD):.4g} deg"
+            )
+        out.append(corner_geometry(wp[i - 1], wp[i], wp[i + 1], rho_c, i, rule))
+    return out
+
+
+def clearance(tolerance: float, tolerance_margin: float, rule: RadiusRule) -> float:
+    return tolerance * (1.0 - tolerance_margin) if rule == "errata" else tolerance
+
+
+def arc_use(wp: FloatArray, corners: Sequence[CornerGeometry | None]) -> tuple[FloatArray, FloatArray]:
+    """Per segment: its length (m) and the length its two end arcs take from it (m)."""
+    seglen = np.linalg.norm(np.diff(wp, axis=0), axis=1)
+    used = np.zeros(len(wp) - 1)
+    for g in corners:
+        if g is not None:
+            used[g.index - 1] += g.tangent_length
+            used[g.index] += g.tangent_length
+    return seglen, used
+
+
+def polyline_corners(
+    wp: FloatArray, tolerance: float, tolerance_margin: float, rule: RadiusRule = "errata"
+) -> list[CornerGeometry | None]:
+    """The arc at each interior waypoint (None where collinear), as the planner builds it.
+
+    The errata rule uses the clearance ``rho_c = tolerance (1 - tolerance_margin)``; the
+    chapter rule uses the tolerance itself (eq. 8).  Where the arcs at that clearance
+    would need all of a segment or more (a nearly straight corner, or two corners close
+    together), both arcs on it are shrunk so that together they take ``ARC_FIT_SHARE`` of
+    it: the tolerance is a bound, not a target.  The tangent length is proportional to
+    the clearance, so an arc's clearance shrinks by the factor of its tighter leg.
+    Raises ValueError for a reversal corner.
+    """
+    rho_c = clearance(tolerance, tolerance_margin, rule)
+    full = full_corners(wp, rho_c, rule)
+    seglen, used = arc_use(wp, full)
+    scale = np.where(used >= seglen, ARC_FIT_SHARE * seglen / np.maximum(used, 1e-300), 1.0)
+    out: list[CornerGeometry | None] = []
+    for g in full:
+        if g is None or min(scale[g.index - 1], scale[g.index]) >= 1.0:
+            out.append(g)
+            continue
+        f = float(min(scale[g.index - 1], scale[g.index]))
+        i = g.index
+        out.append(corner_geometry(wp[i - 1], wp[i], wp[i + 1], rho_c * f, i, rule))
+    return out
+
+
+def arcs_fit_at_full_tolerance(wp: FloatArray, tolerance: float, tolerance_margin: float,
+                               rule: RadiusRule = "errata") -> bool:  # fmt: skip
+    """True when no arc needed shrinking: at the full clearance, the arcs leave part of every segment."""
+    seglen, used = arc_use(wp, full_corners(wp, clearance(tolerance, tolerance_margin, rule), rule))
+    return bool(np.all(used < seglen))
+
+
+def path_points(
+    wp: FloatArray, corners: Sequence[CornerGeometry | None], step: float = 2.0e-3
+) -> tuple[FloatArray, FloatArray]:
+    """Points (m) every ``step`` (m) or closer along the rounded path, and its unit tangents there.
+
+    Lines between the arcs of ``corners`` (:func:`polyline_corners`), then each arc;
+    both ends of every piece are included.  Shapes (N, 3).
+    """
+    pts, tans = [], []
+    p_from = np.asarray(wp[0], dtype=float)
+    ends = [g for g in corners if g is not None]
+
+    def line(a: FloatArray, b: FloatArray) -> None:
+        L = float(np.linalg.norm(b - a))
+        if L <= 0.0:
+            return
+        n = max(1, int(math.ceil(L / step)))
+        pts.append(a + np.linspace(0.0, 1.0, n + 1)[:, None] * (b - a))
+        tans.append(np.broadcast_to((b - a) / L, (n + 1, 3)))
+
+    for g in ends:
+        line(p_from, g.start)
+        phi = np.linspace(0.0, g.angle, max(2, int(math.ceil(g.length / step)) + 1))
+        pts.append(g.point(phi))
+        tans.append(g.tangent(phi))
+        p_from = g.end
+    line(p_from, np.asarray(wp[-1], dtype=float))
+    return np.concatenate(pts), np.ascontiguousarray(np.concatenate(tans))
+
+
+def check_polyline(wp: FloatArray, arm: ArmParams) -> tuple[FloatArray, FloatArray]:
+    """Reject repeated and unreachable waypoints.
+
+    Returns the segment lengths (m), shape (n-1,), and the waypoints' joint angles (rad), shape (n, 3).
+    """
+    seglen = np.linalg.norm(np.diff(wp, axis=0), axis=1)
+    for i, L in enumerate(seglen):
+        if L < MIN_SEGMENT_M:
+            raise ValueError(f"waypoints {i} and {i + 1} repeat the point {tuple(wp[i])} m; remove one")
+    q, _, bad = kinematics.ik_jac_batch(np.ascontiguousarray(wp, dtype=float), np.asarray(arm.links, dtype=float))
+    raise_unreachable(wp, bad, arm)  # names the first unreachable waypoint and how far out it is
+    return seglen, q

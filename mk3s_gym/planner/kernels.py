@@ -1,0 +1,526 @@
+# ruff: noqa: E501
+"""The planner's compiled (numba) kernels, in one place.
+
+* via points of a line (:func:`line_prep`) and the chapter's via-point pass
+  (eqs. 10-14: :func:`via_pass`, :func:`retime_interval`);
+* the time-optimal profile of a line the joints cannot hold at v_r
+  (:func:`line_coefficients`, :func:`profile_kernel`), in the manner of TOPP-RA
+  (Pham & Pham, 2018): on each via interval the path acceleration is constant, so
+  ``x = s'^2`` is linear in s; a backward pass computes each grid point's controllable
+  set of x, a forward pass takes the largest admissible path acceleration; both solve
+  two-variable linear programs exactly (Fourier-Motzkin elimination);
+* sampling a planned trajectory (:func:`sample_pieces`).
+
+A trajectory crosses into these kernels as flat arrays: one row per piece of
+``PIECE_*`` kind, its start time, a ``CART_*`` row of Cartesian data, and the
+interval rows of its via or profile intervals.  The ``PIECE_*`` and ``CART_*``
+constants below are that layout's only definition.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+from ..kinematics import ik_trig, jac_trig, jdot_trig, solve_into, trig_q
+
+FloatArray = NDArray[np.float64]
+
+#: Piece kinds in the packed layout.
+PIECE_VIA, PIECE_LINE, PIECE_ARC, PIECE_PROFILE = 0, 1, 2, 3
+#: Columns of a piece's Cartesian row: start point, unit direction, arc centre, arc
+#: basis e1 and e2 (each 3 columns), arc radius (m) and constant speed (m/s).
+CART_START, CART_DIR, CART_CENTER, CART_E1, CART_E2, CART_RADIUS, CART_SPEED = 0, 3, 6, 9, 12, 15, 16
+#: Width of the Cartesian row.
+CART_WIDTH = 17
+#: Columns of a profile interval's row: arc length s (m), speed s' (m/s), path acceleration s'' (m/s^2).
+PROF_S, PROF_SD, PROF_SDD = 0, 1, 2
+
+
+#: Relative slack on the joint limits inside the profile: the constraints hold exactly at
+#: three points per interval; this covers the (higher-order) variation of q' and q'' between
+#: them, measured at up to 1.3e-6 of the limit on the wide test tasks.
+PROFILE_SLACK = 1.0e-4
+#: |coefficient of u| below this (rad/m) counts as zero in the elimination.
+_ZERO = 1.0e-12
+
+#: Status codes of :func:`profile_kernel`.
+OK, TOO_FAST_AT_START, TOO_SLOW_AT_START, EMPTY = 0, 1, 2, 3
+
+
+@numba.njit(cache=True)
+def line_coefficients(a: FloatArray, d: FloatArray, s: FloatArray, links: FloatArray) -> tuple[FloatArray, FloatArray, int]:
+    """``q'(s)`` (rad/m) and ``q''(s)`` (rad/m^2) at the points ``a + s d`` of a line.
+
+    Returns (q1, q2, bad): arrays of shape (len(s), 3) and the first
+    unreachable index or -1.
+    """
+    n = s.shape[0]
+    q1 = np.empty((n, 3))
+    q2 = np.empty((n, 3))
+    q = np.empty(3)
+    J = np.empty((3, 3))
+    h = np.empty(3)
+    tr = np.empty(6)
+    for k in range(n):
+        if not ik_trig(a[0] + s[k] * d[0], a[1] + s[k] * d[1], a[2] + s[k] * d[2], links, q, tr):
+            return q1, q2, k
+        jac_trig(tr, links, J)
+        solve_into(J, d[0], d[1], d[2], q1[k])
+        jdot_trig(tr, q1[k, 0], q1[k, 1], q1[k, 2], links, h)
+        solve_into(J, -h[0], -h[1], -h[2], q2[k])
+    return q1, q2, -1
+
+
+@numba.njit(cache=True)
+def _rows(i: int, ds: float, q1: FloatArray, q2: FloatArray, amax: FloatArray, xcap: float,
+          lo_next: float, hi_next: float, gx: FloatArray, gu: FloatArray, h: FloatArray) -> None:  # fmt: skip
+    """The 22 constraints ``gx x + gu u <= h`` of interval i in (x = x_i, u = u_i)."""
+    m = 0
+    for p in range(3):  # start, middle, end of the interval
+        c = 0.5 * p
+        k = 2 * i + p
+        for j in range(3):
+            b = q2[k, j]
+            au = q1[k, j] + 2.0 * c * ds * b
+            lim = amax[j] * (1.0 - PROFILE_SLACK)
+            gx[m], gu[m], h[m] = b, au, lim
+            gx[m + 1], gu[m + 1], h[m + 1] = -b, -au, lim
+            m += 2
+    gx[m], gu[m], h[m] = 1.0, 0.0, xcap  # x_i <= v_r^2
+    gx[m + 1], gu[m + 1], h[m + 1] = 1.0, 2.0 * ds, min(xcap, hi_next)  # x_{i+1} <= min(cap, hi)
+    gx[m + 2], gu[m + 2], h[m + 2] = -1.0, 0.0, 0.0  # x_i >= 0
+    gx[m + 3], gu[m + 3], h[m + 3] = -1.0, -2.0 * ds, -max(0.0, lo_next)  # x_{i+1} >= lo
+
+
+@numba.njit(cache=True)
+def _x_range(gx: FloatArray, gu: FloatArray, h: FloatArray) -> tuple[float, float]:
+    """[min x, max x] over the polygon ``gx x + gu u <= h`` (lo > hi when empty)."""
+    m = gx.shape[0]
+    lo, hi = -math.inf, math.inf
+    for p in range(m):
+        if abs(gu[p]) <= _ZERO:
+            if gx[p] > 0.0:
+                hi = min(hi, h[p] / gx[p])
+            elif gx[p] < 0.0:
+                lo = max(lo, h[p] / gx[p])
+            elif h[p] < 0.0:
+                return 1.0, -1.0
+    for p in range(m):  # u <= beta_p - alpha_p x
+        if gu[p] <= _ZERO:
+            continue
+        ap, bp = gx[p] / gu[p], h[p] / gu[p]
+        for q in range(m):  # u >= beta_q - alpha_q x
+            if gu[q] >= -_ZERO:
+                continue
+            aq, bq = gx[q] / gu[q], h[q] / gu[q]
+            da, db = ap - aq, bp - bq
+            if da > 0.0:
+                hi = min(hi, db / da)
+            elif da < 0.0:
+                lo = max(lo, db / da)
+            elif db < 0.0:
+                return 1.0, -1.0
+    return lo, hi
+
+
+@numba.njit(cache=True)
+def _u_range(x: float, gx: FloatArray, gu: FloatArray, h: FloatArray) -> tuple[float, float]:
+    """[min u, max u] of the constraints at a given x."""
+    lo, hi = -math.inf, math.inf
+    for p in range(gx.shape[0]):
+        r = h[p] - gx[p] * x
+        if gu[p] > _ZERO:
+            hi = min(hi, r / gu[p])
+        elif gu[p] < -_ZERO:
+            lo = max(lo, r / gu[p])
+    return lo, hi
+
+
+@numba.njit(cache=True)
+def profile_kernel(ds: FloatArray, q1: FloatArray, q2: FloatArray, amax: FloatArray, xcap: float,
+                   x0: float, x_end_lo: float, x_end_hi: float,
+                   clamp_start: bool = False) -> tuple[FloatArray, FloatArray, int]:  # fmt: skip
+    """Time-optimal ``x = s'^2`` (m^2/s^2) at the n + 1 grid points and ``u = s''`` (m/s^2) per interval.
+
+    Parameters
+    ----------
+    ds : ndarray, shape (n,)
+        Interval lengths (m).
+    q1, q2 : ndarray, shape (2 n + 1, 3)
+        ``q'`` and ``q''`` at the grid points and the interval midpoints, in order.
+    amax : ndarray, shape (3,)
+        Joint acceleration limits (rad/s^2).
+    xcap : float
+        ``v_r^2``.
+    x0 : float
+        Squared speed at the start.
+    x_end_lo, x_end_hi : float
+        Admissible range of the squared end speed.
+    clamp_start : bool
+        Start from x0 moved into the start's controllable set instead of failing
+        (for the reach of a line: what the fastest admissible start can give).
+
+    Returns
+    -------
+    x, u, status
+        ``status`` is OK, TOO_FAST_AT_START (the end speed cannot be met from x0:
+        the line is too short to slow down), TOO_SLOW_AT_START (too short to
+        speed up) or EMPTY (no admissible speed at some point).
+    """
+    n = ds.shape[0]
+    lo = np.empty(n + 1)
+    hi = np.empty(n + 1)
+    lo[n], hi[n] = max(0.0, x_end_lo), min(xcap, x_end_hi)
+    gx, gu, h = np.empty(22), np.empty(22), np.empty(22)
+    x = np.zeros(n + 1)
+    u = np.zeros(n)
+    for i in range(n - 1, -1, -1):
+        _rows(i, ds[i], q1, q2, amax, xcap, lo[i + 1], hi[i + 1], gx, gu, h)
+        a, b = _x_range(gx, gu, h)
+        if a > b * (1.0 + 1e-12) + 1e-15:
+            return x, u, EMPTY
+        # a set empty only by rounding (a just above b) is the single point a
+        lo[i], hi[i] = max(0.0, a), max(0.0, a, b)
+    tol = 1e-9 * max(x0, hi[0], 1e-12)
+    if clamp_start:
+        x0 = min(max(x0, lo[0]), hi[0])
+    if x0 > hi[0] + tol:
+        return x, u, TOO_FAST_AT_START
+    if x0 < lo[0] - tol:
+        return x, u, TOO_SLOW_AT_START
+    x[0] = x0
+    for i in range(n):
+        _rows(i, ds[i], q1, q2, amax, xcap, lo[i + 1], hi[i + 1], gx, gu, h)
+        _, ub = _u_range(x[i], gx, gu, h)
+        u[i] = ub
+        xn = x[i] + 2.0 * ds[i] * ub
+        x[i + 1] = min(max(xn, lo[i + 1]), hi[i + 1])
+        u[i] = (x[i + 1] - x[i]) / (2.0 * ds[i])
+    return x, u, OK
+
+
+@numba.njit(cache=True)
+def interval_times(ds: FloatArray, x: FloatArray) -> FloatArray:
+    """Duration (s) of each interval at constant path acceleration: ``2 ds / (v_i + v_{i+1})``."""
+    n = ds.shape[0]
+    dt = np.empty(n)
+    for i in range(n):
+        dt[i] = 2.0 * ds[i] / (math.sqrt(x[i]) + math.sqrt(x[i + 1]))
+    return dt
+
+
+@numba.njit(cache=True)
+def min_feasible_time(dq: FloatArray, qd: FloatArray, amax: FloatArray) -> float:
+    """Smallest t > 0 with |2 (dq_j - qd_j t) / t^2| <= amax_j for every joint.
+
+    Each bound is ``a t^2 + b t + c >= 0``; it forbids the open interval
+    between the roots.  The answer is the smallest right-hand root that no
+    other forbidden interval contains (a joint is then exactly at its limit).
+    """
+    lo = np.empty(6)
+    hi = np.empty(6)
+    m = 0
+    for j in range(3):
+        a = amax[j]
+        for sgn in (1.0, -1.0):
+            b = 2.0 * sgn * qd[j]
+            c = -2.0 * sgn * dq[j]
+            disc = b * b - 4.0 * a * c
+            if disc <= 0.0:
+                continue
+            sq = math.sqrt(disc)
+            qq = -0.5 * (b + (sq if b >= 0.0 else -sq))
+            r1 = qq / a
+            r2 = c / qq if qq != 0.0 else 0.0
+            if r1 > r2:
+                r1, r2 = r2, r1
+            if r2 <= 0.0:
+                continue
+            lo[m] = r1
+            hi[m] = r2
+            m += 1
+    best = math.inf
+    for i in range(m):
+        cand = hi[i]
+        ok = True
+        for k in range(m):
+            if k != i and lo[k] < cand and cand < hi[k] * (1.0 - 1e-14):
+                ok = False
+                break
+        if ok and cand < best:
+            best = cand
+    return best
+
+
+@numba.njit(cache=True)
+def cartesian_speed(J: FloatArray, qd: FloatArray) -> float:
+    s = 0.0
+    for i in range(3):
+        v = J[i, 0] * qd[0] + J[i, 1] * qd[1] + J[i, 2] * qd[2]
+        s += v * v
+    return math.sqrt(s)
+
+
+@numba.njit(cache=True)
+def via_pass(
+    q: FloatArray, J: FloatArray, qd0: FloatArray, amax: FloatArray, v_cap: float
+) -> tuple[int, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Eqs. (10)-(14) from via point 0 until the speed reaches ``v_cap``.
+
+    Returns ``(K, dt, qdd, qd, v)``: the last via point reached, interval
+    times (s), interval accelerations (rad/s^2), via-point joint velocities
+    (rad/s) and via-point speeds (m/s); entries past K are unused.
+    """
+    n = q.shape[0] - 1
+    dt = np.zeros(n)
+    qdd = np.zeros((n, 3))
+    qd = np.zeros((n + 1, 3))
+    v = np.zeros(n + 1)
+    qd[0] = qd0
+    v[0] = cartesian_speed(J[0], qd0)
+    k = 0
+    while k < n and v[k] < v_cap:
+        dq = q[k + 1] - q[k]
+        t = min_feasible_time(dq, qd[k], amax)
+        dt[k] = t
+        for j in range(3):
+            a = 2.0 * (dq[j] - qd[k, j] * t) / (t * t)
+            qdd[k, j] = a
+            qd[k + 1, j] = qd[k, j] + a * t
+        v[k + 1] = cartesian_speed(J[k + 1], qd[k + 1])
+        k += 1
+    return k, dt, qdd, qd, v
+
+
+@numba.njit(cache=True)
+def retime_interval(
+    dq: FloatArray, qd: FloatArray, J1: FloatArray, amax: FloatArray, v_target: float, t_min: float, ds: float
+) -> float:
+    """Lengthen one interval so that it ends at speed ``v_target``; -1 if no feasible time."""
+    v0 = cartesian_speed(J1, qd)
+    t_hi = 4.0 * ds / max(v0 + v_target, 1e-300) + t_min
+    qe = np.empty(3)
+    for _ in range(60):
+        for j in range(3):
+            qe[j] = 2.0 * dq[j] / t_hi - qd[j]
+        if cartesian_speed(J1, qe) < v_target:
+            break
+        t_hi *= 2.0
+    else:
+        return -1.0
+    t_lo = t_min
+    for _ in range(100):
+        tm = 0.5 * (t_lo + t_hi)
+        for j in range(3):
+            qe[j] = 2.0 * dq[j] / tm - qd[j]
+        if cartesian_speed(J1, qe) > v_target:
+            t_lo = tm
+        else:
+            t_hi = tm
+    t = t_hi
+    for j in range(3):
+        if abs(2.0 * (dq[j] - qd[j] * t) / (t * t)) > amax[j]:
+            return -1.0
+    return t
+
+
+@numba.njit(cache=True)
+def eval_via_into(
+    tau: FloatArray, starts: FloatArray, q0: FloatArray, qd0: FloatArray, qdd0: FloatArray,
+    q: FloatArray, qd: FloatArray, qdd: FloatArray,
+) -> None:  # fmt: skip
+    n = tau.shape[0]
+    m = starts.shape[0]
+    for k in range(n):
+        i = min(max(np.searchsorted(starts, tau[k], side="right") - 1, 0), m - 1)
+        h = tau[k] - starts[i]
+        for j in range(3):
+            a = qdd0[i, j]
+            qdd[k, j] = a
+            qd[k, j] = qd0[i, j] + a * h
+            q[k, j] = q0[i, j] + qd0[i, j] * h + 0.5 * a * h * h
+
+
+@numba.njit(cache=True)
+def line_prep(a: FloatArray, d: FloatArray, s: FloatArray,
+              links: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, int]:  # fmt: skip
+    """Via points ``a + s d`` of a line: IK, Jacobian, and the peak over the line of
+    ``|J^-1 (-Jdot q' q')|`` per joint (rad/m^2), i.e. joint acceleration per unit
+    squared Cartesian speed.  The last value is the first unreachable index or -1."""
+    n = s.shape[0]
+    q = np.empty((n, 3))
+    J = np.empty((n, 3, 3))
+    cmax = np.zeros(3)
+    q1 = np.empty(3)
+    c = np.empty(3)
+    h = np.empty(3)
+    tr = np.empty(6)
+    for k in range(n):
+        if not ik_trig(a[0] + s[k] * d[0], a[1] + s[k] * d[1], a[2] + s[k] * d[2], links, q[k], tr):
+            return q, J, cmax, k
+        jac_trig(tr, links, J[k])
+        solve_into(J[k], d[0], d[1], d[2], q1)
+        jdot_trig(tr, q1[0], q1[1], q1[2], links, h)
+        solve_into(J[k], -h[0], -h[1], -h[2], c)
+        for j in range(3):
+            cmax[j] = max(cmax[j], abs(c[j]))
+    return q, J, cmax, -1
+
+
+@numba.njit(cache=True)
+def constant_speed_motion(
+    arc: bool, start: FloatArray, direction: FloatArray, center: FloatArray, e1: FloatArray, e2: FloatArray,
+    radius: float, v: float, tau: FloatArray, links: FloatArray,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, int]:  # fmt: skip
+    """Joint motion along a line ``start + v tau direction`` or an arc
+    ``center + r (cos(phi) e1 + sin(phi) e2)``, ``phi = v tau / r``, at constant speed v (m/s).
+
+    Returns q, qd, qdd (rad, rad/s, rad/s^2), p (m), pd (m/s), and the first
+    unreachable index or -1.
+    """
+    n = tau.shape[0]
+    q = np.empty((n, 3))
+    qd = np.empty((n, 3))
+    qdd = np.empty((n, 3))
+    p = np.empty((n, 3))
+    pd = np.empty((n, 3))
+    bad = constant_speed_motion_into(arc, start, direction, center, e1, e2, radius, v, tau, links, q, qd, qdd, p, pd)
+    return q, qd, qdd, p, pd, bad
+
+
+@numba.njit(cache=True)
+def constant_speed_motion_into(
+    arc: bool, start: FloatArray, direction: FloatArray, center: FloatArray, e1: FloatArray, e2: FloatArray,
+    radius: float, v: float, tau: FloatArray, links: FloatArray,
+    q: FloatArray, qd: FloatArray, qdd: FloatArray, p: FloatArray, pd: FloatArray,
+) -> int:  # fmt: skip
+    """:func:`constant_speed_motion` writing into the given arrays; returns the first unreachable index or -1."""
+    n = tau.shape[0]
+    J = np.empty((3, 3))
+    h = np.empty(3)
+    tr = np.empty(6)
+    pdd = np.zeros(3)
+    for k in range(n):
+        if arc:
+            phi = v * tau[k] / radius
+            c, s = math.cos(phi), math.sin(phi)
+            for i in range(3):
+                p[k, i] = center[i] + radius * (c * e1[i] + s * e2[i])
+                pd[k, i] = v * (-s * e1[i] + c * e2[i])
+                pdd[i] = -(v * v / radius) * (c * e1[i] + s * e2[i])
+        else:
+            for i in range(3):
+                p[k, i] = start[i] + v * tau[k] * direction[i]
+                pd[k, i] = v * direction[i]
+        if not ik_trig(p[k, 0], p[k, 1], p[k, 2], links, q[k], tr):
+            return k
+        jac_trig(tr, links, J)
+        solve_into(J, pd[k, 0], pd[k, 1], pd[k, 2], qd[k])
+        jdot_trig(tr, qd[k, 0], qd[k, 1], qd[k, 2], links, h)
+        solve_into(J, pdd[0] - h[0], pdd[1] - h[1], pdd[2] - h[2], qdd[k])
+    return -1
+
+
+@numba.njit(cache=True)
+def sample_pieces(
+    t: FloatArray, kind: NDArray[np.int64], t0: FloatArray, cart: FloatArray, voff: NDArray[np.int64],
+    vstart: FloatArray, vq: FloatArray, vqd: FloatArray, vqdd: FloatArray, duration: float,
+    end_q: FloatArray, end_p: FloatArray, links: FloatArray,
+    q: FloatArray, qd: FloatArray, qdd: FloatArray, p: FloatArray, pd: FloatArray, idx: NDArray[np.int64],
+    derivatives: bool,
+) -> int:  # fmt: skip
+    """All pieces of a trajectory at sorted times ``t`` in one pass (one dispatch per sample call).
+
+    With ``derivatives`` False only q and p are written (qd, qdd and pd are left
+    untouched): the env's hot path needs no more.
+
+    ``kind[i]``: 0 via piece (intervals ``voff[i]:voff[i+1]`` of vstart/vq/vqd/vqdd,
+    starts relative to ``t0[i]``), 1 line, 2 arc, 3 profiled line (intervals as for
+    kind 0, with vq rows holding arc length, speed and path acceleration);
+    ``cart[i]`` = start(3), direction(3), center(3), e1(3), e2(3), radius, speed.  Times at or past ``duration`` hold the end
+    at rest.  Returns the first unreachable sample index or -1.
+    """
+    n = t.shape[0]
+    m = kind.shape[0]
+    J = np.empty((3, 3))
+    h = np.empty(3)
+    tr = np.empty(6)
+    pdd = np.zeros(3)
+    w = np.zeros(3)  # end-effector velocity of the current sample (m/s)
+    i = 0
+    for k in range(n):
+        tk = t[k]
+        while i + 1 < m and tk >= t0[i + 1]:
+            i += 1
+        idx[k] = i
+        if tk >= duration:
+            for c in range(3):
+                q[k, c] = end_q[c]
+                p[k, c] = end_p[c]
+                if derivatives:
+                    qd[k, c] = 0.0
+                    qdd[k, c] = 0.0
+                    pd[k, c] = 0.0
+            continue
+        tau = tk - t0[i]
+        if kind[i] == PIECE_VIA:
+            lo, hi = voff[i], voff[i + 1]
+            r = lo + np.searchsorted(vstart[lo:hi], tau, side="right") - 1
+            r = min(max(r, lo), hi - 1)
+            dt = tau - vstart[r]
+            for c in range(3):
+                a = vqdd[r, c]
+                q[k, c] = vq[r, c] + vqd[r, c] * dt + 0.5 * a * dt * dt
+                if derivatives:
+                    qdd[k, c] = a
+                    qd[k, c] = vqd[r, c] + a * dt
+            trig_q(q[k, 0], q[k, 1], q[k, 2], tr)
+            R = links[0] + links[1] * tr[2] + links[2] * tr[4]
+            p[k, 0] = R * tr[1]
+            p[k, 1] = R * tr[0]
+            p[k, 2] = links[1] * tr[3] + links[2] * tr[5]
+            if derivatives:
+                jac_trig(tr, links, J)
+                for c in range(3):
+                    pd[k, c] = J[c, 0] * qd[k, 0] + J[c, 1] * qd[k, 1] + J[c, 2] * qd[k, 2]
+            continue
+        v = cart[i, CART_SPEED]
+        if kind[i] == PIECE_PROFILE:
+            lo, hi = voff[i], voff[i + 1]
+            r = lo + np.searchsorted(vstart[lo:hi], tau, side="right") - 1
+            r = min(max(r, lo), hi - 1)
+            dt = tau - vstart[r]
+            sd = vq[r, PROF_SD] + vq[r, PROF_SDD] * dt
+            sp = vq[r, PROF_S] + vq[r, PROF_SD] * dt + 0.5 * vq[r, PROF_SDD] * dt * dt
+            for c in range(3):
+                p[k, c] = cart[i, CART_START + c] + sp * cart[i, CART_DIR + c]
+                w[c] = sd * cart[i, CART_DIR + c]
+                pdd[c] = vq[r, PROF_SDD] * cart[i, CART_DIR + c]
+        elif kind[i] == PIECE_ARC:
+            radius = cart[i, CART_RADIUS]
+            phi = v * tau / radius
+            cs, sn = math.cos(phi), math.sin(phi)
+            for c in range(3):
+                u1, u2 = cart[i, CART_E1 + c], cart[i, CART_E2 + c]
+                p[k, c] = cart[i, CART_CENTER + c] + radius * (cs * u1 + sn * u2)
+                w[c] = v * (-sn * u1 + cs * u2)
+                pdd[c] = -(v * v / radius) * (cs * u1 + sn * u2)
+        else:
+            for c in range(3):
+                p[k, c] = cart[i, CART_START + c] + v * tau * cart[i, CART_DIR + c]
+                w[c] = v * cart[i, CART_DIR + c]
+                pdd[c] = 0.0
+        if not ik_trig(p[k, 0], p[k, 1], p[k, 2], links, q[k], tr):
+            return k
+        if derivatives:
+            for c in range(3):
+                pd[k, c] = w[c]
+            jac_trig(tr, links, J)
+            solve_into(J, w[0], w[1], w[2], qd[k])
+            jdot_trig(tr, qd[k, 0], qd[k, 1], qd[k, 2], links, h)
+            solve_into(J, pdd[0] - h[0], pdd[1] - h[1], pdd[2] - h[2], qdd[k])
+    return -1
