@@ -9,11 +9,13 @@ the assumed values L1 = 0.10 m, L2 = L3 = 0.25 m, which live in
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numba
 import numpy as np
 from numpy.typing import NDArray
+
+from .defaults import packaged
 
 FloatArray = NDArray[np.float64]
 
@@ -29,7 +31,8 @@ class ArmParams:
         upper arm and L3 the forearm (chapter Fig. 1, eq. 1).
     """
 
-    links: tuple[float, float, float] = (0.10, 0.25, 0.25)
+    # Default: configs/robot.yaml (mk3s_gym.defaults), so the lengths live in one place.
+    links: tuple[float, float, float] = field(default_factory=lambda: packaged().links)
 
     def __post_init__(self) -> None:
         if len(self.links) != 3:

@@ -16,12 +16,14 @@ realizable trajectory, starting in steady state at the start position.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numba
 import numpy as np
 from numpy.typing import NDArray
+
+from .defaults import packaged
 
 FloatArray = NDArray[np.float64]
 
@@ -37,9 +39,10 @@ class Poles:
     so a double or triple pole needs no special case).
     """
 
-    mu1: float = -60.0
-    mu2: float = -60.0
-    gamma: float = -200.0
+    # Defaults: configs/experiment.yaml (mk3s_gym.defaults), so each number lives in one place.
+    mu1: float = field(default_factory=lambda: packaged().mu1)
+    mu2: float = field(default_factory=lambda: packaged().mu2)
+    gamma: float = field(default_factory=lambda: packaged().gamma)
 
     def __post_init__(self) -> None:
         for name in ("mu1", "mu2", "gamma"):

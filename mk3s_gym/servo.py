@@ -19,11 +19,13 @@ sub-interval's start or end, and otherwise the exact linear transition.
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numba
 import numpy as np
 from numpy.typing import NDArray
+
+from .defaults import packaged
 
 FloatArray = NDArray[np.float64]
 
@@ -51,10 +53,11 @@ class ServoParams:
         Sample time (s).
     """
 
-    kp: tuple[float, float, float] = (15.0, 15.0, 15.0)
-    kv: tuple[float, float, float] = (15.0, 15.0, 15.0)
-    accel_limit: tuple[float, float, float] = (0.72, 0.72, 0.72)
-    ts: float = 1.0e-3
+    # Defaults: configs/robot.yaml (mk3s_gym.defaults), so each number lives in one place.
+    kp: tuple[float, float, float] = field(default_factory=lambda: packaged().kp)
+    kv: tuple[float, float, float] = field(default_factory=lambda: packaged().kv)
+    accel_limit: tuple[float, float, float] = field(default_factory=lambda: packaged().max_joint_acceleration)
+    ts: float = field(default_factory=lambda: packaged().sample_time)
 
     @functools.cached_property
     def _zoh(self) -> _Transitions:
