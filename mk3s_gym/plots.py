@@ -48,7 +48,24 @@ ENVELOPE_BUCKETS = 1200
 MAX_TRUE_ASPECT = 4.0
 
 
-def _png(fig: Figure, dpi: int = 120) -> bytes:
+def png_bytes(fig: Figure, dpi: int = 120) -> bytes:
+    """Render ``fig`` as PNG and close it.
+
+    The one place the package's figures become bytes, so that every figure
+    file is rendered the same way (format, resolution, closing).
+
+    Parameters
+    ----------
+    fig : matplotlib.figure.Figure
+        The figure, sized in inches.
+    dpi : int, optional
+        Resolution (dots per inch); the CLI's Fig. 6 and 7 use :data:`FIG_DPI`.
+
+    Returns
+    -------
+    bytes
+        The PNG file's content.
+    """
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi)
     plt.close(fig)  # a no-op for a Figure that pyplot does not manage
@@ -124,7 +141,7 @@ def fig_velocity_acceleration(runs: Mapping[str, RunResult], task: Task) -> byte
     for ax in axes[0]:
         ax.yaxis.set_major_locator(MaxNLocator(4))
     fig.suptitle("End-effector speed and joint accelerations (cf. chapter Fig. 6); dotted: limits", fontsize=10)
-    return _png(fig, FIG_DPI)
+    return png_bytes(fig, FIG_DPI)
 
 
 def _plan_run(runs: Mapping[str, RunResult]) -> str | None:
@@ -151,7 +168,7 @@ def fig_paths(runs: Mapping[str, RunResult], task: Task) -> bytes:
     have no arc), each window sized to that corner's arc and the tube
     (:func:`corner_window`), four panels to a row.
     """
-    return _png(paths_figure(runs, task), FIG_DPI)
+    return png_bytes(paths_figure(runs, task), FIG_DPI)
 
 
 def paths_figure(runs: Mapping[str, RunResult], task: Task) -> Figure:

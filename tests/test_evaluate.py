@@ -1,4 +1,5 @@
-"""agents/evaluate.py: held-out scoring of a policy against the analytical and search settings."""
+"""mk3s evaluate (agents/evaluate.py, records.py, evaluation.py, report.py): held-out scoring of a
+policy against the analytical and search settings."""
 
 from __future__ import annotations
 
@@ -9,6 +10,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from mk3s_gym.agents import evaluate as cli
+from mk3s_gym.agents import evaluation as ev
+from mk3s_gym.agents import records
+from mk3s_gym.agents import report as rp
 
 from mk3s_gym.analytic import analytic_settings
 from mk3s_gym.envs import decode_action, encode_settings, execute
@@ -17,11 +22,6 @@ from mk3s_gym.search import SearchBudget
 from mk3s_gym.tasks import TEST_TASK_SEED, random_task
 
 ROOT = Path(__file__).resolve().parents[1]
-try:
-    from mk3s_gym.agents import evaluate as ev
-except ImportError:  # before the package maps mk3s_gym.agents to agents/
-    sys.path.insert(0, str(ROOT))
-    from agents import evaluate as ev  # type: ignore[no-redef]
 
 RANDOM = "mk3s_gym/RandomPath-v0"
 TINY = SearchBudget(maxiter=1, popsize=2, polish_evals=10)
@@ -66,7 +66,7 @@ def strip(doc, drop=("timing",)):
 
 
 @pytest.fixture(scope="module")
-def report() -> ev.Report:
+def report() -> records.Report:
     return ev.evaluate(random_policy(), RANDOM, N_TASKS, TINY)
 
 
@@ -79,7 +79,7 @@ def test_tasks_are_the_held_out_seeds_in_order(report) -> None:
     assert [r.seed for r in report.tasks] == [TEST_TASK_SEED + i for i in range(N_TASKS)]
     for r in report.tasks:
         assert r.n_corners == len(random_task(r.seed).corner_velocity)
-        for m in ev.METHODS:
+        for m in records.METHODS:
             assert len(r.method(m).corner_velocity_mps) == r.n_corners
             assert all(p < 0 for p in r.method(m).poles_per_s)
 
@@ -112,7 +112,7 @@ def test_regret_and_vt_ratio_follow_their_formulas(report) -> None:
 def test_constraints_kept_is_the_four_violation_terms(report) -> None:
     keys = ("saturation", "overspeed", "tube", "unplannable")
     for r in report.tasks:
-        for m in ev.METHODS:
+        for m in records.METHODS:
             res = r.method(m)
             assert res.constraints_kept == all(res.reward_terms[k] == 0.0 for k in keys)
     pct = 100.0 * np.mean([r.analytic.constraints_kept for r in report.tasks])
@@ -187,18 +187,18 @@ def _one_line_error(capsys) -> str:
 )
 def test_cli_bad_options_exit_2_with_one_line(tmp_path, capsys, model, args, needle) -> None:
     out = tmp_path / "o"
-    assert ev.main(["--model", str(model), "--out", str(out), *args]) == 2
+    assert cli.main(["--model", str(model), "--out", str(out), *args]) == 2
     assert needle in _one_line_error(capsys)
     assert not out.exists()
 
 
 def test_cli_missing_model_or_reference_exits_2(tmp_path, capsys, model) -> None:
     out = tmp_path / "o"
-    assert ev.main(["--model", str(tmp_path / "nope.npz"), "--out", str(out)]) == 2
+    assert cli.main(["--model", str(tmp_path / "nope.npz"), "--out", str(out)]) == 2
     assert "nope.npz" in _one_line_error(capsys)
     bad = tmp_path / "bad.json"
     bad.write_text("{}")
-    assert ev.main(["--model", str(model), "--reference", str(bad), "--out", str(out)]) == 2
+    assert cli.main(["--model", str(model), "--reference", str(bad), "--out", str(out)]) == 2
     assert "bad.json" in _one_line_error(capsys)
     assert not out.exists()
 
@@ -207,10 +207,10 @@ def test_cli_writes_the_report_deterministically(tmp_path, capsys, model) -> Non
     tiny = ["--search-generations", "1", "--search-popsize", "2", "--search-polish", "10"]
     base = ["--model", str(model), "--episodes", str(N_TASKS), *tiny]
     a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
-    assert ev.main([*base, "--out", str(a)]) == 0
+    assert cli.main([*base, "--out", str(a)]) == 0
     printed = capsys.readouterr().out
     assert "regret vs search" in printed and "constraints kept" in printed
-    for name in ev.REPORT_FILES:
+    for name in rp.REPORT_FILES:
         assert (a / name).stat().st_size > 0
     for png in ("vt_learned_vs_analytic.png", "regret.png", "speed_profile.png"):
         assert (a / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -222,9 +222,9 @@ def test_cli_writes_the_report_deterministically(tmp_path, capsys, model) -> Non
     assert "| constraints kept (%)" in (a / "report.md").read_text()
     assert not [p for p in a.iterdir() if p.name.startswith(".")]  # no temporary files left
     # same inputs, same report (timings aside); a cached reference changes nothing else either
-    assert ev.main([*base, "--out", str(b)]) == 0
+    assert cli.main([*base, "--out", str(b)]) == 0
     assert strip(json.loads((b / "report.json").read_text())) == strip(doc)
-    assert ev.main([*base, "--out", str(c), "--reference", str(a / "report.json")]) == 0
+    assert cli.main([*base, "--out", str(c), "--reference", str(a / "report.json")]) == 0
     drop = ("timing", "reference_cached", "cached_tasks")
     cached = json.loads((c / "report.json").read_text())
     assert all(t["reference_cached"] for t in cached["tasks"])
@@ -236,3 +236,19 @@ def test_script_help() -> None:
                          capture_output=True, text=True)  # fmt: skip
     assert res.returncode == 0, res.stderr
     assert "--search-generations" in res.stdout and "--reference" in res.stdout
+
+
+def test_evaluate_modules_import_no_private_names() -> None:
+    """The split modules use each other's (and the package's) public names only."""
+    import ast
+
+    for name in ("evaluate", "records", "evaluation", "report"):
+        tree = ast.parse((ROOT / "agents" / f"{name}.py").read_text())
+        private = [
+            f"{node.module}.{a.name}"
+            for node in ast.walk(tree)
+            if isinstance(node, ast.ImportFrom)
+            for a in node.names
+            if a.name.startswith("_")
+        ]
+        assert not private, (name, private)
