@@ -9,28 +9,42 @@ A task file holds ``waypoints`` (m) and, optionally, ``rated_velocity``
 ``velocity_margin`` (fractions of the joint limits and of v_r the planner
 leaves for the servo) and ``conventional_velocity`` (m/s, the baseline's
 speed).  What is missing
-comes from ``configs/experiment.yaml`` and ``configs/robot.yaml``.  Unknown
-keys, wrong types, NaN and non-positive limits raise :class:`ConfigError`
-with a one-line message.
+comes from ``configs/experiment.yaml`` and ``configs/robot.yaml``
+(:mod:`mk3s_gym.defaults`, parsed once per process; no default lives in the
+code).  Unknown keys, wrong types, NaN and non-positive limits raise
+:class:`ConfigError` with a one-line message.
 """
 
 from __future__ import annotations
 
 import functools
-import math
-import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 from numpy.typing import NDArray
 
 from .arm import ArmParams
 from .compensator import Poles
+from .defaults import (
+    EXPERIMENT_YAML,
+    TASK_KEYS,
+    ConfigError,
+    config_text,
+    margin,
+    packaged,
+    task_file_defaults,
+)
+from .defaults import _parsed as _packaged_file
+from .defaults import _task_file_defaults as _shared_task_file_defaults
+from .defaults import check_keys as _check_keys
+from .defaults import load_yaml as _load_yaml
+from .defaults import mapping as _mapping
+from .defaults import number as _number
+from .defaults import per as _per
+from .defaults import positive as _positive
 from .headroom import Headroom, fixed_headroom, physics_headroom
 from .planner import PlannerInput, check_polyline, path_points, polyline_corners
 from .servo import ServoParams
@@ -38,67 +52,10 @@ from .servo import ServoParams
 FloatArray = NDArray[np.float64]
 
 
-class ConfigError(ValueError):
-    """A task file or config is invalid; the message is one line."""
-
-
-def config_text(name: str) -> str:
-    """Text of a built-in config (``robot.yaml`` or ``experiment.yaml``)."""
-    return resources.files("mk3s_gym.configs").joinpath(name).read_text(encoding="utf-8")
-
-
-def _load_yaml(text: str, where: str) -> dict[str, Any]:
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        line = getattr(getattr(exc, "problem_mark", None), "line", None)
-        at = f" at line {line + 1}" if line is not None else ""
-        raise ConfigError(f"{where}: not valid YAML{at}") from None
-    if data is None:
-        data = {}
-    if not isinstance(data, dict):
-        raise ConfigError(f"{where}: the top level must be a mapping of keys, got {type(data).__name__}")
-    return data
-
-
-def _number(v: Any, key: str, where: str) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        # PyYAML reads 1e-3 (no dot) as a string: say so when the string is such a number.
-        looks_numeric = isinstance(v, str) and re.fullmatch(r"[-+]?\d+(\.\d*)?[eE][-+]?\d+", v.strip())
-        hint = " (write floats as 1.0e-3: YAML reads 1e-3 as a string)" if looks_numeric else ""
-        raise ConfigError(f"{where}: {key} = {v!r} must be a number{hint}")
-    f = float(v)
-    if not math.isfinite(f):
-        raise ConfigError(f"{where}: {key} = {v!r} must be finite")
-    return f
-
-
-def _positive(v: Any, key: str, where: str, unit: str) -> float:
-    f = _number(v, key, where)
-    if f <= 0.0:
-        raise ConfigError(f"{where}: {key} = {v!r} {unit} must be positive")
-    return f
-
-
-def _per(v: Any, n: int, key: str, where: str, unit: str, what: str) -> tuple[float, ...]:
-    """One positive number, or a list of n positive numbers."""
-    if isinstance(v, list):
-        if len(v) != n:
-            raise ConfigError(f"{where}: {key} has {len(v)} values; give one number or {n} (one per {what})")
-        return tuple(_positive(x, f"{key}[{i}]", where, unit) for i, x in enumerate(v))
-    return (_positive(v, key, where, unit),) * n
-
-
-def _check_keys(data: Mapping[str, Any], allowed: set[str], where: str) -> None:
-    unknown = sorted(set(data) - allowed)
-    if unknown:
-        raise ConfigError(f"{where}: unknown key {unknown[0]!r}; valid keys: {', '.join(sorted(allowed))}")
-
-
-def _mapping(v: Any, key: str, where: str) -> dict[str, Any]:
-    if not isinstance(v, dict):
-        raise ConfigError(f"{where}: {key} must be a mapping, got {v!r}")
-    return v
+__all__ = [
+    "TASK_KEYS", "ConfigError", "Task", "config_text", "experiment_task", "load_task", "parse_task",
+    "task_file_defaults",
+]  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -108,7 +65,8 @@ class Task:
     Attributes
     ----------
     waypoints : ndarray, shape (n, 3)
-        Objective polyline (m).
+        Objective polyline (m).  Read-only in every task :func:`parse_task` makes
+        (so :func:`experiment_task`'s shared task cannot be changed).
     rated_velocity : float
         v_r (m/s).
     corner_velocity : tuple of float
@@ -149,10 +107,11 @@ class Task:
     servo: ServoParams = field(default_factory=ServoParams)
     poles: Poles = field(default_factory=Poles)
     arm: ArmParams = field(default_factory=ArmParams)
-    tolerance_margin: float = 0.2
-    accel_margin: float | None = None
-    velocity_margin: float | None = None
-    conventional_velocity: float = 0.05
+    # Defaults: configs/experiment.yaml (mk3s_gym.defaults), so each number lives in one place.
+    tolerance_margin: float = field(default_factory=lambda: packaged().tolerance_margin)
+    accel_margin: float | None = field(default_factory=lambda: packaged().accel_margin)
+    velocity_margin: float | None = field(default_factory=lambda: packaged().velocity_margin)
+    conventional_velocity: float = field(default_factory=lambda: packaged().conventional_velocity)
     corner_velocity_given: bool = True
 
     @functools.cached_property
@@ -211,36 +170,43 @@ class Task:
         }
 
 
-TASK_KEYS = {
-    "waypoints", "rated_velocity", "corner_velocity", "max_joint_acceleration", "tolerance",
-    "servo", "poles", "sample_time", "robot", "tolerance_margin", "accel_margin", "velocity_margin",
-    "conventional_velocity",
-}  # fmt: skip
-
-
-def _robot_defaults() -> dict[str, Any]:
-    data = _load_yaml(config_text("robot.yaml"), "configs/robot.yaml")
-    _check_keys(data, {"links", "max_joint_acceleration", "servo", "sample_time"}, "configs/robot.yaml")
-    return data
-
-
 def parse_task(
     data: Mapping[str, Any],
     where: str,
-    allowed: set[str] = TASK_KEYS,
+    allowed: set[str] | frozenset[str] = TASK_KEYS,
     defaults: Mapping[str, Any] | None = None,
 ) -> Task:
     """Validate a task mapping (a parsed task file) and fill in the defaults.
 
-    ``defaults`` (default: ``configs/experiment.yaml``) supplies missing
-    top-level keys; ``configs/robot.yaml`` supplies the arm and servo.
+    Parameters
+    ----------
+    data : mapping
+        The task file's keys (see the module docstring; lengths in m, times in s).
+    where : str
+        Names the source in error messages (a path, or e.g. ``"inline"``).
+    allowed : set of str
+        The keys ``data`` may hold.
+    defaults : mapping, optional
+        Top-level keys that override the packaged defaults where ``data`` has none
+        (a nested mapping replaces the packaged one whole; its missing keys then come
+        from the packaged defaults).  The packaged defaults
+        (:func:`~mk3s_gym.defaults.task_file_defaults`: ``configs/experiment.yaml``
+        over ``configs/robot.yaml``) supply every other key.
+
+    Returns
+    -------
+    Task
+        Its ``waypoints`` array is read-only.
+
+    Raises
+    ------
+    ConfigError
+        On an unknown key, a wrong type or a value out of range (one line, naming ``where``).
     """
     _check_keys(data, allowed, where)
-    robot = _robot_defaults()
-    if defaults is None:
-        defaults = _load_yaml(config_text("experiment.yaml"), "configs/experiment.yaml")
+    base = _shared_task_file_defaults()  # shared and parsed once: read here, never written
     # The path itself never defaults: a task file without waypoints is an error.
-    merged: dict[str, Any] = {**{k: v for k, v in defaults.items() if k != "waypoints"}, **data}
+    merged: dict[str, Any] = {**base, **{k: v for k, v in (defaults or {}).items() if k != "waypoints"}, **data}
 
     wp_raw = merged.get("waypoints")
     if wp_raw is None:
@@ -250,53 +216,40 @@ def parse_task(
     wp = np.array(
         [[_number(x, f"waypoints[{i}][{k}]", where) for k, x in enumerate(w)] for i, w in enumerate(wp_raw)]
     )
+    wp.flags.writeable = False  # a Task is frozen; experiment_task() shares its array with every caller
     n_corners = len(wp) - 2
 
-    rated = _positive(merged.get("rated_velocity", 0.15), "rated_velocity", where, "m/s")
-    vt = _per(merged.get("corner_velocity", 0.02), n_corners, "corner_velocity", where, "m/s", "interior waypoint")
+    rated = _positive(merged["rated_velocity"], "rated_velocity", where, "m/s")
+    vt = _per(merged["corner_velocity"], n_corners, "corner_velocity", where, "m/s", "interior waypoint")
     for i, v in enumerate(vt):
         if v > rated:
             raise ConfigError(f"{where}: corner_velocity[{i}] = {v!r} m/s exceeds rated_velocity = {rated!r} m/s")
-    amax = _per(
-        merged.get("max_joint_acceleration", robot["max_joint_acceleration"]),
-        3, "max_joint_acceleration", where, "rad/s^2", "joint",
-    )  # fmt: skip
-    tol = _positive(merged.get("tolerance", 1.0e-3), "tolerance", where, "m")
-    ts = _positive(merged.get("sample_time", robot["sample_time"]), "sample_time", where, "s")
+    amax = _per(merged["max_joint_acceleration"], 3, "max_joint_acceleration", where, "rad/s^2", "joint")
+    tol = _positive(merged["tolerance"], "tolerance", where, "m")
+    ts = _positive(merged["sample_time"], "sample_time", where, "s")
 
-    servo_raw = _mapping(merged.get("servo", {}), "servo", where)
+    # A nested mapping in data replaces the default one whole; its missing keys come from the base.
+    servo_raw = _mapping(merged["servo"], "servo", where)
     _check_keys(servo_raw, {"kp", "kv"}, f"{where}: servo")
-    kp = _per(servo_raw.get("kp", robot["servo"]["kp"]), 3, "servo.kp", where, "1/s", "joint")
-    kv = _per(servo_raw.get("kv", robot["servo"]["kv"]), 3, "servo.kv", where, "1/s", "joint")
+    kp = _per(servo_raw.get("kp", base["servo"]["kp"]), 3, "servo.kp", where, "1/s", "joint")
+    kv = _per(servo_raw.get("kv", base["servo"]["kv"]), 3, "servo.kv", where, "1/s", "joint")
 
-    poles_raw = _mapping(merged.get("poles", {}), "poles", where)
+    poles_raw = _mapping(merged["poles"], "poles", where)
     _check_keys(poles_raw, {"mu1", "mu2", "gamma"}, f"{where}: poles")
-    pole_defaults = (("mu1", -60.0), ("mu2", -60.0), ("gamma", -200.0))
-    pv = {k: _number(poles_raw.get(k, d), f"poles.{k}", where) for k, d in pole_defaults}
+    pv = {k: _number(poles_raw.get(k, base["poles"][k]), f"poles.{k}", where) for k in ("mu1", "mu2", "gamma")}
     for k, v in pv.items():
         if v >= 0.0:
             raise ConfigError(f"{where}: poles.{k} = {v!r} 1/s must be negative (a stable real pole)")
 
-    robot_raw = _mapping(merged.get("robot", {}), "robot", where)
+    robot_raw = _mapping(merged["robot"], "robot", where)
     _check_keys(robot_raw, {"links"}, f"{where}: robot")
-    links = _per(robot_raw.get("links", robot["links"]), 3, "robot.links", where, "m", "link")
+    links = _per(robot_raw.get("links", base["robot"]["links"]), 3, "robot.links", where, "m", "link")
 
-    margins: dict[str, float | None] = {}
-    for key, default in (("tolerance_margin", 0.2), ("accel_margin", "auto"), ("velocity_margin", "auto")):
-        raw = merged.get(key, default)
-        auto_ok = key != "tolerance_margin"
-        if auto_ok and raw == "auto":
-            margins[key] = None  # from the servo's physics (mk3s_gym.headroom)
-            continue
-        try:
-            m = _number(raw, key, where)
-        except ConfigError:
-            if not auto_ok:
-                raise
-            raise ConfigError(f"{where}: {key} = {raw!r} must be 'auto' or a number in [0, 1)") from None
-        if not 0.0 <= m < 1.0:
-            raise ConfigError(f"{where}: {key} = {m!r} must lie in [0, 1)")
-        margins[key] = m
+    # 'auto' (None): from the servo's physics (mk3s_gym.headroom).
+    margins: dict[str, float | None] = {
+        key: margin(merged[key], key, where, auto_ok=key != "tolerance_margin")
+        for key in ("tolerance_margin", "accel_margin", "velocity_margin")
+    }
     vplan = rated * (1.0 - float(margins["velocity_margin"] or 0.0))  # 'auto': checked by the planner
     for i, v in enumerate(vt):
         if v > vplan:
@@ -304,7 +257,7 @@ def parse_task(
                 f"{where}: corner_velocity[{i}] = {v!r} m/s exceeds the planned rated velocity "
                 f"{vplan:.6g} m/s (rated_velocity * (1 - velocity_margin))"
             )
-    conv = _positive(merged.get("conventional_velocity", 0.05), "conventional_velocity", where, "m/s")
+    conv = _positive(merged["conventional_velocity"], "conventional_velocity", where, "m/s")
     return Task(
         waypoints=wp,
         rated_velocity=rated,
@@ -329,7 +282,15 @@ def load_task(path: str | Path) -> Task:
     return parse_task(_load_yaml(text, str(p)), str(p))
 
 
+@functools.lru_cache(maxsize=1)
 def experiment_task() -> Task:
-    """The chapter's experiment (``configs/experiment.yaml``)."""
-    data = _load_yaml(config_text("experiment.yaml"), "configs/experiment.yaml")
-    return parse_task(data, "configs/experiment.yaml", defaults={})
+    """The chapter's experiment (``configs/experiment.yaml``), parsed once per process.
+
+    Returns
+    -------
+    Task
+        One shared instance (the RandomPath env asks for it on every reset).  It cannot
+        be changed: a Task is frozen, its tuples and parameter dataclasses are immutable
+        and its ``waypoints`` array is read-only; ``dataclasses.replace`` gives a variant.
+    """
+    return parse_task(_packaged_file(EXPERIMENT_YAML), f"configs/{EXPERIMENT_YAML}")
