@@ -6,14 +6,22 @@ The expected experiment values come from the chapter's §4.1 text (and ERRATA
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from importlib import resources
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from mk3s_gym.config import ConfigError, experiment_task, load_task, parse_task
+from mk3s_gym import defaults
+from mk3s_gym.arm import ArmParams
+from mk3s_gym.compensator import Poles
+from mk3s_gym.config import TASK_KEYS, ConfigError, Task, experiment_task, load_task, parse_task
+from mk3s_gym.servo import ServoParams
 
 CHAPTER_WAYPOINTS = [[0.35, 0.0, 0.1], [0.41, 0.1, 0.15], [0.28, -0.1, 0.3], [0.35, 0.0, 0.35]]
 WAYPOINTS_YAML = "waypoints:\n" + "".join(f"  - [{x}, {y}, {z}]\n" for x, y, z in CHAPTER_WAYPOINTS)
@@ -305,3 +313,220 @@ def test_top_level_not_a_mapping(tmp_path, text):
 def test_margins_inside_unit_interval_are_accepted(tmp_path, key, m):
     t = load_task(write(tmp_path, WAYPOINTS_YAML + f"rated_velocity: 100.0\n{key}: {m}\n"))
     assert math.isclose(getattr(t, key), m)
+
+
+# --------------------------------------------------------------------------- one source of defaults
+# The oracle below reads the packaged YAML with PyYAML directly, not through mk3s_gym.defaults.
+
+
+def packaged_yaml(name: str) -> dict:
+    return yaml.safe_load(resources.files("mk3s_gym.configs").joinpath(name).read_text(encoding="utf-8"))
+
+
+def yaml_task_defaults() -> dict:
+    """Every task-file key a task file may omit, with its packaged value (robot keys from robot.yaml)."""
+    robot, exp = packaged_yaml("robot.yaml"), packaged_yaml("experiment.yaml")
+    robot_as_task = {**{k: v for k, v in robot.items() if k != "links"}, "robot": {"links": robot["links"]}}
+    assert not set(robot_as_task) & set(exp), "a default in both files: each number lives in one place"
+    return {**{k: v for k, v in exp.items() if k != "waypoints"}, **robot_as_task}
+
+
+# A task file with every key set to a valid value other than the default.
+OTHER = {
+    "rated_velocity": 0.1,
+    "corner_velocity": [0.01, 0.015],
+    "max_joint_acceleration": [0.5, 0.6, 0.7],
+    "tolerance": 2.0e-3,
+    "servo": {"kp": [10.0, 12.0, 14.0], "kv": 20.0},
+    "poles": {"mu1": -30.0, "mu2": -40.5, "gamma": -100.0},
+    "sample_time": 2.0e-3,
+    "robot": {"links": [0.12, 0.3, 0.28]},
+    "tolerance_margin": 0.0,
+    "accel_margin": 0.25,
+    "velocity_margin": 0.5,
+    "conventional_velocity": 0.08,
+}
+NESTED = ("servo", "poles", "robot")
+OMITTABLE = sorted([k for k in OTHER if k not in NESTED] + [f"{k}.{sub}" for k in NESTED for sub in OTHER[k]])
+
+
+@pytest.fixture
+def fresh_defaults():
+    """Empty the parse-once caches before and after (the test may swap a packaged file)."""
+    defaults.cache_clear()
+    experiment_task.cache_clear()
+    yield
+    defaults.cache_clear()
+    experiment_task.cache_clear()
+
+
+def test_every_omittable_key_has_a_packaged_default():
+    assert set(yaml_task_defaults()) == set(TASK_KEYS) - {"waypoints"} == set(OTHER)
+    assert defaults.task_file_defaults() == yaml_task_defaults()
+
+
+@settings(max_examples=60, deadline=None)
+@given(omit=st.sets(st.sampled_from(OMITTABLE)), drop_empty=st.booleans())
+def test_an_omitted_key_takes_the_packaged_yaml_value(omit, drop_empty):
+    """Property: whatever subset of keys a task file omits, each omitted key gets the YAML's value
+    and each given key keeps its own (compared with the same task written out in full)."""
+    base = yaml_task_defaults()
+    given_data: dict = {"waypoints": CHAPTER_WAYPOINTS}
+    full: dict = {"waypoints": CHAPTER_WAYPOINTS}
+    for key, value in OTHER.items():
+        if key in NESTED:
+            kept = {sub: v for sub, v in value.items() if f"{key}.{sub}" not in omit}
+            if kept or not drop_empty:
+                given_data[key] = kept
+            full[key] = {sub: kept.get(sub, base[key][sub]) for sub in value}
+        else:
+            if key not in omit:
+                given_data[key] = value
+            full[key] = base[key] if key in omit else value
+    t, want = parse_task(given_data, "partial"), parse_task(full, "full")
+    assert t.to_dict() == want.to_dict()
+    assert t.corner_velocity_given == ("corner_velocity" not in omit)
+
+
+def test_dataclass_defaults_are_the_packaged_yaml():
+    robot, exp = packaged_yaml("robot.yaml"), packaged_yaml("experiment.yaml")
+    assert ServoParams() == ServoParams(
+        kp=tuple(robot["servo"]["kp"]), kv=tuple(robot["servo"]["kv"]),
+        accel_limit=tuple(robot["max_joint_acceleration"]), ts=robot["sample_time"],
+    )  # fmt: skip
+    assert ArmParams() == ArmParams(links=tuple(robot["links"]))
+    assert Poles() == Poles(**exp["poles"])
+    t = Task(waypoints=np.array(CHAPTER_WAYPOINTS), rated_velocity=0.1, corner_velocity=(0.01, 0.01), tolerance=1e-3)
+    assert (t.tolerance_margin, t.conventional_velocity) == (exp["tolerance_margin"], exp["conventional_velocity"])
+    assert (exp["accel_margin"], exp["velocity_margin"]) == ("auto", "auto")
+    assert (t.accel_margin, t.velocity_margin) == (None, None)
+    # ... and a task file that gives none of them gets the same.
+    ref = experiment_task()
+    assert (ref.servo, ref.arm, ref.poles) == (ServoParams(), ArmParams(), Poles())
+    assert (ref.tolerance_margin, ref.conventional_velocity) == (t.tolerance_margin, t.conventional_velocity)
+
+
+def test_experiment_task_is_shared_and_cannot_be_changed():
+    t = experiment_task()
+    assert experiment_task() is t
+    with pytest.raises(ValueError, match="read-only"):
+        t.waypoints[0, 0] = 1.0
+    with pytest.raises(ValueError, match="read-only"):
+        t.waypoints += 1.0
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        t.rated_velocity = 1.0  # type: ignore[misc]
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        t.servo.kp = (1.0, 1.0, 1.0)  # type: ignore[misc]
+    assert isinstance(t.corner_velocity, tuple) and isinstance(t.servo.kp, tuple)
+    other = dataclasses.replace(t, waypoints=np.array(CHAPTER_WAYPOINTS) + 0.01)  # a variant is a new task
+    other.waypoints[0, 0] = 0.3
+    np.testing.assert_array_equal(experiment_task().waypoints, CHAPTER_WAYPOINTS)
+    assert experiment_task().to_dict() == load_task(resources.files("mk3s_gym.configs") / "experiment.yaml").to_dict()
+
+
+def test_parsed_task_waypoints_are_read_only(tmp_path):
+    t = load_task(write(tmp_path, WAYPOINTS_YAML))
+    assert not t.waypoints.flags.writeable
+    assert t.planner_input().waypoints is not None  # the planner only reads them
+
+
+def test_task_file_defaults_is_a_copy():
+    d = defaults.task_file_defaults()
+    d["rated_velocity"] = 99.0
+    d["servo"]["kp"] = 1.0
+    t = parse_task({"waypoints": CHAPTER_WAYPOINTS}, "inline")
+    assert t.rated_velocity == yaml_task_defaults()["rated_velocity"]
+    assert t.servo.kp == tuple(yaml_task_defaults()["servo"]["kp"])
+
+
+def test_defaults_argument_overrides_the_packaged_ones():
+    t = parse_task({"waypoints": CHAPTER_WAYPOINTS, "servo": {"kv": 9.0}}, "inline",
+                   defaults={"rated_velocity": 0.1, "servo": {"kp": 7.0}, "waypoints": [[0, 0, 0]]})  # fmt: skip
+    assert t.rated_velocity == 0.1
+    # data's servo replaces the defaults' servo whole; its missing kp is the packaged one
+    assert t.servo.kv == (9.0,) * 3 and t.servo.kp == ServoParams().kp
+    np.testing.assert_array_equal(t.waypoints, CHAPTER_WAYPOINTS)  # the path never defaults
+
+
+def test_packaged_yaml_is_parsed_once_per_process(fresh_defaults, monkeypatch, tmp_path):
+    reads: list[str] = []
+    real = defaults.config_text
+
+    def counting(name: str) -> str:
+        reads.append(name)
+        return real(name)
+
+    monkeypatch.setattr(defaults, "config_text", counting)
+    path = write(tmp_path, WAYPOINTS_YAML + "rated_velocity: 0.12\n")
+    for _ in range(50):
+        experiment_task()
+        parse_task({"waypoints": CHAPTER_WAYPOINTS}, "inline")
+        load_task(path)
+        ServoParams(), ArmParams(), Poles()
+        Task(waypoints=np.array(CHAPTER_WAYPOINTS), rated_velocity=0.1, corner_velocity=(0.01, 0.01), tolerance=1e-3)
+        defaults.packaged(), defaults.task_file_defaults()
+    assert sorted(reads) == ["experiment.yaml", "robot.yaml"]
+
+
+def _without(name: str, dotted: str) -> str:
+    data = packaged_yaml(name)
+    head, _, tail = dotted.partition(".")
+    del (data[head] if tail else data)[tail or head]
+    return yaml.safe_dump(data)
+
+
+def _swap(monkeypatch, name: str, text: str) -> None:
+    real = defaults.config_text
+    monkeypatch.setattr(defaults, "config_text", lambda n: text if n == name else real(n))
+
+
+MISSING = [("robot.yaml", k) for k in ("links", "max_joint_acceleration", "servo.kp", "servo.kv", "sample_time")] + [
+    ("experiment.yaml", k)
+    for k in ("waypoints", "rated_velocity", "corner_velocity", "tolerance", "poles.mu1", "poles.gamma",
+              "tolerance_margin", "accel_margin", "velocity_margin", "conventional_velocity")
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("name, key", MISSING)
+def test_packaged_yaml_missing_a_key_names_the_file_and_key(fresh_defaults, monkeypatch, name, key):
+    _swap(monkeypatch, name, _without(name, key))
+    uses = (defaults.packaged, ServoParams, experiment_task, lambda: parse_task({"waypoints": CHAPTER_WAYPOINTS}, "x"))
+    for use in uses:
+        with pytest.raises(ConfigError) as exc:
+            use()
+        msg = assert_one_line_error(exc, f"configs/{name}", repr(key), "missing")
+        assert "x:" not in msg  # a packaged file's fault, not the task file's
+
+
+@pytest.mark.parametrize(
+    "name, old, new, needles",
+    [
+        ("robot.yaml", "kp: [15.0, 15.0, 15.0]", "kp: [15.0, -15.0, 15.0]", ["servo.kp[1]", "-15.0"]),
+        ("robot.yaml", "sample_time: 1.0e-3", "sample_time: 1e-3", ["sample_time", "1.0e-3"]),
+        ("robot.yaml", "links:", "lengths:", ["unknown key 'lengths'"]),
+        ("experiment.yaml", "gamma: -200.0", "gamma: 200.0", ["poles.gamma", "negative"]),
+        ("experiment.yaml", "tolerance_margin: 0.2", "tolerance_margin: 1.5", ["tolerance_margin", "[0, 1)"]),
+        ("experiment.yaml", "accel_margin: auto", "accel_margin: big", ["accel_margin", "auto"]),
+        ("experiment.yaml", "rated_velocity:", "speed:", ["unknown key 'speed'"]),
+        ("experiment.yaml", "  mu1: -60.0\n  mu2: -60.0\n  gamma: -200.0", "", ["poles must be a mapping", "None"]),
+        ("experiment.yaml", "corner_velocity: 0.02", "corner_velocity: [0.02]", ["corner_velocity", "1 values"]),
+    ],
+)
+def test_packaged_yaml_bad_value_names_the_file(fresh_defaults, monkeypatch, name, old, new, needles):
+    raw = resources.files("mk3s_gym.configs").joinpath(name).read_text(encoding="utf-8")
+    assert old in raw
+    _swap(monkeypatch, name, raw.replace(old, new, 1))
+    with pytest.raises(ConfigError) as exc:
+        defaults.packaged()
+    assert_one_line_error(exc, f"configs/{name}", *needles)
+
+
+def test_a_robot_key_in_experiment_yaml_wins_everywhere(fresh_defaults, monkeypatch):
+    """experiment.yaml is a task file: a robot key set there overrides robot.yaml for task files
+    and for the dataclass defaults alike, so ServoParams() stays the task files' servo."""
+    raw = resources.files("mk3s_gym.configs").joinpath("experiment.yaml").read_text(encoding="utf-8")
+    _swap(monkeypatch, "experiment.yaml", raw + "servo: {kv: 20.0}\nsample_time: 2.0e-3\nrobot: {links: 0.3}\n")
+    t = parse_task({"waypoints": CHAPTER_WAYPOINTS}, "inline")
+    assert ServoParams() == t.servo == experiment_task().servo
+    assert t.servo.kv == (20.0,) * 3 and t.servo.kp == tuple(packaged_yaml("robot.yaml")["servo"]["kp"])
+    assert t.servo.ts == 2.0e-3 and ArmParams() == t.arm == ArmParams(links=(0.3, 0.3, 0.3))
