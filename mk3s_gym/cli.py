@@ -51,9 +51,11 @@ import contextlib
 import dataclasses
 import json
 import math
+import os
 import sys
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import yaml
@@ -156,8 +158,33 @@ def _write_outputs(
     ``figures``: the runs drawn in fig6 and fig7, of those in ``runs`` (each costs a column of
     four panels in fig6, the larger part of drawing).
     """
+    files = _render_outputs(task, runs, command, extra, info, sources, figures)
+    return _write_files(out.path, files, command)
+
+
+def _write_files(directory: Path, files: Mapping[str, bytes], command: str) -> str:
+    """Write rendered outputs (each whole, manifest kept); returns the summary line."""
+    from .io import write_outputs
+
+    rep = write_outputs(directory, files, command)
+    line = f"wrote {len(rep.written)} files to {directory}/"
+    if rep.removed:
+        line += f"; removed {len(rep.removed)} outputs of an earlier run: " + ", ".join(p.name for p in rep.removed)
+    return line
+
+
+def _render_outputs(
+    task: Task,
+    runs: Mapping[str, RunResult],
+    command: str,
+    extra: Mapping[str, bytes] | None = None,
+    info: Mapping[str, Any] | None = None,
+    sources: Mapping[str, str] | None = None,
+    figures: Sequence[str] = ("conventional", "proposed", "proposed_safe", "tuned"),
+) -> dict[str, bytes]:
+    """Every output file of a run, rendered (file name -> bytes); nothing is written."""
     from . import plots
-    from .io import run_csv, write_outputs
+    from .io import run_csv
     from .pipeline import kinematic_corner_limits
 
     doc = {
@@ -181,11 +208,7 @@ def _write_outputs(
         "fig7_paths.png": plots.fig_paths(fig_runs, task),
         **(extra or {}),
     }
-    rep = write_outputs(out.path, files, command)
-    line = f"wrote {len(rep.written)} files to {out.path}/"
-    if rep.removed:
-        line += f"; removed {len(rep.removed)} outputs of an earlier run: " + ", ".join(p.name for p in rep.removed)
-    return line
+    return files
 
 
 def _verdict_doc(run: str, v: Verdict) -> dict[str, Any]:
@@ -312,7 +335,99 @@ def comparison_table(rows: Mapping[str, object]) -> str:
     return "\n".join(lines + [_fmt_row(r, widths) for r in body])
 
 
-def cmd_tune(args: argparse.Namespace) -> int:
+@dataclasses.dataclass(frozen=True, repr=False)
+class TuneJob:
+    """One task of ``mk3s tune``: everything a worker needs to tune it (picklable).
+
+    Attributes
+    ----------
+    task : Task
+        The validated task (:func:`_check_path` ran on it).
+    where : str
+        The task file as given, or "the chapter's path".
+    method : str
+        "policy", "analytic" or "search".
+    model : str or None
+        ``--model`` (policy only; None: the shipped policy).
+    generations, popsize, seed : int
+        The search budget (``--generations``, ``--popsize``, ``--seed``).
+    policy : object or None
+        The loaded policy (method "policy"), so that a worker need not read ``--model``.
+    name : str
+        The task's directory name in a fleet ("" for a single task).
+    """
+
+    task: Task
+    where: str
+    method: str
+    model: str | None
+    generations: int
+    popsize: int
+    seed: int
+    policy: Any = None
+    name: str = ""
+
+    def __repr__(self) -> str:
+        return f"task {self.name} ({self.where})" if self.name else f"task {self.where}"
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneResult:
+    """What tuning one task produced, rendered but not yet written.
+
+    Attributes
+    ----------
+    files : dict of str to bytes
+        Every output file of the task's directory.
+    command : str
+        The run's command (metrics.json and the manifest).
+    table : str
+        The comparison table ``mk3s tune`` prints (hand-picked against tuned).
+    note : str
+        A note on the method's result ("" when none).
+    seconds : float
+        Time the method took to choose the settings (s).
+    task_seconds : float
+        Time of the whole task: tuning, simulating, rendering (s).
+    verdict : Verdict
+        The judgement of the tuned run.
+    cycle_time_s, max_contour_error_m, saturated_fraction : float
+        The tuned run's cycle time (s), maximum contour error (m) and saturated fraction of the samples.
+    """
+
+    files: dict[str, bytes]
+    command: str
+    table: str
+    note: str
+    seconds: float
+    task_seconds: float
+    verdict: Verdict
+    cycle_time_s: float
+    max_contour_error_m: float
+    saturated_fraction: float
+
+
+def _prepare_tune(args: argparse.Namespace, file: str | None, policy: Any) -> TuneJob:
+    """Load and check one task of ``mk3s tune`` (bad input raises ConfigError / ValueError)."""
+    task = _check_path(experiment_task() if file is None else load_task(file))
+    where = "the chapter's path" if file is None else file
+    if args.method == "policy":
+        n = len(task.corner_velocity)
+        if n > policy.max_corners:
+            raise ConfigError(
+                f"{where}: {n} corners, but the policy takes at most {policy.max_corners}; "
+                "use --method analytic (or --method search) for this path"
+            )
+    return TuneJob(task, where, args.method, args.model, args.generations, args.popsize, args.seed,
+                   policy if args.method == "policy" else None)  # fmt: skip
+
+
+def tune_task(job: TuneJob, progress: bool = False) -> TuneResult:
+    """Tune, simulate, judge and render one task (the work of ``mk3s tune``, one task; writes nothing).
+
+    A top-level function, so that :func:`mk3s_gym.fleet.run_map` can run it in a worker process
+    or on Ray.  ``progress``: the search's progress bar on stderr.
+    """
     from .analytic import analytic_settings
     from .core import Settings
     from .envs import execute
@@ -321,76 +436,299 @@ def cmd_tune(args: argparse.Namespace) -> int:
     from .search import SearchBudget, search_settings
     from .verdict import TUNE_ADVICE, judge
 
-    task = _check_path(experiment_task() if args.task is None else load_task(args.task))
-    where = "the chapter's path" if args.task is None else args.task
-    budget = SearchBudget(maxiter=args.generations, popsize=args.popsize, seed=args.seed)
-    if args.method == "policy":
-        from .policy import load_policy
+    task, method = job.task, job.method
+    t_task = t0 = time.perf_counter()
+    note = ""
+    if method == "analytic":
+        settings, sel = analytic_settings(task)
+        if not sel.feasible:
+            note = "no pole of the family keeps the constraints in the linear response; the closest is used"
+    elif method == "policy":
+        t1 = time.perf_counter()
+        settings = job.policy.settings(task)
+        seconds = time.perf_counter() - t1
+        src = "the shipped policy" if job.model is None else job.model
+        p = job.policy
+        note = f"{src} ({p.meta.get('algo', '?')} on {p.env_id}, {p.n_parameters} parameters)"
+    else:
+        budget = SearchBudget(maxiter=job.generations, popsize=job.popsize, seed=job.seed)
+        bar = (lambda g, best: _bar(g, budget.maxiter + 1, f"stages, best reward {best:.4f}")) if progress else None
+        res = search_settings(task, budget, progress=bar)
+        settings = res.settings
+        note = f"{res.evaluations} evaluations from the analytical start"
+    if method != "policy":
+        seconds = time.perf_counter() - t0
+    tuned = execute(task, settings)
+    hand = execute(task, Settings(task.corner_velocity, task.poles))
+    runs: dict[str, RunResult] = {"conventional": run_conventional(task), "proposed": hand.run, "tuned": tuned.run}
+    # The tuned run is what taught_data.csv holds, so it is what the exit code speaks for.
+    advice = TUNE_ADVICE if method == "search" else {
+        k: f"--method search, or {v}" for k, v in TUNE_ADVICE.items()
+    }  # fmt: skip
+    verdict = judge(task, tuned.run.metrics, advice)
+    doc = {
+        "method": method,
+        "task": job.where,
+        "units": {"corner_velocity": "m/s", "poles": "1/s"},
+        **tuned.executed.to_dict(),  # what the taught data was made with
+        "reward": tuned.reward,
+        "reward_terms": tuned.terms.to_dict(),
+        "metrics": tuned.run.metrics.to_dict(),
+        "note": note,
+        "hand_picked": {**Settings(task.corner_velocity, task.poles).to_dict(), "reward": hand.reward},
+        **_verdict_doc("tuned", verdict),
+    }
+    extra = {
+        "settings.json": (json.dumps(doc, indent=2, allow_nan=False) + "\n").encode(),
+        "taught_data.csv": taught_data_csv(tuned.run).encode(),
+    }
+    command = f"tune {job.where} --method {method}"
+    files = _render_outputs(
+        task, runs, command, extra,
+        info=_verdict_doc("tuned", verdict),
+        sources={"proposed": "task file" if task.corner_velocity_given else "defaults", "tuned": method},
+        figures=("proposed", "tuned"),  # the comparison tune prints; conventional.csv still has the baseline
+    )  # fmt: skip
+    m = tuned.run.metrics
+    return TuneResult(
+        files, command, comparison_table({"hand-picked": hand, method: tuned}), note, seconds,
+        time.perf_counter() - t_task, verdict, m.cycle_time_s, m.max_contour_error_m, m.saturated_fraction,
+    )  # fmt: skip
 
-        policy = load_policy(args.model)  # ValueError (one line) for a bad file, before any output
-        n = len(task.corner_velocity)
-        if n > policy.max_corners:
-            raise ConfigError(
-                f"{where}: {n} corners, but the policy takes at most {policy.max_corners}; "
-                "use --method analytic (or --method search) for this path"
-            )
+
+def _load_policy(args: argparse.Namespace) -> Any:
+    if args.method != "policy":
+        return None
+    from .policy import load_policy
+
+    return load_policy(args.model)  # ValueError (one line) for a bad file, before any output
+
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    files: list[str] = list(args.task or [])
+    if len(files) > 1:
+        return _tune_fleet(args, files)
+    policy = _load_policy(args)
+    job = _prepare_tune(args, files[0] if files else None, policy)
     with _output_dir(args.out) as out:
-        _progress(f"mk3s tune: {where}, method {args.method}")
-        t0 = time.perf_counter()
-        note = ""
-        if args.method == "analytic":
-            settings, sel = analytic_settings(task)
-            if not sel.feasible:
-                note = "no pole of the family keeps the constraints in the linear response; the closest is used"
-        elif args.method == "policy":
-            t1 = time.perf_counter()
-            settings = policy.settings(task)
-            seconds = time.perf_counter() - t1
-            src = "the shipped policy" if args.model is None else args.model
-            note = f"{src} ({policy.meta.get('algo', '?')} on {policy.env_id}, {policy.n_parameters} parameters)"
-        else:
-            res = search_settings(
-                task, budget, progress=lambda g, best: _bar(g, budget.maxiter + 1, f"stages, best reward {best:.4f}")
-            )
-            settings = res.settings
-            note = f"{res.evaluations} evaluations from the analytical start"
-        if args.method != "policy":
-            seconds = time.perf_counter() - t0
-        tuned = execute(task, settings)
-        hand = execute(task, Settings(task.corner_velocity, task.poles))
-        runs: dict[str, RunResult] = {"conventional": run_conventional(task), "proposed": hand.run, "tuned": tuned.run}
-        # The tuned run is what taught_data.csv holds, so it is what the exit code speaks for.
-        advice = TUNE_ADVICE if args.method == "search" else {
-            k: f"--method search, or {v}" for k, v in TUNE_ADVICE.items()
+        _progress(f"mk3s tune: {job.where}, method {args.method}")
+        res = tune_task(job, progress=True)
+        summary = _write_files(out.path, res.files, res.command)
+    print(res.table)
+    if res.note:
+        print(f"\nnote: {res.note}")
+    print(f"\n{args.method} took {res.seconds:.2f} s; {summary}")
+    return _finish(res.verdict)
+
+
+# --------------------------------------------------------------------------- fleets
+
+#: Files of a fleet's own directory; a task is never given one of these names.
+FLEET_FILES = ("summary.csv", "summary.md", "fleet.json")
+
+#: Columns of summary.csv (and summary.md), one row per task.
+SUMMARY_COLUMNS = (
+    "name", "file", "method", "cycle_time_s", "max_contour_error_m", "saturated_fraction",
+    "constraints_kept", "broken", "exit_code", "seconds", "task_seconds",
+)  # fmt: skip
+
+#: At most this many tasks' outputs (a few MB each) are held before they are written.
+FLEET_BATCH = 64
+
+
+def fleet_names(files: Sequence[str]) -> list[str]:
+    """Directory names of a fleet's tasks: each file's stem, a repeated one numbered.
+
+    The first file with a stem keeps it; a later file with the same stem (compared
+    without case, for case-insensitive file systems) gets ``stem-2``, ``stem-3``, ...:
+    the smallest number that no other file's stem and no name given so far takes.
+    The fleet's own files (:data:`FLEET_FILES`, the manifest) are never a name.
+
+    Examples
+    --------
+    >>> fleet_names(["a/path.yaml", "b/path.yaml", "c/path-2.yaml", "line.yml"])
+    ['path', 'path-3', 'path-2', 'line']
+    """
+    from .io import MANIFEST
+
+    stems = [Path(f).stem for f in files]
+    reserved = {n.casefold() for n in (*FLEET_FILES, MANIFEST, "", ".", "..")}
+    taken = {s.casefold() for s in stems} | reserved
+    given = set(reserved)
+    names = []
+    for stem in stems:
+        name = stem
+        if name.casefold() in given:
+            k = 2
+            while f"{stem}-{k}".casefold() in taken | given:
+                k += 1
+            name = f"{stem}-{k}"
+        given.add(name.casefold())
+        names.append(name)
+    return names
+
+
+def _csv_cell(v: Any) -> str:
+    text = f"{v:.6g}" if isinstance(v, float) else "yes" if v is True else "no" if v is False else str(v)
+    if any(c in text for c in ',"\n'):
+        text = '"' + text.replace('"', '""') + '"'
+    return text
+
+
+def _fleet_rows(jobs: Sequence[TuneJob], results: Sequence[TuneResult]) -> list[dict[str, Any]]:
+    return [
+        {
+            "name": j.name,
+            "file": j.where,
+            "method": j.method,
+            "cycle_time_s": r.cycle_time_s,
+            "max_contour_error_m": r.max_contour_error_m,
+            "saturated_fraction": r.saturated_fraction,
+            "constraints_kept": r.verdict.ok,
+            "broken": ";".join(r.verdict.broken),
+            "exit_code": EXIT_OK if r.verdict.ok else EXIT_CONSTRAINT,
+            "seconds": r.seconds,
+            "task_seconds": r.task_seconds,
         }  # fmt: skip
-        verdict = judge(task, tuned.run.metrics, advice)
-        doc = {
-            "method": args.method,
-            "task": where,
-            "units": {"corner_velocity": "m/s", "poles": "1/s"},
-            **tuned.executed.to_dict(),  # what the taught data was made with
-            "reward": tuned.reward,
-            "reward_terms": tuned.terms.to_dict(),
-            "metrics": tuned.run.metrics.to_dict(),
-            "note": note,
-            "hand_picked": {**Settings(task.corner_velocity, task.poles).to_dict(), "reward": hand.reward},
-            **_verdict_doc("tuned", verdict),
-        }
-        extra = {
-            "settings.json": (json.dumps(doc, indent=2, allow_nan=False) + "\n").encode(),
-            "taught_data.csv": taught_data_csv(tuned.run).encode(),
-        }
-        summary = _write_outputs(
-            out, task, runs, f"tune {where} --method {args.method}", extra,
-            info=_verdict_doc("tuned", verdict),
-            sources={"proposed": "task file" if task.corner_velocity_given else "defaults", "tuned": args.method},
-            figures=("proposed", "tuned"),  # the comparison tune prints; conventional.csv still has the baseline
+        for j, r in zip(jobs, results)
+    ]
+
+
+def fleet_table(rows: Sequence[Mapping[str, Any]]) -> str:
+    """The fleet's summary as a plain-text table (units in the header)."""
+    head = ["task", "cycle s", "max contour mm", "saturated %", "kept", "exit", "tune s", "task s"]
+    body = [
+        [
+            r["name"],
+            f"{r['cycle_time_s']:.3f}",
+            f"{1e3 * r['max_contour_error_m']:.3f}",
+            f"{100 * r['saturated_fraction']:.2f}",
+            "yes" if r["constraints_kept"] else "NO (" + r["broken"] + ")",
+            str(r["exit_code"]),
+            f"{r['seconds']:.2f}",
+            f"{r['task_seconds']:.2f}",
+        ]  # fmt: skip
+        for r in rows
+    ]
+    widths = [max(len(str(x)) for x in col) for col in zip(head, *body)]
+    lines = [_fmt_row(head, widths), _fmt_row(["-" * w for w in widths], widths)]
+    return "\n".join(lines + [_fmt_row(r, widths) for r in body])
+
+
+def _summary_md(rows: Sequence[Mapping[str, Any]], settings: Mapping[str, Any]) -> str:
+    lines = [
+        "# mk3s tune: fleet summary",
+        "",
+        f"{len(rows)} tasks, method `{settings['method']}`"
+        + (
+            f", search budget: {settings['generations']} generations, popsize {settings['popsize']}"
+            if settings["method"] == "search"
+            else ""
         )  # fmt: skip
-    print(comparison_table({"hand-picked": hand, args.method: tuned}))
-    if note:
-        print(f"\nnote: {note}")
-    print(f"\n{args.method} took {seconds:.2f} s; {summary}")
-    return _finish(verdict)
+        + f", seed {settings['seed']}"
+        + (f", model `{settings['model']}`" if settings["method"] == "policy" and settings["model"] else "")
+        + f"; ran on {settings['ran_on']}; exit code {settings['exit_code']}.",
+        "",
+        "Units: cycle time s, max contour error m, saturated fraction of the samples (0-1), seconds s "
+        "(`seconds`: choosing the settings; `task_seconds`: the whole task). Each task's files are in "
+        "its own directory, `NAME/`.",
+        "",
+        "| " + " | ".join(SUMMARY_COLUMNS) + " |",
+        "|" + "|".join("---" if c in ("name", "file", "method", "broken") else "---:" for c in SUMMARY_COLUMNS) + "|",
+    ]
+    for r in rows:
+        lines.append("| " + " | ".join(_csv_cell(r[c]).replace("|", "\\|") for c in SUMMARY_COLUMNS) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _ray_text(exc: BaseException, address: str) -> str:
+    from .fleet import RAY_INSTALL_HINT
+
+    if isinstance(exc, ImportError):
+        return f"--ray {address}: Ray is not installed; {RAY_INSTALL_HINT}"
+    return str(exc).replace(f"ray address {address!r}", f"--ray {address}", 1)
+
+
+def _tune_fleet(args: argparse.Namespace, files: list[str]) -> int:
+    """``mk3s tune A.yaml B.yaml ...``: every task checked, then tuned on workers or Ray, then written."""
+    from .fleet import TaskError, run_map
+
+    # Bad input of any kind is found before any task is tuned or anything is written.
+    policy = _load_policy(args)
+    names = fleet_names(files)
+    jobs = []
+    for f, n in zip(files, names):
+        try:
+            jobs.append(dataclasses.replace(_prepare_tune(args, f, policy), name=n))
+        except (ConfigError, ValueError) as exc:  # say which file, when the message does not
+            msg = str(exc)
+            raise ConfigError(msg if msg.startswith(f"{f}:") else f"{f}: {msg}") from None
+    if args.ray is not None:  # connect now: a missing Ray or a wrong address is bad input too
+        from .fleet import _connect_ray, _import_ray
+
+        try:
+            _connect_ray(_import_ray(), args.ray, args.workers)
+        except (ImportError, ConnectionError) as exc:
+            raise ConfigError(_ray_text(exc, args.ray)) from None
+    workers = args.workers
+    n_local = min(workers or os.cpu_count() or 1, len(jobs))
+    if args.ray is not None:
+        ran_on = f"Ray ({args.ray}" + (f", at most {workers} tasks at once)" if workers else ")")
+    else:
+        ran_on = f"{n_local} local worker processes" if n_local > 1 else "this process"
+    with contextlib.ExitStack() as stack:
+        out = stack.enter_context(_output_dir(args.out))
+        task_dirs = [stack.enter_context(_output_dir(str(out.path / n))) for n in names]
+        _progress(f"mk3s tune: {len(jobs)} tasks, method {args.method}, on {ran_on}")
+        t0 = time.perf_counter()
+        results: list[TuneResult] = []
+        n_files = 0
+        batch = max(FLEET_BATCH, 4 * (workers or os.cpu_count() or 1))
+        for lo in range(0, len(jobs), batch):
+            part = jobs[lo : lo + batch]
+            label = "mk3s tune" if len(jobs) <= batch else f"mk3s tune {lo + 1}-{lo + len(part)}/{len(jobs)}"
+            try:
+                done = run_map(tune_task, part, workers=workers, ray_address=args.ray, progress=label)
+            except TaskError as exc:
+                if isinstance(exc.original, (ConfigError, ValueError)):
+                    raise ConfigError(f"{exc.item!r}: {exc.original}") from None
+                raise
+            except (ImportError, ConnectionError) as exc:  # Ray missing or not reachable: nothing ran yet
+                raise ConfigError(_ray_text(exc, args.ray)) from None
+            for res, d in zip(done, task_dirs[lo : lo + batch]):
+                _write_files(d.path, res.files, res.command)
+                n_files += len(res.files)
+            results += [dataclasses.replace(r, files={}) for r in done]  # the bytes are written: let them go
+        wall = time.perf_counter() - t0
+        rows = _fleet_rows(jobs, results)
+        broken = [(j, r) for j, r in zip(jobs, results) if not r.verdict.ok]
+        code = EXIT_CONSTRAINT if broken else EXIT_OK
+        settings = {
+            "command": "tune " + " ".join(files) + f" --method {args.method}",
+            "method": args.method, "model": args.model if args.method == "policy" else None,
+            "generations": args.generations, "popsize": args.popsize, "seed": args.seed,
+            "workers": workers if args.ray is not None else n_local, "ray": args.ray, "ran_on": ran_on,
+            "units": {"cycle_time_s": "s", "max_contour_error_m": "m", "saturated_fraction": "fraction of samples",
+                      "seconds": "s", "task_seconds": "s"},
+            "tasks": [{"name": j.name, "file": j.where, "dir": f"{j.name}/"} for j in jobs],
+            "exit_code": code, "wall_seconds": wall,
+        }  # fmt: skip
+        csv_text = (
+            ",".join(SUMMARY_COLUMNS)
+            + "\n"
+            + "".join(",".join(_csv_cell(r[c]) for c in SUMMARY_COLUMNS) + "\n" for r in rows)
+        )
+        summary = _write_files(out.path, {
+            "summary.csv": csv_text.encode(),
+            "summary.md": _summary_md(rows, settings).encode(),
+            "fleet.json": (json.dumps(settings, indent=2, allow_nan=False) + "\n").encode(),
+        }, settings["command"])  # fmt: skip
+    print(fleet_table(rows))
+    print(f"\n{len(jobs)} tasks in {wall:.1f} s on {ran_on}; wrote {n_files} files to {len(jobs)} task "
+          f"directories in {out.path}/ (NAME/); {summary}")  # fmt: skip
+    for j, r in broken:
+        _progress(f"mk3s: {j.name} ({j.where}): {r.verdict.message}")
+    return code
 
 
 def int_at_least(lo: int) -> Callable[[str], int]:
@@ -443,6 +781,28 @@ class _HelpFormatter(argparse.HelpFormatter):
         return "\n\n".join(out)
 
 
+_FLEET_HELP = (
+    "Several task files tune a fleet: every file is checked first (a bad one exits 2 before anything is "
+    "tuned or written), then each task is tuned on its own, with the same --method, budget and --seed, "
+    "on --workers local processes or on Ray (--ray); its result does not depend on how many run at once. "
+    "DIR/NAME/ (NAME: the file's stem; a repeated stem becomes NAME-2, NAME-3, ... in the order given) gets "
+    "exactly what 'mk3s tune FILE --out DIR/NAME' writes. DIR/summary.csv and DIR/summary.md have one "
+    "row per task: name, file, method, cycle_time_s, max_contour_error_m, saturated_fraction (of the "
+    "samples), constraints_kept, broken (the constraints broken), exit_code (0 or 3, as the task alone "
+    "would exit), seconds (choosing the settings) and task_seconds (the whole task); DIR/fleet.json has "
+    "the fleet's settings. --workers and --ray apply to fleets only."
+)
+
+_FLEET_EXIT_CODES = """\
+exit codes:
+  0  done; the settings written keep constraints (5) no saturation, (6) speed <= v_r
+     and (7) contour error <= rho in the simulation (a fleet: for every task)
+  2  bad input: one line on stderr (mk3s: error: ...) names the bad value (a fleet:
+     in which task file) and what would be valid; nothing is written
+  3  done and the files are written, but the result breaks a constraint: one line on
+     stderr names the constraint, by how much it is broken, and what to change
+     (a fleet: one such line per task that breaks one, starting with the task)"""
+
 _REPRODUCE_EXIT = """\
 exit codes:
   0  done (the chapter's violations are shown on purpose, not judged)
@@ -486,18 +846,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_simulate)
     t = sub.add_parser(
         "tune",
-        help="choose the corner velocities and compensator poles of a task (default: the chapter's path)",
+        help="choose the corner velocities and compensator poles of a task, or of many (default: the chapter's path)",
         description="Tune the corner tangential velocities v_t (m/s) and the compensator poles (1/s) of a task "
         "file, or of the chapter's path when none is given. 'policy' (the default) runs the policy shipped in the "
         "package (PPO on RandomPath-v0; well under 1 ms); 'analytic' derives them (docs/analytic.md); 'search' "
         "maximises the env's reward by differential evolution from the analytical start. Writes settings.json, "
         "taught_data.csv (t, u1, u2, u3: s, rad) and the outputs of 'mk3s simulate', and prints the tuned "
         "settings against the task's hand-picked ones (the chapter's 0.02 m/s and -60, -60, -200 by default). "
-        "The exit code judges the tuned run (what taught_data.csv holds).",
-        epilog=_EXIT_CODES + "\n\n" + _OUTPUTS,
+        "The exit code judges the tuned run (what taught_data.csv holds).\n\n" + _FLEET_HELP,
+        epilog=_FLEET_EXIT_CODES + "\n\n" + _OUTPUTS,
         formatter_class=_HelpFormatter,
     )
-    t.add_argument("task", nargs="?", default=None, metavar="TASK.yaml", help="task file (default: the chapter's)")
+    t.add_argument("task", nargs="*", default=[], metavar="TASK.yaml",
+                   help="task files: none (the chapter's path), one, or several (a fleet, below)")  # fmt: skip
     t.add_argument("--method", choices=("policy", "analytic", "search"), default="policy",
                    help="default: %(default)s (the shipped policy's settings keep the constraints on 99.0 %% "
                         "of 200 held-out RandomPath tasks, with a median regret of 2.82 %% against the search "
@@ -509,7 +870,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="search: differential-evolution generations (default: %(default)s)")  # fmt: skip
     t.add_argument("--popsize", type=_positive_int, default=10, metavar="N",
                    help="search: population per dimension (default: %(default)s)")  # fmt: skip
-    t.add_argument("--seed", type=_seed, default=0, help="search: random seed (default: %(default)s)")
+    t.add_argument("--seed", type=_seed, default=0,
+                   help="search: random seed, the same for every task of a fleet (default: %(default)s)")  # fmt: skip
+    t.add_argument("--workers", type=_positive_int, default=None, metavar="N",
+                   help="a fleet: tasks tuned at once, each in a worker process (default: every core); "
+                        "1 tunes them one by one in this process; with --ray: at most N tasks at once "
+                        "(default: as many as Ray schedules)")  # fmt: skip
+    t.add_argument("--ray", default=None, metavar="ADDRESS",
+                   help="a fleet: tune on Ray instead of local processes; 'auto' connects to the running "
+                        "cluster ('ray start --head', or RAY_ADDRESS), HOST:PORT or ray://HOST:PORT to that "
+                        "one, 'local' starts Ray on this machine for this run (needs: pip install "
+                        "'mk3s-gym[cluster]')")  # fmt: skip
     t.set_defaults(func=cmd_tune)
     from .agents import evaluate as _evaluate
     from .agents import train as _train
