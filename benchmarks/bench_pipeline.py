@@ -105,7 +105,7 @@ def main() -> None:
 
     from mk3s_gym.compensator import design
     from mk3s_gym.config import experiment_task
-    from mk3s_gym.pipeline import _grid, run_proposed, safe_corner_velocity
+    from mk3s_gym.pipeline import sample_grid, run_proposed, safe_corner_velocity
     from mk3s_gym.planner import plan
     from mk3s_gym.servo import simulate
 
@@ -134,7 +134,7 @@ def main() -> None:
     _log(f"timing the stages x{args.repeats} ...")
     pin = task.planner_input(vt)
     traj = plan(pin)
-    tgrid = _grid(traj.duration, task.servo.ts)
+    tgrid = sample_grid(traj.duration, task.servo.ts)
     smp = traj.sample(tgrid)
     u_st = comp.apply(smp.q)
     stages = {

@@ -19,7 +19,12 @@ ENV_IDS: tuple[str, ...] = ("mk3s_gym/ChapterPath-v0", "mk3s_gym/RandomPath-v0")
 
 for _env_id, _kwargs in zip(ENV_IDS, ({}, {"random_tasks": True})):
     if _env_id not in _gym.registry:
-        _gym.register(id=_env_id, entry_point="mk3s_gym.envs:Mk3sEnv", kwargs=_kwargs)
+        _gym.register(
+            id=_env_id,
+            entry_point="mk3s_gym.envs:Mk3sEnv",
+            vector_entry_point="mk3s_gym.envs:Mk3sVectorEnv",
+            kwargs=_kwargs,
+        )
 
 __all__ = [
     "ENV_IDS", "ArmParams", "ConfigError", "PlannerInput", "Poles", "RealizableTrajectory", "ServoParams",

@@ -36,7 +36,7 @@ from .compensator import Poles, design
 from .config import Task
 from .core.settings import Settings
 from .metrics import polyline_distance
-from .pipeline import SETTLE_TIME_S, _grid, kinematic_corner_limits
+from .pipeline import SETTLE_TIME_S, sample_grid, kinematic_corner_limits
 from .planner import TrajectorySample, line_reach_speed, plan, polyline_corners
 from .servo import linear_response
 
@@ -207,7 +207,7 @@ def analytic_corner_velocity(task: Task) -> tuple[float, ...]:
 def reference_sample(task: Task, corner_velocity: tuple[float, ...]) -> TrajectorySample:
     """The planned trajectory on the pipeline's time grid (duration plus settling)."""
     traj = plan(task.planner_input(corner_velocity))
-    return traj.sample(_grid(traj.duration, task.servo.ts, SETTLE_TIME_S))
+    return traj.sample(sample_grid(traj.duration, task.servo.ts, SETTLE_TIME_S))
 
 
 def linear_check(task: Task, ref: TrajectorySample, poles: Poles) -> LinearCheck:

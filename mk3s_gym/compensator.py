@@ -139,12 +139,12 @@ class DiscreteCompensator:
         # Filter the deviation from the start from a zero state and add the start back:
         # that is the steady-state start (C(0) = 1), exact for a constant input, and it
         # avoids lfilter_zi, which is ill-conditioned for poles near z = 1.
-        _iir3(self.num, self.den, np.ascontiguousarray(dq), q0, u)
+        iir3(self.num, self.den, np.ascontiguousarray(dq), q0, u)
         return u
 
 
 @numba.njit(cache=True)
-def _iir3(b: FloatArray, a: FloatArray, x: FloatArray, offset: FloatArray, y: FloatArray) -> None:
+def iir3(b: FloatArray, a: FloatArray, x: FloatArray, offset: FloatArray, y: FloatArray) -> None:
     """Third-order IIR per column (transposed direct form II, as scipy.signal.lfilter,
     from a zero state), plus a per-column offset: y = lfilter(b, a, x) + offset."""
     n, m = x.shape

@@ -1,296 +1,48 @@
 """Gymnasium environments: tune the corner velocities and compensator poles of a task.
 
-The physics is in pure functions (:func:`decode_action`, :func:`encode_settings`,
-:func:`observe`, :func:`execute`, :func:`reward_terms`) with parameters in
-frozen dataclasses; :class:`Mk3sEnv` only holds the task, the generator and
-the last run, and calls them.
+The physics is the functional core (:mod:`mk3s_gym.core`): :func:`~mk3s_gym.core.prepare`
+once per task and :func:`~mk3s_gym.core.transition` per step, with the action codec,
+the observation layout and the reward defined there.  :class:`Mk3sEnv` only holds
+the task, the generator and the last outcome; :class:`Mk3sVectorEnv` steps N sub-envs
+with one batched call.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Mapping
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import NDArray
 
-from .analytic import reachable_corner_velocity
-from .arm import ik
-from .compensator import Poles
 from .config import ConfigError, Task, experiment_task, load_task, parse_task
-from .core import Settings
-from .metrics import SPEED_RTOL
-from .pipeline import RunResult, _grid, run_proposed
-from .planner import PathGeometry, path_geometry, plan, polyline_corners
+from .core.codec import ActionScaling, decode_action, encode_settings, lerp_log, unlerp_log
+from .core.functional import Outcome, TaskState, prepare, transition, transition_batch
+from .core.layout import (
+    CORNER_FEATURES,
+    CORNER_SCALES,
+    OBS_LIMIT,
+    RADIUS_CAP_M,
+    TASK_FEATURES,
+    TASK_SCALES,
+    ObservationLayout,
+    observe,
+)
+from .core.reward import RewardParams, RewardScales, RewardTerms, path_time_scale, reward_scales, reward_terms
+from .core.settings import Settings
+from .planner import PathGeometry
 from .tasks import K_MAX, V0_VELOCITY_MARGIN, RandomTaskParams, random_task
 
-FloatArray = NDArray[np.float64]
-
-#: Per-corner observation features, in order (each divided by its scale in CORNER_SCALES).
-CORNER_FEATURES = (
-    "beta_rad", "radius_m", "length_in_m", "length_out_m", "q1_rad", "q2_rad", "q3_rad",
-    "dir_in_x", "dir_in_y", "dir_in_z", "dir_out_x", "dir_out_y", "dir_out_z", "mask",
-)  # fmt: skip
-CORNER_SCALES = (math.pi, 1.0e-2, 0.1, 0.1, math.pi, math.pi, math.pi, 1, 1, 1, 1, 1, 1, 1)
-#: Task features after the corners, each divided by its scale.
-TASK_FEATURES = (
-    "rated_velocity_mps", "accel_limit1_radps2", "accel_limit2_radps2", "accel_limit3_radps2",
-    "tolerance_m", "kp1", "kp2", "kp3", "kv1", "kv2", "kv3", "sample_time_s", "corner_fraction",
-)  # fmt: skip
-TASK_SCALES = (0.1, 1.0, 1.0, 1.0, 1.0e-3, 10.0, 10.0, 10.0, 10.0, 10.0, 10.0, 1.0e-3, 1.0)
-#: Every scaled feature lies in [-OBS_LIMIT, OBS_LIMIT]; a task outside it is rejected.
-OBS_LIMIT = 1000.0
-#: Radii above this (nearly straight corners) are observed as this value (m).
-RADIUS_CAP_M = 1.0
-
-
-@dataclass(frozen=True)
-class ActionScaling:
-    """How an action in [-1, 1] maps to settings (log-linear in both).
-
-    ``v_t = v_plan f`` with ``ln f`` linear in the action over
-    ``vt_fraction``, where ``v_plan = v_r (1 - velocity_margin)``; each pole
-    is ``-m`` with ``ln m`` linear over ``pole_magnitude`` (1/s).
-    """
-
-    vt_fraction: tuple[float, float] = (0.01, 1.0)
-    pole_magnitude: tuple[float, float] = (1.0, 1000.0)
-
-
-@dataclass(frozen=True)
-class RewardParams:
-    """Weights of the reward (see :class:`Mk3sEnv`, Rewards).  Dimensionless."""
-
-    contour_weight: float = 0.2
-    violation_penalty: float = 10.0
-    saturation_weight: float = 10.0
-    overspeed_weight: float = 10.0
-    tube_weight: float = 1.0
-    unsettled_penalty: float = 10.0
-
-
-@dataclass(frozen=True)
-class RewardScales:
-    """Per-task time scales of the reward (s).
-
-    Attributes
-    ----------
-    t_ref_s : float
-        Path length / v_r.
-    slowest_s : float
-        The simulated horizon of the slowest setting the action space holds
-        (every corner at the lowest v_t): no run's time term is below
-        ``-slowest_s / t_ref_s``.
-    """
-
-    t_ref_s: float
-    slowest_s: float
-
-    def violation_cost(self, params: RewardParams) -> float:
-        """What one broken constraint costs: more than a run that keeps them all can lose
-        to time (at most t_slow / t_ref), contour error (at most the weight, e <= 1) and
-        not settling together, so such a run always scores higher."""
-        return (
-            params.violation_penalty + params.unsettled_penalty + params.contour_weight
-            + self.slowest_s / self.t_ref_s
-        )  # fmt: skip
-
-
-@dataclass(frozen=True)
-class RewardTerms:
-    """The reward's components (dimensionless); ``total`` is their sum."""
-
-    time: float
-    contour: float
-    saturation: float
-    overspeed: float
-    tube: float
-    unsettled: float
-    unplannable: float
-    total: float
-
-    def to_dict(self) -> dict[str, float]:
-        return {k: float(getattr(self, k)) for k in self.__dataclass_fields__}
-
-
-def _lerp_log(a: FloatArray, lo: float, hi: float) -> FloatArray:
-    return np.exp(math.log(lo) + (np.asarray(a, dtype=float) + 1.0) * 0.5 * (math.log(hi) - math.log(lo)))
-
-
-def _unlerp_log(x: FloatArray, lo: float, hi: float) -> FloatArray:
-    return 2.0 * (np.log(np.asarray(x, dtype=float)) - math.log(lo)) / (math.log(hi) - math.log(lo)) - 1.0
-
-
-def decode_action(action: ArrayLike, task: Task, scaling: ActionScaling = ActionScaling()) -> Settings:
-    """Settings from an action of shape (K + 3,): K corner entries then mu1, mu2, gamma.
-
-    Entries past the task's corner count are ignored.  Raises ValueError for
-    a wrong shape or an entry outside [-1, 1] or not finite.
-    """
-    a = np.asarray(action, dtype=float)
-    n = len(task.corner_velocity)
-    if a.ndim != 1 or a.size < n + 3:
-        raise ValueError(f"action has shape {a.shape}; expected (K + 3,) with K >= {n} corners")
-    if not np.all(np.isfinite(a)) or np.any(np.abs(a) > 1.0 + 1e-6):
-        bad = float(a[~np.isfinite(a) | (np.abs(a) > 1.0 + 1e-6)][0])
-        raise ValueError(f"action entry {bad!r} is outside [-1, 1]")
-    a = np.clip(a, -1.0, 1.0)  # float32 rounding only (checked above)
-    k = a.size - 3
-    vt = task.planning_rated_velocity * _lerp_log(a[:n], *scaling.vt_fraction)
-    m = _lerp_log(a[k:], *scaling.pole_magnitude)
-    return Settings(tuple(float(v) for v in vt), Poles(-float(m[0]), -float(m[1]), -float(m[2])))
-
-
-def encode_settings(
-    settings: Settings,
-    task: Task,
-    max_corners: int = K_MAX,
-    scaling: ActionScaling = ActionScaling(),  # noqa: B008
-    dtype: type[np.floating[Any]] = np.float32,
-    clip: bool = False,
-) -> NDArray[Any]:
-    """The action (shape (max_corners + 3,), float32 as the action space) that decodes to ``settings``.
-
-    ``dtype=np.float64`` keeps the settings exact (float32 rounds them by ~6e-8
-    relative).  Raises ValueError if a setting lies outside the action's range,
-    unless ``clip`` is True: the nearest action in the range is returned then (the
-    search tuner starts from it; it decodes to other settings).
-    """
-    n = len(task.corner_velocity)
-    if len(settings.corner_velocity) != n:
-        raise ValueError(f"{len(settings.corner_velocity)} corner velocities for a task with {n} corners")
-    f = np.asarray(settings.corner_velocity, dtype=float) / task.planning_rated_velocity
-    lo, hi = scaling.vt_fraction
-    if clip:
-        f = np.clip(f, lo, hi)
-    for i, x in enumerate(f):
-        if not lo * (1 - 1e-9) <= x <= hi * (1 + 1e-9):
-            raise ValueError(
-                f"corner_velocity[{i}] = {settings.corner_velocity[i]!r} m/s is outside the action range "
-                f"[{lo * task.planning_rated_velocity:.6g}, {hi * task.planning_rated_velocity:.6g}] m/s"
-            )
-    m = -np.asarray(settings.poles.as_tuple())
-    plo, phi = scaling.pole_magnitude
-    if clip:
-        m = np.clip(m, plo, phi)
-    for name, x in zip(("mu1", "mu2", "gamma"), m):
-        if not plo * (1 - 1e-9) <= x <= phi * (1 + 1e-9):
-            raise ValueError(f"pole {name} = {-x!r} 1/s is outside the action range [{-phi:g}, {-plo:g}] 1/s")
-    a = np.zeros(max_corners + 3)
-    a[:n] = _unlerp_log(f, lo, hi)
-    a[max_corners:] = _unlerp_log(m, plo, phi)
-    return np.clip(a, -1.0, 1.0).astype(dtype)
-
-
-def observe(task: Task, max_corners: int = K_MAX) -> NDArray[np.float32]:
-    """The observation of a task (float32): ``max_corners`` blocks of CORNER_FEATURES, then TASK_FEATURES.
-
-    A collinear interior waypoint (no arc) is a corner with beta = pi and radius 0.
-    """
-    wp = task.waypoints
-    n = len(wp) - 2
-    if n > max_corners:
-        raise ValueError(f"the task has {n} corners; this env takes at most max_corners = {max_corners}")
-    corners = polyline_corners(wp, task.tolerance, task.tolerance_margin)
-    block = np.zeros((max_corners, len(CORNER_FEATURES)))
-    q = ik(wp[1:-1], task.arm) if n else np.zeros((0, 3))
-    for i, g in enumerate(corners):
-        d_in, d_out = wp[i + 1] - wp[i], wp[i + 2] - wp[i + 1]
-        L_in, L_out = float(np.linalg.norm(d_in)), float(np.linalg.norm(d_out))
-        beta = math.pi if g is None else g.beta
-        radius = 0.0 if g is None else min(g.radius, RADIUS_CAP_M)
-        block[i] = (beta, radius, L_in, L_out, *q[i], *(d_in / L_in), *(d_out / L_out), 1.0)
-    block /= np.asarray(CORNER_SCALES)
-    a, kp, kv = task.servo.accel_limit, task.servo.kp, task.servo.kv
-    glob = np.array([task.rated_velocity, *a, task.tolerance, *kp, *kv, task.servo.ts, n / max_corners])
-    glob /= np.asarray(TASK_SCALES)
-    big = np.flatnonzero(np.abs(glob) > OBS_LIMIT)
-    if big.size:
-        name = TASK_FEATURES[big[0]]
-        raise ValueError(
-            f"task feature {name} = {glob[big[0]] * TASK_SCALES[big[0]]!r} is outside the observation range "
-            f"(|value| <= {OBS_LIMIT * TASK_SCALES[big[0]]:g})"
-        )
-    return np.concatenate([block.ravel(), glob]).astype(np.float32)
-
-
-def path_time_scale(task: Task) -> float:
-    """t_ref (s): the polyline's length over v_r, the time scale of the reward."""
-    return float(np.sum(np.linalg.norm(np.diff(task.waypoints, axis=0), axis=1)) / task.rated_velocity)
-
-
-def reward_scales(
-    task: Task, scaling: ActionScaling = ActionScaling(), geometry: PathGeometry | None = None  # noqa: B008
-) -> RewardScales:
-    """The task's :class:`RewardScales` (plans the slowest setting once)."""
-    vmin = task.planning_rated_velocity * scaling.vt_fraction[0]
-    traj = plan(task.planner_input((vmin,) * len(task.corner_velocity)), geometry)
-    horizon = float(_grid(traj.duration, task.servo.ts)[-1])
-    return RewardScales(path_time_scale(task), horizon)
-
-
-def reward_terms(
-    cycle_time_s: float,
-    max_contour_error_m: float,
-    saturated_fraction: float,
-    max_speed_mps: float,
-    horizon_s: float,
-    task: Task,
-    params: RewardParams = RewardParams(),  # noqa: B008
-    scales: RewardScales | None = None,
-    unplannable: bool = False,
-) -> RewardTerms:
-    """The reward of one executed trajectory (formula in :class:`Mk3sEnv`).
-
-    ``scales`` defaults to :func:`reward_scales` of the task (one extra plan).
-    """
-    sc = scales or reward_scales(task)
-    cost = sc.violation_cost(params)
-    settled = math.isfinite(cycle_time_s)
-    time = -(cycle_time_s if settled else horizon_s) / sc.t_ref_s
-    unsettled = 0.0 if settled else -params.unsettled_penalty
-    e = max_contour_error_m / task.tolerance
-    contour = -params.contour_weight * e
-    sat = -(cost + params.saturation_weight * saturated_fraction) if saturated_fraction > 0 else 0.0
-    over = max_speed_mps / task.rated_velocity - 1.0
-    overspeed = -(cost + params.overspeed_weight * over) if over > SPEED_RTOL else 0.0
-    tube = -(cost + params.tube_weight * (e - 1.0)) if e > 1.0 else 0.0
-    unplan = -cost if unplannable else 0.0
-    total = time + contour + sat + overspeed + tube + unsettled + unplan
-    return RewardTerms(time, contour, sat, overspeed, tube, unsettled, unplan, total)
-
-
-@dataclass(frozen=True)
-class Outcome:
-    """One executed setting.
-
-    Attributes
-    ----------
-    settings : Settings
-        As requested.
-    executed : Settings
-        As run: equal to ``settings`` unless the planner rejected its corner
-        speeds, which are then lowered to what the lines can reach.
-    run : RunResult
-    terms : RewardTerms
-    error : str or None
-        The planner's reason when it rejected ``settings``.
-    """
-
-    settings: Settings
-    executed: Settings
-    run: RunResult
-    terms: RewardTerms
-    error: str | None = None
-
-    @property
-    def reward(self) -> float:
-        return self.terms.total
+__all__ = [
+    "CORNER_FEATURES", "CORNER_SCALES", "OBS_LIMIT", "RADIUS_CAP_M", "TASK_FEATURES", "TASK_SCALES",
+    "ActionScaling", "Mk3sEnv", "Mk3sVectorEnv", "ObservationLayout", "Outcome", "RewardParams", "RewardScales",
+    "RewardTerms", "Settings", "TaskState", "V0_ACCEL_MARGIN", "chapter_task_v0", "decode_action", "encode_settings",
+    "execute", "lerp_log", "observe", "path_time_scale", "resolve_task", "reward_scales", "reward_terms",
+    "unlerp_log", "v0_task",
+]  # fmt: skip
 
 
 def execute(
@@ -300,28 +52,9 @@ def execute(
     geometry: PathGeometry | None = None,
     scales: RewardScales | None = None,
 ) -> Outcome:
-    """Plan, compensate, simulate and score ``settings`` on ``task``.
-
-    A setting the planner rejects (a line too short to join its two corner
-    speeds) runs with those speeds lowered by
-    :func:`~mk3s_gym.analytic.reachable_corner_velocity` and is charged one
-    violation (``unplannable``).  ``geometry`` and ``scales`` (per task) save
-    re-deriving them per call.
-    """
-    error = None
-    executed = settings
-    try:
-        run = run_proposed(task, settings.corner_velocity, poles=settings.poles, geometry=geometry)
-    except ValueError as exc:
-        error = str(exc)
-        executed = Settings(reachable_corner_velocity(task, settings.corner_velocity), settings.poles)
-        run = run_proposed(task, executed.corner_velocity, poles=settings.poles, geometry=geometry)
-    m = run.metrics
-    terms = reward_terms(
-        m.cycle_time_s, m.max_contour_error_m, m.saturated_fraction, m.max_speed_mps, float(run.t[-1]), task,
-        params, scales or reward_scales(task, geometry=geometry), unplannable=error is not None,
-    )  # fmt: skip
-    return Outcome(settings, executed, run, terms, error)
+    """Plan, compensate, simulate and score ``settings`` on ``task``: :func:`~mk3s_gym.core.transition`
+    on the task prepared with the given ``geometry`` and ``scales`` (each derived when None)."""
+    return transition(prepare(task, geometry=geometry, scales=scales), settings, params)
 
 
 #: The fixed planning margins of the v0 envs (the first planner's defaults): a v0 task that
@@ -352,6 +85,27 @@ def resolve_task(task: str | Path | Mapping[str, Any] | Task | None) -> Task:
     if isinstance(task, Mapping):
         return parse_task(task, "task")
     raise ConfigError(f"task = {task!r} must be a task file path, a mapping or None")
+
+
+def draw_task_seed(
+    np_random: np.random.Generator, options: dict[str, Any] | None, random_tasks: bool, task_seeds: tuple[int, int]
+) -> int | None:
+    """The RandomPath task number of a reset: ``options["task_seed"]`` or drawn from ``np_random``
+    in ``task_seeds``; None for ChapterPath.  Raises ValueError for bad options."""
+    opts = options or {}
+    unknown = set(opts) - {"task_seed"}
+    if unknown:
+        raise ValueError(f"unknown reset option {sorted(unknown)[0]!r}; valid: 'task_seed'")
+    if not random_tasks:
+        if "task_seed" in opts:
+            raise ValueError("task_seed applies to RandomPath-v0 only")
+        return None
+    k = opts.get("task_seed")
+    if k is None:
+        return int(np_random.integers(*task_seeds))
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
+        raise ValueError(f"task_seed = {k!r} must be a non-negative integer")
+    return int(k)
 
 
 class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
@@ -504,46 +258,37 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self.scaling = scaling
         self.task_params = task_params
         self.render_mode = render_mode
+        self.layout = ObservationLayout(max_corners)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (max_corners + 3,), np.float32)
-        n_obs = len(CORNER_FEATURES) * max_corners + len(TASK_FEATURES)
-        self.observation_space = gym.spaces.Box(-OBS_LIMIT, OBS_LIMIT, (n_obs,), np.float32)
+        self.observation_space = gym.spaces.Box(-OBS_LIMIT, OBS_LIMIT, (self.layout.size,), np.float32)
         self.task_seed: int | None = None
         self._where = str(task) if isinstance(task, (str, Path)) else ("RandomPath task" if random_tasks else "task")
-        self.task: Task = experiment_task() if random_tasks else v0_task(resolve_task(task))
         self.last: Outcome | None = None
-        self._set_task(self.task, None)
+        self.state: TaskState = self._prepare(experiment_task() if random_tasks else v0_task(resolve_task(task)))
 
-    def _set_task(self, task: Task, seed: int | None) -> None:
-        self.task, self.task_seed = task, seed
+    @property
+    def task(self) -> Task:
+        """The current task."""
+        return self.state.task
+
+    def _prepare(self, task: Task) -> TaskState:
         try:
-            self._obs = observe(task, self.max_corners)
-            self._geometry = path_geometry(task.planner_input())
+            return prepare(task, self.layout, self.scaling)
         except ValueError as exc:  # name the task, as the config errors do
             raise ValueError(f"{self._where}: {exc}") from None
-        self._scales = reward_scales(task, self.scaling, self._geometry)
-        self.last = None
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[NDArray[np.float32], dict[str, Any]]:
         super().reset(seed=seed)
-        opts = options or {}
-        unknown = set(opts) - {"task_seed"}
-        if unknown:
-            raise ValueError(f"unknown reset option {sorted(unknown)[0]!r}; valid: 'task_seed'")
-        if self.random_tasks:
-            k = opts.get("task_seed")
-            if k is None:
-                k = int(self.np_random.integers(*self.task_seeds))
-            elif isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
-                raise ValueError(f"task_seed = {k!r} must be a non-negative integer")
-            self._where = f"RandomPath task {int(k)}"
-            self._set_task(random_task(int(k), self.task_params), int(k))
-        elif "task_seed" in opts:
-            raise ValueError("task_seed applies to RandomPath-v0 only")
-        else:
-            self.last = None
-        return self._obs.copy(), {"task_seed": self.task_seed}
+        k = draw_task_seed(self.np_random, options, self.random_tasks, self.task_seeds)
+        if k is not None:
+            self._where = f"RandomPath task {k}"
+            self.state = self._prepare(random_task(k, self.task_params))
+            self.task_seed = k
+        self.last = None
+        assert self.state.observation is not None
+        return self.state.observation.copy(), {"task_seed": self.task_seed}
 
     def step(
         self, action: NDArray[np.float32]
@@ -552,17 +297,18 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         if a.shape != self.action_space.shape:
             raise ValueError(f"action has shape {a.shape}; this env takes {self.action_space.shape}")
         settings = decode_action(a, self.task, self.scaling)
-        out = execute(self.task, settings, self.reward_params, self._geometry, self._scales)
+        out = transition(self.state, settings, self.reward_params)
         self.last = out
         info = {
             "reward_terms": out.terms.to_dict(),
             "settings": settings.to_dict(),
             "executed": out.executed.to_dict(),
-            "metrics": out.run.metrics.to_dict(),
+            "metrics": out.metrics.to_dict(),
             "error": out.error,
             "task_seed": self.task_seed,
         }
-        return self._obs.copy(), float(out.reward), True, False, info
+        assert self.state.observation is not None
+        return self.state.observation.copy(), float(out.reward), True, False, info
 
     def render(self) -> NDArray[np.uint8] | None:  # type: ignore[override]
         if self.render_mode != "rgb_array":
@@ -570,3 +316,96 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         from .plots import env_frame
 
         return env_frame(self.task, None if self.last is None else self.last.run)
+
+
+#: Per-sub-env scalars a vector step reports in ``info["final_info"]`` (arrays of shape (N,)).
+VECTOR_INFO_KEYS = (
+    "cycle_time_s", "max_contour_error_m", "saturated_fraction", "max_speed_mps", "unplannable",
+)  # fmt: skip
+
+
+class Mk3sVectorEnv(gym.vector.VectorEnv[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32]]):
+    """N :class:`Mk3sEnv` tasks stepped by one batched call of the core.
+
+    ``gymnasium.make_vec(id, num_envs=N, vectorization_mode="vector_entry_point")``
+    builds it for every registered id.  Sub-env i has its own task and its own
+    generator: ``reset(seed=s)`` seeds sub-env i with ``s + i``, as gymnasium's
+    ``SyncVectorEnv`` does, and each step runs all N settings through
+    :func:`~mk3s_gym.core.transition_batch` (one compiled call, parallel across
+    cores).  Its results equal N single :class:`Mk3sEnv` steps bit for bit.
+
+    Autoreset: ``SAME_STEP``.  Every episode is one step, so with gymnasium's
+    default ``NEXT_STEP`` every other call would be a reset-only transition with
+    reward 0.  Here a step terminates every sub-env, resets it at once (drawing
+    its next task) and returns the *new* tasks' observations; the stepped
+    observations are in ``info["final_obs"]`` and the stepped runs' scalars in
+    ``info["final_info"]`` (keys :data:`VECTOR_INFO_KEYS` plus ``reward``), with
+    ``info["task_seed"]`` the new tasks' numbers (-1 for ChapterPath).
+
+    Arguments: ``num_envs`` and those of :class:`Mk3sEnv`.
+    """
+
+    metadata = {"render_modes": [], "autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}
+
+    def __init__(self, num_envs: int = 1, **kwargs: Any) -> None:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+            raise ValueError(f"num_envs = {num_envs!r} must be a positive integer")
+        if kwargs.get("render_mode") is not None:
+            raise ValueError("the vector env does not render; render a single Mk3sEnv instead")
+        self.num_envs = int(num_envs)
+        self.envs = [Mk3sEnv(**kwargs) for _ in range(self.num_envs)]
+        e0 = self.envs[0]
+        self.single_observation_space = e0.observation_space
+        self.single_action_space = e0.action_space
+        self.observation_space = gym.vector.utils.batch_space(e0.observation_space, self.num_envs)
+        self.action_space = gym.vector.utils.batch_space(e0.action_space, self.num_envs)
+        self.random_tasks = e0.random_tasks
+        self.reward_params = e0.reward_params
+
+    def _obs(self) -> NDArray[np.float32]:
+        return np.stack([e.state.observation for e in self.envs]).astype(np.float32, copy=False)  # type: ignore[misc]
+
+    def _seeds(self) -> NDArray[np.int64]:
+        return np.array([-1 if e.task_seed is None else e.task_seed for e in self.envs], dtype=np.int64)
+
+    def reset(
+        self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[NDArray[np.float32], dict[str, Any]]:
+        if seed is None:
+            seeds: list[int | None] = [None] * self.num_envs
+        elif isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
+            seeds = [int(seed) + i for i in range(self.num_envs)]
+        else:
+            seeds = list(seed)  # type: ignore[arg-type]
+            if len(seeds) != self.num_envs:
+                raise ValueError(f"{len(seeds)} seeds for num_envs = {self.num_envs}; give one per sub-env")
+        for e, s in zip(self.envs, seeds):
+            e.reset(seed=s, options=options)
+        return self._obs(), {"task_seed": self._seeds()}
+
+    def step(
+        self, actions: NDArray[np.float32]
+    ) -> tuple[NDArray[np.float32], NDArray[np.float64], NDArray[np.bool_], NDArray[np.bool_], dict[str, Any]]:
+        a = np.asarray(actions)
+        if a.shape != self.action_space.shape:
+            raise ValueError(f"actions have shape {a.shape}; this vector env takes {self.action_space.shape}")
+        settings = [decode_action(a[i], e.task, e.scaling) for i, e in enumerate(self.envs)]
+        outs = transition_batch([e.state for e in self.envs], settings, self.reward_params)
+        final_obs = self._obs()
+        rewards = np.array([o.reward for o in outs], dtype=np.float64)
+        final_info: dict[str, Any] = {"reward": rewards.copy()}
+        for key in VECTOR_INFO_KEYS:
+            if key == "unplannable":
+                final_info[key] = np.array([o.error is not None for o in outs])
+            else:
+                final_info[key] = np.array([getattr(o.metrics, key) for o in outs], dtype=np.float64)
+        for e in self.envs:  # SAME_STEP autoreset: every episode ended with this step
+            e.reset()
+        n = self.num_envs
+        every = np.ones(n, dtype=np.bool_)
+        info = {
+            "task_seed": self._seeds(), "_task_seed": every.copy(),
+            "final_obs": final_obs, "_final_obs": every.copy(),
+            "final_info": final_info, "_final_info": every.copy(),
+        }  # fmt: skip
+        return self._obs(), rewards, every.copy(), np.zeros(n, dtype=np.bool_), info

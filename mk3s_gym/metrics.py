@@ -50,7 +50,7 @@ def polyline_distance(p: FloatArray, waypoints: FloatArray) -> FloatArray:
 
 
 @numba.njit(cache=True)
-def _scores(
+def scores(
     p: FloatArray, v: FloatArray, p_ref: FloatArray, waypoints: FloatArray, tol: float
 ) -> tuple[float, float, float, float, int]:
     """max and mean-square contour error, max tracking error, max speed, last sample outside
@@ -81,7 +81,7 @@ def _scores(
 
 
 @numba.njit(cache=True)
-def _absmax_columns(x: FloatArray, y: FloatArray) -> FloatArray:
+def absmax_columns(x: FloatArray, y: FloatArray) -> FloatArray:
     """max over rows of max(|x[:, j]|, |y[:, j]|) per column (numpy's strided axis-0
     reduction is ~10x slower here)."""
     out = np.zeros(x.shape[1])
@@ -176,7 +176,7 @@ def compute_metrics(
     waypoints : ndarray, shape (n, 3)
         The objective polyline (m).
     """
-    max_e, ms_e, max_tr, max_v, last_out = _scores(
+    max_e, ms_e, max_tr, max_v, last_out = scores(
         np.ascontiguousarray(p), np.ascontiguousarray(v), np.ascontiguousarray(p_ref),
         np.ascontiguousarray(waypoints), float(tolerance),
     )  # fmt: skip
@@ -192,8 +192,8 @@ def compute_metrics(
         rms_contour_error_m=math.sqrt(ms_e),
         max_tracking_error_m=max_tr,
         max_speed_mps=max_v,
-        max_joint_accel_radps2=[float(x) for x in _absmax_columns(thdd, thdd)],
-        max_command_accel_radps2=[float(x) for x in _absmax_columns(z, z if z_end is None else z_end)],
+        max_joint_accel_radps2=[float(x) for x in absmax_columns(thdd, thdd)],
+        max_command_accel_radps2=[float(x) for x in absmax_columns(z, z if z_end is None else z_end)],
         saturated_fraction=sat_frac,
         satisfies={
             "acceleration": sat_frac == 0.0,

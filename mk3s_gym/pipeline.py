@@ -105,7 +105,8 @@ def _execute(
     return RunResult(name, t, q_ref, u, p_ref, resp, p, v, m, corner_velocity, trajectory)
 
 
-def _grid(duration: float, ts: float, settle: float = SETTLE_TIME_S) -> FloatArray:
+def sample_grid(duration: float, ts: float, settle: float = SETTLE_TIME_S) -> FloatArray:
+    """Sample times (s) ``k ts`` from 0 through ``duration + settle`` (s), shape (N,)."""
     return np.arange(int(math.ceil((duration + settle) / ts)) + 1, dtype=np.float64) * ts
 
 
@@ -137,7 +138,7 @@ def run_proposed(
     """
     vt = task.corner_velocity if corner_velocity is None else tuple(corner_velocity)
     traj = plan(task.planner_input(vt), geometry)
-    t = _grid(traj.duration, task.servo.ts)
+    t = sample_grid(traj.duration, task.servo.ts)
     q, p = traj.positions(t)
     if compensate:
         comp = compensator or design(task.servo.kp, task.servo.kv, poles or task.poles, task.servo.ts, method)
@@ -166,7 +167,7 @@ def conventional_reference(task: Task, speed: float | None = None) -> tuple[Floa
     seg, _ = check_polyline(wp, task.arm)
     cum = np.concatenate(([0.0], np.cumsum(seg)))
     duration = float(cum[-1] / v)
-    t = _grid(duration, task.servo.ts, CONVENTIONAL_SETTLE_TIME_S)
+    t = sample_grid(duration, task.servo.ts, CONVENTIONAL_SETTLE_TIME_S)
     s = np.minimum(v * t, cum[-1])
     i = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(seg) - 1)
     frac = ((s - cum[i]) / seg[i])[:, None]

@@ -60,9 +60,10 @@ class ServoParams:
     ts: float = field(default_factory=lambda: packaged().sample_time)
 
     @functools.cached_property
-    def _zoh(self) -> _Transitions:
+    def zoh(self) -> ZohTransitions:
+        """The exact zero-order-hold transitions of each joint's linear loop (per period and sub-step)."""
         # Derived from the frozen fields only, so caching it on the instance is safe.
-        return _transitions(self, SUBSTEPS)
+        return zoh_transitions(self, SUBSTEPS)
 
     def __post_init__(self) -> None:
         for name in ("kp", "kv", "accel_limit"):
@@ -109,7 +110,7 @@ class ServoResponse:
 
 
 @numba.njit(cache=True)
-def _expm(M: FloatArray) -> FloatArray:
+def expm(M: FloatArray) -> FloatArray:
     """Matrix exponential by scaling and squaring with an 18-term Taylor series.
 
     The matrices here are tiny (3x3) and well scaled, where this is accurate to
@@ -134,19 +135,19 @@ def _expm(M: FloatArray) -> FloatArray:
 
 
 @numba.njit(cache=True)
-def _transition(kp: float, kv: float, h: float) -> tuple[FloatArray, FloatArray]:
+def zoh_transition(kp: float, kv: float, h: float) -> tuple[FloatArray, FloatArray]:
     """Exact ZOH transition of x' = A x + B u for the linear loop over h seconds."""
     M = np.zeros((3, 3))
     M[0, 1] = h
     M[1, 0] = -kp * kv * h
     M[1, 1] = -kv * h
     M[1, 2] = kp * kv * h
-    E = _expm(M)
+    E = expm(M)
     return E[:2, :2].copy(), E[:2, 2].copy()
 
 
 @numba.njit(cache=True)
-def _simulate_kernel(
+def simulate_kernel(
     u: FloatArray,
     th0: FloatArray,
     thd0: FloatArray,
@@ -166,6 +167,8 @@ def _simulate_kernel(
     sat: NDArray[np.bool_],
     z_end: FloatArray,
 ) -> None:
+    """:func:`simulate` on arrays: writes th, thd, thdd, z, sat and z_end (shapes as
+    :class:`ServoResponse`) for taught data u (N, 3) from the state (th0, thd0)."""
     n = u.shape[0]
     for j in range(3):
         x0 = th0[j]
@@ -231,20 +234,31 @@ def _simulate_kernel(
 
 
 @dataclass(frozen=True)
-class _Transitions:
+class ZohTransitions:
+    """Exact zero-order-hold transitions ``x+ = A x + B u`` of each joint's linear loop.
+
+    Attributes
+    ----------
+    Ad, Bd : ndarray, shape (3, 2, 2) and (3, 2)
+        Over one sample period ``ts``; state (th rad, thd rad/s), input u (rad).
+    Ah, Bh : ndarray, shape (3, 2, 2) and (3, 2)
+        Over one sub-step ``ts / substeps``.
+    """
+
     Ad: FloatArray
     Bd: FloatArray
     Ah: FloatArray
     Bh: FloatArray
 
 
-def _transitions(servo: ServoParams, substeps: int) -> _Transitions:
+def zoh_transitions(servo: ServoParams, substeps: int) -> ZohTransitions:
+    """:class:`ZohTransitions` of ``servo`` with ``substeps`` sub-steps per period."""
     h = servo.ts / substeps
     Ad, Bd, Ah, Bh = (np.empty((3, 2, 2)), np.empty((3, 2)), np.empty((3, 2, 2)), np.empty((3, 2)))
     for j in range(3):
-        Ad[j], Bd[j] = _transition(servo.kp[j], servo.kv[j], servo.ts)
-        Ah[j], Bh[j] = _transition(servo.kp[j], servo.kv[j], h)
-    return _Transitions(Ad, Bd, Ah, Bh)
+        Ad[j], Bd[j] = zoh_transition(servo.kp[j], servo.kv[j], servo.ts)
+        Ah[j], Bh[j] = zoh_transition(servo.kp[j], servo.kv[j], h)
+    return ZohTransitions(Ad, Bd, Ah, Bh)
 
 
 def simulate(
@@ -276,11 +290,11 @@ def simulate(
         raise ValueError("taught data contains NaN or infinite values")
     th0a = u[0].copy() if th0 is None else np.asarray(th0, dtype=float).copy()
     thd0a = np.zeros(3) if thd0 is None else np.asarray(thd0, dtype=float).copy()
-    tr = servo._zoh
+    tr = servo.zoh
     n = u.shape[0]
     th, thd, thdd, z, z_end = (np.empty((n, 3)) for _ in range(5))
     sat = np.zeros(n, dtype=np.bool_)
-    _simulate_kernel(
+    simulate_kernel(
         u, th0a, thd0a,
         np.asarray(servo.kp, float), np.asarray(servo.kv, float), np.asarray(servo.accel_limit, float),
         tr.Ad, tr.Bd, tr.Ah, tr.Bh, servo.ts / SUBSTEPS, SUBSTEPS,
@@ -347,7 +361,7 @@ def linear_response(u: FloatArray, servo: ServoParams, th0: FloatArray | None = 
     """
     u = np.ascontiguousarray(u, dtype=float)
     th0a = u[0].copy() if th0 is None else np.asarray(th0, dtype=float).copy()
-    tr = servo._zoh
+    tr = servo.zoh
     th, thd, z, z_end = (np.empty_like(u) for _ in range(4))
     _linear_kernel(
         u, th0a, np.asarray(servo.kp, float), np.asarray(servo.kv, float), tr.Ad, tr.Bd, th, thd, z, z_end

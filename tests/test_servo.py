@@ -133,13 +133,13 @@ def test_chapter_servo_small_motion_matches_continuous_g_with_held_input():
 @SETTINGS
 @given(kp=gain, kv=gain, h=st.sampled_from([2.5e-5, 5e-5, 1e-4, 5e-4, 1e-3, 2e-3, 1e-2]))
 def test_transition_matches_scipy_expm(kp, kv, h):
-    """The compiled ZOH transition (servo._expm) equals scipy.linalg.expm of the augmented matrix."""
+    """The compiled ZOH transition (servo.expm) equals scipy.linalg.expm of the augmented matrix."""
     M = np.zeros((3, 3))
     M[:2, :2] = np.array([[0.0, 1.0], [-kp * kv, -kv]]) * h
     M[:2, 2] = np.array([0.0, kp * kv]) * h
     E = scipy.linalg.expm(M)
-    np.testing.assert_allclose(servo_mod._expm(M), E, rtol=1e-13, atol=1e-15)
-    Ad, Bd = servo_mod._transition(kp, kv, h)
+    np.testing.assert_allclose(servo_mod.expm(M), E, rtol=1e-13, atol=1e-15)
+    Ad, Bd = servo_mod.zoh_transition(kp, kv, h)
     np.testing.assert_allclose(Ad, E[:2, :2], rtol=1e-13, atol=1e-15)
     np.testing.assert_allclose(Bd, E[:2, 2], rtol=1e-13, atol=1e-15)
 

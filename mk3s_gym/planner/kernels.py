@@ -524,3 +524,286 @@ def sample_pieces(
             jdot_trig(tr, qd[k, 0], qd[k, 1], qd[k, 2], links, h)
             solve_into(J, pdd[0] - h[0], pdd[1] - h[1], pdd[2] - h[2], qdd[k])
     return -1
+
+
+# --------------------------------------------------------------------------- compiled planning
+
+#: Status of :func:`plan_path`: planned, or a line too short to slow down / speed up
+#: between its corner speeds (the planner's "too short" error; the segment is returned too).
+PLAN_OK, PLAN_TOO_SHORT_TO_SLOW, PLAN_TOO_SHORT_TO_SPEED_UP = 0, 1, 2
+
+
+@numba.njit(cache=True)
+def _put_via(kind: NDArray[np.int64], t0: FloatArray, pdur: FloatArray, voff: NDArray[np.int64], vs: FloatArray,
+             vq: FloatArray, vqd: FloatArray, vqdd: FloatArray, m: int, r: int, t: float,
+             dt: FloatArray, q: FloatArray, qd: FloatArray, qdd: FloatArray, cnt: int) -> None:
+    """Append a via piece of ``cnt`` intervals as piece m, its rows from r."""
+    kind[m] = PIECE_VIA
+    t0[m] = t
+    acc = 0.0
+    for j in range(cnt):
+        vs[r + j] = acc
+        acc = acc + dt[j]
+        for c in range(3):
+            vq[r + j, c] = q[j, c]
+            vqd[r + j, c] = qd[j, c]
+            vqdd[r + j, c] = qdd[j, c]
+    # duration = starts[-1] + dt[-1], as the piece computes it
+    pdur[m] = vs[r + cnt - 1] + dt[cnt - 1]
+    voff[m + 1] = r + cnt
+
+
+@numba.njit(cache=True)
+def _put_profile(kind: NDArray[np.int64], t0: FloatArray, pdur: FloatArray, cart: FloatArray,
+                 voff: NDArray[np.int64], vs: FloatArray, vq: FloatArray, vqd: FloatArray, vqdd: FloatArray,
+                 m: int, r: int, t: float, a: FloatArray, d: FloatArray, s: FloatArray, q1: FloatArray, q2: FloatArray,
+                 amax: FloatArray, vr: float, v_start: float, v_end: float) -> int:
+    """Append the time-optimal profile of a line as piece m; returns a PLAN_* status."""
+    n = s.shape[0] - 1
+    ds = np.empty(n)
+    for i in range(n):
+        ds[i] = s[i + 1] - s[i]
+    x, u, status = profile_kernel(ds, q1, q2, amax, vr * vr, v_start * v_start, v_end * v_end, v_end * v_end, False)
+    if status == TOO_FAST_AT_START:
+        return PLAN_TOO_SHORT_TO_SLOW
+    if status != OK:
+        return PLAN_TOO_SHORT_TO_SPEED_UP
+    dt = interval_times(ds, x)
+    kind[m] = PIECE_PROFILE
+    t0[m] = t
+    for c in range(CART_WIDTH):
+        cart[m, c] = 0.0
+    for c in range(3):
+        cart[m, CART_START + c] = a[c]
+        cart[m, CART_DIR + c] = d[c]
+    acc = 0.0
+    for j in range(n):
+        vs[r + j] = acc
+        acc = acc + dt[j]
+        vq[r + j, PROF_S] = s[j]
+        vq[r + j, PROF_SD] = math.sqrt(x[j])
+        vq[r + j, PROF_SDD] = u[j]
+        for c in range(3):
+            vqd[r + j, c] = 0.0
+            vqdd[r + j, c] = 0.0
+    pdur[m] = vs[r + n - 1] + dt[n - 1]
+    voff[m + 1] = r + n
+    return PLAN_OK
+
+
+@numba.njit(cache=True)
+def _exceeds(v0: FloatArray, prev: FloatArray, amax: FloatArray, dt: float) -> bool:
+    for c in range(3):
+        if abs(v0[c] - prev[c]) > amax[c] * dt + 1e-9:
+            return True
+    return False
+
+
+@numba.njit(cache=True)
+def plan_line(a: FloatArray, holds: bool, L: float, d: FloatArray, s: FloatArray, q: FloatArray, J: FloatArray,
+              q1: FloatArray, q2: FloatArray, v_start: float, v_end: float, amax: FloatArray, vr: float, t_start: float,
+              kind: NDArray[np.int64], t0: FloatArray, pdur: FloatArray, cart: FloatArray, voff: NDArray[np.int64],
+              vs: FloatArray, vq: FloatArray, vqd: FloatArray, vqdd: FloatArray, m: int, r: int) -> tuple[int, int, int]:
+    """The pieces of one line a -> a + L d (m) from ``v_start`` to ``v_end`` (m/s), appended from piece m, row r.
+
+    The compiled form of :func:`mk3s_gym.planner.lines.line_pieces` (same arithmetic, same
+    order: the two give equal trajectories, which the tests check).  ``s``, ``q``, ``J``:
+    the line's via points (:class:`~mk3s_gym.planner.lines.LinePrep`); ``q1``, ``q2``: its
+    profile coefficients.  Returns (status, m, r) after the appended pieces.
+    """
+    n = s.shape[0] - 1
+    if not holds:
+        st = _put_profile(kind, t0, pdur, cart, voff, vs, vq, vqd, vqdd, m, r, t_start, a, d, s, q1, q2,
+                          amax, vr, v_start, v_end)
+        return st, m + 1, r + n
+    b0 = np.empty(3)
+    for c in range(3):
+        b0[c] = d[c] * v_start
+    qd_a = np.empty(3)
+    solve_into(J[0], b0[0], b0[1], b0[2], qd_a)
+    for c in range(3):
+        b0[c] = d[c] * v_end
+    qd_b = np.empty(3)
+    solve_into(J[n], b0[0], b0[1], b0[2], qd_b)
+    Kf, dtf, qddf, qdf, vf = via_pass(q, J, qd_a, amax, vr)
+    qrev = q[::-1].copy()
+    Jrev = J[::-1].copy()
+    Kr, dtr, qddr, qdr, vr_rev = via_pass(qrev, Jrev, -qd_b, amax, vr)
+    kf = Kf
+    kb = n - Kr
+    vb = np.full(n + 1, np.inf)
+    for j in range(Kr + 1):
+        vb[kb + j] = vr_rev[Kr - j]
+    vfx = np.full(n + 1, np.inf)
+    for j in range(kf + 1):
+        vfx[j] = vf[j]
+    ds = L / n
+    if kf <= kb:
+        join_f, target_f, mid = kf, vr, True
+    else:
+        if not vb[0] >= v_start * (1 - 1e-9) and kb == 0:
+            return PLAN_TOO_SHORT_TO_SLOW, m, r
+        if not vfx[n] >= v_end * (1 - 1e-9) and kf == n:
+            return PLAN_TOO_SHORT_TO_SPEED_UP, m, r
+        off = 0
+        for j in range(kf + 1 - kb):
+            if vfx[kb + j] >= vb[kb + j]:
+                off = j
+                break
+        kc = kb + off
+        join_f, target_f, mid = kc, vb[kc], False
+    join_r = kb if mid else join_f
+    fwd_dt = dtf[:join_f].copy()
+    fwd_qdd = qddf[:join_f].copy()
+    fwd_qd = qdf[:join_f].copy()
+    if join_f > 0:
+        k = join_f - 1
+        tnew = retime_interval(q[k + 1] - q[k], qdf[k], J[k + 1], amax, target_f, dtf[k], ds)
+        if tnew > 0:
+            fwd_dt[k] = tnew
+            for c in range(3):
+                fwd_qdd[k, c] = 2.0 * (q[k + 1, c] - q[k, c] - qdf[k, c] * tnew) / (tnew * tnew)
+        else:  # no feasible retiming: end the forward piece one via point early
+            join_f = k
+            if not mid:
+                join_r = k
+    mr = n - join_r
+    rdt = np.empty(mr)
+    rqdd = np.empty((mr, 3))
+    rqd = np.empty((mr, 3))
+    for j in range(mr):
+        rdt[j] = dtr[mr - 1 - j]
+        for c in range(3):
+            rqdd[j, c] = qddr[mr - 1 - j, c]
+            rqd[j, c] = -qdr[mr - j, c]
+    first = 0
+    if mid and mr > 0:
+        i = mr - 1
+        tnew = retime_interval(qrev[i + 1] - qrev[i], qdr[i], Jrev[i + 1], amax, vr, dtr[i], ds)
+        if tnew > 0:
+            rdt[0] = tnew
+            for c in range(3):
+                rqdd[0, c] = 2.0 * (qrev[i + 1, c] - qrev[i, c] - qdr[i, c] * tnew) / (tnew * tnew)
+                rqd[0, c] = -(qdr[i, c] + rqdd[0, c] * tnew)
+        else:  # no feasible retiming: give that interval to the middle piece
+            first = 1
+            join_r += 1
+    # The pieces, and the joint velocities at their ends for the continuity check.
+    m0, r0 = m, r
+    t = t_start
+    prev_v = qd_a.copy()
+    prev_dt = 0.0
+    ok = True
+    if join_f > 0:
+        _put_via(kind, t0, pdur, voff, vs, vq, vqd, vqdd, m, r, t, fwd_dt, q, fwd_qd, fwd_qdd, join_f)
+        t += pdur[m]
+        edge = max(fwd_dt[0], fwd_dt[join_f - 1])
+        if _exceeds(fwd_qd[0], prev_v, amax, max(prev_dt, edge)):
+            ok = False
+        for c in range(3):
+            prev_v[c] = fwd_qd[join_f - 1, c] + fwd_qdd[join_f - 1, c] * fwd_dt[join_f - 1]
+        prev_dt = edge
+        m += 1
+        r += join_f
+    if mid and join_r > join_f:
+        dur = (s[join_r] - s[join_f]) / vr
+        kind[m] = PIECE_LINE
+        t0[m] = t
+        pdur[m] = dur
+        for c in range(CART_WIDTH):
+            cart[m, c] = 0.0
+        for c in range(3):
+            cart[m, CART_START + c] = a[c] + s[join_f] * d[c]
+            cart[m, CART_DIR + c] = d[c]
+        cart[m, CART_SPEED] = vr
+        voff[m + 1] = r
+        t += dur
+        for c in range(3):
+            b0[c] = d[c] * vr
+        v0 = np.empty(3)
+        solve_into(J[join_f], b0[0], b0[1], b0[2], v0)
+        edge = ds / vr
+        if ok and _exceeds(v0, prev_v, amax, max(prev_dt, edge)):
+            ok = False
+        solve_into(J[join_r], b0[0], b0[1], b0[2], prev_v)
+        prev_dt = edge
+        m += 1
+    if join_r < n:
+        cnt = n - join_r
+        _put_via(kind, t0, pdur, voff, vs, vq, vqd, vqdd, m, r, t, rdt[first:], q[join_r:n], rqd[first:],
+                 rqdd[first:], cnt)
+        edge = max(rdt[first], rdt[first + cnt - 1])
+        if ok and _exceeds(rqd[first], prev_v, amax, max(prev_dt, edge)):
+            ok = False
+        for c in range(3):
+            prev_v[c] = rqd[first + cnt - 1, c] + rqdd[first + cnt - 1, c] * rdt[first + cnt - 1]
+        prev_dt = edge
+        m += 1
+        r += cnt
+    if ok:
+        for c in range(3):
+            if not abs(qd_b[c] - prev_v[c]) <= amax[c] * prev_dt + 1e-9:
+                ok = False
+    if not ok:
+        # The chapter's pieces failed to meet: this line runs the profile instead.
+        st = _put_profile(kind, t0, pdur, cart, voff, vs, vq, vqd, vqdd, m0, r0, t_start, a, d, s, q1, q2,
+                          amax, vr, v_start, v_end)
+        return st, m0 + 1, r0 + n
+    return PLAN_OK, m, r
+
+
+@numba.njit(cache=True)
+def plan_path(
+    wp0: FloatArray, corner_wp: NDArray[np.int64], corner_len: FloatArray, corner_arc: FloatArray,
+    line_a: FloatArray, line_holds: NDArray[np.bool_], line_len: FloatArray, line_dir: FloatArray,
+    line_off: NDArray[np.int64], s: FloatArray, q: FloatArray, J: FloatArray, fine_off: NDArray[np.int64],
+    q1: FloatArray, q2: FloatArray, corner_velocity: FloatArray, amax: FloatArray, vr: float, ts: float,
+    kind: NDArray[np.int64], t0: FloatArray, pdur: FloatArray, cart: FloatArray, voff: NDArray[np.int64],
+    vs: FloatArray, vq: FloatArray, vqd: FloatArray, vqdd: FloatArray,
+) -> tuple[int, int, int, int, float]:
+    """The compiled form of :func:`mk3s_gym.planner.plan` on a packed :class:`PathGeometry`.
+
+    Corner c: its waypoint ``corner_wp[c]``, arc length ``corner_len[c]`` (m) and arc
+    row ``corner_arc[c]`` (``CART_*`` columns: centre, e1, e2, radius).  Line k (one more
+    than the corners): start ``line_a[k]``, whether it holds v_r, length, direction, and
+    its via points ``s, q, J[line_off[k]:line_off[k+1]]`` and profile coefficients
+    ``q1, q2[fine_off[k]:fine_off[k+1]]``.  ``corner_velocity``: v_t per interior
+    waypoint (m/s).  Writes the pieces into the packed arrays (sized for the path:
+    4 per line and intervals for every via interval).
+
+    Returns (status, line, pieces, rows, duration s); ``line`` is the line a rejected plan failed on.
+    """
+    nc = corner_wp.shape[0]
+    m = 0
+    r = 0
+    voff[0] = 0
+    t = 0.0
+    v_from = 0.0
+    for k in range(nc + 1):
+        lo, hi = line_off[k], line_off[k + 1]
+        flo, fhi = fine_off[k], fine_off[k + 1]
+        if k < nc:
+            L = corner_len[k]
+            nsamp = max(1, int(math.ceil(L / (corner_velocity[corner_wp[k] - 1] * ts) - 1e-9)))
+            v_to = L / (nsamp * ts)
+        else:
+            v_to = 0.0
+        st, m, r = plan_line(line_a[k], line_holds[k], line_len[k], line_dir[k], s[lo:hi], q[lo:hi], J[lo:hi],
+                             q1[flo:fhi], q2[flo:fhi], v_from, v_to, amax, vr, t, kind, t0, pdur, cart, voff, vs, vq,
+                             vqd, vqdd, m, r)
+        if st != PLAN_OK:
+            return st, k, m, r, 0.0
+        t = t0[m - 1] + pdur[m - 1]
+        if k == nc:
+            break
+        kind[m] = PIECE_ARC
+        t0[m] = t
+        pdur[m] = corner_len[k] / v_to
+        for c in range(CART_WIDTH):
+            cart[m, c] = corner_arc[k, c]
+        cart[m, CART_SPEED] = v_to
+        voff[m + 1] = r
+        t += corner_len[k] / v_to
+        m += 1
+        v_from = v_to
+    return PLAN_OK, nc, m, r, t0[m - 1] + pdur[m - 1]

@@ -1,0 +1,101 @@
+"""The action codec: settings <-> actions in [-1, 1] (log-linear in both)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ..compensator import Poles
+from ..config import Task
+from ..tasks import K_MAX
+from .settings import Settings
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class ActionScaling:
+    """How an action in [-1, 1] maps to settings (log-linear in both).
+
+    ``v_t = v_plan f`` with ``ln f`` linear in the action over
+    ``vt_fraction``, where ``v_plan = v_r (1 - velocity_margin)``; each pole
+    is ``-m`` with ``ln m`` linear over ``pole_magnitude`` (1/s).
+    """
+
+    vt_fraction: tuple[float, float] = (0.01, 1.0)
+    pole_magnitude: tuple[float, float] = (1.0, 1000.0)
+
+
+def lerp_log(a: FloatArray, lo: float, hi: float) -> FloatArray:
+    """``exp`` of the point of [ln lo, ln hi] that ``a`` in [-1, 1] maps to linearly."""
+    return np.exp(math.log(lo) + (np.asarray(a, dtype=float) + 1.0) * 0.5 * (math.log(hi) - math.log(lo)))
+
+
+def unlerp_log(x: FloatArray, lo: float, hi: float) -> FloatArray:
+    """The inverse of :func:`lerp_log`: where ``x`` in [lo, hi] lies in [-1, 1], log-linearly."""
+    return 2.0 * (np.log(np.asarray(x, dtype=float)) - math.log(lo)) / (math.log(hi) - math.log(lo)) - 1.0
+
+
+def decode_action(action: ArrayLike, task: Task, scaling: ActionScaling = ActionScaling()) -> Settings:
+    """Settings from an action of shape (K + 3,): K corner entries then mu1, mu2, gamma.
+
+    Entries past the task's corner count are ignored.  Raises ValueError for
+    a wrong shape or an entry outside [-1, 1] or not finite.
+    """
+    a = np.asarray(action, dtype=float)
+    n = len(task.corner_velocity)
+    if a.ndim != 1 or a.size < n + 3:
+        raise ValueError(f"action has shape {a.shape}; expected (K + 3,) with K >= {n} corners")
+    if not np.all(np.isfinite(a)) or np.any(np.abs(a) > 1.0 + 1e-6):
+        bad = float(a[~np.isfinite(a) | (np.abs(a) > 1.0 + 1e-6)][0])
+        raise ValueError(f"action entry {bad!r} is outside [-1, 1]")
+    a = np.clip(a, -1.0, 1.0)  # float32 rounding only (checked above)
+    k = a.size - 3
+    vt = task.planning_rated_velocity * lerp_log(a[:n], *scaling.vt_fraction)
+    m = lerp_log(a[k:], *scaling.pole_magnitude)
+    return Settings(tuple(float(v) for v in vt), Poles(-float(m[0]), -float(m[1]), -float(m[2])))
+
+
+def encode_settings(
+    settings: Settings,
+    task: Task,
+    max_corners: int = K_MAX,
+    scaling: ActionScaling = ActionScaling(),  # noqa: B008
+    dtype: type[np.floating[Any]] = np.float32,
+    clip: bool = False,
+) -> NDArray[Any]:
+    """The action (shape (max_corners + 3,), float32 as the action space) that decodes to ``settings``.
+
+    ``dtype=np.float64`` keeps the settings exact (float32 rounds them by ~6e-8
+    relative).  Raises ValueError if a setting lies outside the action's range,
+    unless ``clip`` is True: the nearest action in the range is returned then (the
+    search tuner starts from it; it decodes to other settings).
+    """
+    n = len(task.corner_velocity)
+    if len(settings.corner_velocity) != n:
+        raise ValueError(f"{len(settings.corner_velocity)} corner velocities for a task with {n} corners")
+    f = np.asarray(settings.corner_velocity, dtype=float) / task.planning_rated_velocity
+    lo, hi = scaling.vt_fraction
+    if clip:
+        f = np.clip(f, lo, hi)
+    for i, x in enumerate(f):
+        if not lo * (1 - 1e-9) <= x <= hi * (1 + 1e-9):
+            raise ValueError(
+                f"corner_velocity[{i}] = {settings.corner_velocity[i]!r} m/s is outside the action range "
+                f"[{lo * task.planning_rated_velocity:.6g}, {hi * task.planning_rated_velocity:.6g}] m/s"
+            )
+    m = -np.asarray(settings.poles.as_tuple())
+    plo, phi = scaling.pole_magnitude
+    if clip:
+        m = np.clip(m, plo, phi)
+    for name, x in zip(("mu1", "mu2", "gamma"), m):
+        if not plo * (1 - 1e-9) <= x <= phi * (1 + 1e-9):
+            raise ValueError(f"pole {name} = {-x!r} 1/s is outside the action range [{-phi:g}, {-plo:g}] 1/s")
+    a = np.zeros(max_corners + 3)
+    a[:n] = unlerp_log(f, lo, hi)
+    a[max_corners:] = unlerp_log(m, plo, phi)
+    return np.clip(a, -1.0, 1.0).astype(dtype)

@@ -1,0 +1,409 @@
+"""The functional core: ``prepare(task) -> TaskState``, ``transition(state, settings) -> Outcome``.
+
+Gymnasium's ``FuncEnv`` pattern: everything that depends on the task alone
+(geometry, observation, reward scales, the packed arrays of the compiled
+kernel) is computed once by :func:`prepare`; :func:`transition` then plans,
+compensates, simulates and scores one setting, and :func:`transition_batch`
+many at once in one compiled, parallel call (:mod:`mk3s_gym.core.kernel`).
+A batch equals its elements run one by one, bit for bit: :func:`transition`
+*is* a batch of one.
+
+The steps are those of the reference pipeline
+(:func:`mk3s_gym.pipeline.run_proposed`, :func:`mk3s_gym.compensator.design`,
+:func:`mk3s_gym.metrics.compute_metrics`), compiled; the tests check that both
+give the same numbers.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..analytic import reachable_corner_velocity
+from ..config import Task
+from ..metrics import SPEED_RTOL, Metrics
+from ..pipeline import SETTLE_TIME_S, RunResult, run_proposed
+from ..planner import PathGeometry, path_geometry
+from ..planner.kernels import CART_CENTER, CART_E1, CART_E2, CART_RADIUS, CART_WIDTH, PLAN_TOO_SHORT_TO_SLOW
+from ..planner.lines import too_short, with_profile
+from ..servo import SUBSTEPS, ServoResponse, zoh_transitions
+from . import kernel as K
+from .codec import ActionScaling
+from .layout import ObservationLayout
+from .reward import RewardParams, RewardScales, RewardTerms, reward_scales, reward_terms
+from .settings import Settings
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class PackedTask:
+    """A task's geometry and servo as the flat arrays of :func:`mk3s_gym.core.kernel.run_batch`.
+
+    Per corner (real corners only): waypoint index, arc length (m), arc row
+    (``CART_*`` columns).  Per line between corners: start (m), whether the
+    joints hold v_r on it, length (m), unit direction, via-point count and
+    fine-grid count; then the lines' via arc lengths (m), joint angles (rad),
+    Jacobians, and profile coefficients q'(s) (rad/m), q''(s) (rad/m^2),
+    concatenated.  ``task_f``: the ``TF_*`` scalars; ``zoh``: the servo's
+    transitions, shape (3, 12).
+    """
+
+    task_f: FloatArray
+    corner_wp: NDArray[np.int64]
+    corner_len: FloatArray
+    corner_arc: FloatArray
+    line_a: FloatArray
+    line_holds: NDArray[np.bool_]
+    line_len: FloatArray
+    line_dir: FloatArray
+    line_nvia: NDArray[np.int64]
+    line_nfine: NDArray[np.int64]
+    s: FloatArray
+    q: FloatArray
+    J: FloatArray
+    q1: FloatArray
+    q2: FloatArray
+    waypoints: FloatArray
+    zoh: FloatArray
+    n_vt: int
+    max_pieces: int
+    max_rows: int
+
+
+def pack(task: Task, geometry: PathGeometry) -> PackedTask:
+    """The :class:`PackedTask` of ``task`` with its planner geometry."""
+    inp = task.planner_input()
+    wp = task.waypoints
+    corners = geometry.corners
+    nc = len(corners)
+    arc = np.zeros((nc, CART_WIDTH))
+    for i, g in enumerate(corners):
+        arc[i, CART_CENTER : CART_CENTER + 3] = g.center
+        arc[i, CART_E1 : CART_E1 + 3] = g.e1
+        arc[i, CART_E2 : CART_E2 + 3] = g.e2
+        arc[i, CART_RADIUS] = g.radius
+    starts = [np.asarray(wp[0], dtype=float)] + [g.end for g in corners]
+    lines = [with_profile(prep, a, inp) for prep, a in zip(geometry.lines, starts)]
+    tf = np.zeros(K.TF_WIDTH)
+    tf[K.TF_TS] = task.servo.ts
+    tf[K.TF_VR_PLAN] = inp.rated_velocity
+    tf[K.TF_TOL] = task.tolerance
+    tf[K.TF_SETTLE] = SETTLE_TIME_S
+    tf[K.TF_AMAX_PLAN : K.TF_AMAX_PLAN + 3] = inp.accel_limit
+    tf[K.TF_KP : K.TF_KP + 3] = task.servo.kp
+    tf[K.TF_KV : K.TF_KV + 3] = task.servo.kv
+    tf[K.TF_AMAX_SERVO : K.TF_AMAX_SERVO + 3] = task.servo.accel_limit
+    tf[K.TF_LINKS : K.TF_LINKS + 3] = task.arm.links
+    tf[K.TF_WP0 : K.TF_WP0 + 3] = wp[0]
+    tf[K.TF_END_Q : K.TF_END_Q + 3] = geometry.q_wp[-1]
+    tf[K.TF_END_P : K.TF_END_P + 3] = wp[-1]
+    tr = zoh_transitions(task.servo, SUBSTEPS)
+    zoh = np.concatenate([tr.Ad.reshape(3, 4), tr.Bd, tr.Ah.reshape(3, 4), tr.Bh], axis=1)
+    assert all(ln.q1 is not None and ln.q2 is not None for ln in lines)
+    return PackedTask(
+        task_f=tf,
+        corner_wp=np.array([g.index for g in corners], dtype=np.int64),
+        corner_len=np.array([g.length for g in corners], dtype=float),
+        corner_arc=arc,
+        line_a=np.array(starts, dtype=float).reshape(-1, 3),
+        line_holds=np.array([ln.holds_rated for ln in lines], dtype=np.bool_),
+        line_len=np.array([ln.length for ln in lines], dtype=float),
+        line_dir=np.array([ln.direction for ln in lines], dtype=float).reshape(-1, 3),
+        line_nvia=np.array([ln.s.size for ln in lines], dtype=np.int64),
+        line_nfine=np.array([ln.q1.shape[0] for ln in lines], dtype=np.int64),  # type: ignore[union-attr]
+        s=np.concatenate([ln.s for ln in lines]),
+        q=np.concatenate([ln.q for ln in lines]),
+        J=np.concatenate([ln.J for ln in lines]),
+        q1=np.concatenate([ln.q1 for ln in lines]),  # type: ignore[misc]
+        q2=np.concatenate([ln.q2 for ln in lines]),  # type: ignore[misc]
+        waypoints=np.ascontiguousarray(wp, dtype=float),
+        zoh=zoh,
+        n_vt=len(wp) - 2,
+        max_pieces=3 * len(lines) + nc,
+        max_rows=int(sum(ln.n for ln in lines)),
+    )
+
+
+@dataclass(frozen=True)
+class TaskState:
+    """Everything about one task that :func:`transition` needs and no setting changes.
+
+    Attributes
+    ----------
+    task : Task
+    geometry : PathGeometry
+        The planner's speed-independent geometry.
+    observation : ndarray of float32, shape (14 K + 13,), or None
+        The task's observation (:class:`~mk3s_gym.core.layout.ObservationLayout`), read-only;
+        None when prepared without a layout.
+    scales : RewardScales
+    packed : PackedTask
+    """
+
+    task: Task
+    geometry: PathGeometry
+    observation: NDArray[np.float32] | None
+    scales: RewardScales
+    packed: PackedTask
+
+
+def prepare(
+    task: Task,
+    layout: ObservationLayout | None = None,
+    scaling: ActionScaling = ActionScaling(),  # noqa: B008
+    geometry: PathGeometry | None = None,
+    scales: RewardScales | None = None,
+) -> TaskState:
+    """The :class:`TaskState` of ``task``.
+
+    ``layout`` adds the observation (an env's); ``geometry`` and ``scales``, when
+    already at hand, are used instead of being derived again.  Raises ValueError
+    for a path the planner rejects, or one the layout cannot observe.
+    """
+    obs = None
+    if layout is not None:
+        obs = layout.observe(task)
+        obs.flags.writeable = False
+    geometry = geometry if geometry is not None else path_geometry(task.planner_input())
+    scales = scales if scales is not None else reward_scales(task, scaling, geometry)
+    return TaskState(task, geometry, obs, scales, pack(task, geometry))
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """One executed setting.
+
+    Attributes
+    ----------
+    settings : Settings
+        As requested.
+    executed : Settings
+        As run: equal to ``settings`` unless the planner rejected its corner
+        speeds, which are then lowered to what the lines can reach.
+    metrics : Metrics
+    terms : RewardTerms
+    error : str or None
+        The planner's reason when it rejected ``settings``.
+    horizon_s : float
+        Simulated time (s): the planned duration plus the settling time.
+    state : TaskState
+    """
+
+    settings: Settings
+    executed: Settings
+    metrics: Metrics
+    terms: RewardTerms
+    error: str | None
+    horizon_s: float
+    state: TaskState
+
+    @property
+    def reward(self) -> float:
+        return self.terms.total
+
+    @functools.cached_property
+    def run(self) -> RunResult:
+        """The executed run with its trajectory, by the reference pipeline (computed on first use:
+        the same numbers, which no step keeps)."""
+        return run_proposed(self.state.task, self.executed.corner_velocity, poles=self.executed.poles,
+                            geometry=self.state.geometry)  # fmt: skip
+
+
+def _check(state: TaskState, st: Settings) -> None:
+    """Reject settings the planner's input would reject (same rules as PlannerInput)."""
+    n = state.packed.n_vt
+    vr = float(state.packed.task_f[K.TF_VR_PLAN])
+    if len(st.corner_velocity) != n:
+        raise ValueError(
+            f"corner_velocity has {len(st.corner_velocity)} values but the path has {n} "
+            "interior waypoints (corners); give one per corner"
+        )
+    for i, v in enumerate(st.corner_velocity):
+        if not (math.isfinite(v) and 0.0 < v <= vr):
+            raise ValueError(f"corner_velocity[{i}] = {v!r} m/s must lie in (0, v_r] = (0, {vr!r}] m/s")
+
+
+def _assemble(
+    states: Sequence[TaskState], task_of: NDArray[np.int64], settings: Sequence[Settings]
+) -> tuple[object, ...]:
+    """The arguments of :func:`~mk3s_gym.core.kernel.run_batch` for these elements."""
+    pk = [s.packed for s in states]
+    nt = len(pk)
+    ti = np.zeros((nt + 1, K.TI_WIDTH), dtype=np.int64)
+    for i, p in enumerate(pk):
+        ti[i + 1, K.TI_CORNER] = ti[i, K.TI_CORNER] + p.corner_wp.size
+        ti[i + 1, K.TI_LINE] = ti[i, K.TI_LINE] + p.line_len.size
+        ti[i + 1, K.TI_WP] = ti[i, K.TI_WP] + p.waypoints.shape[0]
+        ti[i + 1, K.TI_VT] = ti[i, K.TI_VT] + p.n_vt
+        ti[i, K.TI_MAXPIECES] = p.max_pieces
+        ti[i, K.TI_MAXROWS] = p.max_rows
+    cat = np.concatenate
+    via_off = cat(([0], np.cumsum(cat([p.line_nvia for p in pk])))).astype(np.int64)
+    fine_off = cat(([0], np.cumsum(cat([p.line_nfine for p in pk])))).astype(np.int64)
+    n = len(settings)
+    width = max(1, max(p.n_vt for p in pk))
+    vt = np.zeros((n, width))
+    poles = np.zeros((n, 3))
+    for e, st in enumerate(settings):
+        vt[e, : len(st.corner_velocity)] = st.corner_velocity
+        poles[e] = st.poles.as_tuple()
+    return (
+        task_of, np.stack([p.task_f for p in pk]), ti,
+        cat([p.corner_wp for p in pk]), cat([p.corner_len for p in pk]),
+        cat([p.corner_arc for p in pk]).reshape(-1, CART_WIDTH),
+        cat([p.line_a for p in pk]), cat([p.line_holds for p in pk]), cat([p.line_len for p in pk]),
+        cat([p.line_dir for p in pk]), via_off, cat([p.s for p in pk]), cat([p.q for p in pk]),
+        cat([p.J for p in pk]), fine_off, cat([p.q1 for p in pk]), cat([p.q2 for p in pk]),
+        cat([p.waypoints for p in pk]), vt, poles, np.stack([p.zoh for p in pk]),
+    )  # fmt: skip
+
+
+def _run_rows(states: Sequence[TaskState], task_of: NDArray[np.int64], settings: Sequence[Settings]) -> FloatArray:
+    out = np.zeros((len(settings), K.OUT_WIDTH))
+    if settings:
+        run = K.run_batch if len(settings) > 1 else K.run_serial
+        run(*_assemble(states, task_of, settings), out)  # type: ignore[arg-type]
+    return out
+
+
+def _arc_speeds(state: TaskState, vt: Sequence[float]) -> list[float]:
+    """Each real corner's arc speed after the planner's rounding to whole samples (m/s)."""
+    ts = state.task.servo.ts
+    out = []
+    for g in state.geometry.corners:
+        nsamp = max(1, int(math.ceil(g.length / (vt[g.index - 1] * ts) - 1e-9)))
+        out.append(g.length / (nsamp * ts))
+    return out
+
+
+def _plan_error(state: TaskState, vt: Sequence[float], row: FloatArray) -> str:
+    """The planner's message for a rejected plan (as :func:`mk3s_gym.planner.plan` words it)."""
+    if int(row[K.OUT_STATUS]) == K.STATUS_UNREACHABLE:
+        return "the planned trajectory leaves the arm's workspace"
+    k = int(row[K.OUT_SEGMENT])
+    corners = state.geometry.corners
+    speeds = _arc_speeds(state, vt)
+    seg = 0 if k == 0 else corners[k - 1].index
+    v_start = 0.0 if k == 0 else speeds[k - 1]
+    v_end = speeds[k] if k < len(corners) else 0.0
+    return str(too_short(seg, v_start, v_end, slow=int(row[K.OUT_STATUS]) == PLAN_TOO_SHORT_TO_SLOW))
+
+
+def _metrics(state: TaskState, row: FloatArray) -> Metrics:
+    """:class:`~mk3s_gym.metrics.Metrics` from an output row (as compute_metrics forms them)."""
+    task = state.task
+    n = int(row[K.OUT_SAMPLES])
+    last = int(row[K.OUT_LAST_OUT])
+    cycle = float((last + 1) * task.servo.ts) if last + 1 < n else math.inf
+    sat = float(int(row[K.OUT_SATURATED])) / n
+    max_e, max_v = float(row[K.OUT_MAX_E]), float(row[K.OUT_MAX_SPEED])
+    return Metrics(
+        cycle_time_s=cycle,
+        planned_duration_s=float(row[K.OUT_DURATION]),
+        max_contour_error_m=max_e,
+        rms_contour_error_m=math.sqrt(float(row[K.OUT_MS_E])),
+        max_tracking_error_m=float(row[K.OUT_MAX_TRACK]),
+        max_speed_mps=max_v,
+        max_joint_accel_radps2=[float(x) for x in row[K.OUT_JOINT_ACCEL : K.OUT_JOINT_ACCEL + 3]],
+        max_command_accel_radps2=[float(x) for x in row[K.OUT_COMMAND_ACCEL : K.OUT_COMMAND_ACCEL + 3]],
+        saturated_fraction=sat,
+        satisfies={
+            "acceleration": sat == 0.0,
+            "velocity": max_v <= task.rated_velocity * (1.0 + SPEED_RTOL),
+            "tolerance": max_e <= task.tolerance,
+        },
+    )
+
+
+def transition_batch(
+    states: TaskState | Sequence[TaskState],
+    settings: Sequence[Settings],
+    params: RewardParams = RewardParams(),  # noqa: B008
+) -> list[Outcome]:
+    """:func:`transition` of many settings in one compiled call, parallel across cores.
+
+    Parameters
+    ----------
+    states : TaskState or sequence of TaskState
+        One task for every setting, or one task per setting.
+    settings : sequence of Settings
+    params : RewardParams
+
+    Returns
+    -------
+    list of Outcome
+        Equal, bit for bit, to ``[transition(s, x, params) for s, x in zip(...)]``.
+    """
+    one = isinstance(states, TaskState)
+    sts: list[TaskState] = [states] if one else list(states)  # type: ignore[list-item]
+    if not one and len(sts) != len(settings):
+        raise ValueError(f"{len(sts)} task states for {len(settings)} settings; give one per setting or one in all")
+    task_of = np.zeros(len(settings), dtype=np.int64) if one else np.arange(len(settings), dtype=np.int64)
+    for e, st in enumerate(settings):
+        _check(sts[int(task_of[e])], st)
+    rows = _run_rows(sts, task_of, settings)
+    executed = list(settings)
+    errors: list[str | None] = [None] * len(settings)
+    bad = [e for e in range(len(settings)) if int(rows[e, K.OUT_STATUS]) != 0]
+    if bad:
+        # Rejected corner speeds run lowered to what the lines can reach (charged as unplannable).
+        for e in bad:
+            state = sts[int(task_of[e])]
+            errors[e] = _plan_error(state, settings[e].corner_velocity, rows[e])
+            vt = reachable_corner_velocity(state.task, settings[e].corner_velocity)
+            executed[e] = Settings(vt, settings[e].poles)
+        again = _run_rows(sts, task_of[bad], [executed[e] for e in bad])
+        for i, e in enumerate(bad):
+            if int(again[i, K.OUT_STATUS]) != 0:
+                raise ValueError(_plan_error(sts[int(task_of[e])], executed[e].corner_velocity, again[i]))
+            rows[e] = again[i]
+    out = []
+    for e, st in enumerate(settings):
+        state = sts[int(task_of[e])]
+        m = _metrics(state, rows[e])
+        horizon = float((int(rows[e, K.OUT_SAMPLES]) - 1) * state.task.servo.ts)
+        terms = reward_terms(
+            m.cycle_time_s, m.max_contour_error_m, m.saturated_fraction, m.max_speed_mps, horizon, state.task,
+            params, state.scales, unplannable=errors[e] is not None,
+        )  # fmt: skip
+        out.append(Outcome(st, executed[e], m, terms, errors[e], horizon, state))
+    return out
+
+
+def transition(
+    state: TaskState, settings: Settings, params: RewardParams = RewardParams()  # noqa: B008
+) -> Outcome:
+    """Plan, compensate, simulate and score ``settings`` on the prepared task.
+
+    A setting the planner rejects (a line too short to join its two corner
+    speeds) runs with those speeds lowered by
+    :func:`~mk3s_gym.analytic.reachable_corner_velocity` and is charged one
+    violation (``unplannable``).  Raises ValueError for corner velocities
+    outside (0, v_plan] or of the wrong count.
+    """
+    return transition_batch(state, [settings], params)[0]
+
+
+def run_arrays(state: TaskState, settings: Settings, metrics: Metrics | None = None) -> RunResult:
+    """The arrays of one compiled run (the :class:`~mk3s_gym.pipeline.RunResult` of the reference pipeline)."""
+    _check(state, settings)
+    args = _assemble([state], np.zeros(1, dtype=np.int64), [settings])
+    out = np.zeros((1, K.OUT_WIDTH))
+    K.run_serial(*args, out)  # type: ignore[arg-type]
+    if int(out[0, K.OUT_STATUS]) != 0:
+        raise ValueError(_plan_error(state, settings.corner_velocity, out[0]))
+    n = int(out[0, K.OUT_SAMPLES])
+    t = np.empty(n)
+    a3 = [np.empty((n, 3)) for _ in range(11)]
+    sat = np.zeros(n, dtype=np.bool_)
+    q, p_ref, u, th, thd, thdd, z, z_end, p, v = a3[:10]
+    K.run_element(0, *args, out, True, t, q, p_ref, u, th, thd, thdd, z, sat, z_end, p, v)  # type: ignore[arg-type]
+    resp = ServoResponse(th=th, thd=thd, thdd=thdd, z=z, saturated=sat, z_end=z_end)
+    m = metrics if metrics is not None else _metrics(state, out[0])
+    return RunResult("proposed", t, q, u, p_ref, resp, p, v, m, tuple(settings.corner_velocity), None)

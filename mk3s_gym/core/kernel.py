@@ -1,0 +1,264 @@
+# ruff: noqa: E501
+"""The compiled transition: plan, compensate, simulate and score many settings in one call.
+
+One element is one (task, settings) pair.  :func:`run_batch` runs each element
+through the same compiled steps as the reference pipeline
+(:func:`mk3s_gym.pipeline.run_proposed` with :func:`mk3s_gym.compensator.design`):
+
+1. the planner (:func:`mk3s_gym.planner.kernels.plan_path`) on the task's packed
+   geometry at the element's corner velocities;
+2. the samples every ``ts`` up to the duration plus the settling time
+   (:func:`~mk3s_gym.planner.kernels.sample_pieces`);
+3. the compensator's Tustin design from the poles, and its filter
+   (:func:`~mk3s_gym.compensator.iir3`);
+4. the saturating servo (:func:`~mk3s_gym.servo.simulate_kernel`), the end
+   effector (:func:`~mk3s_gym.kinematics.fk_velocity`) and the scores
+   (:func:`~mk3s_gym.metrics.scores`).
+
+Elements are independent and run in parallel (numba ``prange``); each writes only
+its own row of the outputs, so a batch equals its elements run one by one, bit
+for bit.  Scalars per element go to one row of ``out`` (columns ``OUT_*``).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+from ..compensator import iir3
+from ..kinematics import fk_velocity
+from ..metrics import absmax_columns, scores
+from ..planner.kernels import CART_WIDTH, PLAN_OK, plan_path, sample_pieces
+from ..servo import SUBSTEPS, simulate_kernel
+
+# Worker processes fork (gymnasium's AsyncVectorEnv, multiprocessing pools): GNU OpenMP is not
+# fork-safe, so unless the user chose a layer, numba takes a fork-safe one.
+if "NUMBA_THREADING_LAYER" not in os.environ:
+    numba.config.THREADING_LAYER = "forksafe"
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+#: Columns of a task's scalar row ``task_f``.
+TF_TS, TF_VR_PLAN, TF_TOL, TF_SETTLE = 0, 1, 2, 3
+TF_AMAX_PLAN, TF_KP, TF_KV, TF_AMAX_SERVO, TF_LINKS, TF_WP0, TF_END_Q, TF_END_P = 4, 7, 10, 13, 16, 19, 22, 25
+TF_WIDTH = 28
+#: Columns of a task's offsets row ``task_i`` into the ragged arrays.
+TI_CORNER, TI_LINE, TI_VIA, TI_FINE, TI_WP, TI_VT, TI_MAXPIECES, TI_MAXROWS = 0, 1, 2, 3, 4, 5, 6, 7
+TI_WIDTH = 8
+
+#: Columns of one element's output row.
+(OUT_STATUS, OUT_SEGMENT, OUT_DURATION, OUT_SAMPLES, OUT_MAX_E, OUT_MS_E, OUT_MAX_TRACK, OUT_MAX_SPEED,
+ OUT_LAST_OUT, OUT_SATURATED, OUT_UNREACHABLE) = range(11)  # fmt: skip
+# OUT_SEGMENT holds the line (0 = before the first corner) that a rejected plan failed on.
+OUT_JOINT_ACCEL = 11  # 3 columns: peak |actual| joint acceleration (rad/s^2)
+OUT_COMMAND_ACCEL = 14  # 3 columns: peak |command| over whole periods (rad/s^2)
+OUT_WIDTH = 17
+#: OUT_STATUS of an element whose plan reached an unreachable point.
+STATUS_UNREACHABLE = 9
+
+
+@numba.njit(cache=True)
+def tustin_design(kp: float, kv: float, m1: float, m2: float, g: float, ts: float, num: FloatArray, den: FloatArray) -> None:
+    """The compensator's discrete filter for one joint (eq. 16, Tustin), into num and den (4,).
+
+    Same arithmetic, in the same order, as :func:`mk3s_gym.compensator.design`
+    (numpy's ``poly``, ``chapter_coefficients`` and the closed-form bilinear transform).
+    """
+    # np.poly((m1, m2, g)): convolve [1] with [1, -root] for each root in turn.
+    p1 = -m1
+    a1 = p1 + -m2
+    a2 = p1 * -m2
+    d1 = a1 + -g
+    d2 = a2 + a1 * -g
+    d3 = a2 * -g
+    Q = (kv + g) * (m1 + m2) + kv * kv + m1 * m2 + kv * g
+    c0 = -m1 * m2 * g
+    c1 = Q - m1 * m2 * g / kp
+    c2 = Q / kp - m1 * m2 * g / (kp * kv)
+    c3 = Q / (kp * kv)
+    c = 2.0 / ts
+    w3, w2, w1, w0 = math.pow(c, 3.0), math.pow(c, 2.0), math.pow(c, 1.0), math.pow(c, 0.0)
+    bn = (c3 * w3, c2 * w2, c1 * w1, c0 * w0)
+    an = (1.0 * w3, d1 * w2, d2 * w1, d3 * w0)
+    # Rows of (1 - z^-1)^k (1 + z^-1)^(3 - k), the s^3 row first.
+    W = ((1.0, -3.0, 3.0, -1.0), (1.0, -1.0, -1.0, 1.0), (1.0, 1.0, -1.0, -1.0), (1.0, 3.0, 3.0, 1.0))
+    nn = np.zeros(4)
+    dd = np.zeros(4)
+    for j in range(4):
+        sn = bn[0] * W[0][j]
+        sd = an[0] * W[0][j]
+        for i in range(1, 4):
+            sn = sn + bn[i] * W[i][j]
+            sd = sd + an[i] * W[i][j]
+        nn[j] = sn
+        dd[j] = sd
+    for j in range(4):
+        num[j] = nn[j] / dd[0]
+        den[j] = dd[j] / dd[0]
+
+
+@numba.njit(cache=True)
+def run_element(
+    e: int, task_of: IntArray, task_f: FloatArray, task_i: IntArray,
+    corner_wp: IntArray, corner_len: FloatArray, corner_arc: FloatArray,
+    line_a: FloatArray, line_holds: NDArray[np.bool_], line_len: FloatArray, line_dir: FloatArray,
+    via_off: IntArray, s: FloatArray, q: FloatArray, J: FloatArray, fine_off: IntArray, q1: FloatArray, q2: FloatArray,
+    waypoints: FloatArray, vt: FloatArray, poles: FloatArray, zoh: FloatArray, out: FloatArray,
+    keep: bool, t_keep: FloatArray, q_keep: FloatArray, p_keep: FloatArray, u_keep: FloatArray,
+    th_keep: FloatArray, thd_keep: FloatArray, thdd_keep: FloatArray, z_keep: FloatArray, sat_keep: NDArray[np.bool_],
+    ze_keep: FloatArray, ps_keep: FloatArray, vs_keep: FloatArray,
+) -> None:
+    """Run element e into ``out[e]``; with ``keep`` also copy its arrays into the ``*_keep`` buffers."""
+    k = task_of[e]
+    tf = task_f[k]
+    ti = task_i[k]
+    c_lo, c_hi = ti[TI_CORNER], task_i[k + 1, TI_CORNER]
+    l_lo, l_hi = ti[TI_LINE], task_i[k + 1, TI_LINE]
+    w_lo, w_hi = ti[TI_WP], task_i[k + 1, TI_WP]
+    v_lo, v_hi = ti[TI_VT], task_i[k + 1, TI_VT]
+    mmax, rmax = ti[TI_MAXPIECES], ti[TI_MAXROWS]
+    ts = tf[TF_TS]
+    kind = np.zeros(mmax, dtype=np.int64)
+    t0 = np.zeros(mmax)
+    pdur = np.zeros(mmax)
+    cart = np.zeros((mmax, CART_WIDTH))
+    voff = np.zeros(mmax + 1, dtype=np.int64)
+    vs = np.zeros(rmax)
+    vq = np.zeros((rmax, 3))
+    vqd = np.zeros((rmax, 3))
+    vqdd = np.zeros((rmax, 3))
+    # Line offsets relative to this task's slice of the via and fine arrays.
+    loff = via_off[l_lo: l_hi + 1] - via_off[l_lo]
+    foff = fine_off[l_lo: l_hi + 1] - fine_off[l_lo]
+    vlo, vhi = via_off[l_lo], via_off[l_hi]
+    flo, fhi = fine_off[l_lo], fine_off[l_hi]
+    status, seg, m, r, duration = plan_path(
+        tf[TF_WP0: TF_WP0 + 3], corner_wp[c_lo:c_hi], corner_len[c_lo:c_hi], corner_arc[c_lo:c_hi],
+        line_a[l_lo:l_hi], line_holds[l_lo:l_hi], line_len[l_lo:l_hi], line_dir[l_lo:l_hi], loff,
+        s[vlo:vhi], q[vlo:vhi], J[vlo:vhi], foff, q1[flo:fhi], q2[flo:fhi], vt[e, : v_hi - v_lo],
+        tf[TF_AMAX_PLAN: TF_AMAX_PLAN + 3], tf[TF_VR_PLAN], ts, kind, t0, pdur, cart, voff, vs, vq, vqd, vqdd,
+    )  # fmt: skip
+    row = out[e]
+    row[OUT_STATUS] = status
+    row[OUT_SEGMENT] = seg
+    if status != PLAN_OK:
+        return
+    row[OUT_DURATION] = duration
+    n = int(math.ceil((duration + tf[TF_SETTLE]) / ts)) + 1
+    row[OUT_SAMPLES] = n
+    t = np.arange(n, dtype=np.float64) * ts
+    qr = np.empty((n, 3))
+    pr = np.empty((n, 3))
+    dummy = np.empty((0, 3))
+    idx = np.empty(n, dtype=np.int64)
+    links = tf[TF_LINKS: TF_LINKS + 3].copy()
+    bad = sample_pieces(t, kind[:m], t0[:m], cart[:m], voff[: m + 1], vs[:r], vq[:r], vqd[:r], vqdd[:r], duration,
+                        tf[TF_END_Q: TF_END_Q + 3].copy(), tf[TF_END_P: TF_END_P + 3].copy(), links,
+                        qr, dummy, dummy, pr, dummy, idx, False)  # fmt: skip
+    if bad >= 0:
+        row[OUT_STATUS] = STATUS_UNREACHABLE
+        row[OUT_UNREACHABLE] = bad
+        return
+    num = np.empty((3, 4))
+    den = np.empty((3, 4))
+    kp = tf[TF_KP: TF_KP + 3].copy()
+    kv = tf[TF_KV: TF_KV + 3].copy()
+    for j in range(3):
+        tustin_design(kp[j], kv[j], poles[e, 0], poles[e, 1], poles[e, 2], ts, num[j], den[j])
+    q0 = qr[0].copy()
+    dq = np.empty((n, 3))
+    for i in range(n):
+        for j in range(3):
+            dq[i, j] = qr[i, j] - q0[j]
+    u = np.empty((n, 3))
+    iir3(num, den, dq, q0, u)
+    th = np.empty((n, 3))
+    thd = np.empty((n, 3))
+    thdd = np.empty((n, 3))
+    z = np.empty((n, 3))
+    z_end = np.empty((n, 3))
+    sat = np.zeros(n, dtype=np.bool_)
+    Ad = np.empty((3, 2, 2))
+    Ah = np.empty((3, 2, 2))
+    Bd = np.empty((3, 2))
+    Bh = np.empty((3, 2))
+    for j in range(3):
+        for i in range(2):
+            for c in range(2):
+                Ad[j, i, c] = zoh[k, j, 2 * i + c]
+                Ah[j, i, c] = zoh[k, j, 6 + 2 * i + c]
+            Bd[j, i] = zoh[k, j, 4 + i]
+            Bh[j, i] = zoh[k, j, 10 + i]
+    simulate_kernel(u, q0.copy(), np.zeros(3), kp, kv, tf[TF_AMAX_SERVO: TF_AMAX_SERVO + 3].copy(), Ad, Bd, Ah, Bh,
+                    ts / SUBSTEPS, SUBSTEPS, th, thd, thdd, z, sat, z_end)  # fmt: skip
+    p, v = fk_velocity(th, thd, links)
+    max_e, ms_e, max_tr, max_v, last_out = scores(p, v, pr, waypoints[w_lo:w_hi].copy(), tf[TF_TOL])
+    row[OUT_MAX_E] = max_e
+    row[OUT_MS_E] = ms_e
+    row[OUT_MAX_TRACK] = max_tr
+    row[OUT_MAX_SPEED] = max_v
+    row[OUT_LAST_OUT] = last_out
+    cnt = 0
+    for i in range(n):
+        if sat[i]:
+            cnt += 1
+    row[OUT_SATURATED] = cnt
+    ja = absmax_columns(thdd, thdd)
+    ca = absmax_columns(z, z_end)
+    for j in range(3):
+        row[OUT_JOINT_ACCEL + j] = ja[j]
+        row[OUT_COMMAND_ACCEL + j] = ca[j]
+    if keep:
+        t_keep[:n] = t
+        q_keep[:n] = qr
+        p_keep[:n] = pr
+        u_keep[:n] = u
+        th_keep[:n] = th
+        thd_keep[:n] = thd
+        thdd_keep[:n] = thdd
+        z_keep[:n] = z
+        sat_keep[:n] = sat
+        ze_keep[:n] = z_end
+        ps_keep[:n] = p
+        vs_keep[:n] = v
+
+
+@numba.njit(cache=True)
+def run_serial(
+    task_of: IntArray, task_f: FloatArray, task_i: IntArray,
+    corner_wp: IntArray, corner_len: FloatArray, corner_arc: FloatArray,
+    line_a: FloatArray, line_holds: NDArray[np.bool_], line_len: FloatArray, line_dir: FloatArray,
+    via_off: IntArray, s: FloatArray, q: FloatArray, J: FloatArray, fine_off: IntArray, q1: FloatArray, q2: FloatArray,
+    waypoints: FloatArray, vt: FloatArray, poles: FloatArray, zoh: FloatArray, out: FloatArray,
+) -> None:
+    """:func:`run_batch` in this thread: for one element, where a thread pool only costs."""
+    e3 = np.empty((0, 3))
+    e1 = np.empty(0)
+    eb = np.empty(0, dtype=np.bool_)
+    for e in range(task_of.shape[0]):
+        run_element(e, task_of, task_f, task_i, corner_wp, corner_len, corner_arc, line_a, line_holds, line_len,
+                    line_dir, via_off, s, q, J, fine_off, q1, q2, waypoints, vt, poles, zoh, out,
+                    False, e1, e3, e3, e3, e3, e3, e3, e3, eb, e3, e3, e3)  # fmt: skip
+
+
+@numba.njit(cache=True, parallel=True)
+def run_batch(
+    task_of: IntArray, task_f: FloatArray, task_i: IntArray,
+    corner_wp: IntArray, corner_len: FloatArray, corner_arc: FloatArray,
+    line_a: FloatArray, line_holds: NDArray[np.bool_], line_len: FloatArray, line_dir: FloatArray,
+    via_off: IntArray, s: FloatArray, q: FloatArray, J: FloatArray, fine_off: IntArray, q1: FloatArray, q2: FloatArray,
+    waypoints: FloatArray, vt: FloatArray, poles: FloatArray, zoh: FloatArray, out: FloatArray,
+) -> None:
+    """Every element of the batch, in parallel, into ``out`` (shape (N, OUT_WIDTH))."""
+    e3 = np.empty((0, 3))
+    e1 = np.empty(0)
+    eb = np.empty(0, dtype=np.bool_)
+    for e in numba.prange(task_of.shape[0]):
+        run_element(e, task_of, task_f, task_i, corner_wp, corner_len, corner_arc, line_a, line_holds, line_len,
+                    line_dir, via_off, s, q, J, fine_off, q1, q2, waypoints, vt, poles, zoh, out,
+                    False, e1, e3, e3, e3, e3, e3, e3, e3, eb, e3, e3, e3)  # fmt: skip

@@ -1,0 +1,145 @@
+"""The observation layout: feature names, slices and scales, defined once.
+
+An observation is ``max_corners`` blocks of :data:`CORNER_FEATURES` (one per
+corner, padding all zero) followed by :data:`TASK_FEATURES`, each feature
+divided by its scale.  :class:`ObservationLayout` is the only place that knows
+where a feature sits: the envs, the policy and the agents read features
+through it, never through bare offsets.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..arm import ik
+from ..config import Task
+from ..planner import polyline_corners
+from ..tasks import K_MAX
+
+#: Per-corner observation features, in order (each divided by its scale in CORNER_SCALES).
+CORNER_FEATURES = (
+    "beta_rad", "radius_m", "length_in_m", "length_out_m", "q1_rad", "q2_rad", "q3_rad",
+    "dir_in_x", "dir_in_y", "dir_in_z", "dir_out_x", "dir_out_y", "dir_out_z", "mask",
+)  # fmt: skip
+CORNER_SCALES = (math.pi, 1.0e-2, 0.1, 0.1, math.pi, math.pi, math.pi, 1, 1, 1, 1, 1, 1, 1)
+#: Task features after the corners, each divided by its scale.
+TASK_FEATURES = (
+    "rated_velocity_mps", "accel_limit1_radps2", "accel_limit2_radps2", "accel_limit3_radps2",
+    "tolerance_m", "kp1", "kp2", "kp3", "kv1", "kv2", "kv3", "sample_time_s", "corner_fraction",
+)  # fmt: skip
+TASK_SCALES = (0.1, 1.0, 1.0, 1.0, 1.0e-3, 10.0, 10.0, 10.0, 10.0, 10.0, 10.0, 1.0e-3, 1.0)
+#: Every scaled feature lies in [-OBS_LIMIT, OBS_LIMIT]; a task outside it is rejected.
+OBS_LIMIT = 1000.0
+#: Radii above this (nearly straight corners) are observed as this value (m).
+RADIUS_CAP_M = 1.0
+
+
+
+
+@dataclass(frozen=True)
+class ObservationLayout:
+    """Where each feature of an observation sits, and its scale.
+
+    Parameters
+    ----------
+    max_corners : int
+        K: the number of corner blocks.
+
+    The arrays taken and returned have any leading batch shape ``(...)``.
+    """
+
+    max_corners: int = K_MAX
+
+    corner_features: tuple[str, ...] = CORNER_FEATURES
+    corner_scales: tuple[float, ...] = CORNER_SCALES
+    task_features: tuple[str, ...] = TASK_FEATURES
+    task_scales: tuple[float, ...] = TASK_SCALES
+
+    @property
+    def n_corner_features(self) -> int:
+        """Features per corner block."""
+        return len(self.corner_features)
+
+    @property
+    def corners_end(self) -> int:
+        """Index where the task features start (the corner blocks' total size)."""
+        return self.n_corner_features * self.max_corners
+
+    @property
+    def size(self) -> int:
+        """Length of an observation: ``14 K + 13``."""
+        return self.corners_end + len(self.task_features)
+
+    def corner_index(self, name: str) -> int:
+        """Column of corner feature ``name`` within a corner block."""
+        return self.corner_features.index(name)
+
+    def corner_slice(self, first: str, last: str | None = None) -> slice:
+        """Columns ``first`` .. ``last`` (inclusive) of a corner block, e.g. ``("dir_in_x", "dir_in_z")``."""
+        i = self.corner_index(first)
+        return slice(i, self.corner_index(last or first) + 1)
+
+    def task_index(self, name: str) -> int:
+        """Index of task feature ``name`` in the observation."""
+        return self.corners_end + self.task_features.index(name)
+
+    def task_slice(self, first: str, last: str | None = None) -> slice:
+        """Observation indices of task features ``first`` .. ``last`` (inclusive)."""
+        return slice(self.task_index(first), self.task_index(last or first) + 1)
+
+    def corner_blocks(self, obs: NDArray[Any], physical: bool = False) -> NDArray[Any]:
+        """The corner blocks, shape (..., K, 14); ``physical`` multiplies by the scales (SI units)."""
+        o = np.asarray(obs)
+        blk = o[..., : self.corners_end].reshape(*o.shape[:-1], self.max_corners, self.n_corner_features)
+        return blk * np.asarray(self.corner_scales) if physical else blk
+
+    def task_values(self, obs: NDArray[Any], physical: bool = False) -> NDArray[Any]:
+        """The task features, shape (..., 13); ``physical`` multiplies by the scales (SI units)."""
+        o = np.asarray(obs)[..., self.corners_end :]
+        return o * np.asarray(self.task_scales) if physical else o
+
+    def task_value(self, obs: NDArray[Any], name: str) -> NDArray[Any]:
+        """One task feature in SI units, shape (...)."""
+        i = self.task_features.index(name)
+        return np.asarray(obs)[..., self.corners_end + i] * self.task_scales[i]
+
+    def observe(self, task: Task) -> NDArray[np.float32]:
+        """The observation of ``task`` (:func:`observe`)."""
+        return observe(task, self.max_corners)
+
+
+def observe(task: Task, max_corners: int = K_MAX) -> NDArray[np.float32]:
+    """The observation of a task (float32): ``max_corners`` blocks of CORNER_FEATURES, then TASK_FEATURES.
+
+    A collinear interior waypoint (no arc) is a corner with beta = pi and radius 0.
+    """
+    wp = task.waypoints
+    n = len(wp) - 2
+    if n > max_corners:
+        raise ValueError(f"the task has {n} corners; this env takes at most max_corners = {max_corners}")
+    corners = polyline_corners(wp, task.tolerance, task.tolerance_margin)
+    block = np.zeros((max_corners, len(CORNER_FEATURES)))
+    q = ik(wp[1:-1], task.arm) if n else np.zeros((0, 3))
+    for i, g in enumerate(corners):
+        d_in, d_out = wp[i + 1] - wp[i], wp[i + 2] - wp[i + 1]
+        L_in, L_out = float(np.linalg.norm(d_in)), float(np.linalg.norm(d_out))
+        beta = math.pi if g is None else g.beta
+        radius = 0.0 if g is None else min(g.radius, RADIUS_CAP_M)
+        block[i] = (beta, radius, L_in, L_out, *q[i], *(d_in / L_in), *(d_out / L_out), 1.0)
+    block /= np.asarray(CORNER_SCALES)
+    a, kp, kv = task.servo.accel_limit, task.servo.kp, task.servo.kv
+    glob = np.array([task.rated_velocity, *a, task.tolerance, *kp, *kv, task.servo.ts, n / max_corners])
+    glob /= np.asarray(TASK_SCALES)
+    big = np.flatnonzero(np.abs(glob) > OBS_LIMIT)
+    if big.size:
+        name = TASK_FEATURES[big[0]]
+        raise ValueError(
+            f"task feature {name} = {glob[big[0]] * TASK_SCALES[big[0]]!r} is outside the observation range "
+            f"(|value| <= {OBS_LIMIT * TASK_SCALES[big[0]]:g})"
+        )
+    return np.concatenate([block.ravel(), glob]).astype(np.float32)
