@@ -41,6 +41,15 @@ from the physics).  On each, the analytical settings are executed and judged as
 (exit 0) or broken (exit 3, with its one-line reason).  The counts of each and the
 reasons are reported; no search runs there.
 
+Workers
+-------
+``--workers N`` spreads the tasks over N local processes, ``--ray ADDRESS``
+over a Ray cluster (``auto``, ``local`` or ``host:port``), both through
+``mk3s_gym.fleet.run_map``.  Each task is seeded on its own, so the tuners'
+numbers are the same as the serial run's (the default, ``--workers 1``); the
+per-task seconds are measured in the worker, each warmed up first, and share the
+machine with the other workers.  ``parallel`` in the JSON records the choice.
+
 Output
 ------
 One JSON object on stdout (``--json PATH`` also writes it, atomically); a
@@ -232,6 +241,54 @@ def _run_servo_task(seed: int) -> dict[str, Any]:
         "reason": verdict.message,
         "analytic_seconds": seconds,
     }
+
+
+_WARM = False
+
+
+def _warm_up() -> None:
+    """Load (or compile) the numba kernels in this process before anything is timed."""
+    global _WARM
+    if _WARM:
+        return
+    import mk3s_gym
+    from mk3s_gym.analytic import analytic_settings
+    from mk3s_gym.envs import execute
+
+    task = mk3s_gym.experiment_task()
+    execute(task, analytic_settings(task)[0])
+    _WARM = True
+
+
+def _tuner_job(item: tuple[int, int, str | int, Any]) -> dict[str, Any]:
+    """One task of the comparison, ``(i, total, task_id, budget)``; an exception becomes the record."""
+    import mk3s_gym
+    from mk3s_gym.tasks import random_task
+
+    i, total, task_id, budget = item
+    _warm_up()
+    try:
+        task = mk3s_gym.experiment_task() if task_id == "chapter" else random_task(int(task_id))
+        rec = _run_task(task_id, task, budget)
+    except Exception as exc:  # keep the other tasks' results
+        _log(f"[{i:>3}/{total}] task {task_id!s:>7} ERROR {type(exc).__name__}: {exc}")
+        return {"task_id": task_id, "error": f"{type(exc).__name__}: {exc}"}
+    _log(_progress(i, total, rec))
+    return rec
+
+
+def _servo_job(item: tuple[int, int, int]) -> dict[str, Any]:
+    """One wide-distribution task, ``(i, total, seed)``; an exception becomes the record."""
+    i, total, k = item
+    _warm_up()
+    try:
+        r = _run_servo_task(k)
+    except Exception as exc:  # keep the other tasks' results
+        r = {"seed": k, "error": f"{type(exc).__name__}: {exc}"}
+    _log(f"[servos {i}/{total}] seed {k}: "
+         + (f"ERROR {r['error']}" if "error" in r else f"exit {r['exit_code']}"
+            + (f" ({r['reason']})" if r["exit_code"] else "")))  # fmt: skip
+    return r
 
 
 def _servo_summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
@@ -514,7 +571,13 @@ def main() -> None:
                     help="wide-distribution tasks (other servos), analytical settings only (default 100)")  # fmt: skip
     ap.add_argument("--json", metavar="PATH", help="also write the JSON to PATH (atomically)")
     ap.add_argument("--markdown", metavar="PATH", help="write the markdown table to PATH (default: stderr at the end)")
+    ap.add_argument("--workers", type=int, default=1,
+                    help="tasks at once, each in a worker process (default 1: one by one in this process)")  # fmt: skip
+    ap.add_argument("--ray", metavar="ADDRESS", default=None,
+                    help="run the tasks on Ray: 'auto' (a running cluster), 'local' (start one) or host:port")
     args = ap.parse_args()
+    if args.workers < 1:
+        ap.error(f"--workers {args.workers}: give an integer >= 1")
     if args.tasks < 0 or args.first_seed < 0 or args.servos < 0:
         ap.error("--tasks, --first-seed and --servos must be >= 0")
     if args.tasks == 0 and args.no_chapter and args.servos == 0:
@@ -524,9 +587,8 @@ def main() -> None:
     import numba
     import scipy
 
-    import mk3s_gym
+    import mk3s_gym  # noqa: F401  (timed: the package's own import)
     from mk3s_gym.search import SearchBudget
-    from mk3s_gym.tasks import random_task
 
     import_s = time.perf_counter() - t_import
     code = code_version()
@@ -539,42 +601,30 @@ def main() -> None:
 
     # Warm-up (numba JIT / cache load): one analytic setting and one execute on the chapter's task.
     _log("warming up (numba JIT) ...")
-    from mk3s_gym.analytic import analytic_settings
-    from mk3s_gym.envs import execute
-
     t0 = time.perf_counter()
-    wtask = mk3s_gym.experiment_task()
-    execute(wtask, analytic_settings(wtask)[0])
+    _warm_up()
     warmup_s = time.perf_counter() - t0
 
-    total = args.tasks + (0 if args.no_chapter else 1)
-    i = 0
+    from mk3s_gym.fleet import run_map
+
+    ids: list[str | int] = ([] if args.no_chapter else ["chapter"]) + list(
+        range(args.first_seed, args.first_seed + args.tasks)
+    )
+    total = len(ids)
     t_start = time.perf_counter()
-
-    def one(task_id: str | int, make: Any) -> dict[str, Any]:
-        nonlocal i
-        i += 1
-        try:
-            rec = _run_task(task_id, make(), budget)
-        except Exception as exc:  # keep the other tasks' results
-            _log(f"[{i:>3}/{total}] task {task_id!s:>7} ERROR {type(exc).__name__}: {exc}")
-            return {"task_id": task_id, "error": f"{type(exc).__name__}: {exc}"}
-        _log(_progress(i, total, rec))
-        return rec
-
-    chapter = None if args.no_chapter else one("chapter", mk3s_gym.experiment_task)
-    recs = [one(k, lambda k=k: random_task(k)) for k in range(args.first_seed, args.first_seed + args.tasks)]
-    servo_rows: list[dict[str, Any]] = []
-    for k in range(args.first_seed, args.first_seed + args.servos):
-        try:
-            servo_rows.append(_run_servo_task(k))
-        except Exception as exc:  # keep the other tasks' results
-            servo_rows.append({"seed": k, "error": f"{type(exc).__name__}: {exc}"})
-        r = servo_rows[-1]
-        _log(f"[servos {len(servo_rows)}/{args.servos}] seed {k}: "
-             + (f"ERROR {r['error']}" if "error" in r else f"exit {r['exit_code']}"
-                + (f" ({r['reason']})" if r["exit_code"] else "")))  # fmt: skip
+    try:
+        done = run_map(_tuner_job, [(i, total, k, budget) for i, k in enumerate(ids, 1)],
+                       workers=args.workers, ray_address=args.ray)  # fmt: skip
+        seeds = range(args.first_seed, args.first_seed + args.servos)
+        servo_rows: list[dict[str, Any]] = run_map(
+            _servo_job, [(i, args.servos, k) for i, k in enumerate(seeds, 1)],
+            workers=args.workers, ray_address=args.ray,
+        )  # fmt: skip
+    except (ImportError, ConnectionError) as exc:
+        ap.error(str(exc))
     wall = time.perf_counter() - t_start
+    chapter = None if args.no_chapter else done[0]
+    recs = done[0 if args.no_chapter else 1 :]
 
     summary = _summary(recs, args.tasks)
     every = [r for r in ([chapter] if chapter else []) + recs if _has_search(r)]
@@ -614,6 +664,8 @@ def main() -> None:
         "chapter": chapter,
         "tasks": recs,
         "wall_time_s": wall,
+        "parallel": {"workers": args.workers, "ray": args.ray, "backend": "ray" if args.ray else
+                     "processes" if args.workers > 1 else "this process"},  # fmt: skip
         "warmup_s": warmup_s,
         "import_s": import_s,
         "machine": machine_info(numpy=np.__version__, scipy=scipy.__version__, numba=numba.__version__),
