@@ -23,7 +23,7 @@ from collections.abc import Sequence
 from dataclasses import replace
 from typing import Any
 
-from mk3s_gym.agents.evaluation import CHAPTER_ENV, RANDOM_ENV, evaluate
+from mk3s_gym.agents.evaluation import RANDOM_ENV, evaluate
 from mk3s_gym.agents.records import load_reference
 from mk3s_gym.agents.report import summary_table, write_report
 
@@ -72,9 +72,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--workers",
         type=pos,
-        default=1,
+        default=None,
         metavar="N",
-        help="processes for the analytical + search part (default: %(default)s)",
+        help="tasks evaluated at once, each in a worker process (default: every core); 1 evaluates them "
+        "one by one in this process; with --ray: at most N tasks at once (default: as many as Ray schedules); "
+        "the report is the same for any N but for its timings",
+    )
+    parser.add_argument(
+        "--ray",
+        default=None,
+        metavar="ADDRESS",
+        help="evaluate on Ray instead of local processes; 'auto' connects to the running cluster "
+        "('ray start --head', or RAY_ADDRESS), HOST:PORT or ray://HOST:PORT to that one, 'local' starts "
+        "Ray on this machine for this run (needs: pip install 'mk3s-gym[cluster]')",
     )
     parser.add_argument(
         "--search-generations",
@@ -108,22 +118,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-class _PlainBar:
-    """The two methods of tqdm that ``run`` uses, drawn as a plain text bar on stderr."""
-
-    def __init__(self, total: int, desc: str) -> None:
-        self.total, self.desc, self.n = total, desc, 0
-
-    def update(self, k: int) -> None:
-        self.n += k
-        w = 30 * self.n // max(self.total, 1)
-        sys.stderr.write(f"\r{self.desc}: [{'#' * w}{'.' * (30 - w)}] {self.n}/{self.total} tasks")
-        sys.stderr.flush()
-
-    def close(self) -> None:
-        sys.stderr.write("\n")
-
-
 def build_parser() -> argparse.ArgumentParser:
     """The parser of ``mk3s evaluate`` (one-line usage errors, exit code 2)."""
     p = _Parser(
@@ -150,31 +144,25 @@ def run(args: argparse.Namespace) -> int:
         )
         if args.env not in ENV_IDS:
             raise ValueError(f"env id {args.env!r} is not one of {', '.join(ENV_IDS)}")
-        n = 1 if args.env == CHAPTER_ENV else args.episodes
-        try:
-            from tqdm import tqdm
-        except ImportError:  # the core install (no rl extra) has no tqdm: a plain bar instead
-            bar: Any = _PlainBar(n, prog)
-        else:
-            bar = tqdm(total=n, desc=prog, unit="task", file=sys.stderr, dynamic_ncols=True)
         t0 = time.perf_counter()
-        try:
-            report = evaluate(
-                policy,
-                args.env,
-                args.episodes,
-                budget,
-                args.workers,
-                reference,
-                progress=lambda done, _total: bar.update(done - bar.n),
-            )
-        finally:
-            bar.close()
+        report = evaluate(
+            policy,
+            args.env,
+            args.episodes,
+            budget,
+            args.workers,
+            reference,
+            progress=prog,
+            ray_address=args.ray,
+        )
         src = str(SHIPPED_POLICY if args.model is None else args.model)
         report = replace(report, policy_source=src)
         written = write_report(report, args.out)
-    except ValueError as exc:  # bad model or reference file, a task the policy cannot take
-        print(f"{prog}: error: {exc}", file=sys.stderr)
+    except (ValueError, ConnectionError) as exc:  # bad model, reference, task or --ray; Ray unreachable
+        message = str(exc)
+        if args.ray is not None:  # the fleet names the address as run_map's argument: name the option
+            message = message.replace(f"ray address {args.ray!r}", f"--ray {args.ray}", 1)
+        print(f"{prog}: error: {message}", file=sys.stderr)
         return EXIT_USAGE
     for note in report.notes:
         print(f"note: {note}", file=sys.stderr)

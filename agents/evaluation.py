@@ -24,10 +24,10 @@ The results are :mod:`mk3s_gym.agents.records`.
 
 from __future__ import annotations
 
-import multiprocessing as mp
+import importlib.util
 import statistics
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -38,6 +38,7 @@ from mk3s_gym.analytic import analytic_settings
 from mk3s_gym.config import Task
 from mk3s_gym.core import Settings
 from mk3s_gym.envs import chapter_task_v0, execute, reward_scales
+from mk3s_gym.fleet import RAY_INSTALL_HINT, TaskError, run_map
 from mk3s_gym.planner import path_geometry
 from mk3s_gym.policy import MlpPolicy
 from mk3s_gym.search import SearchBudget, search_settings
@@ -70,7 +71,7 @@ def task_of(seed: int | None) -> Task:
 
 @dataclass(frozen=True)
 class _Job:
-    """One task's work for a (possibly spawned) worker; picklable."""
+    """One task's work for a worker process or a Ray task; picklable."""
 
     key: str
     seed: int | None
@@ -81,7 +82,7 @@ class _Job:
 
 def _run_job(job: _Job) -> tuple[MethodResult, Reference]:
     """Execute the learned settings; derive and execute the analytical and search ones
-    unless ``job.cached`` holds them.  Module level, so a spawned pool can pickle it."""
+    unless ``job.cached`` holds them.  Module level, so that a worker process or Ray can import it."""
     task = task_of(job.seed)
     # One geometry and reward scale per task: the search derives the same ones, so the
     # analytic run here and the search's own run of its start score identically.
@@ -140,9 +141,11 @@ def evaluate(
     env_id: str,
     episodes: int,
     budget: SearchBudget,
-    workers: int = 1,
+    workers: int | None = None,
     reference: Mapping[str, Any] | None = None,
-    progress: Callable[[int, int], None] | None = None,
+    progress: bool | str = False,
+    *,
+    ray_address: str | None = None,
 ) -> Report:
     """Score ``policy`` against the analytical and search settings on held-out tasks.
 
@@ -156,14 +159,20 @@ def evaluate(
         Number of held-out tasks (>= 1).
     budget : SearchBudget
         Budget (and seed) of the search from the analytical settings.
-    workers : int
-        Processes (spawn context) for the analytical and search part; the
-        report is the same for any count but for its timings.
+    workers : int or None, optional
+        Tasks run at once for the analytical and search part, through
+        :func:`mk3s_gym.fleet.run_map`: None (the default) one worker process
+        per core, 1 in this process; with ``ray_address``, at most that many
+        Ray tasks in flight.  The report is the same for any count but for its
+        timings.
     reference : dict, optional
         A previous report.json's ``reference`` section (task key -> entry).
         An entry is reused when its task key and budget match; others are recomputed.
-    progress : callable, optional
-        ``progress(done, total)`` after each task.
+    progress : bool or str, optional
+        A progress bar on stderr, one tick per task; a string is its label.
+    ray_address : str or None, optional
+        Run the tasks on Ray at this address (``"auto"``, ``"local"``,
+        ``"host:port"``; see :func:`mk3s_gym.fleet.run_map`).  None: local.
 
     Returns
     -------
@@ -173,13 +182,19 @@ def evaluate(
     ------
     ValueError
         For a bad env id, episode or worker count, a malformed reference
-        entry, or a task the policy cannot observe (more corners than its K).
+        entry, a task the policy cannot observe (more corners than its K),
+        or ``ray_address`` without Ray installed.
+    ConnectionError
+        Ray could not be reached at ``ray_address``.
     """
     if env_id not in ENV_IDS:
         raise ValueError(f"env id {env_id!r} is not one of {', '.join(ENV_IDS)}")
-    for name, v in (("episodes", episodes), ("workers", workers)):
+    for name, v in (("episodes", episodes), ("workers", 1 if workers is None else workers)):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
             raise ValueError(f"{name} = {v!r} must be an integer >= 1")
+    # Checked before any work, so that a missing Ray costs nothing.
+    if ray_address is not None and importlib.util.find_spec("ray") is None:
+        raise ValueError(f"ray address {ray_address!r}: Ray is not installed; {RAY_INSTALL_HINT}")
     notes = []
     if env_id == CHAPTER_ENV and episodes != 1:
         notes.append(f"{CHAPTER_ENV} has one task; evaluated it once (episodes = {episodes} ignored)")
@@ -197,20 +212,16 @@ def evaluate(
         jobs.append(_Job(key, seed, learned, budget, _cached(reference, key, budget, n)))
         timing.append(ms)
         n_corners.append(n)
-    results: list[tuple[MethodResult, Reference]] = []
-    pending = sum(j.cached is None for j in jobs)
-    if workers > 1 and pending > 1:
-        with mp.get_context("spawn").Pool(min(workers, pending)) as pool:
-            # imap keeps the job order, so the report is ordered by seed for any worker count.
-            for r in pool.imap(_run_job, jobs, chunksize=1):
-                results.append(r)
-                if progress is not None:
-                    progress(len(results), len(jobs))
-    else:
-        for job in jobs:
-            results.append(_run_job(job))
-            if progress is not None:
-                progress(len(results), len(jobs))
+    n_workers = None if workers is None else int(workers)
+    if ray_address is None and sum(j.cached is None for j in jobs) <= 1:
+        n_workers = 1  # at most one search to run: starting worker processes costs more than it saves
+    try:
+        # run_map returns the results in job order, so the report is ordered by seed for any worker count.
+        results = run_map(_run_job, jobs, workers=n_workers, ray_address=ray_address, progress=progress)
+    except TaskError as exc:
+        if isinstance(exc.original, ValueError):
+            raise ValueError(f"task {exc.item.key}: {exc.original}") from exc
+        raise
     records = tuple(
         TaskRecord(job.key, job.seed, n, learned, ref, job.cached is not None, ms)
         for job, n, (learned, ref), ms in zip(jobs, n_corners, results, timing)

@@ -3,6 +3,8 @@ policy against the analytical and search settings."""
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import subprocess
 import sys
@@ -17,6 +19,7 @@ from mk3s_gym.agents import report as rp
 
 from mk3s_gym.analytic import analytic_settings
 from mk3s_gym.envs import decode_action, encode_settings, execute
+from mk3s_gym.fleet import TaskError
 from mk3s_gym.policy import MlpPolicy
 from mk3s_gym.search import SearchBudget
 from mk3s_gym.tasks import TEST_TASK_SEED, random_task
@@ -67,7 +70,7 @@ def strip(doc, drop=("timing",)):
 
 @pytest.fixture(scope="module")
 def report() -> records.Report:
-    return ev.evaluate(random_policy(), RANDOM, N_TASKS, TINY)
+    return ev.evaluate(random_policy(), RANDOM, N_TASKS, TINY, workers=1)
 
 
 @pytest.fixture(scope="module")
@@ -122,7 +125,7 @@ def test_constraints_kept_is_the_four_violation_terms(report) -> None:
 def test_a_policy_that_outputs_the_analytic_action_matches_the_analytic_settings() -> None:
     task = random_task(TEST_TASK_SEED)
     action = encode_settings(analytic_settings(task)[0], task, K, dtype=np.float64)
-    rep = ev.evaluate(constant_policy(action), RANDOM, 1, TINY)
+    rep = ev.evaluate(constant_policy(action), RANDOM, 1, TINY, workers=1)
     (r,) = rep.tasks
     assert r.vt_ratio == pytest.approx([1.0] * r.n_corners, rel=1e-6)  # float32 action rounding
     assert r.learned.poles_per_s == pytest.approx(r.analytic.poles_per_s, rel=1e-6)
@@ -148,23 +151,24 @@ def test_reference_is_reused_when_the_budget_matches_and_recomputed_otherwise(re
         raise AssertionError("search_settings called for a cached task")
 
     monkeypatch.setattr(ev, "search_settings", no_search)
-    cached = ev.evaluate(random_policy(), RANDOM, N_TASKS, TINY, reference=ref)
+    cached = ev.evaluate(random_policy(), RANDOM, N_TASKS, TINY, workers=1, reference=ref)
     assert all(r.reference_cached for r in cached.tasks)
     drop = ("timing", "reference_cached", "cached_tasks")
     assert strip(cached.to_dict(), drop) == strip(report.to_dict(), drop)
     # a different budget (here only its seed) is not the same reference: recompute
-    with pytest.raises(AssertionError, match="cached task"):
+    with pytest.raises(TaskError, match="cached task") as failed:  # run_map names the task that raised
         ev.evaluate(random_policy(), RANDOM, 1, SearchBudget(maxiter=1, popsize=2, polish_evals=10, seed=1),
-                    reference=ref)  # fmt: skip
+                    workers=1, reference=ref)  # fmt: skip
+    assert isinstance(failed.value.original, AssertionError)
     # a task not in the reference is computed
     monkeypatch.undo()
-    more = ev.evaluate(random_policy(), RANDOM, N_TASKS + 1, TINY, reference=ref)
+    more = ev.evaluate(random_policy(), RANDOM, N_TASKS + 1, TINY, workers=1, reference=ref)
     assert [r.reference_cached for r in more.tasks] == [True] * N_TASKS + [False]
 
 
 def test_bad_arguments_raise_value_error() -> None:
     for kw in ({"env_id": "mk3s_gym/Nope-v0"}, {"episodes": 0}, {"workers": 0}):
-        args = {"env_id": RANDOM, "episodes": 1, "budget": TINY, **kw}
+        args = {"env_id": RANDOM, "episodes": 1, "budget": TINY, "workers": 1, **kw}
         with pytest.raises(ValueError):
             ev.evaluate(random_policy(), **args)
 
@@ -203,16 +207,28 @@ def test_cli_missing_model_or_reference_exits_2(tmp_path, capsys, model) -> None
     assert not out.exists()
 
 
-def test_cli_writes_the_report_deterministically(tmp_path, capsys, model) -> None:
-    tiny = ["--search-generations", "1", "--search-popsize", "2", "--search-polish", "10"]
-    base = ["--model", str(model), "--episodes", str(N_TASKS), *tiny]
-    a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
-    assert cli.main([*base, "--out", str(a)]) == 0
-    printed = capsys.readouterr().out
+TINY_ARGS = ["--search-generations", "1", "--search-popsize", "2", "--search-polish", "10"]
+PNGS = ("vt_learned_vs_analytic.png", "regret.png", "speed_profile.png")
+
+
+@pytest.fixture(scope="module")
+def cli_run(tmp_path_factory, model) -> tuple[list[str], Path, str]:
+    """``mk3s evaluate`` on N_TASKS tiny tasks with ``--workers 1``: (arguments but --out and
+    --workers, output directory, stdout)."""
+    base = ["--model", str(model), "--episodes", str(N_TASKS), *TINY_ARGS]
+    out = tmp_path_factory.mktemp("cli") / "w1"
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        assert cli.main([*base, "--workers", "1", "--out", str(out)]) == 0
+    return base, out, printed.getvalue()
+
+
+def test_cli_writes_the_report_deterministically(tmp_path, cli_run) -> None:
+    base, a, printed = cli_run
     assert "regret vs search" in printed and "constraints kept" in printed
     for name in rp.REPORT_FILES:
         assert (a / name).stat().st_size > 0
-    for png in ("vt_learned_vs_analytic.png", "regret.png", "speed_profile.png"):
+    for png in PNGS:
         assert (a / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     doc = json.loads((a / "report.json").read_text())
     assert len(doc["tasks"]) == N_TASKS and doc["summary"]["tasks"] == N_TASKS
@@ -221,14 +237,42 @@ def test_cli_writes_the_report_deterministically(tmp_path, capsys, model) -> Non
     assert set(doc["reference"]) == {str(TEST_TASK_SEED + i) for i in range(N_TASKS)}
     assert "| constraints kept (%)" in (a / "report.md").read_text()
     assert not [p for p in a.iterdir() if p.name.startswith(".")]  # no temporary files left
-    # same inputs, same report (timings aside); a cached reference changes nothing else either
-    assert cli.main([*base, "--out", str(b)]) == 0
-    assert strip(json.loads((b / "report.json").read_text())) == strip(doc)
+    # a cached reference changes nothing but the caching marks and timings
+    c = tmp_path / "c"
     assert cli.main([*base, "--out", str(c), "--reference", str(a / "report.json")]) == 0
     drop = ("timing", "reference_cached", "cached_tasks")
     cached = json.loads((c / "report.json").read_text())
     assert all(t["reference_cached"] for t in cached["tasks"])
     assert strip(cached, drop) == strip(doc, drop)
+
+
+def test_cli_report_is_the_same_for_one_and_two_workers(tmp_path, cli_run) -> None:
+    base, one, _ = cli_run
+    two = tmp_path / "w2"
+    assert cli.main([*base, "--workers", "2", "--out", str(two)]) == 0
+    doc1, doc2 = (json.loads((d / "report.json").read_text()) for d in (one, two))
+    assert strip(doc2) == strip(doc1)  # timings aside
+    for png in PNGS:  # the figures hold no timings: the same bytes
+        assert (two / png).read_bytes() == (one / png).read_bytes(), png
+
+    def md(d: Path) -> list[str]:
+        return [ln for ln in (d / "report.md").read_text().splitlines() if not ln.startswith("| time per task")]
+
+    assert md(two) == md(one)
+
+
+def test_cli_ray_without_ray_exits_2_before_any_work(tmp_path, capsys, model, monkeypatch) -> None:
+    monkeypatch.setitem(sys.modules, "ray", None)  # as if Ray were not installed
+
+    def no_inference(*args, **kwargs):
+        raise AssertionError("a task was evaluated")
+
+    monkeypatch.setattr(ev, "task_of", no_inference)
+    out = tmp_path / "o"
+    assert cli.main(["--model", str(model), "--out", str(out), "--ray", "auto", *TINY_ARGS]) == 2
+    err = _one_line_error(capsys)
+    assert "--ray auto" in err and "pip install" in err
+    assert not out.exists()
 
 
 def test_script_help() -> None:
