@@ -6,6 +6,10 @@
     The proposed pipeline (and the conventional baseline) on a user's task.
 ``mk3s tune [TASK.yaml] --method policy|analytic|search [--out DIR]``
     Corner velocities and poles for a task (default: the chapter's path).
+``mk3s tune A.yaml B.yaml ... [--workers N | --ray ADDRESS] [--out DIR]``
+    A fleet: each task tuned on its own (:func:`mk3s_gym.fleet.run_map`), into
+    ``DIR/NAME/`` as a single ``tune`` writes it, with ``DIR/summary.csv``,
+    ``DIR/summary.md`` (:data:`SUMMARY_COLUMNS`) and ``DIR/fleet.json``.
 
 Exit codes (:data:`EXIT_OK`, :data:`EXIT_USAGE`, :data:`EXIT_CONSTRAINT`; README, "Exit codes"):
 0, done and the written settings keep constraints (5)-(7) in the simulation;
@@ -14,7 +18,9 @@ files written, but the result breaks a constraint: one line on stderr names
 it, by how much, and what to change (:mod:`mk3s_gym.verdict`).  ``simulate``
 is judged on its ``proposed`` run, ``tune`` on its ``tuned`` run (what
 taught_data.csv holds); ``reproduce`` shows the chapter's violations on
-purpose and exits 0.
+purpose and exits 0.  A fleet exits 0 when every task keeps the constraints,
+3 when any breaks one (one stderr line per such task), and 2, with nothing
+written, when any task file is bad (all are checked before any is tuned).
 
 ``--out`` is checked before any work (an existing file, a path under a file,
 or a directory that cannot be created or written is bad input).  Outputs are
