@@ -21,7 +21,8 @@ from numpy.typing import NDArray
 from .arm import ArmParams, jacobian, jdot_qd
 from .config import Task, experiment_task
 from .core import Settings
-from .envs import CORNER_FEATURES, CORNER_SCALES, TASK_SCALES, ActionScaling, _unlerp_log, decode_action, observe
+from .core.codec import ActionScaling, decode_action, unlerp_log
+from .core.layout import ObservationLayout, observe
 from .io import atomic_write_bytes
 
 #: The policy shipped inside the package (trained on RandomPath-v0; see the README).
@@ -31,7 +32,6 @@ SQUASHES = ("clip", "tanh")
 PRIORS = ("none", "arc")
 #: Arc points per corner at which the prior evaluates the joint demand (ends included).
 PRIOR_ARC_POINTS = 9
-_NF = len(CORNER_FEATURES)
 
 
 @functools.lru_cache(maxsize=1)
@@ -66,19 +66,21 @@ def arc_speed_limit(obs: NDArray[Any], max_corners: int, accel_fraction: float, 
     -------
     ndarray, shape (K,)
     """
+    lay = ObservationLayout(max_corners)
     o = np.asarray(obs, dtype=float)
-    blk = o[: _NF * max_corners].reshape(max_corners, _NF) * np.asarray(CORNER_SCALES)
-    a = o[_NF * max_corners + 1 : _NF * max_corners + 4] * np.asarray(TASK_SCALES[1:4]) * accel_fraction
+    blk = lay.corner_blocks(o, physical=True)
+    a = lay.task_values(o, physical=True)[lay.task_slice("accel_limit1_radps2", "accel_limit3_radps2")] * accel_fraction
     out = np.full(max_corners, np.inf)
-    din = blk[:, 7:10]
-    dout = blk[:, 10:13]
+    din = blk[:, lay.corner_slice("dir_in_x", "dir_in_z")]
+    dout = blk[:, lay.corner_slice("dir_out_x", "dir_out_z")]
     e = dout - np.sum(dout * din, axis=1, keepdims=True) * din
     ne = np.linalg.norm(e, axis=1)
-    live = np.flatnonzero((blk[:, 13] > 0.5) & (blk[:, 1] > 0) & (ne > 1e-9))
+    radius = blk[:, lay.corner_index("radius_m")]
+    live = np.flatnonzero((blk[:, lay.corner_index("mask")] > 0.5) & (radius > 0) & (ne > 1e-9))
     if live.size == 0:
         return out
-    din, e, r, q = din[live], e[live] / ne[live, None], blk[live, 1], blk[live, 4:7]
-    turn = np.pi - blk[live, 0]
+    din, e, r, q = din[live], e[live] / ne[live, None], radius[live], blk[live, lay.corner_slice("q1_rad", "q3_rad")]
+    turn = np.pi - blk[live, lay.corner_index("beta_rad")]
     phi = np.linspace(0.0, 1.0, PRIOR_ARC_POINTS)[None, :, None] * turn[:, None, None]  # (n, P, 1)
     t = np.cos(phi) * din[:, None] + np.sin(phi) * e[:, None]
     nrm = -np.sin(phi) * din[:, None] + np.cos(phi) * e[:, None]
@@ -104,12 +106,12 @@ def prior_action(
     Shape (K + 3,).  A residual policy adds its output to this and clips to [-1, 1].
     """
     arm = arm or _default_arm()
-    vr = float(obs[_NF * max_corners]) * TASK_SCALES[0]
+    vr = float(ObservationLayout(max_corners).task_value(obs, "rated_velocity_mps"))
     v_plan = vr * (1.0 - velocity_margin)
     lo, hi = scaling.vt_fraction
     f = np.clip(arc_speed_limit(obs, max_corners, accel_fraction, arm) / v_plan, lo, hi)
     prior = np.zeros(max_corners + 3)
-    prior[:max_corners] = _unlerp_log(f, lo, hi)
+    prior[:max_corners] = unlerp_log(f, lo, hi)
     return prior
 
 
@@ -163,7 +165,7 @@ class MlpPolicy:
             raise ValueError(f"squash = {self.squash!r}; valid: {SQUASHES}")
         if self.prior not in PRIORS:
             raise ValueError(f"prior = {self.prior!r}; valid: {PRIORS}")
-        n_obs = 14 * self.max_corners + 13 + (self.max_corners if self.prior == "arc" else 0)
+        n_obs = ObservationLayout(self.max_corners).size + (self.max_corners if self.prior == "arc" else 0)
         if self.weights[0].shape[1] != n_obs or self.weights[-1].shape[0] != self.max_corners + 3:
             raise ValueError(
                 f"layer shapes {[w.shape for w in self.weights]} do not map {n_obs} observations "

@@ -89,8 +89,9 @@ class ObservationLayout:
         return self.corners_end + self.task_features.index(name)
 
     def task_slice(self, first: str, last: str | None = None) -> slice:
-        """Observation indices of task features ``first`` .. ``last`` (inclusive)."""
-        return slice(self.task_index(first), self.task_index(last or first) + 1)
+        """Indices of task features ``first`` .. ``last`` (inclusive) within :meth:`task_values`."""
+        i = self.task_features.index(first)
+        return slice(i, self.task_features.index(last or first) + 1)
 
     def corner_blocks(self, obs: NDArray[Any], physical: bool = False) -> NDArray[Any]:
         """The corner blocks, shape (..., K, 14); ``physical`` multiplies by the scales (SI units)."""
@@ -103,10 +104,10 @@ class ObservationLayout:
         o = np.asarray(obs)[..., self.corners_end :]
         return o * np.asarray(self.task_scales) if physical else o
 
-    def task_value(self, obs: NDArray[Any], name: str) -> NDArray[Any]:
-        """One task feature in SI units, shape (...)."""
+    def task_value(self, obs: NDArray[Any], name: str) -> NDArray[np.float64]:
+        """One task feature in SI units (float64: the float32 entry is widened first), shape (...)."""
         i = self.task_features.index(name)
-        return np.asarray(obs)[..., self.corners_end + i] * self.task_scales[i]
+        return np.asarray(obs, dtype=np.float64)[..., self.corners_end + i] * self.task_scales[i]
 
     def observe(self, task: Task) -> NDArray[np.float32]:
         """The observation of ``task`` (:func:`observe`)."""
