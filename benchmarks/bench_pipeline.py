@@ -47,7 +47,7 @@ import sys
 import time
 
 import numpy as np
-from _common import machine_info
+from common import machine_info
 
 
 def _log(msg: str) -> None:

@@ -1,0 +1,185 @@
+"""The functional core and the native vector envs.
+
+Independent references: the reference pipeline (``pipeline.run_proposed`` with
+python-side planning, ``compensator.design`` and ``metrics.compute_metrics``),
+N single calls for the batch, N single envs and gymnasium's own ``SyncVectorEnv``
+(SAME_STEP autoreset) for the vector env.
+"""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import mk3s_gym
+from mk3s_gym.analytic import reachable_corner_velocity
+from mk3s_gym.core import Settings, prepare, transition, transition_batch
+from mk3s_gym.core.codec import decode_action
+from mk3s_gym.core.reward import reward_scales, reward_terms
+from mk3s_gym.envs import chapter_task_v0, v0_task
+from mk3s_gym.pipeline import run_proposed
+from mk3s_gym.tasks import WIDE_TASK_PARAMS, random_task
+
+FAST = settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+def _task(kind: str, k: int):  # type: ignore[no-untyped-def]
+    if kind == "chapter":
+        return chapter_task_v0()
+    if kind == "v0":
+        return v0_task(random_task(k))
+    return random_task(k, WIDE_TASK_PARAMS)
+
+
+def _settings(task, rng: np.random.Generator) -> Settings:  # type: ignore[no-untyped-def]
+    n = len(task.waypoints) - 2
+    return decode_action(rng.uniform(-1.0, 1.0, max(6, n) + 3), task)
+
+
+def _reference(task, s: Settings):  # type: ignore[no-untyped-def]
+    """The reference pipeline, with the env's fallback for a rejected plan."""
+    error, vt = None, s.corner_velocity
+    try:
+        run = run_proposed(task, vt, poles=s.poles)
+    except ValueError as exc:
+        error, vt = str(exc), reachable_corner_velocity(task, vt)
+        run = run_proposed(task, vt, poles=s.poles)
+    m = run.metrics
+    terms = reward_terms(m.cycle_time_s, m.max_contour_error_m, m.saturated_fraction, m.max_speed_mps,
+                         float(run.t[-1]), task, scales=reward_scales(task), unplannable=error is not None)  # fmt: skip
+    return m, terms, error, vt
+
+
+@FAST
+@given(kind=st.sampled_from(["chapter", "v0", "wide"]), k=st.integers(0, 10**6), seed=st.integers(0, 2**31 - 1))
+def test_transition_matches_the_reference_pipeline(kind, k, seed):
+    task = _task(kind, k)
+    s = _settings(task, np.random.default_rng(seed))
+    m, terms, error, vt = _reference(task, s)
+    out = transition(prepare(task), s)
+    assert out.error == error
+    assert out.executed.corner_velocity == pytest.approx(vt, rel=0, abs=0)
+    new, old = out.metrics.to_dict(), m.to_dict()
+    assert new["satisfies"] == old["satisfies"]
+    for key in ("planned_duration_s", "max_contour_error_m", "rms_contour_error_m", "max_tracking_error_m",
+                "max_speed_mps", "saturated_fraction"):  # fmt: skip
+        assert new[key] == pytest.approx(old[key], rel=1e-12, abs=1e-15), key
+    assert (new["cycle_time_s"] is None) == (old["cycle_time_s"] is None)
+    if old["cycle_time_s"] is not None:
+        assert new["cycle_time_s"] == pytest.approx(old["cycle_time_s"], rel=1e-12)
+    np.testing.assert_allclose(new["max_command_accel_radps2"], old["max_command_accel_radps2"], rtol=1e-12)
+    assert out.reward == pytest.approx(terms.total, rel=1e-12, abs=1e-12)
+
+
+@FAST
+@given(ks=st.lists(st.integers(0, 10**6), min_size=2, max_size=5), seed=st.integers(0, 2**31 - 1))
+def test_batch_equals_single_calls_bit_for_bit(ks, seed):
+    rng = np.random.default_rng(seed)
+    states = [prepare(_task("wide" if i % 2 else "v0", k)) for i, k in enumerate(ks)]
+    sets = [_settings(s.task, rng) for s in states]
+    batch = transition_batch(states, sets)
+    for b, s, x in zip(batch, states, sets):
+        one = transition(s, x)
+        assert b.reward == one.reward
+        assert b.metrics == one.metrics
+        assert b.executed == one.executed and b.error == one.error
+    # One task, many settings.
+    more = [_settings(states[0].task, rng) for _ in range(6)]
+    for b, x in zip(transition_batch(states[0], more), more):
+        assert b.metrics == transition(states[0], x).metrics
+
+
+def test_outcome_run_is_the_reference_run():
+    task = chapter_task_v0()
+    s = Settings(task.corner_velocity, task.poles)
+    out = transition(prepare(task), s)
+    assert out.run.metrics.max_contour_error_m == pytest.approx(out.metrics.max_contour_error_m, rel=1e-12)
+    assert out.run.t.size == round(out.horizon_s / task.servo.ts) + 1
+
+
+def test_transition_rejects_settings_outside_the_planner_range():
+    task = chapter_task_v0()
+    state = prepare(task)
+    with pytest.raises(ValueError, match="corner_velocity\\[0\\]"):
+        transition(state, Settings((task.rated_velocity * 2, 0.02), task.poles))
+    with pytest.raises(ValueError, match="interior waypoints"):
+        transition(state, Settings((0.02,), task.poles))
+    with pytest.raises(ValueError, match="one per setting"):
+        transition_batch([state, state], [Settings(task.corner_velocity, task.poles)])
+
+
+# --------------------------------------------------------------------------- vector envs
+
+
+@pytest.mark.parametrize("env_id", mk3s_gym.ENV_IDS)
+def test_make_vec_vector_entry_point_equals_single_envs(env_id):
+    n, seed = 4, 123
+    venv = gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point")
+    assert venv.metadata["autoreset_mode"] == gym.vector.AutoresetMode.SAME_STEP
+    singles = [gym.make(env_id).unwrapped for _ in range(n)]
+    obs, info = venv.reset(seed=seed)
+    ref = [e.reset(seed=seed + i)[0] for i, e in enumerate(singles)]
+    np.testing.assert_array_equal(obs, np.stack(ref))
+    assert venv.observation_space.contains(obs)
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        a = rng.uniform(-1, 1, venv.action_space.shape).astype(np.float32)
+        obs, r, term, trunc, info = venv.step(a)
+        assert obs.dtype == np.float32 and r.dtype == np.float64
+        assert term.all() and not trunc.any()
+        for i, e in enumerate(singles):
+            o1, r1, *_ = e.step(a[i])
+            assert r[i] == r1  # bit for bit
+            np.testing.assert_array_equal(info["final_obs"][i], o1)
+            np.testing.assert_array_equal(obs[i], e.reset()[0])  # SAME_STEP: the next task's observation
+        assert venv.observation_space.contains(obs)
+    venv.close()
+
+
+@pytest.mark.parametrize("env_id", mk3s_gym.ENV_IDS)
+def test_vector_env_matches_gymnasiums_sync_vector_env(env_id):
+    n, seed = 3, 7
+    mine = gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point")
+    ref = gym.vector.SyncVectorEnv([lambda: gym.make(env_id) for _ in range(n)],
+                                   autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)  # fmt: skip
+    np.testing.assert_array_equal(mine.reset(seed=seed)[0], ref.reset(seed=seed)[0])
+    rng = np.random.default_rng(1)
+    for _ in range(3):
+        a = rng.uniform(-1, 1, mine.action_space.shape).astype(np.float32)
+        o1, r1, t1, u1, i1 = mine.step(a)
+        o2, r2, t2, u2, i2 = ref.step(a)
+        np.testing.assert_array_equal(o1, o2)
+        np.testing.assert_array_equal(r1, r2)
+        np.testing.assert_array_equal(t1, t2)
+        np.testing.assert_array_equal(u1, u2)
+        np.testing.assert_array_equal(np.stack(i1["final_obs"]), np.stack(i2["final_obs"]))
+    mine.close()
+    ref.close()
+
+
+def test_vector_env_rejects_bad_arguments():
+    with pytest.raises(ValueError, match="num_envs"):
+        gym.make_vec(mk3s_gym.ENV_IDS[0], num_envs=0, vectorization_mode="vector_entry_point")
+    venv = gym.make_vec(mk3s_gym.ENV_IDS[0], num_envs=2, vectorization_mode="vector_entry_point")
+    venv.reset(seed=0)
+    with pytest.raises(ValueError, match="shape"):
+        venv.step(np.zeros((3, 9), np.float32))
+    with pytest.raises(ValueError, match="seeds"):
+        venv.reset(seed=[1, 2, 3])
+
+
+def test_vector_env_info_holds_the_runs_scalars():
+    venv = gym.make_vec(mk3s_gym.ENV_IDS[1], num_envs=2, vectorization_mode="vector_entry_point")
+    venv.reset(seed=5)
+    _, r, _, _, info = venv.step(np.zeros((2, 9), np.float32))
+    fi = info["final_info"]
+    np.testing.assert_array_equal(fi["reward"], r)
+    assert all(np.all(np.isfinite(fi[k])) or k == "cycle_time_s" for k in fi)
+    assert fi["max_contour_error_m"].shape == (2,)
+    assert info["task_seed"].dtype == np.int64 and info["_final_obs"].all()
+    assert not math.isnan(float(fi["max_speed_mps"][0]))
