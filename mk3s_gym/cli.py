@@ -670,10 +670,10 @@ def _tune_fleet(args: argparse.Namespace, files: list[str]) -> int:
             msg = str(exc)
             raise ConfigError(msg if msg.startswith(f"{f}:") else f"{f}: {msg}") from None
     if args.ray is not None:  # connect now: a missing Ray or a wrong address is bad input too
-        from .fleet import _connect_ray, _import_ray
+        from .fleet import connect_ray
 
         try:
-            _connect_ray(_import_ray(), args.ray, args.workers)
+            connect_ray(args.ray, args.workers)
         except (ImportError, ConnectionError) as exc:
             raise ConfigError(_ray_text(exc, args.ray)) from None
     workers = args.workers

@@ -35,10 +35,10 @@ from .defaults import (
     config_text,
     margin,
     packaged,
+    parsed_file,
+    shared_task_file_defaults,
     task_file_defaults,
 )
-from .defaults import _parsed as _packaged_file
-from .defaults import _task_file_defaults as _shared_task_file_defaults
 from .defaults import check_keys as _check_keys
 from .defaults import load_yaml as _load_yaml
 from .defaults import mapping as _mapping
@@ -204,7 +204,7 @@ def parse_task(
         On an unknown key, a wrong type or a value out of range (one line, naming ``where``).
     """
     _check_keys(data, allowed, where)
-    base = _shared_task_file_defaults()  # shared and parsed once: read here, never written
+    base = shared_task_file_defaults()  # shared and parsed once: read here, never written
     # The path itself never defaults: a task file without waypoints is an error.
     merged: dict[str, Any] = {**base, **{k: v for k, v in (defaults or {}).items() if k != "waypoints"}, **data}
 
@@ -293,4 +293,4 @@ def experiment_task() -> Task:
         be changed: a Task is frozen, its tuples and parameter dataclasses are immutable
         and its ``waypoints`` array is read-only; ``dataclasses.replace`` gives a variant.
     """
-    return parse_task(_packaged_file(EXPERIMENT_YAML), f"configs/{EXPERIMENT_YAML}")
+    return parse_task(parsed_file(EXPERIMENT_YAML), f"configs/{EXPERIMENT_YAML}")

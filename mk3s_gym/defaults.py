@@ -155,8 +155,11 @@ def _where(name: str) -> str:
 
 
 @functools.cache
-def _parsed(name: str) -> dict[str, Any]:
-    # The one place the packaged YAML is parsed.  Never handed out as is: callers could mutate it.
+def parsed_file(name: str) -> dict[str, Any]:
+    """The packaged file ``name`` (``ROBOT_YAML`` or ``EXPERIMENT_YAML``), parsed once and checked.
+
+    Shared: read it, never change it (:func:`task_file_defaults` hands out copies).
+    """
     where = _where(name)
     data = load_yaml(config_text(name), where)
     if name == ROBOT_YAML:
@@ -179,9 +182,10 @@ def _parsed(name: str) -> dict[str, Any]:
 
 
 @functools.lru_cache(maxsize=1)
-def _task_file_defaults() -> dict[str, Any]:
+def shared_task_file_defaults() -> dict[str, Any]:
+    """:func:`task_file_defaults` itself, shared: read it, never change it (the loader's hot path)."""
     # robot.yaml in the task-file schema, overlaid key by key with experiment.yaml (its path aside).
-    robot, exp = _parsed(ROBOT_YAML), _parsed(EXPERIMENT_YAML)
+    robot, exp = parsed_file(ROBOT_YAML), parsed_file(EXPERIMENT_YAML)
     out = {k: v for k, v in exp.items() if k not in ("waypoints", "servo", "poles", "robot")}
     for k in ("max_joint_acceleration", "sample_time"):
         out.setdefault(k, robot[k])
@@ -202,16 +206,16 @@ def task_file_defaults() -> dict[str, Any]:
         defaults); ``servo``, ``poles`` and ``robot`` are complete mappings.  A fresh copy:
         the caller may change it.
     """
-    return copy.deepcopy(_task_file_defaults())
+    return copy.deepcopy(shared_task_file_defaults())
 
 
 def _source(dotted: str) -> tuple[Any, str]:
     """The value of a task-file key (dotted for nested ones) and the file it comes from."""
     head, _, tail = dotted.partition(".")
-    exp = _parsed(EXPERIMENT_YAML)
+    exp = parsed_file(EXPERIMENT_YAML)
     if head in exp and (not tail or tail in exp[head]):
         return (exp[head][tail] if tail else exp[head]), _where(EXPERIMENT_YAML)
-    robot = _parsed(ROBOT_YAML)
+    robot = parsed_file(ROBOT_YAML)
     if head == "robot":  # robot.yaml keeps the links at its top level
         head, tail = tail, ""
     return (robot[head][tail] if tail else robot[head]), _where(ROBOT_YAML)
@@ -346,6 +350,6 @@ def packaged() -> Defaults:
 
 def cache_clear() -> None:
     """Forget the parsed files (tests that swap a packaged file use this)."""
-    _parsed.cache_clear()
-    _task_file_defaults.cache_clear()
+    parsed_file.cache_clear()
+    shared_task_file_defaults.cache_clear()
     packaged.cache_clear()

@@ -221,6 +221,15 @@ def _connect_ray(ray: Any, address: str, workers: int | None) -> None:
         ) from exc
 
 
+def connect_ray(address: str, workers: int | None = None) -> None:
+    """Connect this process to Ray at ``address`` (``"auto"``, ``"local"`` or host:port), as :func:`run_map` does.
+
+    Raises ImportError (with the install hint) without Ray, ConnectionError when it cannot connect;
+    the CLI calls it before any work so that a bad address is reported at once.
+    """
+    _connect_ray(_import_ray(), address, workers)
+
+
 def _run_ray(
     ray: Any, fn: Callable[[T], R], todo: list[T], workers: int | None, address: str, progress: bool | str
 ) -> list[R]:

@@ -9,7 +9,7 @@ import numpy as np
 
 from ..config import Task
 from ..metrics import SPEED_RTOL
-from ..pipeline import SETTLE_TIME_S, sample_grid
+from ..pipeline import sample_grid
 from ..planner import PathGeometry, plan
 from .codec import ActionScaling
 

@@ -9,6 +9,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..arm import ArmParams
+from ..defaults import packaged
 from .geometry import RadiusRule
 
 FloatArray = NDArray[np.float64]
@@ -50,9 +51,9 @@ class PlannerInput:
     corner_velocity: tuple[float, ...]
     accel_limit: tuple[float, float, float]
     tolerance: float
-    ts: float = 1.0e-3
+    ts: float = field(default_factory=lambda: packaged().sample_time)
     arm: ArmParams = field(default_factory=ArmParams)
-    tolerance_margin: float = 0.2
+    tolerance_margin: float = field(default_factory=lambda: packaged().tolerance_margin)
     radius_rule: RadiusRule = "errata"
     via_spacing: float = 1.0e-3
 
