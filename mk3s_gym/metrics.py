@@ -50,12 +50,10 @@ def polyline_distance(p: FloatArray, waypoints: FloatArray) -> FloatArray:
 
 
 @numba.njit(cache=True)
-def scores(
-    p: FloatArray, v: FloatArray, p_ref: FloatArray, waypoints: FloatArray, tol: float
+def score_rows(
+    e: FloatArray, p: FloatArray, v: FloatArray, p_ref: FloatArray, waypoints: FloatArray, tol: float
 ) -> tuple[float, float, float, float, int]:
-    """max and mean-square contour error, max tracking error, max speed, last sample outside
-    the tolerance ball around the final waypoint (-1 if none)."""
-    e = polyline_distance(p, waypoints)
+    """:func:`scores` from the contour errors ``e`` (N,) already computed (:func:`polyline_distance`)."""
     n = p.shape[0]
     end = waypoints[waypoints.shape[0] - 1]
     max_e = 0.0
@@ -78,6 +76,15 @@ def scores(
         if de2 > tol * tol:
             last_out = k
     return max_e, sum_e2 / n, math.sqrt(max_tr2), math.sqrt(max_v2), last_out
+
+
+@numba.njit(cache=True)
+def scores(
+    p: FloatArray, v: FloatArray, p_ref: FloatArray, waypoints: FloatArray, tol: float
+) -> tuple[float, float, float, float, int]:
+    """max and mean-square contour error, max tracking error, max speed, last sample outside
+    the tolerance ball around the final waypoint (-1 if none)."""
+    return score_rows(polyline_distance(p, waypoints), p, v, p_ref, waypoints, tol)
 
 
 @numba.njit(cache=True)

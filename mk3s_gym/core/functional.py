@@ -21,6 +21,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -266,9 +267,12 @@ def _assemble(
 
 def _run_rows(states: Sequence[TaskState], task_of: NDArray[np.int64], settings: Sequence[Settings]) -> FloatArray:
     out = np.zeros((len(settings), K.OUT_WIDTH))
-    if settings:
-        run = K.run_batch if len(settings) > 1 else K.run_serial
-        run(*_assemble(states, task_of, settings), out)  # type: ignore[arg-type]
+    if len(settings) > 1:
+        K.run_batch(*_assemble(states, task_of, settings), out)  # type: ignore[arg-type]
+    elif settings:  # one element: its samples spread over the threads instead
+        e3, e1, eb = np.empty((0, 3)), np.empty(0), np.empty(0, dtype=np.bool_)
+        K.run_element_threads(0, *_assemble(states, task_of, settings), out, False,  # type: ignore[arg-type]
+                              e1, e3, e3, e3, e3, e3, e3, e3, eb, e3, e3, e3, numba.get_num_threads())  # fmt: skip
     return out
 
 
@@ -403,7 +407,7 @@ def run_arrays(state: TaskState, settings: Settings, metrics: Metrics | None = N
     a3 = [np.empty((n, 3)) for _ in range(11)]
     sat = np.zeros(n, dtype=np.bool_)
     q, p_ref, u, th, thd, thdd, z, z_end, p, v = a3[:10]
-    K.run_element(0, *args, out, True, t, q, p_ref, u, th, thd, thdd, z, sat, z_end, p, v)  # type: ignore[arg-type]
+    K.run_element(0, *args, out, True, t, q, p_ref, u, th, thd, thdd, z, sat, z_end, p, v, 1)  # type: ignore[arg-type]
     resp = ServoResponse(th=th, thd=thd, thdd=thdd, z=z, saturated=sat, z_end=z_end)
     m = metrics if metrics is not None else _metrics(state, out[0])
     return RunResult("proposed", t, q, u, p_ref, resp, p, v, m, tuple(settings.corner_velocity), None)

@@ -24,14 +24,15 @@ from __future__ import annotations
 
 import math
 import os
+import types
 
 import numba
 import numpy as np
 from numpy.typing import NDArray
 
 from ..compensator import iir3
-from ..kinematics import fk_velocity
-from ..metrics import absmax_columns, scores
+from ..kinematics import fk_velocity_into
+from ..metrics import absmax_columns, polyline_distance, score_rows
 from ..planner.kernels import CART_WIDTH, PLAN_OK, plan_path, sample_pieces
 from ..servo import SUBSTEPS, simulate_kernel
 
@@ -102,8 +103,7 @@ def tustin_design(kp: float, kv: float, m1: float, m2: float, g: float, ts: floa
         den[j] = dd[j] / dd[0]
 
 
-@numba.njit(cache=True)
-def run_element(
+def _element(
     e: int, task_of: IntArray, task_f: FloatArray, task_i: IntArray,
     corner_wp: IntArray, corner_len: FloatArray, corner_arc: FloatArray,
     line_a: FloatArray, line_holds: NDArray[np.bool_], line_len: FloatArray, line_dir: FloatArray,
@@ -111,9 +111,14 @@ def run_element(
     waypoints: FloatArray, vt: FloatArray, poles: FloatArray, zoh: FloatArray, out: FloatArray,
     keep: bool, t_keep: FloatArray, q_keep: FloatArray, p_keep: FloatArray, u_keep: FloatArray,
     th_keep: FloatArray, thd_keep: FloatArray, thdd_keep: FloatArray, z_keep: FloatArray, sat_keep: NDArray[np.bool_],
-    ze_keep: FloatArray, ps_keep: FloatArray, vs_keep: FloatArray,
+    ze_keep: FloatArray, ps_keep: FloatArray, vs_keep: FloatArray, chunks: int,
 ) -> None:
-    """Run element e into ``out[e]``; with ``keep`` also copy its arrays into the ``*_keep`` buffers."""
+    """Run element e into ``out[e]``; with ``keep`` also copy its arrays into the ``*_keep`` buffers.
+
+    The per-sample stages (sampling the trajectory, the end effector's position and
+    velocity, the contour error) run over ``chunks`` contiguous blocks of samples;
+    every sample is computed alone, so the result does not depend on ``chunks``.
+    """
     k = task_of[e]
     tf = task_f[k]
     ti = task_i[k]
@@ -157,9 +162,20 @@ def run_element(
     dummy = np.empty((0, 3))
     idx = np.empty(n, dtype=np.int64)
     links = tf[TF_LINKS: TF_LINKS + 3].copy()
-    bad = sample_pieces(t, kind[:m], t0[:m], cart[:m], voff[: m + 1], vs[:r], vq[:r], vqd[:r], vqdd[:r], duration,
-                        tf[TF_END_Q: TF_END_Q + 3].copy(), tf[TF_END_P: TF_END_P + 3].copy(), links,
-                        qr, dummy, dummy, pr, dummy, idx, False)  # fmt: skip
+    end_q = tf[TF_END_Q: TF_END_Q + 3].copy()
+    end_p = tf[TF_END_P: TF_END_P + 3].copy()
+    first_bad = np.full(chunks, -1, dtype=np.int64)
+    for c in numba.prange(chunks):
+        lo, hi = (n * c) // chunks, (n * (c + 1)) // chunks
+        b = sample_pieces(t[lo:hi], kind[:m], t0[:m], cart[:m], voff[: m + 1], vs[:r], vq[:r], vqd[:r], vqdd[:r],
+                          duration, end_q, end_p, links, qr[lo:hi], dummy, dummy, pr[lo:hi], dummy, idx[lo:hi], False)
+        if b >= 0:
+            first_bad[c] = lo + b
+    bad = -1
+    for c in range(chunks):
+        if first_bad[c] >= 0:
+            bad = first_bad[c]
+            break
     if bad >= 0:
         row[OUT_STATUS] = STATUS_UNREACHABLE
         row[OUT_UNREACHABLE] = bad
@@ -196,8 +212,15 @@ def run_element(
             Bh[j, i] = zoh[k, j, 10 + i]
     simulate_kernel(u, q0.copy(), np.zeros(3), kp, kv, tf[TF_AMAX_SERVO: TF_AMAX_SERVO + 3].copy(), Ad, Bd, Ah, Bh,
                     ts / SUBSTEPS, SUBSTEPS, th, thd, thdd, z, sat, z_end)  # fmt: skip
-    p, v = fk_velocity(th, thd, links)
-    max_e, ms_e, max_tr, max_v, last_out = scores(p, v, pr, waypoints[w_lo:w_hi].copy(), tf[TF_TOL])
+    p = np.empty((n, 3))
+    v = np.empty((n, 3))
+    err = np.empty(n)
+    wps = waypoints[w_lo:w_hi].copy()
+    for c in numba.prange(chunks):
+        lo, hi = (n * c) // chunks, (n * (c + 1)) // chunks
+        fk_velocity_into(th[lo:hi], thd[lo:hi], links, p[lo:hi], v[lo:hi])
+        err[lo:hi] = polyline_distance(p[lo:hi], wps)
+    max_e, ms_e, max_tr, max_v, last_out = score_rows(err, p, v, pr, wps, tf[TF_TOL])
     row[OUT_MAX_E] = max_e
     row[OUT_MS_E] = ms_e
     row[OUT_MAX_TRACK] = max_tr
@@ -228,6 +251,20 @@ def run_element(
         vs_keep[:n] = v
 
 
+def _named(fn: types.FunctionType, name: str) -> types.FunctionType:
+    """A copy of ``fn`` under another name: numba keys its on-disk cache by name, and the two
+    compilations below (serial, threaded) must not share an entry."""
+    g = types.FunctionType(fn.__code__, fn.__globals__, name, fn.__defaults__, fn.__closure__)
+    g.__qualname__, g.__doc__, g.__module__ = name, fn.__doc__, fn.__module__
+    return g
+
+
+#: One element, in this thread (``prange`` runs as ``range``): what :func:`run_batch` runs per element.
+run_element = numba.njit(cache=True)(_named(_element, "run_element"))
+#: One element with its per-sample stages spread over numba's threads (a batch of one).
+run_element_threads = numba.njit(cache=True, parallel=True)(_named(_element, "run_element_threads"))
+
+
 @numba.njit(cache=True)
 def run_serial(
     task_of: IntArray, task_f: FloatArray, task_i: IntArray,
@@ -236,14 +273,14 @@ def run_serial(
     via_off: IntArray, s: FloatArray, q: FloatArray, J: FloatArray, fine_off: IntArray, q1: FloatArray, q2: FloatArray,
     waypoints: FloatArray, vt: FloatArray, poles: FloatArray, zoh: FloatArray, out: FloatArray,
 ) -> None:
-    """:func:`run_batch` in this thread: for one element, where a thread pool only costs."""
+    """:func:`run_batch` in this thread."""
     e3 = np.empty((0, 3))
     e1 = np.empty(0)
     eb = np.empty(0, dtype=np.bool_)
     for e in range(task_of.shape[0]):
         run_element(e, task_of, task_f, task_i, corner_wp, corner_len, corner_arc, line_a, line_holds, line_len,
                     line_dir, via_off, s, q, J, fine_off, q1, q2, waypoints, vt, poles, zoh, out,
-                    False, e1, e3, e3, e3, e3, e3, e3, e3, eb, e3, e3, e3)  # fmt: skip
+                    False, e1, e3, e3, e3, e3, e3, e3, e3, eb, e3, e3, e3, 1)  # fmt: skip
 
 
 @numba.njit(cache=True, parallel=True)
@@ -261,4 +298,4 @@ def run_batch(
     for e in numba.prange(task_of.shape[0]):
         run_element(e, task_of, task_f, task_i, corner_wp, corner_len, corner_arc, line_a, line_holds, line_len,
                     line_dir, via_off, s, q, J, fine_off, q1, q2, waypoints, vt, poles, zoh, out,
-                    False, e1, e3, e3, e3, e3, e3, e3, e3, eb, e3, e3, e3)  # fmt: skip
+                    False, e1, e3, e3, e3, e3, e3, e3, e3, eb, e3, e3, e3, 1)  # fmt: skip
