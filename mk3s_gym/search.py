@@ -1,18 +1,34 @@
 """The search tuner: derivative-free maximisation of the env's own reward.
 
 Two stages over the env's action space (the entries of the task's corners
-and the three poles, each in [-1, 1]), with a fixed budget and seed:
+and the three poles, each in [-1, 1]), with a fixed budget and seed.  The task
+is prepared once (:func:`mk3s_gym.core.functional.prepare`), and every stage
+hands its candidates to :func:`~mk3s_gym.core.functional.transition_batch` as
+one batch, which runs them in parallel across the cores and scores each
+exactly as a single run would.
 
-1. scipy's differential evolution (global).  The first member of the initial
-   population is the analytical setting (``x0``); the rest is a seeded Latin
-   hypercube.  Differential evolution only ever replaces a member by a better
-   one, so its best is never worse than the analytical setting.
-2. A compass search from that best (local): each coordinate in turn is moved
-   by +-step, a move is kept when it raises the reward, and the step halves
-   when a full sweep finds none, from 0.1 down to 1e-4 (action units) or until
-   ``polish_evals`` rewards have been computed.  It finds what the population
-   misses in many dimensions: each corner's v_t pushed up to where that corner
-   starts to saturate.
+1. scipy's differential evolution (global), one batch per generation
+   (``vectorized=True``, ``updating="deferred"``: the classic form, in which a
+   generation's trials are all built from the previous generation).  The first
+   member of the initial population is the analytical setting (``x0``); the
+   rest is a seeded Latin hypercube.  Differential evolution only ever replaces
+   a member by a better one, so its best is never worse than the analytical
+   setting.
+2. A compass search from that best (local), :func:`compass_search`: one sweep
+   evaluates every move of one coordinate by +-step (inside [-1, 1]) as one
+   batch.  If none lowers the cost, the step halves.  Otherwise the candidates
+   are the best single move and, when two or more coordinates improved, the
+   point that takes every coordinate's better improving move at once (one more
+   evaluation); the better of the two is kept, a tie going to the single move.
+   Ties within a batch go to the lowest coordinate, + before -.  The step runs
+   from 0.1 down to 1e-4 (action units), or until ``polish_evals`` rewards have
+   been computed (a sweep that would exceed it evaluates only its first moves,
+   in that order).  A point the search has already scored is not scored again.
+   It finds what the population misses in many dimensions: each corner's v_t
+   pushed up to where that corner starts to saturate.
+
+Every choice is a function of the costs alone and the batches are exact, so
+the result depends on the seed only: the same seed gives the same settings.
 
 It is the numerical reference that the analytical and the learned settings
 are scored against.
@@ -20,25 +36,46 @@ are scored against.
 
 from __future__ import annotations
 
+import inspect
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import scipy.optimize
+from numpy.typing import NDArray
 
 from .analytic import analytic_settings
 from .config import Task
 from .core import Settings
-from .envs import ActionScaling, Outcome, RewardParams, decode_action, encode_settings, execute, reward_scales
+from .core.codec import ActionScaling, decode_action, encode_settings
+from .core.functional import Outcome, prepare, transition_batch
+from .core.reward import RewardParams, reward_scales
 from .planner import path_geometry
 from .tasks import K_MAX
+
+FloatArray = NDArray[np.float64]
+
+__all__ = ["COMPASS_STEP", "SearchBudget", "SearchResult", "compass_search", "search_settings"]
 
 
 @dataclass(frozen=True)
 class SearchBudget:
     """At most ``(maxiter + 1) * popsize * dims`` differential-evolution evaluations, then
-    ``polish_evals`` compass-search evaluations (0: none)."""
+    ``polish_evals`` compass-search evaluations (0: none).
+
+    Attributes
+    ----------
+    maxiter : int
+        Generations after the initial population.
+    popsize : int
+        Population members per dimension (dims = corners + 3).
+    seed : int
+        Seed of the initial population and of the mutations.
+    polish_evals : int
+        Compass-search evaluations at most.
+    """
 
     maxiter: int = 20
     popsize: int = 10
@@ -85,6 +122,16 @@ class SearchResult:
         return self.outcome.reward
 
 
+def _seed_keyword(seed: int) -> dict[str, Any]:
+    """``differential_evolution``'s random-state keyword for ``seed``.
+
+    One ``numpy.random.Generator`` under whichever name this scipy takes (``rng`` from 1.15,
+    ``seed`` before): the same random stream, and so the same result, on every version.
+    """
+    name = "rng" if "rng" in inspect.signature(scipy.optimize.differential_evolution).parameters else "seed"
+    return {name: np.random.default_rng(seed)}
+
+
 def search_settings(
     task: Task,
     budget: SearchBudget = SearchBudget(),  # noqa: B008
@@ -97,11 +144,22 @@ def search_settings(
 
     Parameters
     ----------
+    task : Task
+    budget : SearchBudget
+    reward : RewardParams
+        The reward maximised.
+    scaling : ActionScaling
+        The action space searched.
     start : Settings, optional
         Initial best member; default the analytical settings.
     progress : callable, optional
         Called after each generation with (generation, best reward so far), and
         once more, as generation ``maxiter + 1``, after the compass search.
+
+    Returns
+    -------
+    SearchResult
+        Never below ``start``'s reward; a function of ``budget`` (its seed included) alone.
     """
     t0 = time.perf_counter()
     n = len(task.corner_velocity)
@@ -109,6 +167,8 @@ def search_settings(
         start = analytic_settings(task)[0]
     geometry = path_geometry(task.planner_input())
     scales = reward_scales(task, scaling, geometry)
+    # Once per task: the geometry, reward scales and the kernel's packed arrays.
+    state = prepare(task, scaling=scaling, geometry=geometry, scales=scales)
     # The envs' action holds K_MAX corners; the search is not bound to the envs, so a longer
     # path gets an action of its own size (decode_action reads the poles from the end).
     k = max(K_MAX, n)
@@ -118,16 +178,18 @@ def search_settings(
     x0 = np.concatenate([x0[:n], x0[k:]])
     count = 0
 
-    def full(x: np.ndarray) -> np.ndarray:
+    def decode(x: FloatArray) -> Settings:
         a = np.zeros(k + 3)
         a[:n] = x[:n]
         a[k:] = x[n:]
-        return a
+        return decode_action(a, task, scaling)
 
-    def cost(x: np.ndarray) -> float:
+    def costs(xs: FloatArray) -> FloatArray:
+        """Minus the reward of each row of ``xs`` (shape (S, dims)), in one batch."""
         nonlocal count
-        count += 1
-        return -execute(task, decode_action(full(x), task, scaling), reward, geometry, scales).reward
+        count += xs.shape[0]
+        out = transition_batch(state, [decode(x) for x in xs], reward)
+        return -np.array([o.reward for o in out])
 
     gen = 0
 
@@ -138,25 +200,27 @@ def search_settings(
             progress(gen, -float(intermediate_result.fun))
 
     res = scipy.optimize.differential_evolution(
-        cost,
+        lambda xt: costs(np.asarray(xt, dtype=float).T),  # scipy passes shape (dims, S)
         bounds=[(-1.0, 1.0)] * (n + 3),
         maxiter=budget.maxiter,
         popsize=budget.popsize,
-        seed=budget.seed,
         x0=x0,
         polish=False,
         tol=0.0,
         init="latinhypercube",
         callback=callback,
+        vectorized=True,
+        updating="deferred",
+        workers=1,
+        **_seed_keyword(budget.seed),
     )
-    x, fx = _compass(cost, np.asarray(res.x, dtype=float), float(res.fun), budget.polish_evals)
+    x, fx, _ = compass_search(costs, np.asarray(res.x, dtype=float), float(res.fun), budget.polish_evals)
     if progress is not None:
         progress(budget.maxiter + 1, -fx)
-    best = decode_action(full(x), task, scaling)
-    out = execute(task, best, reward, geometry, scales)
+    best = decode(x)
+    out, out_start = transition_batch(state, [best, start], reward)
     # The start went in through the action encoding, which rounds it by ~1e-16; keep the
     # start itself if nothing beat it, so the result is never below it, even by rounding.
-    out_start = execute(task, start, reward, geometry, scales)
     if out_start.reward >= out.reward:
         best, out = start, out_start
     return SearchResult(best, out, count + 2, time.perf_counter() - t0, start)
@@ -166,24 +230,79 @@ def search_settings(
 COMPASS_STEP = (0.1, 1.0e-4)
 
 
-def _compass(cost: Callable[[np.ndarray], float], x: np.ndarray, fx: float, max_evals: int) -> tuple[np.ndarray, float]:
-    """Minimise ``cost`` from x within [-1, 1]^d by compass search (module docstring)."""
-    step, evals = COMPASS_STEP[0], 0
-    while step >= COMPASS_STEP[1] and evals < max_evals:
-        improved = False
-        for i in range(x.size):
+def compass_search(
+    costs: Callable[[FloatArray], FloatArray],
+    x: FloatArray,
+    fx: float,
+    max_evals: int,
+    steps: tuple[float, float] = COMPASS_STEP,
+) -> tuple[FloatArray, float, int]:
+    """Minimise a batched cost from ``x`` within [-1, 1]^d by compass search (module docstring).
+
+    Parameters
+    ----------
+    costs : callable
+        Maps points, shape (m, d), to their costs, shape (m,); called once per sweep
+        (plus once with m = 1 for a combined move).
+    x : ndarray, shape (d,)
+        Start, inside [-1, 1]^d.
+    fx : float
+        Its cost.
+    max_evals : int
+        Points scored at most.
+    steps : (float, float)
+        First step, and the smallest step tried (units of ``x``).
+
+    Returns
+    -------
+    x : ndarray, shape (d,)
+        Best point found; ``x`` itself unless some point costs strictly less.
+    fx : float
+        Its cost.
+    evaluations : int
+        Points scored (at most ``max_evals``).
+    """
+    x = np.array(x, dtype=float)
+    d = x.size
+    step, evals = steps[0], 0
+    # Every scored point costs at least the current fx (the best of each batch is kept), so a
+    # point scored before can never improve: skipping it saves evaluations and changes nothing.
+    seen = {x.tobytes()}
+    while step >= steps[1] and evals < max_evals:
+        moves, coord = [], []
+        for i in range(d):
             for sign in (1.0, -1.0):
-                if evals >= max_evals:
-                    break
                 y = x.copy()
                 y[i] = min(1.0, max(-1.0, x[i] + sign * step))
-                if y[i] == x[i]:
-                    continue
-                fy = cost(y)
-                evals += 1
-                if fy < fx:
-                    x, fx, improved = y, fy, True
-                    break
-        if not improved:
+                if y[i] != x[i] and y.tobytes() not in seen:
+                    moves.append(y)
+                    coord.append(i)
+        moves, coord = moves[: max_evals - evals], coord[: max_evals - evals]
+        if not moves:
             step *= 0.5
-    return x, fx
+            continue
+        ys = np.array(moves)
+        f = np.asarray(costs(ys), dtype=float).reshape(len(moves))
+        evals += len(moves)
+        seen.update(y.tobytes() for y in moves)
+        if not np.any(f < fx):
+            step *= 0.5
+            continue
+        j = int(np.argmin(f))  # first minimum: lowest coordinate, + before -
+        bx, bf = ys[j], float(f[j])
+        # Each improving coordinate's better move (its + move on a tie), all at once.
+        z, moved = x.copy(), 0
+        for i in range(d):
+            idx = [m for m in range(len(moves)) if coord[m] == i and f[m] < fx]
+            if idx:
+                m = min(idx, key=lambda m: (f[m], m))
+                z[i] = ys[m, i]
+                moved += 1
+        if moved >= 2 and evals < max_evals and z.tobytes() not in seen:
+            fz = float(np.asarray(costs(z[None, :]), dtype=float).reshape(1)[0])
+            evals += 1
+            seen.add(z.tobytes())
+            if fz < bf:
+                bx, bf = z, fz
+        x, fx = bx, bf
+    return x, fx, evals

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
+import numpy as np
 import pytest
 
 from mk3s_gym import experiment_task
@@ -9,7 +12,7 @@ from mk3s_gym.analytic import analytic_settings
 from mk3s_gym.compensator import Poles
 from mk3s_gym.core import Settings
 from mk3s_gym.envs import execute
-from mk3s_gym.search import SearchBudget, search_settings
+from mk3s_gym.search import SearchBudget, compass_search, search_settings
 from mk3s_gym.tasks import random_task
 
 SMALL = SearchBudget(maxiter=3, popsize=3, seed=7, polish_evals=50)
@@ -27,9 +30,50 @@ def test_search_is_at_least_the_analytical_reward(task) -> None:
 
 
 def test_search_is_deterministic_for_a_seed() -> None:
+    """The same seed gives the same settings, however many threads the batches run on."""
+    import numba
+
     task = experiment_task()
     a, b = search_settings(task, SMALL), search_settings(task, SMALL)
-    assert a.settings == b.settings and a.reward == b.reward
+    assert a.settings == b.settings and a.reward == b.reward and a.evaluations == b.evaluations
+    threads = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)
+        c = search_settings(task, SMALL)
+    finally:
+        numba.set_num_threads(threads)
+    assert c.settings == a.settings and c.reward == a.reward
+
+
+def test_each_generation_is_one_batch(monkeypatch) -> None:
+    """Differential evolution scores each population in one transition_batch call; the compass
+    search one sweep per call; the result and the start in one last call."""
+    import mk3s_gym.search as search
+
+    sizes: list[int] = []
+    batch = search.transition_batch
+
+    def counting(state, settings, params):
+        sizes.append(len(settings))
+        return batch(state, settings, params)
+
+    monkeypatch.setattr(search, "transition_batch", counting)
+    task = experiment_task()
+    dims = len(task.corner_velocity) + 3
+    res = search_settings(task, SMALL)
+    pop = SMALL.popsize * dims
+    assert sizes[: SMALL.maxiter + 1] == [pop] * (SMALL.maxiter + 1)
+    assert sizes[-1] == 2
+    assert all(1 <= s <= 2 * dims for s in sizes[SMALL.maxiter + 1 : -1])
+    assert res.evaluations == sum(sizes)
+
+
+def test_progress_reports_each_generation_and_the_polish() -> None:
+    seen: list[tuple[int, float]] = []
+    res = search_settings(experiment_task(), SMALL, progress=lambda g, r: seen.append((g, r)))
+    assert [g for g, _ in seen] == list(range(1, SMALL.maxiter + 2))
+    rewards = [r for _, r in seen]
+    assert rewards == sorted(rewards) and rewards[-1] <= res.reward
 
 
 def test_search_improves_a_poor_start() -> None:
@@ -40,9 +84,7 @@ def test_search_improves_a_poor_start() -> None:
     assert res.reward > execute(task, poor).reward
 
 
-@pytest.mark.parametrize(
-    "kw", [{"maxiter": 0}, {"popsize": -1}, {"seed": -2}, {"maxiter": 1.5}, {"polish_evals": -1}]
-)
+@pytest.mark.parametrize("kw", [{"maxiter": 0}, {"popsize": -1}, {"seed": -2}, {"maxiter": 1.5}, {"polish_evals": -1}])
 def test_bad_budgets_raise(kw) -> None:
     with pytest.raises(ValueError, match="search"):
         SearchBudget(**kw)
@@ -58,15 +100,57 @@ def test_compass_polish_finds_what_the_population_misses() -> None:
     assert all(pol.outcome.run.metrics.satisfies.values())
 
 
+def _quadratic(target: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    """A batched cost: the squared distance of each row to ``target``."""
+    return lambda ys: np.sum((ys - target) ** 2, axis=1)
+
+
 def test_compass_search_minimises_a_quadratic_within_the_box() -> None:
-    import numpy as np
-
-    from mk3s_gym.search import _compass
-
     target = np.array([0.3, -0.7, 1.5])  # the last coordinate's optimum lies outside [-1, 1]
-    x, fx = _compass(lambda y: float(np.sum((y - target) ** 2)), np.zeros(3), float(np.sum(target**2)), 2000)
+    x, fx, evals = compass_search(_quadratic(target), np.zeros(3), float(np.sum(target**2)), 2000)
     assert x == pytest.approx([0.3, -0.7, 1.0], abs=2e-4)
     assert fx == pytest.approx(0.25, abs=1e-3)
+    assert evals <= 2000
+
+
+def test_compass_search_scores_a_sweep_in_one_batch_within_its_budget() -> None:
+    """One call per sweep with every +-step move (a combined move as a batch of one), never
+    more points than the budget, and no point scored twice."""
+    target = np.array([0.3, -0.7, 1.5])
+    batches: list[np.ndarray] = []
+
+    def costs(ys: np.ndarray) -> np.ndarray:
+        batches.append(ys.copy())
+        return _quadratic(target)(ys)
+
+    x, fx, evals = compass_search(costs, np.zeros(3), float(np.sum(target**2)), 25)
+    assert evals == sum(len(b) for b in batches) <= 25
+    assert [len(b) for b in batches[:2]] == [6, 1]  # the first sweep, then its combined move
+    rows = [tuple(r) for b in batches for r in b]
+    assert len(rows) == len(set(rows))
+    assert all(np.all(np.abs(b) <= 1.0) for b in batches)
+    assert fx == pytest.approx(float(np.sum((x - target) ** 2)))
+
+
+def test_compass_search_takes_every_improving_coordinate_at_once() -> None:
+    """A separable cost: the first sweep moves each coordinate towards its optimum together."""
+    target = np.array([0.5, -0.5, 0.5])
+    x, _, evals = compass_search(_quadratic(target), np.zeros(3), 0.75, 7)
+    assert x == pytest.approx([0.1, -0.1, 0.1])
+    assert evals == 7
+
+
+def test_compass_search_breaks_ties_by_the_lowest_coordinate_plus_first() -> None:
+    """Coordinates 0 and 1 are interchangeable and only one may move: coordinate 0, + move."""
+    cost = lambda ys: -np.maximum(np.abs(ys[:, 0]), np.abs(ys[:, 1]))  # noqa: E731
+    x, fx, _ = compass_search(cost, np.zeros(2), 0.0, 4)
+    assert x.tolist() == [0.1, 0.0] and fx == pytest.approx(-0.1)
+
+
+def test_compass_search_keeps_the_start_when_nothing_is_better() -> None:
+    x0 = np.array([0.2, -0.4])
+    x, fx, evals = compass_search(lambda ys: np.zeros(len(ys)), x0, 0.0, 100)
+    assert x.tolist() == x0.tolist() and fx == 0.0 and 0 < evals <= 100
 
 
 def test_an_analytical_start_below_the_action_range_still_searches() -> None:
