@@ -46,7 +46,7 @@ from .defaults import number as _number
 from .defaults import per as _per
 from .defaults import positive as _positive
 from .headroom import Headroom, fixed_headroom, physics_headroom
-from .planner import PlannerInput, check_polyline, path_points, polyline_corners
+from .planner import PathGeometry, PlannerInput, check_polyline, path_geometry, path_points, polyline_corners
 from .servo import ServoParams
 
 FloatArray = NDArray[np.float64]
@@ -113,6 +113,12 @@ class Task:
     velocity_margin: float | None = field(default_factory=lambda: packaged().velocity_margin)
     conventional_velocity: float = field(default_factory=lambda: packaged().conventional_velocity)
     corner_velocity_given: bool = True
+
+    @functools.cached_property
+    def geometry(self) -> PathGeometry:
+        """The planner's speed-independent geometry of this task (:func:`~mk3s_gym.planner.path_geometry`
+        of :meth:`planner_input`), computed once per task; raises ValueError as the planner does."""
+        return path_geometry(self.planner_input())
 
     @functools.cached_property
     def headroom(self) -> Headroom:

@@ -38,13 +38,14 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from .arm import ArmParams, workspace_margin
+from .arm import ArmParams
 from .compensator import Poles
 from .config import Task, experiment_task
-from .planner import arcs_fit_at_full_tolerance, path_geometry, plan
+from .planner import arcs_fit_at_full_tolerance
 from .servo import ServoParams
 
 FloatArray = NDArray[np.float64]
@@ -122,57 +123,96 @@ WIDE_TASK_PARAMS = RandomTaskParams(
 SEGMENT_TRIES = 50
 
 
+# The path is drawn by compiled code (numba's np.random.Generator draws the same numbers from the
+# same bit generator as numpy's); every test is written as numpy evaluates it (linspace, the
+# row norms, hypot), so a seed gives the same path as the numpy version of this draw did.
+
+
+@numba.njit(cache=True)
+def _norm3(v: FloatArray) -> float:
+    return math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+
+
+@numba.njit(cache=True)
 def _unit(rng: np.random.Generator) -> FloatArray:
     v = rng.normal(size=3)
-    return v / np.linalg.norm(v)
+    return v / _norm3(v)
 
 
+@numba.njit(cache=True)
 def _turn(d: FloatArray, beta: float, rng: np.random.Generator) -> FloatArray:
     """A unit direction making the interior angle ``beta`` (rad) with the incoming ``d``."""
     a = _unit(rng)
-    e1 = a - (a @ d) * d
-    e1 /= np.linalg.norm(e1)
+    e1 = a - (a[0] * d[0] + a[1] * d[1] + a[2] * d[2]) * d
+    e1 = e1 / _norm3(e1)
     th = math.pi - beta  # turning angle
     return math.cos(th) * d + math.sin(th) * e1
 
 
-def _inside(wp: FloatArray, prm: RandomTaskParams, arm: ArmParams) -> bool:
-    if len(wp) == 1:
-        pts = wp
-    else:
-        seg = np.diff(wp, axis=0)
-        n = np.maximum(2, np.ceil(np.linalg.norm(seg, axis=1) / 5e-3).astype(int))
-        pts = np.concatenate([wp[i] + np.linspace(0.0, 1.0, n[i])[:, None] * seg[i] for i in range(len(seg))])
-    lo, hi = np.asarray(prm.box_low_m), np.asarray(prm.box_high_m)
-    return bool(
-        np.all(pts >= lo)
-        and np.all(pts <= hi)
-        and np.all(workspace_margin(pts, arm) >= prm.min_workspace_margin_m)
-        and np.all(np.hypot(pts[:, 0], pts[:, 1]) >= prm.min_radius_m)
-    )
+@numba.njit(cache=True)
+def _point_ok(x: float, y: float, z: float, lo: FloatArray, hi: FloatArray, links: FloatArray,
+              min_margin: float, min_radius: float) -> bool:  # fmt: skip
+    if not (lo[0] <= x <= hi[0] and lo[1] <= y <= hi[1] and lo[2] <= z <= hi[2]):
+        return False
+    rxy = math.hypot(x, y)
+    dist = math.hypot(rxy - links[0], z)
+    margin = min(links[1] + links[2] - dist, dist - abs(links[1] - links[2]))
+    return margin >= min_margin and rxy >= min_radius
+
+
+@numba.njit(cache=True)
+def _segment_inside(a: FloatArray, b: FloatArray, lo: FloatArray, hi: FloatArray, links: FloatArray,
+                    min_margin: float, min_radius: float) -> bool:  # fmt: skip
+    """Points every 5 mm or closer from a to b (both included) all pass :func:`_point_ok`."""
+    seg = b - a
+    n = max(2, int(math.ceil(_norm3(seg) / 5e-3)))
+    step = 1.0 / (n - 1)
+    for k in range(n):
+        f = 1.0 if k == n - 1 else k * step
+        if not _point_ok(a[0] + f * seg[0], a[1] + f * seg[1], a[2] + f * seg[2], lo, hi, links, min_margin,
+                         min_radius):  # fmt: skip
+            return False
+    return True
+
+
+@numba.njit(cache=True)
+def _draw_path_kernel(rng: np.random.Generator, n: int, lo: FloatArray, hi: FloatArray, seg_lo: float, seg_hi: float,
+                      b_lo: float, b_hi: float, links: FloatArray, min_margin: float, min_radius: float,
+                      tries: int) -> tuple[bool, FloatArray]:  # fmt: skip
+    wp = np.empty((n + 2, 3))
+    for c in range(3):
+        wp[0, c] = rng.uniform(lo[c], hi[c])
+    if not _point_ok(wp[0, 0], wp[0, 1], wp[0, 2], lo, hi, links, min_margin, min_radius):
+        return False, wp
+    d = _unit(rng)
+    for k in range(n + 1):
+        ok = False
+        dk = d
+        for _ in range(tries):
+            dk = _turn(d, rng.uniform(b_lo, b_hi), rng) if k else _unit(rng)
+            nxt = wp[k] + rng.uniform(seg_lo, seg_hi) * dk
+            if _segment_inside(wp[k], nxt, lo, hi, links, min_margin, min_radius):
+                ok = True
+                break
+        if not ok:
+            return False, wp
+        wp[k + 1] = nxt
+        d = dk
+    return True, wp
 
 
 def _draw_path(
     rng: np.random.Generator, n: int, prm: RandomTaskParams, arm: ArmParams, b_lo: float, b_hi: float
 ) -> FloatArray | None:
     """A polyline of n corners grown segment by segment; each segment is redrawn up to
-    ``SEGMENT_TRIES`` times until it stays inside (``_inside``); None if one never does."""
-    p = rng.uniform(prm.box_low_m, prm.box_high_m)
-    if not _inside(p[None, :], prm, arm):
-        return None
-    wp = [p]
-    d = _unit(rng)
-    for k in range(n + 1):
-        for _ in range(SEGMENT_TRIES):
-            dk = _turn(d, float(rng.uniform(b_lo, b_hi)), rng) if k else _unit(rng)
-            nxt = wp[-1] + float(rng.uniform(*prm.segment_length_m)) * dk
-            if _inside(np.array([wp[-1], nxt]), prm, arm):
-                break
-        else:
-            return None
-        wp.append(nxt)
-        d = dk
-    return np.array(wp)
+    ``SEGMENT_TRIES`` times until it stays inside (every 5 mm: the box, the shell margin,
+    the base radius); None if one never does."""
+    ok, wp = _draw_path_kernel(
+        rng, n, np.asarray(prm.box_low_m, dtype=float), np.asarray(prm.box_high_m, dtype=float),
+        float(prm.segment_length_m[0]), float(prm.segment_length_m[1]), b_lo, b_hi,
+        np.asarray(arm.links, dtype=float), float(prm.min_workspace_margin_m), float(prm.min_radius_m), SEGMENT_TRIES,
+    )  # fmt: skip
+    return wp if ok else None
 
 
 def random_task(seed: int, params: RandomTaskParams | None = None) -> Task:
@@ -236,11 +276,9 @@ def random_task(seed: int, params: RandomTaskParams | None = None) -> Task:
 
 def plannable(task: Task) -> bool:
     """True when the planner plans the task (its placeholder corner speeds included)."""
-    try:
-        plan(task.planner_input())
-    except ValueError:
-        return False
-    return True
+    from .core.functional import plans  # the core imports this module
+
+    return plans(task)
 
 
 def plannable_as_v0(task: Task) -> bool:
@@ -255,13 +293,8 @@ def plannable_as_v0(task: Task) -> bool:
     if not arcs_fit_at_full_tolerance(task.waypoints, task.tolerance, task.tolerance_margin):
         return False
     try:
-        inp = task.planner_input()
-        geometry = path_geometry(inp)
-        if not all(line.holds_rated for line in geometry.lines):
+        if not all(line.holds_rated for line in task.geometry.lines):
             return False
-        plan(inp, geometry)
     except ValueError:
         return False
-    return True
-
-
+    return plannable(task)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import functools
 import math
+import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -29,14 +30,22 @@ from ..analytic import reachable_corner_velocity
 from ..config import Task
 from ..metrics import SPEED_RTOL, Metrics
 from ..pipeline import SETTLE_TIME_S, RunResult, run_proposed
-from ..planner import PathGeometry, path_geometry
-from ..planner.kernels import CART_CENTER, CART_E1, CART_E2, CART_RADIUS, CART_WIDTH, PLAN_TOO_SHORT_TO_SLOW
-from ..planner.lines import too_short, with_profile
+from ..planner import PathGeometry
+from ..planner.kernels import (
+    CART_CENTER,
+    CART_E1,
+    CART_E2,
+    CART_RADIUS,
+    CART_WIDTH,
+    PLAN_TOO_SHORT_TO_SLOW,
+    PLAN_UNREACHABLE,
+)
+from ..planner.lines import too_short
 from ..servo import SUBSTEPS, ServoResponse, zoh_transitions
 from . import kernel as K
 from .codec import ActionScaling
 from .layout import ObservationLayout
-from .reward import RewardParams, RewardScales, RewardTerms, reward_scales, reward_terms
+from .reward import RewardParams, RewardScales, RewardTerms, path_time_scale, reward_terms
 from .settings import Settings
 
 FloatArray = NDArray[np.float64]
@@ -50,8 +59,9 @@ class PackedTask:
     (``CART_*`` columns).  Per line between corners: start (m), whether the
     joints hold v_r on it, length (m), unit direction, via-point count and
     fine-grid count; then the lines' via arc lengths (m), joint angles (rad),
-    Jacobians, and profile coefficients q'(s) (rad/m), q''(s) (rad/m^2),
-    concatenated.  ``task_f``: the ``TF_*`` scalars; ``zoh``: the servo's
+    Jacobians, and profile coefficients q'(s) (rad/m), q''(s) (rad/m^2) of the
+    lines the joints cannot hold at v_r (the kernel computes the others' if it
+    needs them), concatenated.  ``task_f``: the ``TF_*`` scalars; ``zoh``: the servo's
     transitions, shape (3, 12).
     """
 
@@ -78,7 +88,17 @@ class PackedTask:
 
 
 def pack(task: Task, geometry: PathGeometry) -> PackedTask:
-    """The :class:`PackedTask` of ``task`` with its planner geometry."""
+    """The :class:`PackedTask` of ``task`` with its planner geometry (the last one is kept:
+    a random task is packed to check it plans, then prepared)."""
+    last = _LAST_PACKED[0]
+    if last is not None and last[0]() is task and last[1] is geometry:
+        return last[2]
+    packed = _pack(task, geometry)
+    _LAST_PACKED[0] = (weakref.ref(task), geometry, packed)
+    return packed
+
+
+def _pack(task: Task, geometry: PathGeometry) -> PackedTask:
     inp = task.planner_input()
     wp = task.waypoints
     corners = geometry.corners
@@ -90,7 +110,8 @@ def pack(task: Task, geometry: PathGeometry) -> PackedTask:
         arc[i, CART_E2 : CART_E2 + 3] = g.e2
         arc[i, CART_RADIUS] = g.radius
     starts = [np.asarray(wp[0], dtype=float)] + [g.end for g in corners]
-    lines = [with_profile(prep, a, inp) for prep, a in zip(geometry.lines, starts)]
+    lines = list(geometry.lines)  # profile coefficients only where the joints cannot hold v_r (else lazily)
+    none = np.zeros((0, 3))
     tf = np.zeros(K.TF_WIDTH)
     tf[K.TF_TS] = task.servo.ts
     tf[K.TF_VR_PLAN] = inp.rated_velocity
@@ -106,7 +127,6 @@ def pack(task: Task, geometry: PathGeometry) -> PackedTask:
     tf[K.TF_END_P : K.TF_END_P + 3] = wp[-1]
     tr = zoh_transitions(task.servo, SUBSTEPS)
     zoh = np.concatenate([tr.Ad.reshape(3, 4), tr.Bd, tr.Ah.reshape(3, 4), tr.Bh], axis=1)
-    assert all(ln.q1 is not None and ln.q2 is not None for ln in lines)
     return PackedTask(
         task_f=tf,
         corner_wp=np.array([g.index for g in corners], dtype=np.int64),
@@ -117,18 +137,57 @@ def pack(task: Task, geometry: PathGeometry) -> PackedTask:
         line_len=np.array([ln.length for ln in lines], dtype=float),
         line_dir=np.array([ln.direction for ln in lines], dtype=float).reshape(-1, 3),
         line_nvia=np.array([ln.s.size for ln in lines], dtype=np.int64),
-        line_nfine=np.array([ln.q1.shape[0] for ln in lines], dtype=np.int64),  # type: ignore[union-attr]
+        line_nfine=np.array([0 if ln.q1 is None else ln.q1.shape[0] for ln in lines], dtype=np.int64),
         s=np.concatenate([ln.s for ln in lines]),
         q=np.concatenate([ln.q for ln in lines]),
         J=np.concatenate([ln.J for ln in lines]),
-        q1=np.concatenate([ln.q1 for ln in lines]),  # type: ignore[misc]
-        q2=np.concatenate([ln.q2 for ln in lines]),  # type: ignore[misc]
+        q1=np.concatenate([none if ln.q1 is None else ln.q1 for ln in lines]),
+        q2=np.concatenate([none if ln.q2 is None else ln.q2 for ln in lines]),
         waypoints=np.ascontiguousarray(wp, dtype=float),
         zoh=zoh,
         n_vt=len(wp) - 2,
         max_pieces=3 * len(lines) + nc,
         max_rows=int(sum(ln.n for ln in lines)),
     )
+
+
+_LAST_PACKED: list[tuple[weakref.ref[Task], PathGeometry, PackedTask] | None] = [None]
+
+
+def planned_duration(packed: PackedTask, corner_velocity: Sequence[float]) -> float | None:
+    """The planned duration (s) at ``corner_velocity`` (m/s per interior waypoint), by the compiled
+    planner; None where the planner rejects those speeds."""
+    pk = packed
+    via_off = np.concatenate(([0], np.cumsum(pk.line_nvia))).astype(np.int64)
+    fine_off = np.concatenate(([0], np.cumsum(pk.line_nfine))).astype(np.int64)
+    vt = np.zeros(max(1, pk.n_vt))
+    vt[: len(corner_velocity)] = corner_velocity
+    status, _, duration = K.plan_only(
+        pk.task_f, pk.corner_wp, pk.corner_len, pk.corner_arc, pk.line_a, pk.line_holds, pk.line_len, pk.line_dir,
+        via_off, pk.s, pk.q, pk.J, fine_off, pk.q1, pk.q2, vt, pk.max_pieces, pk.max_rows,
+    )  # fmt: skip
+    return float(duration) if status == 0 else None
+
+
+def plans(task: Task) -> bool:
+    """Does the planner plan ``task`` at its own corner velocities?  (The compiled planner: the same
+    answer as :func:`mk3s_gym.planner.plan` raising or not, much faster.)"""
+    try:
+        packed = pack(task, task.geometry)
+    except ValueError:
+        return False
+    return planned_duration(packed, task.corner_velocity) is not None
+
+
+def compiled_reward_scales(task: Task, packed: PackedTask, scaling: ActionScaling = ActionScaling()) -> RewardScales:  # noqa: B008
+    """:func:`~mk3s_gym.core.reward.reward_scales` by the compiled planner (the same numbers)."""
+    vmin = packed.task_f[K.TF_VR_PLAN] * scaling.vt_fraction[0]
+    duration = planned_duration(packed, (vmin,) * packed.n_vt)
+    if duration is None:  # as the reference raises for it
+        raise ValueError("the slowest corner velocities of the action range do not plan on this path")
+    ts = task.servo.ts
+    n = int(math.ceil((duration + SETTLE_TIME_S) / ts)) + 1
+    return RewardScales(path_time_scale(task), float(n - 1) * ts)
 
 
 @dataclass(frozen=True)
@@ -171,9 +230,10 @@ def prepare(
     if layout is not None:
         obs = layout.observe(task)
         obs.flags.writeable = False
-    geometry = geometry if geometry is not None else path_geometry(task.planner_input())
-    scales = scales if scales is not None else reward_scales(task, scaling, geometry)
-    return TaskState(task, geometry, obs, scales, pack(task, geometry))
+    geometry = geometry if geometry is not None else task.geometry
+    packed = pack(task, geometry)
+    scales = scales if scales is not None else compiled_reward_scales(task, packed, scaling)
+    return TaskState(task, geometry, obs, scales, packed)
 
 
 @dataclass(frozen=True)
@@ -288,7 +348,7 @@ def _arc_speeds(state: TaskState, vt: Sequence[float]) -> list[float]:
 
 def _plan_error(state: TaskState, vt: Sequence[float], row: FloatArray) -> str:
     """The planner's message for a rejected plan (as :func:`mk3s_gym.planner.plan` words it)."""
-    if int(row[K.OUT_STATUS]) == K.STATUS_UNREACHABLE:
+    if int(row[K.OUT_STATUS]) in (K.STATUS_UNREACHABLE, PLAN_UNREACHABLE):
         return "the planned trajectory leaves the arm's workspace"
     k = int(row[K.OUT_SEGMENT])
     corners = state.geometry.corners

@@ -60,7 +60,7 @@ OUT_JOINT_ACCEL = 11  # 3 columns: peak |actual| joint acceleration (rad/s^2)
 OUT_COMMAND_ACCEL = 14  # 3 columns: peak |command| over whole periods (rad/s^2)
 OUT_WIDTH = 17
 #: OUT_STATUS of an element whose plan reached an unreachable point.
-STATUS_UNREACHABLE = 9
+STATUS_UNREACHABLE = 9  # (PLAN_UNREACHABLE: a profile's grid point; this: a sample)
 
 
 @numba.njit(cache=True)
@@ -145,7 +145,8 @@ def _element(
     status, seg, m, r, duration = plan_path(
         tf[TF_WP0: TF_WP0 + 3], corner_wp[c_lo:c_hi], corner_len[c_lo:c_hi], corner_arc[c_lo:c_hi],
         line_a[l_lo:l_hi], line_holds[l_lo:l_hi], line_len[l_lo:l_hi], line_dir[l_lo:l_hi], loff,
-        s[vlo:vhi], q[vlo:vhi], J[vlo:vhi], foff, q1[flo:fhi], q2[flo:fhi], vt[e, : v_hi - v_lo],
+        s[vlo:vhi], q[vlo:vhi], J[vlo:vhi], foff, q1[flo:fhi], q2[flo:fhi], tf[TF_LINKS: TF_LINKS + 3].copy(),
+        vt[e, : v_hi - v_lo],
         tf[TF_AMAX_PLAN: TF_AMAX_PLAN + 3], tf[TF_VR_PLAN], ts, kind, t0, pdur, cart, voff, vs, vq, vqd, vqdd,
     )  # fmt: skip
     row = out[e]
@@ -299,3 +300,29 @@ def run_batch(
         run_element(e, task_of, task_f, task_i, corner_wp, corner_len, corner_arc, line_a, line_holds, line_len,
                     line_dir, via_off, s, q, J, fine_off, q1, q2, waypoints, vt, poles, zoh, out,
                     False, e1, e3, e3, e3, e3, e3, e3, e3, eb, e3, e3, e3, 1)  # fmt: skip
+
+
+@numba.njit(cache=True)
+def plan_only(
+    task_f: FloatArray, corner_wp: IntArray, corner_len: FloatArray, corner_arc: FloatArray,
+    line_a: FloatArray, line_holds: NDArray[np.bool_], line_len: FloatArray, line_dir: FloatArray,
+    via_off: IntArray, s: FloatArray, q: FloatArray, J: FloatArray, fine_off: IntArray, q1: FloatArray, q2: FloatArray,
+    vt: FloatArray, max_pieces: int, max_rows: int,
+) -> tuple[int, int, float]:
+    """Only the plan of one task (its packed arrays, offsets from 0) at ``vt``: (status, line, duration s)."""
+    kind = np.zeros(max_pieces, dtype=np.int64)
+    t0 = np.zeros(max_pieces)
+    pdur = np.zeros(max_pieces)
+    cart = np.zeros((max_pieces, CART_WIDTH))
+    voff = np.zeros(max_pieces + 1, dtype=np.int64)
+    vs = np.zeros(max_rows)
+    vq = np.zeros((max_rows, 3))
+    vqd = np.zeros((max_rows, 3))
+    vqdd = np.zeros((max_rows, 3))
+    status, line, _, _, duration = plan_path(
+        task_f[TF_WP0: TF_WP0 + 3], corner_wp, corner_len, corner_arc, line_a, line_holds, line_len, line_dir,
+        via_off, s, q, J, fine_off, q1, q2, task_f[TF_LINKS: TF_LINKS + 3].copy(), vt,
+        task_f[TF_AMAX_PLAN: TF_AMAX_PLAN + 3], task_f[TF_VR_PLAN],
+        task_f[TF_TS], kind, t0, pdur, cart, voff, vs, vq, vqd, vqdd,
+    )  # fmt: skip
+    return status, line, duration

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -12,6 +13,7 @@ from numpy.typing import NDArray
 
 from .. import kinematics
 from ..arm import ArmParams, ik
+from . import kernels
 
 FloatArray = NDArray[np.float64]
 
@@ -88,9 +90,8 @@ class CornerGeometry:
 
 def interior_angle(a: FloatArray, b: FloatArray, c: FloatArray) -> float:
     """Interior angle ABC (rad) at b: pi for a straight line, 0 for a reversal."""
-    u, w = a - b, c - b
-    cosb = float(np.dot(u, w) / (np.linalg.norm(u) * np.linalg.norm(w)))
-    return math.acos(min(1.0, max(-1.0, cosb)))
+    f = np.asarray
+    return float(kernels.interior_angle(f(a, dtype=float), f(b, dtype=float), f(c, dtype=float)))
 
 
 def corner_geometry(
@@ -101,20 +102,11 @@ def corner_geometry(
     ``rho`` is the clearance the arc midpoint keeps from the legs (m) for the
     errata rule; the chapter rule uses ``2 rho`` (deviations §3).
     """
-    beta = interior_angle(a, b, c)
-    half = 0.5 * beta
     k = 1.0 if rule == "errata" else 2.0
-    r = k * rho / (1.0 - math.sin(half))
-    ua = (a - b) / np.linalg.norm(a - b)
-    uc = (c - b) / np.linalg.norm(c - b)
-    bis = ua + uc
-    bis /= np.linalg.norm(bis)
-    center = b + bis * (r / math.sin(half))
-    tl = r / math.tan(half)
-    start = b + ua * tl
-    e1 = (start - center) / r
-    e2 = -ua
-    return CornerGeometry(index, b.copy(), beta, r, tl, center, e1, e2, math.pi - beta, k * rho)
+    b = np.asarray(b, dtype=float)
+    beta, r, tl, center, e1, e2 = kernels.corner_arc(np.asarray(a, dtype=float), b, np.asarray(c, dtype=float),
+                                                     float(rho), k)  # fmt: skip
+    return CornerGeometry(index, b.copy(), float(beta), float(r), float(tl), center, e1, e2, math.pi - beta, k * rho)
 
 
 def raise_unreachable(p: FloatArray, bad: int, arm: ArmParams) -> None:
@@ -126,6 +118,14 @@ def raise_unreachable(p: FloatArray, bad: int, arm: ArmParams) -> None:
 
 def full_corners(wp: FloatArray, rho_c: float, rule: RadiusRule) -> list[CornerGeometry | None]:
     """The arc at each interior waypoint at the full clearance ``rho_c`` (None where collinear)."""
+    w = np.ascontiguousarray(wp, dtype=float)
+    # A task's corners are asked for several times (acceptance, geometry, observation): keep the last few.
+    return list(_full_corners_of(w.tobytes(), w.shape[0], float(rho_c), rule))
+
+
+@functools.lru_cache(maxsize=64)
+def _full_corners_of(key: bytes, n: int, rho_c: float, rule: RadiusRule) -> tuple[CornerGeometry | None, ...]:
+    wp = np.frombuffer(key, dtype=np.float64).reshape(n, 3)
     out: list[CornerGeometry | None] = []
     for i in range(1, len(wp) - 1):
         beta = interior_angle(wp[i - 1], wp[i], wp[i + 1])
@@ -138,7 +138,7 @@ def full_corners(wp: FloatArray, rho_c: float, rule: RadiusRule) -> list[CornerG
                 f"below the minimum {math.degrees(MIN_INTERIOR_ANGLE_RAD):.4g} deg"
             )
         out.append(corner_geometry(wp[i - 1], wp[i], wp[i + 1], rho_c, i, rule))
-    return out
+    return tuple(out)
 
 
 def clearance(tolerance: float, tolerance_margin: float, rule: RadiusRule) -> float:

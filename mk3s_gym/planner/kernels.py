@@ -530,7 +530,21 @@ def sample_pieces(
 
 #: Status of :func:`plan_path`: planned, or a line too short to slow down / speed up
 #: between its corner speeds (the planner's "too short" error; the segment is returned too).
-PLAN_OK, PLAN_TOO_SHORT_TO_SLOW, PLAN_TOO_SHORT_TO_SPEED_UP = 0, 1, 2
+PLAN_OK, PLAN_TOO_SHORT_TO_SLOW, PLAN_TOO_SHORT_TO_SPEED_UP, PLAN_UNREACHABLE = 0, 1, 2, 3
+
+
+@numba.njit(cache=True)
+def fine_coefficients(a: FloatArray, d: FloatArray, s: FloatArray,
+                      links: FloatArray) -> tuple[FloatArray, FloatArray, int]:  # fmt: skip
+    """:func:`line_coefficients` at a line's via points and their midpoints, in order (the
+    profile's grid, as :func:`mk3s_gym.planner.lines.with_profile` builds it)."""
+    n = s.shape[0] - 1
+    fine = np.empty(2 * n + 1)
+    for i in range(n + 1):
+        fine[2 * i] = s[i]
+    for i in range(n):
+        fine[2 * i + 1] = 0.5 * (s[i] + s[i + 1])
+    return line_coefficients(a, d, fine, links)
 
 
 @numba.njit(cache=True)
@@ -601,15 +615,16 @@ def _exceeds(v0: FloatArray, prev: FloatArray, amax: FloatArray, dt: float) -> b
 
 @numba.njit(cache=True)
 def plan_line(a: FloatArray, holds: bool, L: float, d: FloatArray, s: FloatArray, q: FloatArray, J: FloatArray,
-              q1: FloatArray, q2: FloatArray, v_start: float, v_end: float, amax: FloatArray, vr: float, t_start: float,
-              kind: NDArray[np.int64], t0: FloatArray, pdur: FloatArray, cart: FloatArray, voff: NDArray[np.int64],
+              q1: FloatArray, q2: FloatArray, links: FloatArray, v_start: float, v_end: float, amax: FloatArray,
+              vr: float, t_start: float, kind: NDArray[np.int64], t0: FloatArray, pdur: FloatArray, cart: FloatArray, voff: NDArray[np.int64],
               vs: FloatArray, vq: FloatArray, vqd: FloatArray, vqdd: FloatArray, m: int, r: int) -> tuple[int, int, int]:
     """The pieces of one line a -> a + L d (m) from ``v_start`` to ``v_end`` (m/s), appended from piece m, row r.
 
     The compiled form of :func:`mk3s_gym.planner.lines.line_pieces` (same arithmetic, same
     order: the two give equal trajectories, which the tests check).  ``s``, ``q``, ``J``:
     the line's via points (:class:`~mk3s_gym.planner.lines.LinePrep`); ``q1``, ``q2``: its
-    profile coefficients.  Returns (status, m, r) after the appended pieces.
+    profile coefficients, or empty (0 rows) to compute them here if the profile is needed.
+    Returns (status, m, r) after the appended pieces.
     """
     n = s.shape[0] - 1
     if not holds:
@@ -746,6 +761,10 @@ def plan_line(a: FloatArray, holds: bool, L: float, d: FloatArray, s: FloatArray
                 ok = False
     if not ok:
         # The chapter's pieces failed to meet: this line runs the profile instead.
+        if q1.shape[0] == 0:
+            q1, q2, bad = fine_coefficients(a, d, s, links)
+            if bad >= 0:
+                return PLAN_UNREACHABLE, m0, r0
         st = _put_profile(kind, t0, pdur, cart, voff, vs, vq, vqd, vqdd, m0, r0, t_start, a, d, s, q1, q2,
                           amax, vr, v_start, v_end)
         return st, m0 + 1, r0 + n
@@ -757,7 +776,8 @@ def plan_path(
     wp0: FloatArray, corner_wp: NDArray[np.int64], corner_len: FloatArray, corner_arc: FloatArray,
     line_a: FloatArray, line_holds: NDArray[np.bool_], line_len: FloatArray, line_dir: FloatArray,
     line_off: NDArray[np.int64], s: FloatArray, q: FloatArray, J: FloatArray, fine_off: NDArray[np.int64],
-    q1: FloatArray, q2: FloatArray, corner_velocity: FloatArray, amax: FloatArray, vr: float, ts: float,
+    q1: FloatArray, q2: FloatArray, links: FloatArray, corner_velocity: FloatArray, amax: FloatArray, vr: float,
+    ts: float,
     kind: NDArray[np.int64], t0: FloatArray, pdur: FloatArray, cart: FloatArray, voff: NDArray[np.int64],
     vs: FloatArray, vq: FloatArray, vqd: FloatArray, vqdd: FloatArray,
 ) -> tuple[int, int, int, int, float]:
@@ -767,7 +787,8 @@ def plan_path(
     row ``corner_arc[c]`` (``CART_*`` columns: centre, e1, e2, radius).  Line k (one more
     than the corners): start ``line_a[k]``, whether it holds v_r, length, direction, and
     its via points ``s, q, J[line_off[k]:line_off[k+1]]`` and profile coefficients
-    ``q1, q2[fine_off[k]:fine_off[k+1]]``.  ``corner_velocity``: v_t per interior
+    ``q1, q2[fine_off[k]:fine_off[k+1]]`` (none for a line that holds v_r: computed
+    if needed); ``links`` (m): the arm's.  ``corner_velocity``: v_t per interior
     waypoint (m/s).  Writes the pieces into the packed arrays (sized for the path:
     4 per line and intervals for every via interval).
 
@@ -789,7 +810,7 @@ def plan_path(
         else:
             v_to = 0.0
         st, m, r = plan_line(line_a[k], line_holds[k], line_len[k], line_dir[k], s[lo:hi], q[lo:hi], J[lo:hi],
-                             q1[flo:fhi], q2[flo:fhi], v_from, v_to, amax, vr, t, kind, t0, pdur, cart, voff, vs, vq,
+                             q1[flo:fhi], q2[flo:fhi], links, v_from, v_to, amax, vr, t, kind, t0, pdur, cart, voff, vs, vq,
                              vqd, vqdd, m, r)
         if st != PLAN_OK:
             return st, k, m, r, 0.0
@@ -807,3 +828,39 @@ def plan_path(
         m += 1
         v_from = v_to
     return PLAN_OK, nc, m, r, t0[m - 1] + pdur[m - 1]
+
+
+# --------------------------------------------------------------------------- corners
+
+
+@numba.njit(cache=True)
+def _norm3(v: FloatArray) -> float:
+    return math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+
+
+@numba.njit(cache=True)
+def interior_angle(a: FloatArray, b: FloatArray, c: FloatArray) -> float:
+    """Interior angle ABC (rad) at b: pi for a straight line, 0 for a reversal."""
+    u = a - b
+    w = c - b
+    cosb = (u[0] * w[0] + u[1] * w[1] + u[2] * w[2]) / (_norm3(u) * _norm3(w))
+    return math.acos(min(1.0, max(-1.0, cosb)))
+
+
+@numba.njit(cache=True)
+def corner_arc(a: FloatArray, b: FloatArray, c: FloatArray, rho: float,
+               k: float) -> tuple[float, float, float, FloatArray, FloatArray, FloatArray]:  # fmt: skip
+    """The arc tangent to legs AB and BC at B keeping ``k rho`` (m) from them at its midpoint:
+    (beta rad, radius m, tangent length m, centre, e1, e2), as :class:`~mk3s_gym.planner.CornerGeometry`."""
+    beta = interior_angle(a, b, c)
+    half = 0.5 * beta
+    r = k * rho / (1.0 - math.sin(half))
+    ua = (a - b) / _norm3(a - b)
+    uc = (c - b) / _norm3(c - b)
+    bis = ua + uc
+    bis = bis / _norm3(bis)
+    center = b + bis * (r / math.sin(half))
+    tl = r / math.tan(half)
+    start = b + ua * tl
+    e1 = (start - center) / r
+    return beta, r, tl, center, e1, -ua
