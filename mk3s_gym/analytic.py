@@ -36,7 +36,7 @@ from .compensator import Poles, design
 from .config import Task
 from .core.settings import Settings
 from .metrics import polyline_distance
-from .pipeline import SETTLE_TIME_S, sample_grid, kinematic_corner_limits
+from .pipeline import SETTLE_TIME_S, kinematic_corner_limits, sample_grid
 from .planner import TrajectorySample, line_reach_speed, plan, polyline_corners
 from .servo import linear_response
 
