@@ -226,7 +226,9 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
       a task leaves them to the physics (:func:`v0_task`), and RandomPath-v0 draws
       only paths whose arcs fit at the full tolerance and whose lines hold v_r
       (:func:`~mk3s_gym.tasks.plannable_as_v0`), so its tasks, observations and
-      rewards are those it shipped with.
+      rewards are those it shipped with.  Since 0.5.0 it runs on the compiled core
+      (:mod:`mk3s_gym.core`) and has a native vector env (:class:`Mk3sVectorEnv`):
+      the same bytes for a seed, faster.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 1}
