@@ -15,13 +15,24 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mk3s_gym.analytic import analytic_settings
+from mk3s_gym.core.layout import ObservationLayout
 from mk3s_gym.envs import ActionScaling, encode_settings, observe
 from mk3s_gym.tasks import K_MAX, RandomTaskParams, random_task
 
 
 @dataclass(frozen=True)
 class Dataset:
-    """Observations (n, 14 K + 13) float32, analytical actions (n, K + 3) float64, task seeds (n,)."""
+    """Behaviour-cloning data, one row per task.
+
+    Attributes
+    ----------
+    obs : ndarray, shape (n, ObservationLayout(K).size), float32
+        The tasks' observations (scaled features, dimensionless).
+    actions : ndarray, shape (n, K + 3), float64
+        Their analytical settings as actions in [-1, 1].
+    seeds : ndarray, shape (n,), int64
+        Their RandomPath task numbers.
+    """
 
     obs: NDArray[np.float32]
     actions: NDArray[np.float64]
@@ -57,6 +68,6 @@ def analytic_dataset(
             out.append(_label(job))
             if progress is not None:
                 progress(i + 1, len(jobs))
-    obs = np.stack([o for o, _ in out]) if out else np.zeros((0, 14 * max_corners + 13), np.float32)
+    obs = np.stack([o for o, _ in out]) if out else np.zeros((0, ObservationLayout(max_corners).size), np.float32)
     act = np.stack([a for _, a in out]) if out else np.zeros((0, max_corners + 3))
     return Dataset(obs, act, np.asarray(list(seeds), dtype=np.int64))
