@@ -16,8 +16,11 @@ from numpy.typing import NDArray
 from stable_baselines3 import PPO, SAC, TD3
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 from torch import nn
 
+from mk3s_gym.core.layout import ObservationLayout
 from mk3s_gym.envs import observe
 from mk3s_gym.policy import MlpPolicy, prior_action
 from mk3s_gym.tasks import random_task
@@ -46,7 +49,7 @@ class AffineExtractor(BaseFeaturesExtractor):
         return (observations.flatten(1) - shift) / scale
 
 
-class ArcPriorWrapper(gym.Wrapper):  # type: ignore[type-arg]
+class ArcPriorWrapper(gym.Wrapper):
     """Residual-policy glue: the agent sees the observation plus the ``"arc"`` prior's K v_t
     entries, and its action is added to the prior (then clipped to [-1, 1]) before the env.
 
@@ -82,6 +85,65 @@ class ArcPriorWrapper(gym.Wrapper):  # type: ignore[type-arg]
         # unchanged: reuse it rather than recompute it on every step.
         out = np.concatenate([obs, self._prior[: self.k]]).astype(np.float32)
         return out, float(reward), terminated, truncated, info
+
+
+class VecArcPrior(VecEnvWrapper):
+    """:class:`ArcPriorWrapper` for a whole ``VecEnv`` (the native vector env's adapter).
+
+    Sub-env i's observation gets its ``"arc"`` prior's K v_t entries appended, and
+    the action is added to that prior and clipped to [-1, 1], element for element as
+    :class:`ArcPriorWrapper` does it on a single env, so both give the same
+    observations, actions and rewards bit for bit.  The prior is computed once per
+    task: after a reset, and for each sub-env that a step ended (SB3 hands back the
+    next task's observation); a done sub-env's ``infos[i]["terminal_observation"]``
+    carries the ended task's prior.
+
+    Parameters
+    ----------
+    venv : VecEnv
+        Sub-envs with a ``max_corners`` attribute (:class:`~mk3s_gym.envs.Mk3sEnv`).
+    accel_fraction : float
+        Share of each joint's acceleration limit the prior's arcs use (dimensionless).
+    velocity_margin : float
+        The prior's v_t stays below ``v_r (1 - velocity_margin)`` (dimensionless).
+    """
+
+    def __init__(self, venv: VecEnv, accel_fraction: float = 0.8, velocity_margin: float = 0.01) -> None:
+        self.k = int(venv.get_attr("max_corners", 0)[0])
+        self.accel_fraction, self.velocity_margin = accel_fraction, velocity_margin
+        base = venv.observation_space
+        assert isinstance(base, gym.spaces.Box)
+        low = np.concatenate([base.low, -np.ones(self.k, np.float32)])
+        high = np.concatenate([base.high, np.ones(self.k, np.float32)])
+        super().__init__(venv, observation_space=gym.spaces.Box(low, high, dtype=np.float32))
+        self._prior = np.zeros((venv.num_envs, self.k + 3))
+
+    def _prior_of(self, obs: NDArray[Any]) -> NDArray[np.float64]:
+        return prior_action(obs, self.k, self.accel_fraction, self.velocity_margin)
+
+    def _augment(self, obs: NDArray[Any], prior: NDArray[np.float64]) -> NDArray[np.float32]:
+        # float64 concatenation then float32, as ArcPriorWrapper: the observation entries stay exact.
+        return np.concatenate([obs, prior[..., : self.k]], axis=-1).astype(np.float32)
+
+    def reset(self) -> NDArray[np.float32]:
+        obs = np.asarray(self.venv.reset())
+        self._prior = np.stack([self._prior_of(row) for row in obs])
+        return self._augment(obs, self._prior)
+
+    def step_async(self, actions: NDArray[Any]) -> None:
+        full = np.clip(np.asarray(actions, dtype=np.float64) + self._prior, -1.0, 1.0).astype(np.float32)
+        self.venv.step_async(full)
+
+    def step_wait(self) -> VecEnvStepReturn:
+        obs, rewards, dones, infos = self.venv.step_wait()
+        obs = np.asarray(obs)
+        for i in np.flatnonzero(dones):
+            term = infos[i].get("terminal_observation")
+            if term is not None:
+                infos[i]["terminal_observation"] = self._augment(np.asarray(term), self._prior[i])
+            # A new task: its own prior.  A running sub-env keeps its task, so its prior stands.
+            self._prior[i] = self._prior_of(obs[i])
+        return self._augment(obs, self._prior), rewards, dones, infos
 
 
 def augment_observations(obs: NDArray[Any], max_corners: int, accel_fraction: float) -> NDArray[np.float32]:
@@ -183,7 +245,8 @@ def load_sb3_policy(path: str | Path) -> MlpPolicy:
             hp = doc.get("hyperparams", {}) or {}
             env_id = str(doc.get("env", env_id))
             prior, frac = str(hp.get("prior", prior)), float(hp.get("prior_accel_fraction", frac))
-        elif int(np.prod(model.observation_space.shape or (0,))) == 15 * n + 13:
+        elif int(np.prod(model.observation_space.shape or (0,))) == ObservationLayout(n).size + n:
+            # the observation plus the prior's K v_t entries: a residual model
             raise ValueError(f"{path}: a residual (prior 'arc') model needs its run's config.yaml beside it")
         meta = {"source": str(path), "algo": algo.__name__.lower()}
         return export_policy(model, env_id, n, meta, prior, frac)

@@ -256,12 +256,41 @@ def _env_kwargs(env_id: str) -> dict[str, Any]:
     return {"task_seeds": TRAIN_TASK_SEEDS} if env_id == RANDOM_ENV else {}
 
 
-def make_env(spec: RunSpec) -> Any:
-    from stable_baselines3.common.env_util import make_vec_env
+#: Vector env backends of :func:`make_env` (``mk3s train --vec``).
+VEC_BACKENDS = ("native", "dummy")
 
+
+def make_env(spec: RunSpec, vec: str = "native") -> Any:
+    """The run's SB3 ``VecEnv``: ``hyperparams["n_envs"]`` sub-envs, sub-env i seeded ``seed + i``.
+
+    Parameters
+    ----------
+    spec : RunSpec
+    vec : {"native", "dummy"}
+        ``"native"``: the env id's vector env (one batched call per step) through
+        :class:`~mk3s_gym.agents.vec_env.VectorEnvAdapter`, with a ``VecMonitor``;
+        ``"dummy"``: SB3's ``make_vec_env``, a ``DummyVecEnv`` of single envs, each
+        in a ``Monitor``.  Both give the same observations and rewards bit for bit,
+        so a run trains the same policy on either.  With ``prior: arc`` the prior
+        wraps the vector env (:class:`~mk3s_gym.agents.common.VecArcPrior`) or each
+        single env (:class:`~mk3s_gym.agents.common.ArcPriorWrapper`).
+    """
     import mk3s_gym  # noqa: F401  (registers the ids)
 
     hp = spec.hyperparams
+    if vec == "native":
+        from mk3s_gym.agents.vec_env import make_native_vec_env
+
+        env = make_native_vec_env(spec.env, hp["n_envs"], spec.seed, _env_kwargs(spec.env))
+        if hp["prior"] == "arc":
+            from mk3s_gym.agents.common import VecArcPrior
+
+            env = VecArcPrior(env, accel_fraction=hp["prior_accel_fraction"])
+        return env
+    if vec != "dummy":
+        raise ValueError(f"vec = {vec!r}; valid: {', '.join(VEC_BACKENDS)}")
+    from stable_baselines3.common.env_util import make_vec_env
+
     wrapper: Any = None
     if hp["prior"] == "arc":
         from mk3s_gym.agents.common import ArcPriorWrapper
@@ -347,7 +376,7 @@ def build_model(spec: RunSpec, env: Any, run: Path, log: Any) -> Any:
     )  # fmt: skip
     if spec.algo == "ppo":
         with th.no_grad():
-            model.policy.log_std[-3:] = hp["pole_log_std_init"]  # type: ignore[index]
+            model.policy.log_std[-3:] = hp["pole_log_std_init"]
     if data is not None:
         losses = behaviour_clone(model, data.obs, data.actions, hp["pretrain_epochs"], hp["pretrain_lr"], 64, spec.seed)
         log(f"behaviour cloning: {hp['pretrain_epochs']} epochs, final loss {losses[-1]:.5f}")
@@ -395,10 +424,11 @@ def _replay_buffer_of(ckpt: Path) -> Path:
 
 
 def train(
-    spec: RunSpec, run: Path, resume: bool = False, progress: bool = True, command: str = ""
+    spec: RunSpec, run: Path, resume: bool = False, progress: bool = True, command: str = "", vec: str = "native"
 ) -> dict[str, Any]:
     """Train (or resume) the run in ``run``; returns the summary that summary.json holds.
 
+    ``vec`` picks the vector env (:func:`make_env`); each session records it.
     Raises KeyboardInterrupt after saving an ``interrupted_<steps>_steps`` checkpoint.
     """
     from mk3s_gym.agents.common import ALGOS
@@ -413,7 +443,7 @@ def train(
     th.set_num_threads(1)
     t_setup = time.perf_counter()
     run.mkdir(parents=True, exist_ok=True)
-    env = make_env(spec)
+    env = make_env(spec, vec)
     held = HeldOut(spec.env, spec.hyperparams["eval_tasks"], K_MAX) if spec.hyperparams["eval_freq"] else None
     state_path = run / "state.json"
     state: dict[str, Any] = (
@@ -469,7 +499,9 @@ def train(
     wall = time.perf_counter() - t0
     done = model.num_timesteps - n0
     state["wall_s"] = float(state["wall_s"]) + wall
-    state["sessions"].append({"steps": int(done), "wall_s": wall, "interrupted": interrupted, "command": command})
+    state["sessions"].append(
+        {"steps": int(done), "wall_s": wall, "interrupted": interrupted, "command": command, "vec": vec}
+    )
     if interrupted:
         path = run / "checkpoints" / f"interrupted_{model.num_timesteps}_steps.zip"
         model.save(path)
@@ -480,8 +512,9 @@ def train(
         raise KeyboardInterrupt
     final = evaluate_now(model, spec, model.num_timesteps, held, run) if held is not None else {}
     model.save(run / "model.zip")
+    # No wall time in the policy (summary.json has it): the same command and seed give the same file.
     meta = {"algo": spec.algo, "env": spec.env, "seed": spec.seed, "timesteps": int(model.num_timesteps),
-            "wall_s": round(state["wall_s"], 1), "command": command}  # fmt: skip
+            "command": command}  # fmt: skip
     to_policy(model, spec, meta).save(run / "policy.npz")
     curve = training_curve(run)
     if curve is not None:
@@ -515,6 +548,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="hyperparameters keyed by env id and algorithm (default: configs/agents.yaml)")  # fmt: skip
     p.add_argument("--out", type=Path, default=None, metavar="DIR", help="run directory (default: runs/<env>-<algo>-<seed>)")  # noqa: E501
     p.add_argument("--resume", type=Path, default=None, metavar="DIR", help="continue the run in DIR to its total step count")  # noqa: E501
+    p.add_argument("--vec", choices=VEC_BACKENDS, default="native",
+                   help="vector env: the env's native one, one batched call per step (default), or SB3's "
+                        "DummyVecEnv of single envs (same observations and rewards)")  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -533,7 +569,7 @@ def run(args: argparse.Namespace) -> int:
             spec = RunSpec.from_yaml(run_dir / "config.yaml")
             if not args.no_progress:
                 print(f"mk3s train: {spec.algo} on {spec.env}, {spec.total_timesteps} steps", file=sys.stderr)
-            summary = train(spec, run_dir, resume=True, progress=not args.no_progress, command=command)
+            summary = train(spec, run_dir, resume=True, progress=not args.no_progress, command=command, vec=args.vec)
         else:
             if args.env not in ENV_IDS:
                 raise ConfigError(f"--env {args.env!r} is not an env id; valid: {', '.join(ENV_IDS)}")
@@ -546,7 +582,7 @@ def run(args: argparse.Namespace) -> int:
             if (run_dir / "model.zip").exists() or latest_checkpoint(run_dir) is not None:
                 raise ConfigError(f"--out {run_dir} already holds a run; use --resume {run_dir} or another --out")
             print(f"mk3s train: {spec.algo} on {spec.env}, {total} steps -> {run_dir}/", file=sys.stderr)
-            summary = train(spec, run_dir, progress=not args.no_progress, command=command)
+            summary = train(spec, run_dir, progress=not args.no_progress, command=command, vec=args.vec)
     except ConfigError as exc:
         print(f"mk3s train: error: {exc}", file=sys.stderr)
         return 2

@@ -122,6 +122,7 @@ def test_smoke_run_writes_every_output(trained, small_config, algo) -> None:
     assert summary["algo"] == algo and summary["env"] == CHAPTER
     assert summary["timesteps"] >= TOTAL and summary["env_steps_per_s"] > 0
     assert len(summary["sessions"]) == 1 and not summary["sessions"][0]["interrupted"]
+    assert summary["sessions"][0]["vec"] == "native"  # the env's own vector env by default
     with open(run / "evaluations.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     steps = [int(r["timesteps"]) for r in rows]
@@ -427,6 +428,7 @@ def test_new_run_into_a_finished_run_is_refused(trained, small_config, capsys) -
         (["--total-timesteps", "0"], "--total-timesteps"),
         (["--total-timesteps", "many"], "--total-timesteps"),
         (["--seed", "-1"], "--seed"),
+        (["--vec", "subproc"], "--vec"),
     ],
 )
 def test_bad_cli_input_exits_2_with_one_error_line(tmp_path, capsys, args, named) -> None:
@@ -496,6 +498,29 @@ def test_best_policy_is_the_best_evaluation(trained) -> None:
     best = json.loads((run / "best.json").read_text())
     assert best["mean_reward"] == pytest.approx(max(float(r["mean_reward"]) for r in rows))
     assert load_policy(run / "best_policy.npz").meta["timesteps"] == best["timesteps"]
+
+
+def test_same_seed_gives_byte_identical_policies_on_either_vector_env(tmp_path) -> None:
+    """RandomPath, residual PPO on 2 envs: two native runs and a DummyVecEnv run of the same command."""
+    import zipfile
+
+    hp = {"n_envs": 2, "n_steps": 16, "batch_size": 16, "n_epochs": 2, "net_arch": [16, 16], "eval_freq": 32,
+          "eval_tasks": 5, "checkpoint_freq": 32, "obs_stats_tasks": 20, "prior": "arc"}  # fmt: skip
+    cfg = write_yaml(tmp_path / "agents.yaml", {RANDOM: {"ppo": hp}})
+    spec = tr.RunSpec("ppo", RANDOM, 3, 64, resolve(load_agents(cfg), RANDOM, "ppo"))
+    runs = {}
+    for name, vec in (("a", "native"), ("b", "native"), ("c", "dummy")):
+        runs[name] = tmp_path / name
+        summary = tr.train(spec, runs[name], progress=False, command="mk3s train (test)", vec=vec)
+        assert summary["timesteps"] == 64 and summary["sessions"][0]["vec"] == vec
+    for name in ("policy.npz", "best_policy.npz", "best.json", "evaluations.csv"):
+        first = (runs["a"] / name).read_bytes()
+        assert (runs["b"] / name).read_bytes() == first, name
+        assert (runs["c"] / name).read_bytes() == first, name
+    # model.zip: SB3 stamps its members with the time and pickles its classes, but the weights are the same
+    pth = [zipfile.ZipFile(runs[n] / "model.zip").read("policy.pth") for n in "abc"]
+    assert pth[0] == pth[1] == pth[2]
+    assert load_policy(runs["a"] / "policy.npz").prior == "arc"
 
 
 def test_pole_log_std_init_sets_the_pole_entries_only(tmp_path) -> None:
