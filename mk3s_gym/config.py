@@ -145,6 +145,16 @@ class Task:
 
     def planner_input(self, corner_velocity: tuple[float, ...] | None = None, **kw: Any) -> PlannerInput:
         """The planner's input for this task, optionally with other corner velocities (m/s)."""
+        if corner_velocity is None and not kw:
+            return self._own_planner_input
+        return self._make_planner_input(corner_velocity, **kw)
+
+    @functools.cached_property
+    def _own_planner_input(self) -> PlannerInput:
+        # Frozen, so one per task serves every caller (the geometry, the acceptance, the packing).
+        return self._make_planner_input(None)
+
+    def _make_planner_input(self, corner_velocity: tuple[float, ...] | None, **kw: Any) -> PlannerInput:
         return PlannerInput(
             waypoints=self.waypoints,
             rated_velocity=self.planning_rated_velocity,

@@ -252,12 +252,20 @@ class ZohTransitions:
 
 
 def zoh_transitions(servo: ServoParams, substeps: int) -> ZohTransitions:
-    """:class:`ZohTransitions` of ``servo`` with ``substeps`` sub-steps per period."""
-    h = servo.ts / substeps
+    """:class:`ZohTransitions` of ``servo`` with ``substeps`` sub-steps per period (read-only arrays,
+    shared between equal servos: many random tasks have the same one)."""
+    return _zoh_of(tuple(servo.kp), tuple(servo.kv), float(servo.ts), int(substeps))
+
+
+@functools.lru_cache(maxsize=256)
+def _zoh_of(kp: tuple[float, ...], kv: tuple[float, ...], ts: float, substeps: int) -> ZohTransitions:
+    h = ts / substeps
     Ad, Bd, Ah, Bh = (np.empty((3, 2, 2)), np.empty((3, 2)), np.empty((3, 2, 2)), np.empty((3, 2)))
     for j in range(3):
-        Ad[j], Bd[j] = zoh_transition(servo.kp[j], servo.kv[j], servo.ts)
-        Ah[j], Bh[j] = zoh_transition(servo.kp[j], servo.kv[j], h)
+        Ad[j], Bd[j] = zoh_transition(kp[j], kv[j], ts)
+        Ah[j], Bh[j] = zoh_transition(kp[j], kv[j], h)
+    for a in (Ad, Bd, Ah, Bh):
+        a.flags.writeable = False
     return ZohTransitions(Ad, Bd, Ah, Bh)
 
 
