@@ -71,7 +71,7 @@ import time
 from typing import Any
 
 import numpy as np
-from _common import code_version, machine_info
+from common import code_version, machine_info
 
 #: Analytical constraint target: tasks keeping all constraints, per 100.
 ANALYTIC_KEPT_TARGET_PER_100 = 95
