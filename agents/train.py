@@ -11,6 +11,11 @@ A run directory ``runs/NAME`` gets:
 * ``tb/``: TensorBoard logs; ``summary.json``: wall time and throughput (env steps/s).
 
 ``--resume runs/NAME`` continues from the newest checkpoint to the same total step count.
+
+The agent steps the env id's native vector env (``n_envs`` sub-envs, one batched
+call per step) through :class:`~mk3s_gym.agents.vec_env.VectorEnvAdapter`;
+``--vec dummy`` uses SB3's ``DummyVecEnv`` of single envs instead, with the same
+observations and rewards, hence the same policy.
 """
 
 from __future__ import annotations
@@ -45,7 +50,7 @@ CHAPTER_ENV = "mk3s_gym/ChapterPath-v0"
 EXIT_INTERRUPTED = 130
 
 
-def _packaged_config() -> Path:
+def packaged_config() -> Path:
     """configs/agents.yaml in a source tree, else the copy installed as package data."""
     if DEFAULT_CONFIG.is_file():
         return DEFAULT_CONFIG
@@ -573,7 +578,7 @@ def run(args: argparse.Namespace) -> int:
         else:
             if args.env not in ENV_IDS:
                 raise ConfigError(f"--env {args.env!r} is not an env id; valid: {', '.join(ENV_IDS)}")
-            cfg = load_agents(args.config or _packaged_config())
+            cfg = load_agents(args.config or packaged_config())
             hp = resolve(cfg, args.env, args.algo)
             total = args.total_timesteps or hp["total_timesteps"]
             spec = RunSpec(args.algo, args.env, args.seed, total, hp)

@@ -1,17 +1,34 @@
-"""Training throughput (env steps/s) of PPO, SAC and TD3 on the mk3s_gym environments.
+"""Training throughput: PPO on mk3s_gym/RandomPath-v0 (native vector env) against PPO on CartPole-v1.
 
 What it measures
 ----------------
-For each algorithm in ``--algos`` on ``--env``: ``mk3s train`` with the
-hyperparameters of ``configs/agents.yaml`` (periodic evaluation and
-checkpoints switched off, so only learning is timed) for ``--steps`` env
-steps, ``--repeats`` times; ``env_steps_per_s`` is steps / wall time of
-``model.learn`` (median over the repeats).  Each steps is one trajectory.
+Env steps per second of ``model.learn`` (wall time) for two SB3 PPO runs with
+the same ``n_envs``, ``n_steps``, ``batch_size``, ``n_epochs``, learning rate,
+network (``net_arch``, activation) and total timesteps, on the CPU with one
+torch thread (as ``mk3s train`` runs):
 
-Reference: the machine is shared and noisy, so the bare env is timed in the
-same process just before each training run (``--steps`` random actions,
-``env.step`` only): ``ratio_to_env`` = training rate / bare env rate, the
-share of time left to the env (1 = learning costs nothing).
+* ``mk3s``: the model ``mk3s train`` builds for ``--env`` (the PPO entry of
+  ``configs/agents.yaml``: residual policy on the arc prior, fixed observation
+  normaliser) on the env's native vector env through
+  :class:`mk3s_gym.agents.vec_env.VectorEnvAdapter`; periodic evaluation,
+  checkpoints and TensorBoard off, so only learning is timed;
+* ``cartpole``: SB3's ``MlpPolicy`` on ``CartPole-v1`` in SB3's
+  ``make_vec_env`` (a ``DummyVecEnv`` of ``Monitor``-wrapped envs), the
+  reference of an env that costs next to nothing.
+
+The two alternate within each repeat (the order flips every repeat) so that the
+load of a shared machine falls on both alike; the medians over ``--repeats`` are
+reported with ``ratio`` = mk3s rate / CartPole rate (median of the per-repeat
+ratios).  One untimed rollout of each warms up numba and torch first.
+
+Where the time goes: each run times its VecEnv's ``step`` (everything below
+SB3); for mk3s also the vector env's own ``step`` and the sub-envs' resets
+inside it.  Per env step (ms): ``sb3`` (rollout collection outside the env, and
+the PPO updates), ``wrappers`` (VecArcPrior's prior, VecMonitor, the adapter),
+``transition`` (decoding and the batched compiled run) and ``reset`` (drawing
+and preparing the next task); with ``--vec dummy`` (``mk3s train``'s
+DummyVecEnv path) and for CartPole, ``env`` is all of the VecEnv's step.  The parts are timed in the same runs as the
+rates (two ``perf_counter`` calls per timed call).
 
 Prints one JSON object on stdout; progress goes to stderr.
 """
@@ -19,81 +36,167 @@ Prints one JSON object on stdout; progress goes to stderr.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
-
-import gymnasium as gym
-import numpy as np
+from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import code_version, machine_info  # noqa: E402
+from common import code_version, machine_info  # noqa: E402
 from mk3s_gym.agents.config import load_agents, resolve  # noqa: E402
-from mk3s_gym.agents.train import RunSpec, _packaged_config, build_model, make_env  # noqa: E402
+from mk3s_gym.agents.train import VEC_BACKENDS, RunSpec, build_model, make_env, packaged_config  # noqa: E402
 
 import mk3s_gym  # noqa: E402,F401
 
-
-def env_rate(env_id: str, steps: int, seed: int) -> float:
-    env = gym.make(env_id).unwrapped
-    env.action_space.seed(seed)
-    env.reset(seed=seed)
-    t = 0.0
-    for _ in range(steps):
-        a = env.action_space.sample()
-        t0 = time.perf_counter()
-        env.step(a)
-        t += time.perf_counter() - t0
-        env.reset()
-    return steps / t
+#: The hyperparameters both runs share (the rest of the mk3s entry is mk3s-specific).
+SHARED = ("n_envs", "n_steps", "batch_size", "n_epochs", "learning_rate", "net_arch", "activation")
 
 
-def train_rate(env_id: str, algo: str, steps: int, seed: int) -> float:
+class Clock:
+    """Accumulated wall time (s) of the calls of the functions it wraps."""
+
+    def __init__(self) -> None:
+        self.seconds = 0.0
+
+    def wrap(self, fn: Callable[..., Any]) -> Callable[..., Any]:
+        @functools.wraps(fn)
+        def timed(*args: Any, **kwargs: Any) -> Any:
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.seconds += time.perf_counter() - t0
+
+        return timed
+
+
+def _learn(model: Any, steps: int, clocks: dict[str, Clock]) -> dict[str, Any]:
+    """Time ``model.learn(steps)``; the env steps/s and the parts (ms per env step) of ``clocks``."""
+    model.tensorboard_log = None  # as the CartPole run: no event files
+    t0 = time.perf_counter()
+    model.learn(steps, progress_bar=False)
+    wall = time.perf_counter() - t0
+    n = model.num_timesteps
+    return {"env_steps_per_s": n / wall, "wall_s": wall, "steps": n,
+            "clock_ms_per_step": {k: 1e3 * c.seconds / n for k, c in clocks.items()}}  # fmt: skip
+
+
+def mk3s_run(env_id: str, hp: dict[str, Any], steps: int, seed: int, vec: str = "native") -> dict[str, Any]:
+    """PPO as ``mk3s train --vec VEC`` builds it, timed."""
     import torch as th
 
     th.set_num_threads(1)  # as mk3s train does
-    hp = resolve(load_agents(_packaged_config()), env_id, algo)
-    hp.update(eval_freq=0, pretrain_tasks=0, obs_stats_tasks=50)
-    if algo != "ppo":
-        hp["learning_starts"] = min(hp["learning_starts"], steps // 4)
-    spec = RunSpec(algo, env_id, seed, steps, hp)
+    spec = RunSpec("ppo", env_id, seed, steps, hp)
+    env = make_env(spec, vec)
+    clocks = {"vec_env_step": Clock()}
+    if vec == "native":
+        clocks.update(vector_env_step=Clock(), reset=Clock())
+        inner = env.unwrapped.venv  # VecArcPrior / VecMonitor / VectorEnvAdapter -> Mk3sVectorEnv
+        # Instance attributes shadow the methods, so the calls below SB3 are timed without a wrapper layer.
+        inner.step = clocks["vector_env_step"].wrap(inner.step)
+        for sub in inner.envs:
+            sub.reset = clocks["reset"].wrap(sub.reset)
     with tempfile.TemporaryDirectory() as tmp:
-        model = build_model(spec, make_env(spec), Path(tmp), lambda m: None)
-        t0 = time.perf_counter()
-        model.learn(steps)
-        return model.num_timesteps / (time.perf_counter() - t0)
+        model = build_model(spec, env, Path(tmp), lambda m: None)
+        env.step = clocks["vec_env_step"].wrap(env.step)
+        out = _learn(model, steps, clocks)
+    c = out.pop("clock_ms_per_step")
+    per_step = 1e3 / out["env_steps_per_s"]
+    out["ms_per_step"] = {"total": per_step, "sb3": per_step - c["vec_env_step"]}
+    if vec == "native":
+        out["ms_per_step"].update(
+            wrappers=c["vec_env_step"] - c["vector_env_step"],
+            transition=c["vector_env_step"] - c["reset"],
+            reset=c["reset"],
+        )
+    else:
+        out["ms_per_step"]["env"] = c["vec_env_step"]
+    return out
+
+
+def cartpole_run(hp: dict[str, Any], steps: int, seed: int) -> dict[str, Any]:
+    """SB3 PPO on CartPole-v1 (make_vec_env), with the same shared hyperparameters, timed."""
+    import torch as th
+    from mk3s_gym.agents.common import ACTIVATION_FNS
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+
+    th.set_num_threads(1)
+    th.manual_seed(seed)
+    env = make_vec_env("CartPole-v1", n_envs=hp["n_envs"], seed=seed)
+    clocks = {"vec_env_step": Clock()}
+    arch = list(hp["net_arch"])
+    model = PPO(
+        "MlpPolicy", env, n_steps=hp["n_steps"], batch_size=hp["batch_size"], n_epochs=hp["n_epochs"],
+        learning_rate=hp["learning_rate"], seed=seed, device="cpu", verbose=0,
+        policy_kwargs={"net_arch": {"pi": arch, "vf": arch}, "activation_fn": ACTIVATION_FNS[hp["activation"]]},
+    )  # fmt: skip
+    env.step = clocks["vec_env_step"].wrap(env.step)  # type: ignore[method-assign]
+    out = _learn(model, steps, clocks)
+    c = out.pop("clock_ms_per_step")
+    per_step = 1e3 / out["env_steps_per_s"]
+    out["ms_per_step"] = {"total": per_step, "sb3": per_step - c["vec_env_step"], "env": c["vec_env_step"]}
+    return out
+
+
+def _median_parts(runs: list[dict[str, Any]]) -> dict[str, float]:
+    return {k: statistics.median(r["ms_per_step"][k] for r in runs) for k in runs[0]["ms_per_step"]}
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     p.add_argument("--env", default="mk3s_gym/RandomPath-v0")
-    p.add_argument("--algos", nargs="+", default=["ppo", "sac"], choices=["ppo", "sac", "td3"])
-    p.add_argument("--steps", type=int, default=2000)
+    p.add_argument("--steps", type=int, default=2048, help="total timesteps of each timed run (default: 2048)")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--n-envs", type=int, default=None, help="default: the config's n_envs")
+    p.add_argument("--n-steps", type=int, default=None, help="default: the config's n_steps")
+    p.add_argument("--vec", choices=VEC_BACKENDS, default="native",
+                   help="the mk3s run's vector env (mk3s train --vec; default: native)")  # fmt: skip
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args()
-    env_rate(a.env, 20, a.seed)  # numba warm-up
-    out: dict[str, object] = {}
-    for algo in a.algos:
-        rates, refs = [], []
-        for r in range(a.repeats):
-            refs.append(env_rate(a.env, a.steps, a.seed + r))
-            rates.append(train_rate(a.env, algo, a.steps, a.seed + r))
-            print(f"{algo} repeat {r}: {rates[-1]:.0f} steps/s (bare env {refs[-1]:.0f})", file=sys.stderr)
-        out[algo] = {
-            "env_steps_per_s_median": statistics.median(rates),
-            "env_steps_per_s": rates,
-            "bare_env_steps_per_s_median": statistics.median(refs),
-            "ratio_to_env_median": statistics.median(np.divide(rates, refs).tolist()),
-        }
+    hp = resolve(load_agents(packaged_config()), a.env, "ppo")
+    hp.update(eval_freq=0, pretrain_tasks=0, obs_stats_tasks=50)  # the normaliser's setup is not timed
+    if a.n_envs is not None:
+        hp["n_envs"] = a.n_envs
+    if a.n_steps is not None:
+        hp["n_steps"] = a.n_steps
+    shared = {k: hp[k] for k in SHARED}
+    rollout = hp["n_envs"] * hp["n_steps"]
+    print(f"warm-up: one rollout of {rollout} steps each", file=sys.stderr)
+    mk3s_run(a.env, hp, rollout, a.seed, a.vec)
+    cartpole_run(hp, rollout, a.seed)
+    mk3s, cart = [], []
+    for r in range(a.repeats):
+        order = ("mk3s", "cartpole") if r % 2 == 0 else ("cartpole", "mk3s")
+        for which in order:
+            if which == "mk3s":
+                mk3s.append(mk3s_run(a.env, hp, a.steps, a.seed + r, a.vec))
+            else:
+                cart.append(cartpole_run(hp, a.steps, a.seed + r))
+        print(f"repeat {r}: {a.env} {mk3s[-1]['env_steps_per_s']:.0f} steps/s, "
+              f"CartPole-v1 {cart[-1]['env_steps_per_s']:.0f} steps/s", file=sys.stderr)  # fmt: skip
+    rates_m = [x["env_steps_per_s"] for x in mk3s]
+    rates_c = [x["env_steps_per_s"] for x in cart]
     import stable_baselines3
     import torch
 
-    doc = {"benchmark": "bench_train", "env": a.env, "steps": a.steps, "repeats": a.repeats, "results": out,
-           "code": code_version(), "machine": machine_info(torch=torch.__version__, sb3=stable_baselines3.__version__)}
+    doc = {
+        "benchmark": "bench_train", "command": "python benchmarks/bench_train.py " + " ".join(sys.argv[1:]),
+        "steps": a.steps, "repeats": a.repeats, "shared_hyperparams": shared,
+        "mk3s": {"env": a.env, "vec": a.vec, "prior": hp["prior"],
+                 "env_steps_per_s_median": statistics.median(rates_m), "env_steps_per_s": rates_m,
+                 "ms_per_step_median": _median_parts(mk3s)},
+        "cartpole": {"env": "CartPole-v1", "vec": "DummyVecEnv (make_vec_env)",
+                     "env_steps_per_s_median": statistics.median(rates_c), "env_steps_per_s": rates_c,
+                     "ms_per_step_median": _median_parts(cart)},
+        "ratio_median": statistics.median(m / c for m, c in zip(rates_m, rates_c)),
+        "code": code_version(), "machine": machine_info(torch=torch.__version__, sb3=stable_baselines3.__version__),
+    }  # fmt: skip
     print(json.dumps(doc, indent=2))
 
 

@@ -1,6 +1,8 @@
 # Hyperparameters of `mk3s train`, keyed by env id, then algorithm (rl-baselines3-zoo style).
 # Missing keys take the defaults of agents/config.py; unknown keys are rejected.
 # Steps are env steps: one step executes one whole trajectory (one-step episodes).
+# n_envs: sub-envs of the env's native vector env, stepped by one batched call (mk3s train --vec dummy:
+# a DummyVecEnv of as many single envs; the same rollouts).  A rollout of PPO is n_envs * n_steps steps.
 # Floats are written as 1.0e-3: PyYAML reads 1e-3 as a string.
 
 mk3s_gym/ChapterPath-v0:

@@ -168,7 +168,7 @@ def test_gymnasiums_own_vector_env_with_same_step_equals_dummy_vec_env() -> None
 
 
 def _ppo_spec(steps: int) -> tr.RunSpec:
-    hp = resolve(load_agents(tr._packaged_config()), RANDOM, "ppo")  # residual PPO on the arc prior
+    hp = resolve(load_agents(tr.packaged_config()), RANDOM, "ppo")  # residual PPO on the arc prior
     hp.update(n_envs=2, n_steps=64, batch_size=64, n_epochs=10, learning_rate=1.0e-3, net_arch=[32, 32],
               eval_freq=0, obs_stats_tasks=50)  # fmt: skip
     return tr.RunSpec("ppo", RANDOM, 0, steps, hp)
