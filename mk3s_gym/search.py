@@ -37,6 +37,7 @@ are scored against.
 from __future__ import annotations
 
 import inspect
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -184,12 +185,22 @@ def search_settings(
         a[k:] = x[n:]
         return decode_action(a, task, scaling)
 
+    def rewards(settings: list[Settings]) -> list[float]:
+        try:
+            return [o.reward for o in transition_batch(state, settings, reward)]
+        except ValueError:
+            # A setting the planner cannot run even with its corners lowered fails the whole
+            # batch: halve it until that setting stands alone, and score it -inf (never chosen).
+            if len(settings) == 1:
+                return [-math.inf]
+            h = len(settings) // 2
+            return rewards(settings[:h]) + rewards(settings[h:])
+
     def costs(xs: FloatArray) -> FloatArray:
         """Minus the reward of each row of ``xs`` (shape (S, dims)), in one batch."""
         nonlocal count
         count += xs.shape[0]
-        out = transition_batch(state, [decode(x) for x in xs], reward)
-        return -np.array([o.reward for o in out])
+        return -np.array(rewards([decode(x) for x in xs]))
 
     gen = 0
 
@@ -199,21 +210,24 @@ def search_settings(
         if progress is not None:
             progress(gen, -float(intermediate_result.fun))
 
-    res = scipy.optimize.differential_evolution(
-        lambda xt: costs(np.asarray(xt, dtype=float).T),  # scipy passes shape (dims, S)
-        bounds=[(-1.0, 1.0)] * (n + 3),
-        maxiter=budget.maxiter,
-        popsize=budget.popsize,
-        x0=x0,
-        polish=False,
-        tol=0.0,
-        init="latinhypercube",
-        callback=callback,
-        vectorized=True,
-        updating="deferred",
-        workers=1,
-        **_seed_keyword(budget.seed),
-    )
+    # An infinite cost makes scipy's convergence statistics (std, mean) nan; with tol = 0 they
+    # stop nothing, so their warnings are silenced.
+    with np.errstate(invalid="ignore", over="ignore"):
+        res = scipy.optimize.differential_evolution(
+            lambda xt: costs(np.asarray(xt, dtype=float).T),  # scipy passes shape (dims, S)
+            bounds=[(-1.0, 1.0)] * (n + 3),
+            maxiter=budget.maxiter,
+            popsize=budget.popsize,
+            x0=x0,
+            polish=False,
+            tol=0.0,
+            init="latinhypercube",
+            callback=callback,
+            vectorized=True,
+            updating="deferred",
+            workers=1,
+            **_seed_keyword(budget.seed),
+        )
     x, fx, _ = compass_search(costs, np.asarray(res.x, dtype=float), float(res.fun), budget.polish_evals)
     if progress is not None:
         progress(budget.maxiter + 1, -fx)

@@ -68,6 +68,29 @@ def test_each_generation_is_one_batch(monkeypatch) -> None:
     assert res.evaluations == sum(sizes)
 
 
+def test_a_setting_the_planner_cannot_run_is_never_chosen(monkeypatch) -> None:
+    """transition_batch raises for a batch holding a setting the planner rejects even with its
+    corners lowered: the search scores that setting alone, -inf, and goes on with the others."""
+    import mk3s_gym.search as search
+
+    batch = search.transition_batch
+    refused = 0
+
+    def refusing(state, settings, params):
+        nonlocal refused
+        if any(20.0 < -s.poles.mu1 < 100.0 for s in settings):  # stands in for an unplannable setting
+            refused += 1
+            raise ValueError("segment 1 is too short")
+        return batch(state, settings, params)
+
+    monkeypatch.setattr(search, "transition_batch", refusing)
+    task = experiment_task()
+    a, b = search_settings(task, SMALL), search_settings(task, SMALL)
+    assert refused > 0
+    assert not 20.0 < -a.settings.poles.mu1 < 100.0
+    assert a.settings == b.settings and a.reward == execute(task, a.settings).reward
+
+
 def test_progress_reports_each_generation_and_the_polish() -> None:
     seen: list[tuple[int, float]] = []
     res = search_settings(experiment_task(), SMALL, progress=lambda g, r: seen.append((g, r)))
