@@ -144,7 +144,10 @@ def _batched(task: Any, budget: Any) -> tuple[Any, Any, int]:
 
 def _record(fn: Callable[[Any, Any], tuple[Any, Any, int]], task: Any, budget: Any) -> dict[str, Any]:
     t0 = time.perf_counter()
-    _, out, evals = fn(task, budget)
+    try:
+        _, out, evals = fn(task, budget)
+    except ValueError as exc:  # e.g. a candidate the planner cannot run, in the one-by-one search
+        return {"seconds": time.perf_counter() - t0, "exception": f"{type(exc).__name__}: {exc}"}
     seconds = time.perf_counter() - t0
     return {
         "seconds": seconds,
@@ -205,7 +208,8 @@ def main() -> None:
         ap.error("no tasks")
     _log("warming up (numba JIT) ...")
     _warm_up()
-    rows = []
+    rows: list[dict[str, Any]] = []
+    failed: list[dict[str, Any]] = []  # a search raised: not in the summary
     for i, (tid, task) in enumerate(tasks):
         order = [("one_by_one", one_by_one_search), ("batched", _batched)]
         if i % 2:
@@ -213,6 +217,10 @@ def main() -> None:
         row: dict[str, Any] = {"task_id": tid, "n_corners": len(task.corner_velocity)}
         for name, fn in order:
             row[name] = _record(fn, task, budget)
+        if "exception" in row["one_by_one"] or "exception" in row["batched"]:
+            failed.append(row)
+            _log(f"[{i + 1}/{len(tasks)}] {tid}: {row}")
+            continue
         row["speedup"] = row["one_by_one"]["seconds"] / row["batched"]["seconds"]
         row["reward_gain"] = row["batched"]["reward"] - row["one_by_one"]["reward"]
         rows.append(row)
@@ -221,10 +229,13 @@ def main() -> None:
             f"r={row['one_by_one']['reward']:.5f}, batched {row['batched']['seconds']:.2f} s "
             f"r={row['batched']['reward']:.5f}, x{row['speedup']:.2f}"
         )
+    if not rows:
+        sys.exit(f"every task failed: {failed}")
     med = statistics.median
     gains = [r["reward_gain"] for r in rows]
     summary = {
         "tasks": len(rows),
+        "failed": [r["task_id"] for r in failed],
         "median_seconds_one_by_one": med(r["one_by_one"]["seconds"] for r in rows),
         "median_seconds_batched": med(r["batched"]["seconds"] for r in rows),
         "median_speedup": med(r["speedup"] for r in rows),
@@ -249,6 +260,7 @@ def main() -> None:
         },
         "summary": summary,
         "tasks": rows,
+        "failed": failed,
         "code": code_version(),
         "machine": machine_info(
             numpy=np.__version__,
