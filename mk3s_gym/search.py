@@ -11,24 +11,29 @@ exactly as a single run would.
    (``vectorized=True``, ``updating="deferred"``: the classic form, in which a
    generation's trials are all built from the previous generation).  The first
    member of the initial population is the analytical setting (``x0``); the
-   rest is a seeded Latin hypercube.  Differential evolution only ever replaces
-   a member by a better one, so its best is never worse than the analytical
+   rest is a seeded Latin hypercube.  Differential evolution never replaces a
+   member by a worse one, so its best is never worse than the analytical
    setting.
 2. A compass search from that best (local), :func:`compass_search`: one sweep
-   evaluates every move of one coordinate by +-step (inside [-1, 1]) as one
-   batch.  If none lowers the cost, the step halves.  Otherwise the candidates
+   scores the moves ``x +- step e_i`` of every coordinate i (those inside
+   [-1, 1]) as one batch.  If none lowers the cost, the step halves.  Otherwise the candidates
    are the best single move and, when two or more coordinates improved, the
    point that takes every coordinate's better improving move at once (one more
    evaluation); the better of the two is kept, a tie going to the single move.
    Ties within a batch go to the lowest coordinate, + before -.  The step runs
    from 0.1 down to 1e-4 (action units), or until ``polish_evals`` rewards have
    been computed (a sweep that would exceed it evaluates only its first moves,
-   in that order).  A point the search has already scored is not scored again.
+   in that order).  A point the compass search has scored is not scored again.
    It finds what the population misses in many dimensions: each corner's v_t
    pushed up to where that corner starts to saturate.
 
+A setting the planner cannot run even with its corners lowered makes
+``transition_batch`` raise for its whole batch; the batch is halved until that
+setting stands alone, and it scores -inf (never chosen).
+
 Every choice is a function of the costs alone and the batches are exact, so
-the result depends on the seed only: the same seed gives the same settings.
+the result depends on the seed only: the same seed gives the same settings,
+whatever the number of threads.
 
 It is the numerical reference that the analytical and the learned settings
 are scored against.
