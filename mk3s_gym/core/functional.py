@@ -331,7 +331,7 @@ def _run_rows(states: Sequence[TaskState], task_of: NDArray[np.int64], settings:
         K.run_batch(*_assemble(states, task_of, settings), out)  # type: ignore[arg-type]
     elif settings:  # one element: its samples spread over the threads instead
         e3, e1, eb = np.empty((0, 3)), np.empty(0), np.empty(0, dtype=np.bool_)
-        K.run_element_threads(0, *_assemble(states, task_of, settings), out, False,  # type: ignore[arg-type]
+        K.run_element(0, *_assemble(states, task_of, settings), out, False,  # type: ignore[arg-type]
                               e1, e3, e3, e3, e3, e3, e3, e3, eb, e3, e3, e3, numba.get_num_threads())  # fmt: skip
     return out
 

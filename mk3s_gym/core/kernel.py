@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import math
 import os
-import types
 
 import numba
 import numpy as np
@@ -103,7 +102,36 @@ def tustin_design(kp: float, kv: float, m1: float, m2: float, g: float, ts: floa
         den[j] = dd[j] / dd[0]
 
 
-def _element(
+@numba.njit(cache=True, parallel=True)
+def sample_chunks(
+    chunks: int, t: FloatArray, kind: IntArray, t0: FloatArray, cart: FloatArray, voff: IntArray, vs: FloatArray,
+    vq: FloatArray, vqd: FloatArray, vqdd: FloatArray, duration: float, end_q: FloatArray, end_p: FloatArray,
+    links: FloatArray, qr: FloatArray, pr: FloatArray, idx: IntArray, first_bad: IntArray,
+) -> None:
+    """:func:`~mk3s_gym.planner.kernels.sample_pieces` (q and p) over ``chunks`` blocks of samples
+    in parallel; ``first_bad[c]``: block c's first unreachable sample, or -1."""
+    n = t.shape[0]
+    for c in numba.prange(chunks):
+        lo, hi = (n * c) // chunks, (n * (c + 1)) // chunks
+        dummy = np.empty((0, 3))
+        b = sample_pieces(t[lo:hi], kind, t0, cart, voff, vs, vq, vqd, vqdd, duration, end_q, end_p, links,
+                          qr[lo:hi], dummy, dummy, pr[lo:hi], dummy, idx[lo:hi], False)  # fmt: skip
+        first_bad[c] = lo + b if b >= 0 else -1
+
+
+@numba.njit(cache=True, parallel=True)
+def effector_chunks(chunks: int, th: FloatArray, thd: FloatArray, links: FloatArray, p: FloatArray, v: FloatArray,
+                    err: FloatArray, waypoints: FloatArray) -> None:  # fmt: skip
+    """End-effector position, velocity and contour error over ``chunks`` blocks of samples in parallel."""
+    n = th.shape[0]
+    for c in numba.prange(chunks):
+        lo, hi = (n * c) // chunks, (n * (c + 1)) // chunks
+        fk_velocity_into(th[lo:hi], thd[lo:hi], links, p[lo:hi], v[lo:hi])
+        err[lo:hi] = polyline_distance(p[lo:hi], waypoints)
+
+
+@numba.njit(cache=True)
+def run_element(
     e: int, task_of: IntArray, task_f: FloatArray, task_i: IntArray,
     corner_wp: IntArray, corner_len: FloatArray, corner_arc: FloatArray,
     line_a: FloatArray, line_holds: NDArray[np.bool_], line_len: FloatArray, line_dir: FloatArray,
@@ -115,9 +143,11 @@ def _element(
 ) -> None:
     """Run element e into ``out[e]``; with ``keep`` also copy its arrays into the ``*_keep`` buffers.
 
-    The per-sample stages (sampling the trajectory, the end effector's position and
-    velocity, the contour error) run over ``chunks`` contiguous blocks of samples;
-    every sample is computed alone, so the result does not depend on ``chunks``.
+    With ``chunks`` > 1 the per-sample stages (sampling the trajectory, the end
+    effector's position and velocity, the contour error) run over that many blocks of
+    samples on numba's threads (:func:`sample_chunks`, :func:`effector_chunks`); every
+    sample is computed alone, so the result does not depend on ``chunks``.  Inside
+    :func:`run_batch`, which runs elements in parallel, ``chunks`` is 1.
     """
     k = task_of[e]
     tf = task_f[k]
@@ -165,13 +195,14 @@ def _element(
     links = tf[TF_LINKS: TF_LINKS + 3].copy()
     end_q = tf[TF_END_Q: TF_END_Q + 3].copy()
     end_p = tf[TF_END_P: TF_END_P + 3].copy()
-    first_bad = np.full(chunks, -1, dtype=np.int64)
-    for c in numba.prange(chunks):
-        lo, hi = (n * c) // chunks, (n * (c + 1)) // chunks
-        b = sample_pieces(t[lo:hi], kind[:m], t0[:m], cart[:m], voff[: m + 1], vs[:r], vq[:r], vqd[:r], vqdd[:r],
-                          duration, end_q, end_p, links, qr[lo:hi], dummy, dummy, pr[lo:hi], dummy, idx[lo:hi], False)
-        if b >= 0:
-            first_bad[c] = lo + b
+    first_bad = np.full(max(chunks, 1), -1, dtype=np.int64)
+    if chunks > 1:
+        sample_chunks(chunks, t, kind[:m], t0[:m], cart[:m], voff[: m + 1], vs[:r], vq[:r], vqd[:r], vqdd[:r],
+                      duration, end_q, end_p, links, qr, pr, idx, first_bad)  # fmt: skip
+    else:
+        first_bad[0] = sample_pieces(t, kind[:m], t0[:m], cart[:m], voff[: m + 1], vs[:r], vq[:r], vqd[:r], vqdd[:r],
+                                     duration, end_q, end_p, links, qr, dummy, dummy, pr, dummy, idx, False)
+    chunks = max(chunks, 1)
     bad = -1
     for c in range(chunks):
         if first_bad[c] >= 0:
@@ -217,10 +248,11 @@ def _element(
     v = np.empty((n, 3))
     err = np.empty(n)
     wps = waypoints[w_lo:w_hi].copy()
-    for c in numba.prange(chunks):
-        lo, hi = (n * c) // chunks, (n * (c + 1)) // chunks
-        fk_velocity_into(th[lo:hi], thd[lo:hi], links, p[lo:hi], v[lo:hi])
-        err[lo:hi] = polyline_distance(p[lo:hi], wps)
+    if chunks > 1:
+        effector_chunks(chunks, th, thd, links, p, v, err, wps)
+    else:
+        fk_velocity_into(th, thd, links, p, v)
+        err[:] = polyline_distance(p, wps)
     max_e, ms_e, max_tr, max_v, last_out = score_rows(err, p, v, pr, wps, tf[TF_TOL])
     row[OUT_MAX_E] = max_e
     row[OUT_MS_E] = ms_e
@@ -250,20 +282,6 @@ def _element(
         ze_keep[:n] = z_end
         ps_keep[:n] = p
         vs_keep[:n] = v
-
-
-def _named(fn: types.FunctionType, name: str) -> types.FunctionType:
-    """A copy of ``fn`` under another name: numba keys its on-disk cache by name, and the two
-    compilations below (serial, threaded) must not share an entry."""
-    g = types.FunctionType(fn.__code__, fn.__globals__, name, fn.__defaults__, fn.__closure__)
-    g.__qualname__, g.__doc__, g.__module__ = name, fn.__doc__, fn.__module__
-    return g
-
-
-#: One element, in this thread (``prange`` runs as ``range``): what :func:`run_batch` runs per element.
-run_element = numba.njit(cache=True)(_named(_element, "run_element"))
-#: One element with its per-sample stages spread over numba's threads (a batch of one).
-run_element_threads = numba.njit(cache=True, parallel=True)(_named(_element, "run_element_threads"))
 
 
 @numba.njit(cache=True)
