@@ -21,7 +21,7 @@ ALGO_NAMES = ("ppo", "sac", "td3")
 
 # Keys of ours (not SB3 constructor arguments), for every algorithm.
 _COMMON: dict[str, Any] = {
-    "n_envs": 1,  # vectorised copies of the env (DummyVecEnv)
+    "n_envs": 1,  # sub-envs of the native vector env (or DummyVecEnv with --vec dummy)
     "total_timesteps": 20_000,  # the default of --total-timesteps
     "net_arch": [64, 64],  # hidden layers of the actor (and of the critic)
     "activation": "tanh",  # tanh | relu
