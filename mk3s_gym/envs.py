@@ -385,7 +385,7 @@ class Mk3sVectorEnv(gym.vector.VectorEnv[NDArray[np.float32], NDArray[np.float32
             e.reset(seed=s, options=options)
         return self._obs(), {"task_seed": self._seeds()}
 
-    def step(
+    def step(  # type: ignore[override]  # rewards float64 and flags bool, as SyncVectorEnv returns them
         self, actions: NDArray[np.float32]
     ) -> tuple[NDArray[np.float32], NDArray[np.float64], NDArray[np.bool_], NDArray[np.bool_], dict[str, Any]]:
         a = np.asarray(actions)

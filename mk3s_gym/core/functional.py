@@ -328,10 +328,10 @@ def _assemble(
 def _run_rows(states: Sequence[TaskState], task_of: NDArray[np.int64], settings: Sequence[Settings]) -> FloatArray:
     out = np.zeros((len(settings), K.OUT_WIDTH))
     if len(settings) > 1:
-        K.run_batch(*_assemble(states, task_of, settings), out)  # type: ignore[arg-type]
+        K.run_batch(*_assemble(states, task_of, settings), out)  # type: ignore[arg-type,call-arg]
     elif settings:  # one element: its samples spread over the threads instead
         e3, e1, eb = np.empty((0, 3)), np.empty(0), np.empty(0, dtype=np.bool_)
-        K.run_element(0, *_assemble(states, task_of, settings), out, False,  # type: ignore[arg-type]
+        K.run_element(0, *_assemble(states, task_of, settings), out, False,  # type: ignore[arg-type,call-arg]
                               e1, e3, e3, e3, e3, e3, e3, e3, eb, e3, e3, e3, numba.get_num_threads())  # fmt: skip
     return out
 
@@ -405,7 +405,7 @@ def transition_batch(
         Equal, bit for bit, to ``[transition(s, x, params) for s, x in zip(...)]``.
     """
     one = isinstance(states, TaskState)
-    sts: list[TaskState] = [states] if one else list(states)  # type: ignore[list-item]
+    sts: list[TaskState] = [states] if one else list(states)  # type: ignore[list-item,arg-type]
     if not one and len(sts) != len(settings):
         raise ValueError(f"{len(sts)} task states for {len(settings)} settings; give one per setting or one in all")
     task_of = np.zeros(len(settings), dtype=np.int64) if one else np.arange(len(settings), dtype=np.int64)
@@ -459,7 +459,7 @@ def run_arrays(state: TaskState, settings: Settings, metrics: Metrics | None = N
     _check(state, settings)
     args = _assemble([state], np.zeros(1, dtype=np.int64), [settings])
     out = np.zeros((1, K.OUT_WIDTH))
-    K.run_serial(*args, out)  # type: ignore[arg-type]
+    K.run_serial(*args, out)  # type: ignore[arg-type,call-arg]
     if int(out[0, K.OUT_STATUS]) != 0:
         raise ValueError(_plan_error(state, settings.corner_velocity, out[0]))
     n = int(out[0, K.OUT_SAMPLES])
@@ -467,7 +467,7 @@ def run_arrays(state: TaskState, settings: Settings, metrics: Metrics | None = N
     a3 = [np.empty((n, 3)) for _ in range(11)]
     sat = np.zeros(n, dtype=np.bool_)
     q, p_ref, u, th, thd, thdd, z, z_end, p, v = a3[:10]
-    K.run_element(0, *args, out, True, t, q, p_ref, u, th, thd, thdd, z, sat, z_end, p, v, 1)  # type: ignore[arg-type]
+    K.run_element(0, *args, out, True, t, q, p_ref, u, th, thd, thdd, z, sat, z_end, p, v, 1)  # type: ignore[arg-type,call-arg]
     resp = ServoResponse(th=th, thd=thd, thdd=thdd, z=z, saturated=sat, z_end=z_end)
     m = metrics if metrics is not None else _metrics(state, out[0])
     return RunResult("proposed", t, q, u, p_ref, resp, p, v, m, tuple(settings.corner_velocity), None)

@@ -38,7 +38,7 @@ from ..servo import SUBSTEPS, simulate_kernel
 # Worker processes fork (gymnasium's AsyncVectorEnv, multiprocessing pools): GNU OpenMP is not
 # fork-safe, so unless the user chose a layer, numba takes a fork-safe one.
 if "NUMBA_THREADING_LAYER" not in os.environ:
-    numba.config.THREADING_LAYER = "forksafe"
+    numba.config.THREADING_LAYER = "forksafe"  # type: ignore[attr-defined]
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
