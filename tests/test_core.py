@@ -183,3 +183,22 @@ def test_vector_env_info_holds_the_runs_scalars():
     assert fi["max_contour_error_m"].shape == (2,)
     assert info["task_seed"].dtype == np.int64 and info["_final_obs"].all()
     assert not math.isnan(float(fi["max_speed_mps"][0]))
+
+
+@FAST
+@given(k=st.integers(0, 10**6), seed=st.integers(0, 2**31 - 1))
+def test_one_transition_spread_over_threads_gives_the_same_numbers(k, seed):
+    import mk3s_gym.core.functional as functional
+
+    task = _task("wide", k)
+    state = prepare(task)
+    s = _settings(task, np.random.default_rng(seed))
+    before = functional.SINGLE_STEP_THREADS
+    try:
+        functional.SINGLE_STEP_THREADS = 1
+        one = transition(state, s)
+        functional.SINGLE_STEP_THREADS = 2
+        two = transition(state, s)
+    finally:
+        functional.SINGLE_STEP_THREADS = before
+    assert one.metrics == two.metrics and one.reward == two.reward

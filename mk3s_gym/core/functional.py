@@ -151,6 +151,11 @@ def _pack(task: Task, geometry: PathGeometry) -> PackedTask:
     )
 
 
+#: Threads over which one single transition spreads its per-sample stages (a batch always runs
+#: its elements in parallel).  1: on the 2-vCPU machines measured, a second thread for one
+#: trajectory cost more than it saved (docs/benchmarks.md); the numbers do not depend on it.
+SINGLE_STEP_THREADS = 1
+
 _LAST_PACKED: list[tuple[weakref.ref[Task], PathGeometry, PackedTask] | None] = [None]
 
 
@@ -329,10 +334,11 @@ def _run_rows(states: Sequence[TaskState], task_of: NDArray[np.int64], settings:
     out = np.zeros((len(settings), K.OUT_WIDTH))
     if len(settings) > 1:
         K.run_batch(*_assemble(states, task_of, settings), out)  # type: ignore[arg-type,call-arg]
-    elif settings:  # one element: its samples spread over the threads instead
+    elif settings:  # one element: its samples may spread over threads instead (SINGLE_STEP_THREADS)
         e3, e1, eb = np.empty((0, 3)), np.empty(0), np.empty(0, dtype=np.bool_)
+        chunks = min(SINGLE_STEP_THREADS, numba.get_num_threads())
         K.run_element(0, *_assemble(states, task_of, settings), out, False,  # type: ignore[arg-type,call-arg]
-                              e1, e3, e3, e3, e3, e3, e3, e3, eb, e3, e3, e3, numba.get_num_threads())  # fmt: skip
+                      e1, e3, e3, e3, e3, e3, e3, e3, eb, e3, e3, e3, chunks)  # fmt: skip
     return out
 
 
