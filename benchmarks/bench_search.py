@@ -19,9 +19,11 @@ start:
   immediate updating and a sequential compass search (first improving move per
   coordinate), each candidate scored by its own ``mk3s_gym.envs.execute``.
 
-Per task: corners, and per search the wall time (s), the reward, the rewards
-computed and whether all constraints hold; ``speedup`` is one-by-one seconds
-over batched seconds, ``reward_gain`` batched minus one-by-one reward.  The
+Per task: corners, the 1-minute load average before it, and per search the
+wall time (s; with ``--repeats R`` each search runs R times, alternating, and
+the fastest run counts, ``seconds_each`` lists them all), the reward, the
+rewards computed and whether all constraints hold; ``speedup`` is one-by-one
+seconds over batched seconds, ``reward_gain`` batched minus one-by-one reward.  The
 summary holds the medians of the seconds and of the speedup, its range, and
 the median, minimum and maximum reward gain.
 
@@ -188,10 +190,13 @@ def main() -> None:
     ap.add_argument("--popsize", type=int, default=10, help="SearchBudget.popsize (default 10)")
     ap.add_argument("--seed", type=int, default=0, help="SearchBudget.seed (default 0)")
     ap.add_argument("--polish-evals", type=int, default=600, help="SearchBudget.polish_evals (default 600)")
+    ap.add_argument(
+        "--repeats", type=int, default=1, help="runs of each search per task; the fastest counts (default 1)"
+    )
     ap.add_argument("--json", metavar="PATH", help="also write the JSON to PATH")
     args = ap.parse_args()
-    if min(args.tasks, args.wide, args.first_seed) < 0:
-        ap.error("--tasks, --wide and --first-seed must be >= 0")
+    if min(args.tasks, args.wide, args.first_seed) < 0 or args.repeats < 1:
+        ap.error("--tasks, --wide and --first-seed must be >= 0, --repeats >= 1")
 
     import numba
 
@@ -214,9 +219,17 @@ def main() -> None:
         order = [("one_by_one", one_by_one_search), ("batched", _batched)]
         if i % 2:
             order.reverse()
-        row: dict[str, Any] = {"task_id": tid, "n_corners": len(task.corner_velocity)}
-        for name, fn in order:
-            row[name] = _record(fn, task, budget)
+        row: dict[str, Any] = {"task_id": tid, "n_corners": len(task.corner_velocity), "loadavg_1": os.getloadavg()[0]}
+        runs: dict[str, list[dict[str, Any]]] = {"one_by_one": [], "batched": []}
+        for _ in range(args.repeats):
+            for name, fn in order:
+                runs[name].append(_record(fn, task, budget))
+        for name, rs in runs.items():
+            # Each repeat gives the same settings (both are deterministic); the fastest repeat is
+            # the one least slowed by other processes on a shared machine.
+            row[name] = {**min(rs, key=lambda r: r["seconds"]), "seconds_each": [r["seconds"] for r in rs]}
+            if any(r.get("reward") != rs[0].get("reward") for r in rs):
+                row[name]["exception"] = "repeats gave different rewards"
         if "exception" in row["one_by_one"] or "exception" in row["batched"]:
             failed.append(row)
             _log(f"[{i + 1}/{len(tasks)}] {tid}: {row}")
@@ -252,6 +265,7 @@ def main() -> None:
     }
     result = {
         "benchmark": "bench_search",
+        "repeats": args.repeats,
         "budget": {
             "maxiter": budget.maxiter,
             "popsize": budget.popsize,
