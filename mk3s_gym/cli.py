@@ -924,7 +924,7 @@ def _needs_rl(fn: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Nam
     return wrapped
 
 
-COMPILE_NOTICE = "mk3s: compiling the numba kernels (first run only: about 30 s; later runs load them from the cache)"
+COMPILE_NOTICE = "mk3s: compiling the numba kernels (first run only: about 2 min; later runs load them from the cache)"
 
 
 @contextlib.contextmanager
