@@ -137,7 +137,10 @@ def _full_corners_of(key: bytes, n: int, rho_c: float, rule: RadiusRule) -> tupl
                 f"waypoint {i} is a reversal corner: interior angle {math.degrees(beta):.4g} deg, "
                 f"below the minimum {math.degrees(MIN_INTERIOR_ANGLE_RAD):.4g} deg"
             )
-        out.append(corner_geometry(wp[i - 1], wp[i], wp[i + 1], rho_c, i, rule))
+        c = corner_geometry(wp[i - 1], wp[i], wp[i + 1], rho_c, i, rule)
+        for a in (c.vertex, c.center, c.e1, c.e2):  # shared by the cache's callers: read-only
+            a.flags.writeable = False
+        out.append(c)
     return tuple(out)
 
 
