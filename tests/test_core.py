@@ -202,3 +202,21 @@ def test_one_transition_spread_over_threads_gives_the_same_numbers(k, seed):
     finally:
         functional.SINGLE_STEP_THREADS = before
     assert one.metrics == two.metrics and one.reward == two.reward
+
+
+@FAST
+@given(kind=st.sampled_from(["chapter", "v0", "wide"]), k=st.integers(0, 10**6))
+def test_run_arrays_equal_the_reference_runs_arrays(kind, k):
+    from mk3s_gym.core.functional import run_arrays
+
+    task = _task(kind, k)
+    s = Settings(task.corner_velocity, task.poles)
+    try:
+        ref = run_proposed(task, s.corner_velocity, poles=s.poles)
+    except ValueError:
+        return  # the placeholder speeds need not plan on a wide task; the transition tests cover that
+    got = run_arrays(prepare(task), s)
+    assert got.t.shape == ref.t.shape
+    for name in ("q_ref", "u", "p_ref", "p", "v"):
+        np.testing.assert_allclose(getattr(got, name), getattr(ref, name), rtol=1e-12, atol=1e-15, err_msg=name)
+    np.testing.assert_array_equal(got.response.saturated, ref.response.saturated)

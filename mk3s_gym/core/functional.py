@@ -335,11 +335,14 @@ def _run_rows(states: Sequence[TaskState], task_of: NDArray[np.int64], settings:
     if len(settings) > 1:
         K.run_batch(*_assemble(states, task_of, settings), out)  # type: ignore[arg-type,call-arg]
     elif settings:  # one element: its samples may spread over threads instead (SINGLE_STEP_THREADS)
-        e3, e1, eb = np.empty((0, 3)), np.empty(0), np.empty(0, dtype=np.bool_)
-        chunks = min(SINGLE_STEP_THREADS, numba.get_num_threads())
-        K.run_element(0, *_assemble(states, task_of, settings), out, False,  # type: ignore[arg-type,call-arg]
-                      e1, e3, e3, e3, e3, e3, e3, e3, eb, e3, e3, e3, chunks)  # fmt: skip
+        _run_one(_assemble(states, task_of, settings), out, min(SINGLE_STEP_THREADS, numba.get_num_threads()))
     return out
+
+
+def _run_one(args: tuple[object, ...], out: FloatArray, chunks: int) -> None:
+    """Element 0 of ``args`` (:func:`_assemble`) into ``out[0]``, keeping no arrays."""
+    e3, e1, eb = np.empty((0, 3)), np.empty(0), np.empty(0, dtype=np.bool_)
+    K.run_element(0, *args, out, False, e1, e3, e3, e3, e3, e3, e3, e3, eb, e3, e3, e3, chunks)  # type: ignore[arg-type,call-arg]
 
 
 def _arc_speeds(state: TaskState, vt: Sequence[float]) -> list[float]:
@@ -465,7 +468,7 @@ def run_arrays(state: TaskState, settings: Settings, metrics: Metrics | None = N
     _check(state, settings)
     args = _assemble([state], np.zeros(1, dtype=np.int64), [settings])
     out = np.zeros((1, K.OUT_WIDTH))
-    K.run_serial(*args, out)  # type: ignore[arg-type,call-arg]
+    _run_one(args, out, 1)
     if int(out[0, K.OUT_STATUS]) != 0:
         raise ValueError(_plan_error(state, settings.corner_velocity, out[0]))
     n = int(out[0, K.OUT_SAMPLES])

@@ -284,24 +284,6 @@ def run_element(
         vs_keep[:n] = v
 
 
-@numba.njit(cache=True)
-def run_serial(
-    task_of: IntArray, task_f: FloatArray, task_i: IntArray,
-    corner_wp: IntArray, corner_len: FloatArray, corner_arc: FloatArray,
-    line_a: FloatArray, line_holds: NDArray[np.bool_], line_len: FloatArray, line_dir: FloatArray,
-    via_off: IntArray, s: FloatArray, q: FloatArray, J: FloatArray, fine_off: IntArray, q1: FloatArray, q2: FloatArray,
-    waypoints: FloatArray, vt: FloatArray, poles: FloatArray, zoh: FloatArray, out: FloatArray,
-) -> None:
-    """:func:`run_batch` in this thread."""
-    e3 = np.empty((0, 3))
-    e1 = np.empty(0)
-    eb = np.empty(0, dtype=np.bool_)
-    for e in range(task_of.shape[0]):
-        run_element(e, task_of, task_f, task_i, corner_wp, corner_len, corner_arc, line_a, line_holds, line_len,
-                    line_dir, via_off, s, q, J, fine_off, q1, q2, waypoints, vt, poles, zoh, out,
-                    False, e1, e3, e3, e3, e3, e3, e3, e3, eb, e3, e3, e3, 1)  # fmt: skip
-
-
 @numba.njit(cache=True, parallel=True)
 def run_batch(
     task_of: IntArray, task_f: FloatArray, task_i: IntArray,
