@@ -13,7 +13,7 @@ import io
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -24,6 +24,9 @@ from .core import Settings
 from .core.codec import ActionScaling, decode_action, unlerp_log
 from .core.layout import ObservationLayout, observe
 from .io import atomic_write_bytes
+
+if TYPE_CHECKING:
+    from .corner_policy import CornerPolicy
 
 #: The policy shipped inside the package (trained on RandomPath-v0; see the README).
 SHIPPED_POLICY = Path(__file__).with_name("policies") / "randompath_v0.npz"
@@ -237,7 +240,7 @@ class MlpPolicy:
         return path
 
 
-def load_policy(path: str | Path | None = None) -> MlpPolicy:
+def load_policy(path: str | Path | None = None) -> MlpPolicy | CornerPolicy:
     """Load a policy: an ``.npz`` from :meth:`MlpPolicy.save`, or an SB3 model ``.zip``
     (needs the ``rl`` extra).  ``None`` loads :data:`SHIPPED_POLICY`.
 
@@ -255,6 +258,10 @@ def load_policy(path: str | Path | None = None) -> MlpPolicy:
     try:
         with np.load(p, allow_pickle=False) as z:
             header = json.loads(bytes(z["header"]).decode())
+            from .corner_policy import CORNER_POLICY_FORMAT, corner_policy_from_npz
+
+            if header.get("format") == CORNER_POLICY_FORMAT:
+                return corner_policy_from_npz(z, header)
             if header.get("format") != "mk3s-policy-1":
                 raise ValueError("not an mk3s policy")
             n = int(header["layers"])
