@@ -23,7 +23,7 @@ from torch import nn
 from mk3s_gym.core.layout import ObservationLayout
 from mk3s_gym.envs import observe
 from mk3s_gym.policy import MlpPolicy, prior_action
-from mk3s_gym.tasks import random_task
+from mk3s_gym.tasks import RandomTaskParams, random_task
 
 ALGOS: dict[str, type[BaseAlgorithm]] = {"ppo": PPO, "sac": SAC, "td3": TD3}
 ACTIVATION_FNS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU}
@@ -159,9 +159,12 @@ def observation_stats(obs: NDArray[Any]) -> tuple[list[float], list[float]]:
     return [float(v) for v in x.mean(axis=0)], [float(v) for v in np.maximum(x.std(axis=0), 1.0e-2)]
 
 
-def random_observations(seeds: Sequence[int], max_corners: int) -> NDArray[np.float32]:
-    """Observations of RandomPath tasks ``seeds`` (for :func:`observation_stats`)."""
-    return np.stack([observe(random_task(int(s)), max_corners) for s in seeds])
+def random_observations(
+    seeds: Sequence[int], max_corners: int, params: RandomTaskParams | None = None
+) -> NDArray[np.float32]:
+    """Observations of RandomPath tasks ``seeds`` of the distribution ``params`` (default: v0's),
+    for :func:`observation_stats`."""
+    return np.stack([observe(random_task(int(s), params), max_corners) for s in seeds])
 
 
 def _linears(module: nn.Module) -> list[nn.Linear]:
@@ -249,6 +252,10 @@ def load_sb3_policy(path: str | Path) -> MlpPolicy:
             # the observation plus the prior's K v_t entries: a residual model
             raise ValueError(f"{path}: a residual (prior 'arc') model needs its run's config.yaml beside it")
         meta = {"source": str(path), "algo": algo.__name__.lower()}
+        from mk3s_gym.agents.corner_net import CornerActorCriticPolicy, export_corner_policy
+
+        if isinstance(model.policy, CornerActorCriticPolicy):
+            return export_corner_policy(model.policy, env_id, frac, meta=meta)  # type: ignore[return-value]
         return export_policy(model, env_id, n, meta, prior, frac)
     raise ValueError(f"{path}: not a PPO, SAC or TD3 model ({'; '.join(errors)[:200]})")
 

@@ -54,6 +54,11 @@ _DEFAULTS: dict[str, dict[str, Any]] = {
         # Initial log std of the three pole entries (the v_t entries use log_std_init): the
         # reward falls off a cliff just above the best v_t, but the poles need a wide search.
         "pole_log_std_init": -1.0,
+        # "mlp": one MLP on the whole observation (fixed K); "corner": the per-corner network
+        # (mk3s_gym.corner_policy: any corner count; needs prior "arc").  net_arch is then the critic's.
+        "policy": "mlp",
+        "corner_hidden": 64,  # H: per-corner and pooled feature width
+        "corner_convs": 2,  # width-3 convolutions over the corner sequence
     },
     "sac": {
         **_COMMON,
@@ -89,7 +94,7 @@ _DEFAULTS: dict[str, dict[str, Any]] = {
 # Keys whose value must be a positive integer (the rest of the ints may be 0).
 _POSITIVE = {"n_envs", "total_timesteps", "eval_tasks", "checkpoint_freq", "n_steps", "batch_size", "n_epochs",
              "buffer_size", "train_freq", "gradient_steps", "policy_delay", "pretrain_epochs", "obs_stats_tasks",
-             "pretrain_workers"}  # fmt: skip
+             "pretrain_workers", "corner_hidden"}  # fmt: skip
 
 
 def defaults(algo: str) -> dict[str, Any]:
@@ -131,6 +136,10 @@ def _check(key: str, value: Any, default: Any, where: str) -> Any:
     if key == "prior":
         if value not in ("none", "arc"):
             raise ConfigError(f"{where}.{key} = {value!r}; valid: 'none', 'arc'")
+        return value
+    if key == "policy":
+        if value not in ("mlp", "corner"):
+            raise ConfigError(f"{where}.{key} = {value!r}; valid: 'mlp', 'corner'")
         return value
     if key == "activation":
         if value not in ("tanh", "relu"):

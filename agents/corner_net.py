@@ -23,7 +23,14 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
 from mk3s_gym.core.layout import TASK_FEATURES, ObservationLayout
-from mk3s_gym.corner_policy import CORNER_INPUTS, COUNT_SCALE, GLOBAL_INPUTS, GLOBAL_TASK_FEATURES, CornerPolicy
+from mk3s_gym.corner_policy import (
+    CORNER_INPUTS,
+    COUNT_SCALE,
+    GLOBAL_INPUTS,
+    GLOBAL_TASK_FEATURES,
+    CornerPolicy,
+    split_inputs,
+)
 
 
 def _buffer(values: Sequence[float], n: int) -> th.Tensor:
@@ -161,6 +168,76 @@ class CornerActorCriticPolicy(ActorCriticPolicy):
         data = super()._get_constructor_parameters()
         data["pole_bias"] = self.pole_bias
         return data
+
+
+def corner_input_stats(obs_with_prior: np.ndarray, max_corners: int) -> dict[str, list[float]]:
+    """The extractor's fixed normaliser, measured on observations followed by the prior's v_t entries.
+
+    Per-corner inputs are measured over real corners only (padding is masked out anyway);
+    scales are floored at 1e-2 so a constant input stays finite.
+    """
+    lay = ObservationLayout(max_corners)
+    o = np.atleast_2d(np.asarray(obs_with_prior, dtype=np.float64))
+    corners, glob, mask = split_inputs(o[:, : lay.size], o[:, lay.size : lay.size + max_corners], max_corners)
+    live = corners[mask > 0.5]
+    if live.shape[0] == 0:
+        raise ValueError("no corner in the observations: the normaliser needs tasks with corners")
+
+    def stats(x: np.ndarray) -> tuple[list[float], list[float]]:
+        return [float(v) for v in x.mean(axis=0)], [float(v) for v in np.maximum(x.std(axis=0), 1.0e-2)]
+
+    cs, cc = stats(live)
+    gs, gc = stats(glob)
+    return {"corner_shift": cs, "corner_scale": cc, "global_shift": gs, "global_scale": gc}
+
+
+def clone_corner_policy(
+    policy: CornerActorCriticPolicy,
+    obs_with_prior: np.ndarray,
+    target: np.ndarray,
+    epochs: int,
+    lr: float,
+    batch_size: int,
+    seed: int,
+) -> list[float]:
+    """Fit the actor's raw output (before the prior is added) to ``target`` by masked mean-squared error.
+
+    Parameters
+    ----------
+    obs_with_prior : ndarray, shape (n, 14 K + 13 + K)
+    target : ndarray, shape (n, K + 3)
+        The wanted raw outputs (action units): v_t entries relative to the prior, then the poles.
+        Padding corners' entries are ignored.
+    epochs, lr, batch_size, seed
+        Adam on the extractor and the heads; the order of the batches is drawn from ``seed``.
+
+    Returns the mean loss per epoch.  Deterministic for a seed (torch CPU).
+    """
+    fx = policy.features_extractor
+    head = policy.action_net
+    assert isinstance(fx, CornerExtractor) and isinstance(head, CornerActionNet)
+    k, lay = fx.k, fx.layout
+    x = th.as_tensor(np.asarray(obs_with_prior, dtype=np.float32))
+    y = th.as_tensor(np.clip(np.asarray(target, dtype=np.float32), -1.0, 1.0))
+    corner_mask = x[:, : lay.corners_end].reshape(-1, k, lay.n_corner_features)[..., lay.corner_index("mask")]
+    w = th.cat([corner_mask, th.ones(len(x), 3)], dim=1)  # padding entries weigh 0
+    params = list(fx.parameters()) + list(head.parameters())
+    opt = th.optim.Adam(params, lr=lr)
+    gen = th.Generator().manual_seed(seed)
+    losses = []
+    for _ in range(epochs):
+        perm = th.randperm(len(x), generator=gen)
+        total = 0.0
+        for i in range(0, len(x), batch_size):
+            idx = perm[i : i + batch_size]
+            err = (head(fx(x[idx])) - y[idx]) ** 2 * w[idx]
+            loss = err.sum() / w[idx].sum()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total += float(loss.item()) * len(idx)
+        losses.append(total / max(len(x), 1))
+    return losses
 
 
 def _np(t: th.Tensor) -> np.ndarray:

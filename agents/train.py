@@ -41,11 +41,14 @@ import yaml
 from mk3s_gym import ENV_IDS
 from mk3s_gym.config import ConfigError
 from mk3s_gym.io import atomic_write_bytes
-from mk3s_gym.tasks import K_MAX, TRAIN_TASK_SEEDS, VALIDATION_TASK_SEED
+from mk3s_gym.tasks import TRAIN_TASK_SEEDS, VALIDATION_TASK_SEED
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "agents.yaml"
 RANDOM_ENV = "mk3s_gym/RandomPath-v0"
 CHAPTER_ENV = "mk3s_gym/ChapterPath-v0"
+#: Initial pole outputs of the corner policy (action units): the analytical family
+#: (-lam, -lam, -10/3 lam) at its fast end, lam = 200 1/s, where most random tasks' analytical poles lie.
+POLE_BIAS = (0.5340, 0.5340, 0.8826)
 #: Exit code after Ctrl-C (128 + SIGINT), as a shell reports it.
 EXIT_INTERRUPTED = 130
 
@@ -93,6 +96,45 @@ class RunSpec:
 
 
 # --------------------------------------------------------------------------------------------
+# The env id's tasks
+
+
+@dataclass(frozen=True)
+class EnvTasks:
+    """What an env id's tasks are, read off one instance of it (so every registered id works).
+
+    Attributes
+    ----------
+    max_corners : int
+        K of its observation and action.
+    random_tasks : bool
+        RandomPath: a task drawn per reset from ``task_params``.
+    task_params : RandomTaskParams
+    task : Task
+        Its fixed task (ChapterPath) or a placeholder (RandomPath).
+    """
+
+    max_corners: int
+    random_tasks: bool
+    task_params: Any
+    task: Any
+
+    @staticmethod
+    def of(env_id: str) -> EnvTasks:
+        import gymnasium as gym
+
+        import mk3s_gym  # noqa: F401  (registers the ids)
+
+        env: Any = gym.make(env_id).unwrapped
+        return EnvTasks(int(env.max_corners), bool(env.random_tasks), env.task_params, env.task)
+
+    def random_task(self, seed: int) -> Any:
+        from mk3s_gym.tasks import random_task
+
+        return random_task(int(seed), self.task_params)
+
+
+# --------------------------------------------------------------------------------------------
 # Held-out evaluation
 
 
@@ -105,17 +147,18 @@ class HeldOut:
 
     def __init__(self, env_id: str, n_tasks: int, max_corners: int) -> None:
         from mk3s_gym.analytic import analytic_settings
-        from mk3s_gym.envs import chapter_task_v0, execute, observe, reward_scales
+        from mk3s_gym.envs import execute, observe, reward_scales
         from mk3s_gym.planner import path_geometry
-        from mk3s_gym.tasks import random_task
 
-        if env_id == RANDOM_ENV:
+        info = EnvTasks.of(env_id)
+        if info.random_tasks:
             self.seeds: list[int | None] = [VALIDATION_TASK_SEED + i for i in range(n_tasks)]
-            self.tasks = [random_task(s) for s in self.seeds if s is not None]
+            self.tasks = [info.random_task(s) for s in self.seeds if s is not None]
         else:
-            self.seeds, self.tasks = [None], [chapter_task_v0()]
+            self.seeds, self.tasks = [None], [info.task]
         self.geometry = [path_geometry(t.planner_input()) for t in self.tasks]
         self.scales = [reward_scales(t, geometry=g) for t, g in zip(self.tasks, self.geometry)]
+        self.max_corners = max_corners
         self.obs = np.stack([observe(t, max_corners) for t in self.tasks])
         self.analytic_reward = [
             execute(t, analytic_settings(t)[0], geometry=g, scales=s).reward
@@ -194,7 +237,7 @@ def evaluate_now(
     The actions come from the exported numpy policy, prior included: what ships is what is scored.
     """
     policy = to_policy(model, spec)
-    row = {"timesteps": int(steps), **held.score(np.asarray(policy.act(held.obs)))}
+    row = {"timesteps": int(steps), **held.score(np.asarray(policy.act(held.obs, held.max_corners)))}
     # Keep the best evaluation's policy (validation tasks, disjoint from the test tasks):
     # PPO's mean drifts back from the constraints as it keeps exploring near them.
     best_path = run / "best.json"
@@ -258,7 +301,7 @@ def training_curve(run: Path) -> bytes | None:
 
 
 def _env_kwargs(env_id: str) -> dict[str, Any]:
-    return {"task_seeds": TRAIN_TASK_SEEDS} if env_id == RANDOM_ENV else {}
+    return {"task_seeds": TRAIN_TASK_SEEDS} if EnvTasks.of(env_id).random_tasks else {}
 
 
 #: Vector env backends of :func:`make_env` (``mk3s train --vec``).
@@ -308,11 +351,17 @@ def make_env(spec: RunSpec, vec: str = "native") -> Any:
 
 
 def to_policy(model: Any, spec: RunSpec, meta: dict[str, Any] | None = None) -> Any:
-    """The run's model as a numpy :class:`~mk3s_gym.policy.MlpPolicy` (with its prior)."""
+    """The run's model as a numpy :class:`~mk3s_gym.policy.MlpPolicy` or
+    :class:`~mk3s_gym.corner_policy.CornerPolicy` (with its prior)."""
+    hp = spec.hyperparams
+    if hp.get("policy") == "corner":
+        from mk3s_gym.agents.corner_net import export_corner_policy
+
+        return export_corner_policy(model.policy, spec.env, hp["prior_accel_fraction"], meta=meta)
     from mk3s_gym.agents.common import export_policy
 
-    hp = spec.hyperparams
-    return export_policy(model, spec.env, K_MAX, meta, hp["prior"], hp["prior_accel_fraction"])
+    return export_policy(model, spec.env, EnvTasks.of(spec.env).max_corners, meta, hp["prior"],
+                         hp["prior_accel_fraction"])  # fmt: skip
 
 
 def _training_seeds(spec: RunSpec, n: int, salt: int) -> list[int]:
@@ -335,38 +384,52 @@ def build_model(spec: RunSpec, env: Any, run: Path, log: Any) -> Any:
     from mk3s_gym.agents.dataset import analytic_dataset
     from stable_baselines3.common.noise import NormalActionNoise
 
-    from mk3s_gym.config import experiment_task
     from mk3s_gym.envs import observe
 
     hp = spec.hyperparams
     th.manual_seed(spec.seed)
+    info = EnvTasks.of(spec.env)
+    k = info.max_corners
+    corner = hp.get("policy") == "corner"
+    if corner and (spec.algo != "ppo" or hp["prior"] != "arc"):
+        raise ConfigError("policy 'corner' is a PPO policy on the arc prior: it needs algo ppo and prior 'arc'")
     data = None
-    if hp["pretrain_tasks"] and hp["prior"] != "none":
+    if hp["pretrain_tasks"] and hp["prior"] != "none" and not corner:
         raise ConfigError("pretrain_tasks clones absolute actions; it cannot be combined with prior 'arc'")
-    if hp["pretrain_tasks"] and spec.env == RANDOM_ENV:
+    if hp["pretrain_tasks"] and info.random_tasks:
         seeds = _training_seeds(spec, hp["pretrain_tasks"], 1)
         log(f"labelling {len(seeds)} training tasks with their analytical settings ({hp['pretrain_workers']} workers)")
-        data = analytic_dataset(seeds, workers=hp["pretrain_workers"], progress=_bar_fn("labelled"))
+        data = analytic_dataset(seeds, params=info.task_params, max_corners=k, workers=hp["pretrain_workers"],
+                                progress=_bar_fn("labelled"))  # fmt: skip
         obs = data.obs
-    elif spec.env == RANDOM_ENV:
-        obs = random_observations(_training_seeds(spec, hp["obs_stats_tasks"], 0), K_MAX)
+    elif info.random_tasks:
+        obs = random_observations(_training_seeds(spec, hp["obs_stats_tasks"], 0), k, info.task_params)
     else:
-        obs = observe(experiment_task(), K_MAX)[None]
+        obs = observe(info.task, k)[None]
     if hp["prior"] == "arc":
-        obs = augment_observations(obs, K_MAX, hp["prior_accel_fraction"])
-    shift, scale = observation_stats(obs)
+        obs = augment_observations(obs, k, hp["prior_accel_fraction"])
     arch = list(hp["net_arch"])
-    policy_kwargs: dict[str, Any] = {
-        "features_extractor_class": AffineExtractor,
-        "features_extractor_kwargs": {"shift": shift, "scale": scale},
-        "activation_fn": ACTIVATION_FNS[hp["activation"]],
-    }
+    policy_kwargs: dict[str, Any] = {"activation_fn": ACTIVATION_FNS[hp["activation"]]}
+    if corner:
+        from mk3s_gym.agents.corner_net import CornerExtractor, corner_input_stats
+
+        stats = corner_input_stats(obs, k)
+        policy_kwargs["features_extractor_class"] = CornerExtractor
+        policy_kwargs["features_extractor_kwargs"] = {
+            "max_corners": k, "hidden": hp["corner_hidden"], "n_conv": hp["corner_convs"], **stats,
+        }  # fmt: skip
+        policy_kwargs["pole_bias"] = POLE_BIAS
+    else:
+        shift, scale = observation_stats(obs)
+        policy_kwargs["features_extractor_class"] = AffineExtractor
+        policy_kwargs["features_extractor_kwargs"] = {"shift": shift, "scale": scale}
     skip = {"n_envs", "total_timesteps", "net_arch", "activation", "eval_freq", "eval_tasks", "checkpoint_freq",
             "obs_stats_tasks", "pretrain_tasks", "pretrain_epochs", "pretrain_lr", "pretrain_workers",
-            "log_std_init", "action_noise_sigma", "prior", "prior_accel_fraction", "pole_log_std_init"}  # fmt: skip
+            "log_std_init", "action_noise_sigma", "prior", "prior_accel_fraction", "pole_log_std_init",
+            "policy", "corner_hidden", "corner_convs"}  # fmt: skip
     kwargs = {k: v for k, v in hp.items() if k not in skip}
     if spec.algo == "ppo":
-        policy_kwargs["net_arch"] = {"pi": arch, "vf": arch}
+        policy_kwargs["net_arch"] = {"pi": [] if corner else arch, "vf": arch}
         policy_kwargs["log_std_init"] = hp["log_std_init"]
     elif spec.algo == "sac":
         policy_kwargs["net_arch"] = arch
@@ -375,14 +438,28 @@ def build_model(spec: RunSpec, env: Any, run: Path, log: Any) -> Any:
         policy_kwargs["net_arch"] = arch
         n_act = env.action_space.shape[0]
         kwargs["action_noise"] = NormalActionNoise(np.zeros(n_act), hp["action_noise_sigma"] * np.ones(n_act))
+    if corner:
+        from mk3s_gym.agents.corner_net import CornerActorCriticPolicy
+
+        policy_cls: Any = CornerActorCriticPolicy
+    else:
+        policy_cls = "MlpPolicy"
     model = ALGOS[spec.algo](
-        "MlpPolicy", env, seed=spec.seed, device="cpu", verbose=0, tensorboard_log=str(run / "tb"),
+        policy_cls, env, seed=spec.seed, device="cpu", verbose=0, tensorboard_log=str(run / "tb"),
         policy_kwargs=policy_kwargs, **kwargs,
     )  # fmt: skip
     if spec.algo == "ppo":
         with th.no_grad():
             model.policy.log_std[-3:] = hp["pole_log_std_init"]
-    if data is not None:
+    if data is not None and corner:
+        from mk3s_gym.agents.corner_net import clone_corner_policy
+
+        # The corner policy's output is a residual on the prior: clone the analytical v_t relative to it.
+        target = np.array(data.actions, dtype=np.float64)
+        target[:, :k] -= obs[:, -k:]
+        losses = clone_corner_policy(model.policy, obs, target, hp["pretrain_epochs"], hp["pretrain_lr"], 64, spec.seed)
+        log(f"behaviour cloning: {hp['pretrain_epochs']} epochs, final loss {losses[-1]:.5f}")
+    elif data is not None:
         losses = behaviour_clone(model, data.obs, data.actions, hp["pretrain_epochs"], hp["pretrain_lr"], 64, spec.seed)
         log(f"behaviour cloning: {hp['pretrain_epochs']} epochs, final loss {losses[-1]:.5f}")
     return model
@@ -449,7 +526,8 @@ def train(
     t_setup = time.perf_counter()
     run.mkdir(parents=True, exist_ok=True)
     env = make_env(spec, vec)
-    held = HeldOut(spec.env, spec.hyperparams["eval_tasks"], K_MAX) if spec.hyperparams["eval_freq"] else None
+    k = EnvTasks.of(spec.env).max_corners
+    held = HeldOut(spec.env, spec.hyperparams["eval_tasks"], k) if spec.hyperparams["eval_freq"] else None
     state_path = run / "state.json"
     state: dict[str, Any] = (
         json.loads(state_path.read_text()) if resume and state_path.is_file() else {"wall_s": 0.0, "sessions": []}

@@ -197,8 +197,14 @@ class MlpPolicy:
         x = np.concatenate([np.atleast_2d(o), pr[:, : self.max_corners]], axis=1)
         return x if o.ndim == 2 else x[0]
 
-    def act(self, obs: NDArray[Any]) -> NDArray[np.float32]:
-        """Actions in [-1, 1], shape (..., K + 3) float32, for observations of shape (..., 14 K + 13)."""
+    def act(self, obs: NDArray[Any], max_corners: int | None = None) -> NDArray[np.float32]:
+        """Actions in [-1, 1], shape (..., K + 3) float32, for observations of shape (..., 14 K + 13).
+
+        ``max_corners``: the observations' K, if given (as :meth:`CornerPolicy.act` takes it); it must be
+        the policy's own.
+        """
+        if max_corners is not None and max_corners != self.max_corners:
+            raise ValueError(f"this policy takes observations of max_corners = {self.max_corners}, not {max_corners}")
         o = np.asarray(obs, dtype=np.float64)
         prior = self.prior_of(o)
         raw = self.network_output(self.network_input(o, prior))
