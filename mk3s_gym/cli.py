@@ -69,9 +69,11 @@ import yaml
 from .config import ConfigError, Task, experiment_task, load_task
 
 if TYPE_CHECKING:  # the pipeline (numba, scipy) is imported only when a command runs
+    from .core import Settings
     from .io import OutputDir
     from .pipeline import RunResult
     from .verdict import Verdict
+    from .verify import Verified
 
 EXIT_OK = 0
 EXIT_USAGE = 2
@@ -392,13 +394,18 @@ class TuneResult:
     note : str
         A note on the method's result ("" when none).
     seconds : float
-        Time the method took to choose the settings (s).
+        Time the method took to choose the settings (s); for "policy", observation, network and
+        verification (:func:`mk3s_gym.verify.verify_settings`).
     task_seconds : float
         Time of the whole task: tuning, simulating, rendering (s).
     verdict : Verdict
         The judgement of the tuned run.
     cycle_time_s, max_contour_error_m, saturated_fraction : float
         The tuned run's cycle time (s), maximum contour error (m) and saturated fraction of the samples.
+    verified : bool
+        The tuned run keeps (5)-(7) on a task with planning headroom (exactly when ``verdict.ok``).
+    simulations : int
+        Simulations of the verification (policy: 1, or the back-off's count; the others: 1).
     """
 
     files: dict[str, bytes]
@@ -411,6 +418,8 @@ class TuneResult:
     cycle_time_s: float
     max_contour_error_m: float
     saturated_fraction: float
+    verified: bool
+    simulations: int
 
 
 def _prepare_tune(args: argparse.Namespace, file: str | None, policy: Any) -> TuneJob:
@@ -419,9 +428,10 @@ def _prepare_tune(args: argparse.Namespace, file: str | None, policy: Any) -> Tu
     where = "the chapter's path" if file is None else file
     if args.method == "policy":
         n = len(task.corner_velocity)
-        if n > policy.max_corners:
+        limit = getattr(policy, "max_corners", None)  # None: a policy that takes any corner count
+        if limit is not None and n > limit:
             raise ConfigError(
-                f"{where}: {n} corners, but the policy takes at most {policy.max_corners}; "
+                f"{where}: {n} corners, but the policy takes at most {limit}; "
                 "use --method analytic (or --method search) for this path"
             )
     return TuneJob(task, where, args.method, args.model, args.generations, args.popsize, args.seed,
@@ -435,12 +445,12 @@ def tune_task(job: TuneJob, progress: bool = False) -> TuneResult:
     or on Ray.  ``progress``: the search's progress bar on stderr.
     """
     from .analytic import analytic_settings
-    from .core import Settings
-    from .envs import execute
+    from .core import Settings, transition
     from .io import taught_data_csv
     from .pipeline import run_conventional
     from .search import SearchBudget, search_settings
     from .verdict import TUNE_ADVICE, judge
+    from .verify import verify_settings
 
     task, method = job.task, job.method
     t_task = t0 = time.perf_counter()
@@ -451,36 +461,45 @@ def tune_task(job: TuneJob, progress: bool = False) -> TuneResult:
             note = "no pole of the family keeps the constraints in the linear response; the closest is used"
     elif method == "policy":
         t1 = time.perf_counter()
-        settings = job.policy.settings(task)
-        seconds = time.perf_counter() - t1
-        src = "the shipped policy" if job.model is None else job.model
-        p = job.policy
-        note = f"{src} ({p.meta.get('algo', '?')} on {p.env_id}, {p.n_parameters} parameters)"
+        settings = job.policy.settings(task)  # the one interface a policy is relied on for
+        chose = time.perf_counter() - t1
     else:
         budget = SearchBudget(maxiter=job.generations, popsize=job.popsize, seed=job.seed)
         bar = (lambda g, best: _bar(g, budget.maxiter + 1, f"stages, best reward {best:.4f}")) if progress else None
         res = search_settings(task, budget, progress=bar)
         settings = res.settings
         note = f"{res.evaluations} evaluations from the analytical start"
-    if method != "policy":
+    if method == "policy":
+        # Simulated, and backed off toward the analytical settings where they break a constraint.
+        ver = verify_settings(task, settings)
+        seconds = chose + ver.seconds
+        note = f"{_policy_text(job)}; {_verification_text(ver)}"
+    else:
         seconds = time.perf_counter() - t0
-    tuned = execute(task, settings)
-    hand = execute(task, Settings(task.corner_velocity, task.poles))
+        ver = verify_settings(task, settings, max_simulations=1)  # judged as they are: never changed
+    tuned = ver.outcome
+    hand = transition(tuned.state, Settings(task.corner_velocity, task.poles))
     runs: dict[str, RunResult] = {"conventional": run_conventional(task), "proposed": hand.run, "tuned": tuned.run}
-    # The tuned run is what taught_data.csv holds, so it is what the exit code speaks for.
+    # The tuned run is what taught_data.csv holds, so it is what the exit code speaks for; judged on
+    # the verification's own numbers (the reference run's agree to ~1e-12), so exit 0 iff verified.
     advice = TUNE_ADVICE if method == "search" else {
         k: f"--method search, or {v}" for k, v in TUNE_ADVICE.items()
     }  # fmt: skip
-    verdict = judge(task, tuned.run.metrics, advice)
+    verdict = judge(task, tuned.metrics, advice)
     doc = {
         "method": method,
         "task": job.where,
-        "units": {"corner_velocity": "m/s", "poles": "1/s"},
+        "verified": ver.verified,
+        "simulations": ver.simulations,
+        # The policy's time, simulations included; the other methods' outputs stay byte-identical.
+        **({"seconds": seconds} if method == "policy" else {}),
+        "units": {"corner_velocity": "m/s", "poles": "1/s", **({"seconds": "s"} if method == "policy" else {})},
         **tuned.executed.to_dict(),  # what the taught data was made with
         "reward": tuned.reward,
         "reward_terms": tuned.terms.to_dict(),
         "metrics": tuned.run.metrics.to_dict(),
         "note": note,
+        **({"verification": _verification_doc(settings, ver)} if method == "policy" else {}),
         "hand_picked": {**Settings(task.corner_velocity, task.poles).to_dict(), "reward": hand.reward},
         **_verdict_doc("tuned", verdict),
     }
@@ -499,7 +518,53 @@ def tune_task(job: TuneJob, progress: bool = False) -> TuneResult:
     return TuneResult(
         files, command, comparison_table({"hand-picked": hand, method: tuned}), note, seconds,
         time.perf_counter() - t_task, verdict, m.cycle_time_s, m.max_contour_error_m, m.saturated_fraction,
+        ver.verified, ver.simulations,
     )  # fmt: skip
+
+
+def _policy_text(job: TuneJob) -> str:
+    """Which policy chose the settings; what it says of itself, when it says it."""
+    p = job.policy
+    src = "the shipped policy" if job.model is None else job.model
+    meta = getattr(p, "meta", None)
+    algo = meta.get("algo", "?") if isinstance(meta, Mapping) else "?"
+    env_id, n = getattr(p, "env_id", None), getattr(p, "n_parameters", None)
+    if env_id is None or n is None:
+        return src
+    return f"{src} ({algo} on {env_id}, {n} parameters)"
+
+
+def _constraint_text(keys: Sequence[str]) -> str:
+    from .verdict import CONSTRAINTS
+
+    number = dict(CONSTRAINTS)
+    return ", ".join(f"({number[k]}) {k}" for k in keys)
+
+
+def _plural(n: int, word: str) -> str:
+    return f"{n} {word}" + ("" if n == 1 else "s")
+
+
+def _verification_text(ver: Verified) -> str:
+    """What the verification did, in one clause of the note."""
+    sims = _plural(ver.simulations, "simulation")
+    if not ver.proposal_broken:
+        kept = "kept the constraints" if ver.verified else "kept (5)-(7) in the simulation"
+        return f"proposed settings {kept} ({sims})"
+    head = f"proposed settings broke {_constraint_text(ver.proposal_broken)}; backed off"
+    if ver.step == "analytical":
+        tail = "to the analytical settings" + ("" if ver.verified else ", which break a constraint too")
+    else:
+        tail = f"toward the analytical settings ({ver.step}), which keep the constraints"
+    return f"{head} {tail} ({sims})"
+
+
+def _verification_doc(proposed: Settings, ver: Verified) -> dict[str, Any]:
+    """settings.json's ``verification``: the policy's settings, what they broke, which back-off step won."""
+    return {
+        "step": ver.step, "weight": ver.weight, "proposal_broken": list(ver.proposal_broken),
+        "policy": proposed.to_dict(), "seconds": ver.seconds,
+    }  # fmt: skip
 
 
 def _load_policy(args: argparse.Namespace) -> Any:
@@ -523,7 +588,10 @@ def cmd_tune(args: argparse.Namespace) -> int:
     print(res.table)
     if res.note:
         print(f"\nnote: {res.note}")
-    print(f"\n{args.method} took {res.seconds:.2f} s; {summary}")
+    took = f"{args.method} took {res.seconds:.2f} s"
+    if args.method == "policy":
+        took += f" (network and {_plural(res.simulations, 'simulation')} verifying its settings)"
+    print(f"\n{took}; {summary}")
     return _finish(res.verdict)
 
 
@@ -535,7 +603,7 @@ FLEET_FILES = ("summary.csv", "summary.md", "fleet.json")
 #: Columns of summary.csv (and summary.md), one row per task.
 SUMMARY_COLUMNS = (
     "name", "file", "method", "cycle_time_s", "max_contour_error_m", "saturated_fraction",
-    "constraints_kept", "broken", "exit_code", "seconds", "task_seconds",
+    "constraints_kept", "verified", "simulations", "broken", "exit_code", "seconds", "task_seconds",
 )  # fmt: skip
 
 #: At most this many tasks' outputs (a few MB each) are held before they are written.
@@ -591,6 +659,8 @@ def _fleet_rows(jobs: Sequence[TuneJob], results: Sequence[TuneResult]) -> list[
             "max_contour_error_m": r.max_contour_error_m,
             "saturated_fraction": r.saturated_fraction,
             "constraints_kept": r.verdict.ok,
+            "verified": r.verified,
+            "simulations": r.simulations,
             "broken": ";".join(r.verdict.broken),
             "exit_code": EXIT_OK if r.verdict.ok else EXIT_CONSTRAINT,
             "seconds": r.seconds,
@@ -602,7 +672,8 @@ def _fleet_rows(jobs: Sequence[TuneJob], results: Sequence[TuneResult]) -> list[
 
 def fleet_table(rows: Sequence[Mapping[str, Any]]) -> str:
     """The fleet's summary as a plain-text table (units in the header)."""
-    head = ["task", "cycle s", "max contour mm", "saturated %", "kept", "exit", "tune s", "task s"]
+    head = ["task", "cycle s", "max contour mm", "saturated %", "kept", "verified", "sims", "exit", "tune s",
+            "task s"]  # fmt: skip
     body = [
         [
             r["name"],
@@ -610,6 +681,8 @@ def fleet_table(rows: Sequence[Mapping[str, Any]]) -> str:
             f"{1e3 * r['max_contour_error_m']:.3f}",
             f"{100 * r['saturated_fraction']:.2f}",
             "yes" if r["constraints_kept"] else "NO (" + r["broken"] + ")",
+            "yes" if r["verified"] else "no",
+            str(r["simulations"]),
             str(r["exit_code"]),
             f"{r['seconds']:.2f}",
             f"{r['task_seconds']:.2f}",
@@ -636,8 +709,9 @@ def _summary_md(rows: Sequence[Mapping[str, Any]], settings: Mapping[str, Any]) 
         + f"; ran on {settings['ran_on']}; exit code {settings['exit_code']}.",
         "",
         "Units: cycle time s, max contour error m, saturated fraction of the samples (0-1), seconds s "
-        "(`seconds`: choosing the settings; `task_seconds`: the whole task). Each task's files are in "
-        "its own directory, `NAME/`.",
+        "(`seconds`: choosing the settings, a policy's verification included; `task_seconds`: the whole "
+        "task). `verified`: the written settings' simulation keeps the constraints; `simulations`: runs of "
+        "that verification. Each task's files are in its own directory, `NAME/`.",
         "",
         "| " + " | ".join(SUMMARY_COLUMNS) + " |",
         "|" + "|".join("---" if c in ("name", "file", "method", "broken") else "---:" for c in SUMMARY_COLUMNS) + "|",
@@ -794,8 +868,10 @@ _FLEET_HELP = (
     "DIR/NAME/ (NAME: the file's stem; a repeated stem becomes NAME-2, NAME-3, ... in the order given) gets "
     "exactly what 'mk3s tune FILE --out DIR/NAME' writes. DIR/summary.csv and DIR/summary.md have one "
     "row per task: name, file, method, cycle_time_s, max_contour_error_m, saturated_fraction (of the "
-    "samples), constraints_kept, broken (the constraints broken), exit_code (0 or 3, as the task alone "
-    "would exit), seconds (choosing the settings) and task_seconds (the whole task); DIR/fleet.json has "
+    "samples), constraints_kept, verified (the written settings' simulation keeps them: exit code 0), "
+    "simulations (of that verification: 1, or up to 4 when a policy's settings are backed off), broken (the "
+    "constraints broken), exit_code (0 or 3, as the task alone would exit), seconds (choosing the settings; "
+    "policy: its verification included) and task_seconds (the whole task); DIR/fleet.json has "
     "the fleet's settings. --workers and --ray apply to fleets only."
 )
 
@@ -855,8 +931,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="choose the corner velocities and compensator poles of a task, or of many (default: the chapter's path)",
         description="Tune the corner tangential velocities v_t (m/s) and the compensator poles (1/s) of a task "
         "file, or of the chapter's path when none is given. 'policy' (the default) runs the policy shipped in the "
-        "package (PPO on RandomPath-v0; well under 1 ms); 'analytic' derives them (docs/analytic.md); 'search' "
-        "maximises the env's reward by differential evolution from the analytical start. Writes settings.json, "
+        "package (PPO on RandomPath-v0; well under 1 ms) and simulates its settings: where they break a "
+        "constraint they are backed off toward the analytical ones, which are the last resort (at most 4 "
+        "simulations; docs/tuning.md); 'analytic' derives them (docs/analytic.md); 'search' "
+        "maximises the env's reward by differential evolution from the analytical start. Writes settings.json "
+        "(with verified, simulations and, for 'policy', seconds), "
         "taught_data.csv (t, u1, u2, u3: s, rad) and the outputs of 'mk3s simulate', and prints the tuned "
         "settings against the task's hand-picked ones (the chapter's 0.02 m/s and -60, -60, -200 by default). "
         "The exit code judges the tuned run (what taught_data.csv holds).\n\n" + _FLEET_HELP,

@@ -1,0 +1,234 @@
+"""Verified settings: simulate a proposal and back off toward a safe fallback until (5)-(7) hold.
+
+A learned policy's settings are a guess: on a task unlike its training tasks
+it can propose corner velocities or poles that saturate the servo, overshoot
+v_r or leave the tolerance tube.  :func:`verify_settings` simulates the
+proposal on the task (the functional core, the same run ``mk3s tune`` writes)
+and, when it breaks a constraint, backs off by this rule:
+
+1. Simulate the proposal P.  If it keeps (5) no saturation, (6) speed <= v_r
+   and (7) contour error <= rho (``Outcome.metrics.satisfies``), it is the
+   result: one simulation.
+2. Otherwise compute the fallback A (by default the analytical settings,
+   :func:`mk3s_gym.analytic.analytic_settings`; only now, as they take 10-500 ms
+   on long paths) and form the back-off candidates
+   ``S_w = P^(1 - w) A^w``, geometric interpolation in log space of each
+   corner's v_t and of each pole's magnitude (the poles stay negative), for
+   ``w = j / (N - 1)``, ``j = 1 .. N - 1``, with N = ``max_simulations``
+   (default :data:`MAX_SIMULATIONS` = 4: w = 1/3, 2/3, 1).  ``S_1`` is A
+   itself, exactly.
+3. Simulate all candidates in one batched call (:func:`~mk3s_gym.core.transition_batch`,
+   parallel across cores).  Of those that keep the constraints, the one with
+   the highest reward (the envs' reward, :mod:`mk3s_gym.core.reward`) is the
+   result.  When none does, A is: the last resort, and the result is not
+   verified.
+
+So a result costs 1 simulation, or N when the proposal breaks a constraint:
+never more than ``max_simulations``.  Log space because both the action
+codec and the physics are multiplicative in these settings: the joint demand
+on an arc grows with v_t^2 and a pole's effect with its magnitude, so equal
+steps of w are equal ratios.  The candidates are batched rather than
+simulated one by one until one passes: three runs in one parallel call cost
+little more than one on two cores, and every run is counted
+(``simulations``) all the same.
+
+Why the best reward and not the first candidate (in the order of w) that
+keeps the constraints: with the shipped policy on 80 tasks of
+:data:`~mk3s_gym.tasks.WIDE_TASK_PARAMS` (other servos and sample times, at
+most 6 corners; seeds from 1,000,000), 61 proposals broke a constraint, most
+of them (7).  On the 60 of those where the analytical settings keep the
+constraints, the first candidate that kept them scored below the analytical
+settings on 39 (median -0.4 % of reward), on 15 of them by more than 5 (a
+run that keeps (5)-(7) but that the reward charges as unplannable or
+unsettled).  The best-reward candidate is never below the analytical
+settings when they keep the constraints (they are a candidate) and was above
+them on 19 of the 60 (w = 1/3 or 2/3; up to 3.3 %).  A finer grid (w = 1/6,
+1/2 and 5/6 as well) kept the constraints on none of the tasks the three
+steps missed.  On 100 held-out RandomPath-v0 tasks 99 proposals kept the
+constraints (one simulation, 3 ms median); a proposal that breaks one costs
+4 simulations and 0.28 s median (0.9 s at most; the analytical settings
+included).  With random network weights (180 proposals on 9 tasks) 179
+broke a constraint, and every one ended at the analytical settings.
+
+The result holds exactly the run that was simulated: its ``outcome`` is the
+chosen candidate's, and its ``settings`` are those the run executed
+(``outcome.executed``: the planner lowers corner speeds that a line is too
+short to join), so taught data made from it is the verified run's.
+
+``verified`` is True when the chosen run keeps (5)-(7) *and* the task has
+planning headroom (``task.headroom.feasible``): on a task without it
+:func:`mk3s_gym.verdict.judge` fails every run, since no setting can keep the
+constraints there and a run that passes says nothing about the next.  So
+``verified`` is exactly the CLI's exit code 0.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from .compensator import Poles
+from .config import Task
+from .core.functional import Outcome, TaskState, prepare, transition, transition_batch
+from .core.settings import Settings
+from .verdict import CONSTRAINTS
+
+#: Simulations of :func:`verify_settings` by default: the proposal, then w = 1/3, 2/3 and 1.
+MAX_SIMULATIONS = 4
+
+
+@dataclass(frozen=True)
+class Verified:
+    """The settings :func:`verify_settings` chose and the run that verified them.
+
+    Attributes
+    ----------
+    settings : Settings
+        As simulated: ``outcome.executed`` (v_t in m/s, poles in 1/s).
+    outcome : Outcome
+        The chosen run (its ``run`` is the taught data's).
+    verified : bool
+        The chosen run keeps (5)-(7) and the task has planning headroom.
+    simulations : int
+        Simulations run, the proposal's included (1 .. ``max_simulations``).
+    seconds : float
+        Wall time of the verification (s): preparing the task, the fallback and the simulations.
+    step : str
+        Which candidate won: "proposed", "back-off w=0.33" (its w), or at w = 1 "analytical"
+        (the default fallback) or "fallback" (one given).
+    proposal_broken : tuple of str
+        The constraints the proposal broke (keys of :data:`mk3s_gym.verdict.CONSTRAINTS`); empty
+        when it kept them.
+    weight : float
+        w of the chosen candidate: 0 for the proposal, 1 for the fallback.
+    """
+
+    settings: Settings
+    outcome: Outcome
+    verified: bool
+    simulations: int
+    seconds: float
+    step: str
+    proposal_broken: tuple[str, ...]
+    weight: float
+
+    def to_dict(self) -> dict[str, object]:
+        """The verification as settings.json reports it (JSON-serialisable)."""
+        return {
+            "verified": self.verified,
+            "simulations": self.simulations,
+            "verification": {"step": self.step, "weight": self.weight, "proposal_broken": list(self.proposal_broken)},
+        }
+
+
+def broken_constraints(outcome: Outcome) -> tuple[str, ...]:
+    """The constraints (5)-(7) the run breaks, in the chapter's order ("acceleration", "velocity",
+    "tolerance"); empty when it keeps them all."""
+    return tuple(k for k, _ in CONSTRAINTS if not outcome.metrics.satisfies[k])
+
+
+def backoff_weights(max_simulations: int = MAX_SIMULATIONS) -> tuple[float, ...]:
+    """The w of each back-off candidate, in the order they are preferred: ``j / (N - 1)``, j = 1 .. N - 1.
+
+    Empty for N = 1 (the proposal only).  The last is 1.0 exactly (the fallback itself).
+    Raises ValueError for N < 1.
+    """
+    if isinstance(max_simulations, bool) or not isinstance(max_simulations, int) or max_simulations < 1:
+        raise ValueError(f"max_simulations = {max_simulations!r} must be an integer >= 1")
+    n = max_simulations - 1
+    return tuple(j / n for j in range(1, n + 1))
+
+
+def _geometric(p: float, a: float, w: float) -> float:
+    """``p^(1 - w) a^w`` for positive p and a, kept within [min, max] of them (float rounding)."""
+    if w == 0.0:
+        return p
+    if w == 1.0:
+        return a
+    x = math.exp((1.0 - w) * math.log(p) + w * math.log(a))
+    return min(max(x, min(p, a)), max(p, a))
+
+
+def backoff(proposed: Settings, fallback: Settings, w: float) -> Settings:
+    """``proposed^(1 - w) fallback^w``: each corner's v_t and each pole's magnitude, in log space.
+
+    ``w = 0`` gives ``proposed`` and ``w = 1`` ``fallback``, exactly.  The result lies between
+    the two in every entry, so it is as valid as they are (v_t in (0, v_plan], poles negative).
+    """
+    if len(proposed.corner_velocity) != len(fallback.corner_velocity):
+        raise ValueError(
+            f"{len(proposed.corner_velocity)} proposed corner velocities but {len(fallback.corner_velocity)} "
+            "in the fallback"
+        )
+    if w == 0.0:
+        return proposed
+    if w == 1.0:
+        return fallback
+    vt = tuple(_geometric(p, a, w) for p, a in zip(proposed.corner_velocity, fallback.corner_velocity))
+    poles = [-_geometric(-p, -a, w) for p, a in zip(proposed.poles.as_tuple(), fallback.poles.as_tuple())]
+    return Settings(vt, Poles(*poles))
+
+
+def _step_name(w: float, last: str) -> str:
+    return "proposed" if w == 0.0 else last if w == 1.0 else f"back-off w={w:.2f}"
+
+
+def verify_settings(
+    task: Task,
+    proposed: Settings,
+    fallback: Callable[[], Settings] | None = None,
+    max_simulations: int = MAX_SIMULATIONS,
+    state: TaskState | None = None,
+) -> Verified:
+    """Simulate ``proposed`` and back off toward ``fallback()`` until constraints (5)-(7) hold.
+
+    The rule is the module's: the proposal, then ``backoff(proposed, fallback(), w)`` for
+    :func:`backoff_weights` in one batch, the highest reward of those that keep the constraints
+    winning and the fallback the last resort.
+
+    Parameters
+    ----------
+    task : Task
+    proposed : Settings
+        The settings to verify (v_t in m/s, poles in 1/s), e.g. a policy's.
+    fallback : callable, optional
+        Returns the last resort's settings; called only when the proposal breaks a constraint.
+        Default: the analytical settings (:func:`mk3s_gym.analytic.analytic_settings`).
+    max_simulations : int
+        The most simulations run (>= 1; 1: the proposal is only checked, never changed).
+    state : TaskState, optional
+        ``prepare(task)``, when at hand; prepared here otherwise (once, for every simulation).
+
+    Returns
+    -------
+    Verified
+
+    Raises
+    ------
+    ValueError
+        For settings the planner's input rejects (a wrong corner count, v_t outside (0, v_plan]),
+        or ``max_simulations`` < 1.
+    """
+    weights = backoff_weights(max_simulations)
+    t0 = time.perf_counter()
+    st = state if state is not None else prepare(task)
+    first = transition(st, proposed)
+    broken = broken_constraints(first)
+    chosen, w_chosen, sims = first, 0.0, 1
+    if broken and weights:
+        if fallback is None:
+            from .analytic import analytic_settings
+
+            last = analytic_settings(task)[0]
+        else:
+            last = fallback()
+        outcomes = transition_batch(st, [backoff(proposed, last, w) for w in weights])
+        sims += len(outcomes)
+        kept = [(o.reward, -j) for j, o in enumerate(outcomes) if not broken_constraints(o)]
+        j = -max(kept)[1] if kept else len(outcomes) - 1  # the last resort when none keeps them
+        chosen, w_chosen = outcomes[j], weights[j]
+    ok = not broken_constraints(chosen) and task.headroom.feasible
+    step = _step_name(w_chosen, "analytical" if fallback is None else "fallback")
+    return Verified(chosen.executed, chosen, ok, sims, time.perf_counter() - t0, step, broken, w_chosen)
