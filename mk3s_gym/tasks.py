@@ -1,4 +1,4 @@
-"""Seeded random tasks for ``RandomPath-v0``: a documented function of the seed.
+"""Seeded random tasks for ``RandomPath-v0`` and ``RandomPath-v1``: a documented function of the seed.
 
 :func:`random_task` draws everything from ``np.random.default_rng(seed)`` in a
 fixed order, so task ``k`` is the same on every machine and a held-out set is
@@ -30,6 +30,29 @@ per-joint limits, gains and sample times too (after the path, so the v0 draws
 are unchanged) and keep every task the planner plans (:func:`plannable`).
 The task's own ``corner_velocity`` and ``poles`` are placeholders (0.1 v_r
 and the chapter's poles): choosing them is the agent's job.
+
+RandomPath-v1 draws from ``random_task(seed, V1_TASK_PARAMS)`` (:data:`V1_TASK_PARAMS`),
+the same procedure with these items:
+
+1. ``n`` uniform in ``1 .. K_MAX_V1`` (24);
+2. ``rated_velocity`` uniform in ``[0.03, 0.30]`` m/s;
+3. each joint's acceleration limit uniform in ``[0.3, 2.0]`` rad/s^2, on its own;
+4. ``tolerance`` log-uniform in ``[0.2, 5.0]`` mm;
+5. the path as above, with segment lengths uniform in ``[0.01, 0.15]`` m, interior
+   angles uniform in ``[10, 178]`` deg and the v0 box, shell margin and base radius;
+6. after the path: per-joint Kp, then per-joint Kv, each log-uniform in ``[5, 40]`` 1/s;
+7. the sample time log-uniform in ``[0.5, 2.0]`` ms.
+
+A draw is kept when the planner plans it (:func:`plannable`: arcs shrink to fit
+short legs, lines the joints cannot hold at v_r are run time-optimally).  Margins
+are the physics' (``accel_margin`` and ``velocity_margin`` None, derived from the
+task's servo).  Why 1-15 cm legs: the step time grows with the samples simulated,
+path length / v_r / ts plus the corners' slow arcs, and 24 corners of legs up to
+25 cm at v_r = 0.03 m/s and ts = 0.5 ms are 100 000 samples and more.  Legs of
+1-15 cm keep short legs (arcs that must shrink, lines too short to join two
+corner speeds) and bound a path at about 2 m (median about 1 m), so that the
+median step at the analytical settings stays near 10 ms (docs/environments.md
+has the measured times).
 """
 
 from __future__ import annotations
@@ -117,6 +140,56 @@ WIDE_TASK_PARAMS = RandomTaskParams(
     per_joint_limits=True,
     acceptance="reachable",
 )
+
+
+#: Largest corner count of RandomPath-v1 (its action and observation size, and the least of
+#: ChapterPath-v1's).
+K_MAX_V1 = 24
+
+#: The task distribution of RandomPath-v1 (module docstring): up to 24 corners from 10 to 178 deg,
+#: 1-15 cm legs, v_r 0.03-0.3 m/s, per-joint limits 0.3-2 rad/s^2, per-joint gains 5-40 1/s,
+#: sample times 0.5-2 ms, tolerances 0.2-5 mm, margins from the physics; every plannable path is
+#: kept.
+V1_TASK_PARAMS = RandomTaskParams(
+    max_corners=K_MAX_V1,
+    rated_velocity_mps=(0.03, 0.30),
+    accel_limit_radps2=(0.3, 2.0),
+    tolerance_m=(0.2e-3, 5.0e-3),
+    segment_length_m=(0.01, 0.15),
+    interior_angle_deg=(10.0, 178.0),
+    accel_margin=None,
+    velocity_margin=None,
+    gain_range_per_s=(5.0, 40.0),
+    sample_time_s=(0.5e-3, 2.0e-3),
+    per_joint_limits=True,
+    acceptance="reachable",
+)
+
+#: Per registered env id: the default ``max_corners`` of its action and observation (ChapterPath-v1:
+#: the least; a task with more corners gets its own count) and the distribution its RandomPath
+#: draws from (a ChapterPath id: that of the RandomPath id of the same version).
+ENV_TASK_PARAMS: dict[str, tuple[int, RandomTaskParams]] = {
+    "mk3s_gym/ChapterPath-v0": (K_MAX, RandomTaskParams()),
+    "mk3s_gym/RandomPath-v0": (K_MAX, RandomTaskParams()),
+    "mk3s_gym/ChapterPath-v1": (K_MAX_V1, V1_TASK_PARAMS),
+    "mk3s_gym/RandomPath-v1": (K_MAX_V1, V1_TASK_PARAMS),
+}
+
+
+def env_task_params(env_id: str) -> tuple[int, RandomTaskParams]:
+    """``(max_corners, params)`` of a registered env id (:data:`ENV_TASK_PARAMS`): the held-out
+    task ``i`` of a RandomPath id is ``random_task(TEST_TASK_SEED + i, params)``, observed with
+    ``ObservationLayout(max_corners)``.
+
+    Raises
+    ------
+    ValueError
+        If ``env_id`` is not a registered id.
+    """
+    try:
+        return ENV_TASK_PARAMS[env_id]
+    except KeyError:
+        raise ValueError(f"env id {env_id!r} is not one of {', '.join(ENV_TASK_PARAMS)}") from None
 
 
 #: Redraws of one segment before the path is restarted from a new start point.
