@@ -238,6 +238,9 @@ def load_sb3_policy(path: str | Path) -> MlpPolicy:
             continue
         n = int(np.prod(model.action_space.shape or (3,))) - 3
         env_id, prior, frac = "mk3s_gym/RandomPath-v0", "none", 0.8
+        from mk3s_gym.agents.corner_net import CornerActorCriticPolicy, export_corner_policy
+
+        corner = isinstance(model.policy, CornerActorCriticPolicy)
         # the run's config: beside model.zip / best_model.zip, or one up from checkpoints/
         cfg = next((c for c in (path.parent / "config.yaml", path.parent.parent / "config.yaml") if c.is_file()),
                    path.parent / "config.yaml")  # fmt: skip
@@ -248,14 +251,12 @@ def load_sb3_policy(path: str | Path) -> MlpPolicy:
             hp = doc.get("hyperparams", {}) or {}
             env_id = str(doc.get("env", env_id))
             prior, frac = str(hp.get("prior", prior)), float(hp.get("prior_accel_fraction", frac))
-        elif int(np.prod(model.observation_space.shape or (0,))) == ObservationLayout(n).size + n:
+        elif not corner and int(np.prod(model.observation_space.shape or (0,))) == ObservationLayout(n).size + n:
             # the observation plus the prior's K v_t entries: a residual model
             raise ValueError(f"{path}: a residual (prior 'arc') model needs its run's config.yaml beside it")
         meta = {"source": str(path), "algo": algo.__name__.lower()}
-        from mk3s_gym.agents.corner_net import CornerActorCriticPolicy, export_corner_policy
-
-        if isinstance(model.policy, CornerActorCriticPolicy):
-            return export_corner_policy(model.policy, env_id, frac, meta=meta)  # type: ignore[return-value]
+        if corner:  # its prior's fraction is saved with the model
+            return export_corner_policy(model.policy, env_id, meta=meta)  # type: ignore[arg-type,return-value]
         return export_policy(model, env_id, n, meta, prior, frac)
     raise ValueError(f"{path}: not a PPO, SAC or TD3 model ({'; '.join(errors)[:200]})")
 

@@ -144,13 +144,20 @@ class CornerActionNet(nn.Module):
 class CornerActorCriticPolicy(ActorCriticPolicy):
     """PPO's actor-critic with the per-corner actor (module docstring).
 
-    Extra keyword: ``pole_bias`` (3 floats, action units): the pole head's initial output.
+    Extra keywords: ``pole_bias`` (3 floats, action units): the pole head's initial output;
+    ``prior_accel_fraction``: the arc prior's share of the joint limits that the agent's
+    observations and actions are built with (saved with the model, so an exported model
+    needs no other file).
     ``features_extractor_class`` must be :class:`CornerExtractor` and ``net_arch``
     ``{"pi": [], "vf": [...]}`` (the actor's trunk is the extractor itself).
     """
 
-    def __init__(self, *args: Any, pole_bias: Sequence[float] = (0.0, 0.0, 0.0), **kwargs: Any) -> None:
+    def __init__(
+        self, *args: Any, pole_bias: Sequence[float] = (0.0, 0.0, 0.0), prior_accel_fraction: float = 0.8,
+        **kwargs: Any,
+    ) -> None:  # fmt: skip
         self.pole_bias = tuple(float(x) for x in pole_bias)
+        self.prior_accel_fraction = float(prior_accel_fraction)
         super().__init__(*args, **kwargs)
 
     def _build(self, lr_schedule: Any) -> None:
@@ -167,6 +174,7 @@ class CornerActorCriticPolicy(ActorCriticPolicy):
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
         data["pole_bias"] = self.pole_bias
+        data["prior_accel_fraction"] = self.prior_accel_fraction
         return data
 
 
@@ -247,11 +255,11 @@ def _np(t: th.Tensor) -> np.ndarray:
 def export_corner_policy(
     policy: CornerActorCriticPolicy,
     env_id: str,
-    prior_accel_fraction: float,
     prior_velocity_margin: float = 0.01,
     meta: dict[str, Any] | None = None,
 ) -> CornerPolicy:
-    """The deterministic actor of a :class:`CornerActorCriticPolicy` as a numpy :class:`CornerPolicy`."""
+    """The deterministic actor of a :class:`CornerActorCriticPolicy` as a numpy :class:`CornerPolicy`
+    (with the policy's own ``prior_accel_fraction``)."""
     fx = policy.pi_features_extractor
     assert isinstance(fx, CornerExtractor)
     head = policy.action_net
@@ -264,6 +272,6 @@ def export_corner_policy(
         conv_w=tuple(_np(c.weight) for c in fx.convs), conv_b=tuple(_np(c.bias) for c in fx.convs),  # type: ignore[arg-type]
         vt_w=_np(head.vt.weight), vt_b=_np(head.vt.bias), pool_w=_np(fx.pool.weight), pool_b=_np(fx.pool.bias),
         pole_w=_np(head.poles.weight), pole_b=_np(head.poles.bias),
-        prior_accel_fraction=float(prior_accel_fraction), prior_velocity_margin=float(prior_velocity_margin),
+        prior_accel_fraction=policy.prior_accel_fraction, prior_velocity_margin=float(prior_velocity_margin),
         meta=dict(meta or {}),
     )  # fmt: skip

@@ -357,7 +357,7 @@ def to_policy(model: Any, spec: RunSpec, meta: dict[str, Any] | None = None) -> 
     if hp.get("policy") == "corner":
         from mk3s_gym.agents.corner_net import export_corner_policy
 
-        return export_corner_policy(model.policy, spec.env, hp["prior_accel_fraction"], meta=meta)
+        return export_corner_policy(model.policy, spec.env, meta=meta)
     from mk3s_gym.agents.common import export_policy
 
     return export_policy(model, spec.env, EnvTasks.of(spec.env).max_corners, meta, hp["prior"],
@@ -419,6 +419,7 @@ def build_model(spec: RunSpec, env: Any, run: Path, log: Any) -> Any:
             "max_corners": k, "hidden": hp["corner_hidden"], "n_conv": hp["corner_convs"], **stats,
         }  # fmt: skip
         policy_kwargs["pole_bias"] = POLE_BIAS
+        policy_kwargs["prior_accel_fraction"] = hp["prior_accel_fraction"]
     else:
         shift, scale = observation_stats(obs)
         policy_kwargs["features_extractor_class"] = AffineExtractor

@@ -1,0 +1,151 @@
+"""The per-corner policy: the numpy export equals the SB3 policy, any corner count runs, and the
+output does not depend on the padding K."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch as th
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from mk3s_gym.agents.common import VecArcPrior
+from mk3s_gym.agents.corner_net import (
+    CornerActorCriticPolicy,
+    CornerExtractor,
+    clone_corner_policy,
+    corner_input_stats,
+    export_corner_policy,
+)
+from mk3s_gym.agents.vec_env import make_native_vec_env
+from stable_baselines3 import PPO
+
+from mk3s_gym.config import experiment_task
+from mk3s_gym.core.layout import ObservationLayout, observe
+from mk3s_gym.corner_policy import CornerPolicy, random_corner_policy
+from mk3s_gym.policy import load_policy, prior_action
+from mk3s_gym.tasks import WIDE_TASK_PARAMS, random_task
+
+K = 6
+#: Up to 24 corners, other servos: per-joint gains and limits, sample times 0.5-2 ms.
+MANY = dataclasses.replace(WIDE_TASK_PARAMS, max_corners=24)
+
+
+def _model(seed: int = 0, hidden: int = 8) -> tuple[PPO, VecArcPrior]:
+    env = VecArcPrior(make_native_vec_env("mk3s_gym/RandomPath-v0", 2, seed, {}), accel_fraction=0.8)
+    obs = env.reset()
+    stats = corner_input_stats(obs, K)
+    kwargs = {
+        "features_extractor_class": CornerExtractor,
+        "features_extractor_kwargs": {"max_corners": K, "hidden": hidden, "n_conv": 2, **stats},
+        "net_arch": {"pi": [], "vf": [16]},
+        "pole_bias": (0.5, 0.5, 0.9),
+    }
+    model = PPO(CornerActorCriticPolicy, env, n_steps=8, batch_size=8, n_epochs=1, seed=seed, device="cpu",
+                policy_kwargs=kwargs)  # fmt: skip
+    # Weights far from their small initial values, so that every part of the network shows.
+    gen = th.Generator().manual_seed(seed)
+    with th.no_grad():
+        for p in model.policy.parameters():
+            p.add_(0.5 * th.randn(p.shape, generator=gen))
+    return model, env
+
+
+@pytest.fixture(scope="module")
+def model_env() -> tuple[PPO, VecArcPrior]:
+    return _model()
+
+
+def test_export_equals_the_sb3_policy(model_env: tuple[PPO, VecArcPrior]) -> None:
+    model, env = model_env
+    pol = export_corner_policy(model.policy, "mk3s_gym/RandomPath-v0")
+    size = ObservationLayout(K).size
+    for _ in range(3):
+        obs = env.reset()
+        residual, _ = model.predict(obs, deterministic=True)
+        prior = np.stack([prior_action(r, K, 0.8, 0.01) for r in obs[:, :size].astype(np.float64)])
+        sb3 = np.clip(residual + prior, -1.0, 1.0)  # what VecArcPrior hands the env
+        np.testing.assert_allclose(pol.act(obs[:, :size], K), sb3, atol=2e-6)  # float32 torch vs float64
+        env.step(residual)
+
+
+def test_heads_are_shared_the_initial_action_is_the_prior_and_the_pole_bias() -> None:
+    model, env = _model(seed=1)
+    fresh = PPO(CornerActorCriticPolicy, env, seed=1, device="cpu", policy_kwargs=model.policy_kwargs)
+    head = fresh.policy.action_net
+    assert sum(p.numel() for p in head.vt.parameters()) == 8 + 1  # one Linear(H, 1) for every corner
+    obs = env.reset()
+    residual, _ = fresh.predict(obs, deterministic=True)
+    assert np.abs(residual[:, :K]).max() < 0.05
+    np.testing.assert_allclose(residual[:, K:], np.broadcast_to([0.5, 0.5, 0.9], (2, 3)), atol=0.05)
+
+
+def test_sb3_model_file_loads_as_the_same_corner_policy(tmp_path, model_env: tuple[PPO, VecArcPrior]) -> None:
+    model, env = model_env
+    model.save(tmp_path / "model.zip")
+    loaded = load_policy(tmp_path / "model.zip")
+    assert isinstance(loaded, CornerPolicy)
+    obs = observe(experiment_task(), K)
+    np.testing.assert_array_equal(loaded.act(obs, K), export_corner_policy(model.policy, "x").act(obs, K))
+
+
+def test_save_and_load_give_the_same_actions(tmp_path) -> None:
+    pol = random_corner_policy(3, hidden=16, n_conv=3)
+    pol.save(tmp_path / "p.npz")
+    back = load_policy(tmp_path / "p.npz")
+    assert isinstance(back, CornerPolicy) and back.n_parameters == pol.n_parameters
+    obs = np.stack([observe(random_task(s, MANY), 24) for s in range(4)])
+    np.testing.assert_array_equal(back.act(obs, 24), pol.act(obs, 24))
+
+
+def _first_corners(n: int) -> object:
+    """A task of the wide distribution cut to its first n corners (other servo, other limits)."""
+    for seed in range(1000):
+        task = random_task(seed, MANY)
+        if len(task.waypoints) - 2 >= n:
+            return dataclasses.replace(task, waypoints=task.waypoints[: n + 2].copy(),
+                                       corner_velocity=task.corner_velocity[:n])  # fmt: skip
+    raise AssertionError("no task with enough corners")
+
+
+@settings(max_examples=12, deadline=None)
+@given(st.integers(1, 24), st.integers(0, 2**16))
+def test_any_corner_count_runs_and_padding_does_not_change_the_action(n: int, seed: int) -> None:
+    task = _first_corners(n)
+    pol = random_corner_policy(seed, hidden=16)
+    st_ = pol.settings(task)  # type: ignore[arg-type]
+    assert len(st_.corner_velocity) == n
+    assert all(v > 0 for v in st_.corner_velocity) and all(p < 0 for p in st_.poles.as_tuple())
+    tight = pol.act(observe(task, n), n)  # type: ignore[arg-type]
+    padded = pol.act(observe(task, 30), 30)  # type: ignore[arg-type]
+    np.testing.assert_allclose(padded[:n], tight[:n], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(padded[30:], tight[n:], rtol=0, atol=1e-6)
+
+
+def test_more_corners_than_any_training_k_still_run() -> None:
+    task = random_task(11, MANY)
+    w = np.concatenate([task.waypoints, task.waypoints[-2::-1][1:]])  # there and back: twice the corners
+    long = dataclasses.replace(task, waypoints=w, corner_velocity=(task.corner_velocity[0],) * (len(w) - 2))
+    assert len(w) - 2 > 24 or len(task.waypoints) - 2 < 12
+    st_ = random_corner_policy(0).settings(long)
+    assert len(st_.corner_velocity) == len(w) - 2
+
+
+def test_cloning_fits_a_target(model_env: tuple[PPO, VecArcPrior]) -> None:
+    model, env = _model(seed=2)
+    obs = np.concatenate([env.reset() for _ in range(4)])
+    rng = np.random.default_rng(0)
+    target = rng.uniform(-0.5, 0.5, (len(obs), K + 3))
+    losses = clone_corner_policy(model.policy, obs, target, epochs=60, lr=3e-3, batch_size=8, seed=0)
+    assert losses[-1] < 0.2 * losses[0]
+    # padding corners carry no weight: a target there changes nothing
+    target2 = target.copy()
+    size = ObservationLayout(K).size
+    mask = obs[:, : size - 13].reshape(len(obs), K, 14)[..., 13]
+    target2[:, :K][mask < 0.5] = 0.9
+    m1, _ = _model(seed=2)
+    m2, _ = _model(seed=2)
+    l1 = clone_corner_policy(m1.policy, obs, target, epochs=2, lr=1e-3, batch_size=8, seed=0)
+    l2 = clone_corner_policy(m2.policy, obs, target2, epochs=2, lr=1e-3, batch_size=8, seed=0)
+    assert l1 == l2
