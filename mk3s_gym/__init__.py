@@ -14,10 +14,21 @@ __version__ = "0.5.0"
 
 import gymnasium as _gym  # noqa: E402
 
-#: Registered environment ids (one-step tuning episodes; see mk3s_gym.envs.Mk3sEnv).
-ENV_IDS: tuple[str, ...] = ("mk3s_gym/ChapterPath-v0", "mk3s_gym/RandomPath-v0")
+from .tasks import V1_TASK_PARAMS as _V1_TASK_PARAMS  # noqa: E402
 
-for _env_id, _kwargs in zip(ENV_IDS, ({}, {"random_tasks": True})):
+#: Registered environment ids (one-step tuning episodes; see mk3s_gym.envs.Mk3sEnv): the v0 ids
+#: first (their order is kept), then the v1 ids.
+ENV_IDS: tuple[str, ...] = (
+    "mk3s_gym/ChapterPath-v0", "mk3s_gym/RandomPath-v0", "mk3s_gym/ChapterPath-v1", "mk3s_gym/RandomPath-v1",
+)  # fmt: skip
+
+# v1: each task's own margins, K sized to the tasks (24, or a ChapterPath task's corner count if more).
+_V1 = {"legacy_margins": False, "max_corners": None}
+_ENV_KWARGS: tuple[dict[str, object], ...] = (
+    {}, {"random_tasks": True}, dict(_V1), {**_V1, "random_tasks": True, "task_params": _V1_TASK_PARAMS},
+)  # fmt: skip
+
+for _env_id, _kwargs in zip(ENV_IDS, _ENV_KWARGS):
     if _env_id not in _gym.registry:
         _gym.register(
             id=_env_id,

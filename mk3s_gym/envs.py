@@ -34,13 +34,13 @@ from .core.layout import (
 from .core.reward import RewardParams, RewardScales, RewardTerms, path_time_scale, reward_scales, reward_terms
 from .core.settings import Settings
 from .planner import PathGeometry
-from .tasks import K_MAX, V0_VELOCITY_MARGIN, RandomTaskParams, random_task
+from .tasks import K_MAX, K_MAX_V1, V0_VELOCITY_MARGIN, RandomTaskParams, env_task_params, random_task
 
 __all__ = [
     "CORNER_FEATURES", "CORNER_SCALES", "OBS_LIMIT", "RADIUS_CAP_M", "TASK_FEATURES", "TASK_SCALES",
     "ActionScaling", "Mk3sEnv", "Mk3sVectorEnv", "ObservationLayout", "Outcome", "RewardParams", "RewardScales",
     "RewardTerms", "Settings", "TaskState", "V0_ACCEL_MARGIN", "chapter_task_v0", "decode_action", "encode_settings",
-    "execute", "lerp_log", "observe", "path_time_scale", "resolve_task", "reward_scales", "reward_terms",
+    "env_task", "execute", "lerp_log", "observe", "path_time_scale", "resolve_task", "reward_scales", "reward_terms",
     "unlerp_log", "v0_task",
 ]  # fmt: skip
 
@@ -74,6 +74,24 @@ def chapter_task_v0() -> Task:
     return v0_task(experiment_task())
 
 
+def env_task(env_id: str, task_seed: int | None = None) -> Task:
+    """The task a registered env steps: RandomPath task ``task_seed`` of that id's distribution,
+    or the ChapterPath task (the chapter's, with the v0 margins for a v0 id) for None.
+
+    The held-out tasks of an id are ``env_task(env_id, TEST_TASK_SEED + i)``; observe them with
+    ``ObservationLayout(env_task_params(env_id)[0])`` (ChapterPath-v1: at least the task's corner
+    count).  Raises ValueError for an unknown id, or a task seed on a ChapterPath id.
+    """
+    _, params = env_task_params(env_id)
+    if "ChapterPath" in env_id:
+        if task_seed is not None:
+            raise ValueError(f"task_seed applies to RandomPath only, not {env_id}")
+        return chapter_task_v0() if env_id.endswith("-v0") else experiment_task()
+    if task_seed is None:
+        raise ValueError(f"{env_id} needs a task_seed")
+    return random_task(task_seed, params)
+
+
 def resolve_task(task: str | Path | Mapping[str, Any] | Task | None) -> Task:
     """A Task from a task file path, a task mapping (the task file's schema), a Task or None (the chapter's)."""
     if task is None:
@@ -98,7 +116,7 @@ def draw_task_seed(
         raise ValueError(f"unknown reset option {sorted(unknown)[0]!r}; valid: 'task_seed'")
     if not random_tasks:
         if "task_seed" in opts:
-            raise ValueError("task_seed applies to RandomPath-v0 only")
+            raise ValueError("task_seed applies to RandomPath only")
         return None
     k = opts.get("task_seed")
     if k is None:
@@ -124,11 +142,15 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
 
     ``mk3s_gym/ChapterPath-v0`` is the chapter's experiment (or the task
     given by ``task=``); ``mk3s_gym/RandomPath-v0`` draws a task from
-    :func:`mk3s_gym.tasks.random_task` at each reset.
+    :func:`mk3s_gym.tasks.random_task` at each reset.  The v1 ids are the
+    same envs with the v1 task distribution
+    (:data:`~mk3s_gym.tasks.V1_TASK_PARAMS`), K = 24 and each task's own
+    planning margins (see Version History).
 
     ## Action Space
 
-    ``Box(-1, 1, (K + 3,), float32)`` with K = ``max_corners`` (default 6):
+    ``Box(-1, 1, (K + 3,), float32)`` with K = ``max_corners`` (v0: 6; RandomPath-v1: 24;
+    ChapterPath-v1: 24, or the task's corner count if more):
 
     | Index   | Setting                    | Decoded (log-linear in the action)           | Unit |
     |---------|----------------------------|----------------------------------------------|------|
@@ -193,9 +215,10 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
 
     ## Starting State
 
-    ChapterPath-v0: the one fixed task; ``reset`` is deterministic.
-    RandomPath-v0: task number ``k = np_random.integers(*task_seeds)`` from
-    :func:`~mk3s_gym.tasks.random_task`, or ``options={"task_seed": k}``.
+    ChapterPath: the one fixed task; ``reset`` is deterministic.
+    RandomPath: task number ``k = np_random.integers(*task_seeds)`` from
+    :func:`~mk3s_gym.tasks.random_task` (with ``task_params``), or
+    ``options={"task_seed": k}``.
 
     ## Episode End
 
@@ -205,14 +228,27 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     ## Arguments
 
     * ``task``: a task file path, a task mapping (the schema of ``mk3s
-      simulate``) or None for the chapter's experiment (ChapterPath only);
+      simulate``), a :class:`~mk3s_gym.config.Task` or None for the chapter's
+      experiment (ChapterPath only);
     * ``random_tasks``: True for RandomPath (set by its registration);
     * ``task_seeds``: ``(low, high)`` range of RandomPath task numbers
       (default ``(0, 1_000_000)``; held-out sets use other ranges);
     * ``task_params``: the random task distribution
-      (:class:`~mk3s_gym.tasks.RandomTaskParams`);
-    * ``max_corners`` (6), ``reward`` (:class:`RewardParams`),
-      ``scaling`` (:class:`ActionScaling`), ``render_mode`` (``"rgb_array"``).
+      (:class:`~mk3s_gym.tasks.RandomTaskParams`; RandomPath-v1 registers
+      :data:`~mk3s_gym.tasks.V1_TASK_PARAMS`);
+    * ``max_corners``: K, the corner blocks of the action and observation
+      (default 6; the v1 ids register None).  None sizes them to the tasks:
+      ``max(24, task_params.max_corners)`` for RandomPath, ``max(24, the task's
+      corner count)`` for ChapterPath.  A task with more corners than an explicit
+      ``max_corners``, or a RandomPath ``task_params.max_corners`` above it,
+      raises ValueError;
+    * ``legacy_margins``: True (default; the v0 ids) gives a ChapterPath task that
+      leaves a planning margin to the physics the v0 envs' fixed one
+      (:func:`v0_task`); False (the v1 ids) keeps every task's own margins
+      (physics-derived where None).  RandomPath tasks keep their distribution's
+      margins either way;
+    * ``reward`` (:class:`RewardParams`), ``scaling`` (:class:`ActionScaling`),
+      ``render_mode`` (``"rgb_array"``).
 
     ``info`` after a step holds ``reward_terms``, ``settings`` (decoded: v_t
     m/s, poles 1/s), ``executed`` (the settings run; see P_plan),
@@ -229,6 +265,19 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
       rewards are those it shipped with.  Since 0.5.0 it runs on the compiled core
       (:mod:`mk3s_gym.core`) and has a native vector env (:class:`Mk3sVectorEnv`):
       the same bytes for a seed, faster.
+    * v1: a wider task distribution, more corners and the physics' margins; the
+      reward, the action codec and the observation features are v0's.
+      RandomPath-v1 draws ``random_task(k, V1_TASK_PARAMS)``: 1-24 corners of
+      10-178 deg on 1-15 cm legs, v_r 0.03-0.3 m/s, per-joint acceleration limits
+      0.3-2 rad/s^2, per-joint Kp and Kv 5-40 1/s, sample times 0.5-2 ms and
+      tolerances 0.2-5 mm, keeping every path the planner plans (shrunk arcs, lines
+      the joints cannot hold at v_r).  K is 24 (``max_corners=None``), and
+      ChapterPath-v1 takes a task file of any corner count (K = max(24, its
+      corners)).  No fixed margins (``legacy_margins=False``): a task plans with its
+      own ``accel_margin`` and ``velocity_margin``, derived from its servo's
+      physics where it leaves them out (the chapter's task does).  Task seeds as
+      v0 (train ``[0, 1_000_000)``, test ``TEST_TASK_SEED + i``, validation
+      ``VALIDATION_TASK_SEED + i``).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 1}
@@ -238,35 +287,55 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         task: str | Path | Mapping[str, Any] | Task | None = None,
         random_tasks: bool = False,
         task_seeds: tuple[int, int] = (0, 1_000_000),
-        max_corners: int = K_MAX,
+        max_corners: int | None = K_MAX,
         reward: RewardParams = RewardParams(),  # noqa: B008
         scaling: ActionScaling = ActionScaling(),  # noqa: B008
         task_params: RandomTaskParams = RandomTaskParams(),  # noqa: B008
         render_mode: str | None = None,
+        legacy_margins: bool = True,
     ) -> None:
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode = {render_mode!r}; valid: None, 'rgb_array'")
         if random_tasks and task is not None:
-            raise ValueError("RandomPath draws its own tasks; pass task= to ChapterPath-v0 instead")
+            raise ValueError("RandomPath draws its own tasks; pass task= to ChapterPath instead")
         lo, hi = task_seeds
         if not (isinstance(lo, (int, np.integer)) and isinstance(hi, (int, np.integer)) and 0 <= lo < hi):
             raise ValueError(f"task_seeds = {task_seeds!r} must be (low, high) integers with 0 <= low < high")
-        if not isinstance(max_corners, int) or max_corners < 1:
-            raise ValueError(f"max_corners = {max_corners!r} must be a positive integer")
+        if max_corners is not None and (not isinstance(max_corners, int) or max_corners < 1):
+            raise ValueError(f"max_corners = {max_corners!r} must be a positive integer or None")
+        self._where = str(task) if isinstance(task, (str, Path)) else ("RandomPath task" if random_tasks else "task")
+        if random_tasks:
+            first = experiment_task()  # observed until the first reset draws a task
+            most = task_params.max_corners
+            if max_corners is not None and most > max_corners:  # some resets would fail; say so now
+                raise ValueError(
+                    f"max_corners = {max_corners} is below task_params.max_corners = {most}: RandomPath tasks "
+                    f"of up to {most} corners would not fit; pass max_corners >= {most} or None"
+                )
+        else:
+            first = resolve_task(task)
+            first = v0_task(first) if legacy_margins else first
+            most = len(first.waypoints) - 2
+            if max_corners is not None and most > max_corners:
+                raise ValueError(
+                    f"{self._where}: the task has {most} corners but max_corners = {max_corners}; "
+                    f"pass max_corners >= {most} or None"
+                )
+        k = max(K_MAX_V1, most) if max_corners is None else max_corners
         self.random_tasks = random_tasks
         self.task_seeds = (int(lo), int(hi))
-        self.max_corners = max_corners
+        self.max_corners = k
         self.reward_params = reward
         self.scaling = scaling
         self.task_params = task_params
+        self.legacy_margins = legacy_margins
         self.render_mode = render_mode
-        self.layout = ObservationLayout(max_corners)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, (max_corners + 3,), np.float32)
+        self.layout = ObservationLayout(k)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (k + 3,), np.float32)
         self.observation_space = gym.spaces.Box(-OBS_LIMIT, OBS_LIMIT, (self.layout.size,), np.float32)
         self.task_seed: int | None = None
-        self._where = str(task) if isinstance(task, (str, Path)) else ("RandomPath task" if random_tasks else "task")
         self.last: Outcome | None = None
-        self.state: TaskState = self._prepare(experiment_task() if random_tasks else v0_task(resolve_task(task)))
+        self.state: TaskState = self._prepare(first)
 
     @property
     def task(self) -> Task:
@@ -292,9 +361,7 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         assert self.state.observation is not None
         return self.state.observation.copy(), {"task_seed": self.task_seed}
 
-    def step(
-        self, action: NDArray[np.float32]
-    ) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
+    def step(self, action: NDArray[np.float32]) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
         a = np.asarray(action)
         if a.shape != self.action_space.shape:
             raise ValueError(f"action has shape {a.shape}; this env takes {self.action_space.shape}")

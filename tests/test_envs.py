@@ -48,9 +48,9 @@ from mk3s_gym.envs import (
 )
 from mk3s_gym.metrics import SPEED_RTOL
 from mk3s_gym.planner import plan
-from mk3s_gym.tasks import K_MAX, RandomTaskParams, random_task
+from mk3s_gym.tasks import K_MAX, K_MAX_V1, RandomTaskParams, env_task_params, random_task
 
-CHAPTER, RANDOM = mk3s_gym.ENV_IDS
+CHAPTER, RANDOM = mk3s_gym.ENV_IDS[:2]  # the v0 ids (tests/test_envs_v1.py: the v1 ones)
 CHAPTER_WAYPOINTS = [[0.35, 0.0, 0.1], [0.41, 0.1, 0.15], [0.28, -0.1, 0.3], [0.35, 0.0, 0.35]]
 INFO_KEYS = {"reward_terms", "settings", "executed", "metrics", "error", "task_seed"}
 TERM_KEYS = {"time", "contour", "saturation", "overspeed", "tube", "unsettled", "unplannable", "total"}
@@ -94,6 +94,16 @@ SHORT = RandomTaskParams(segment_length_m=(0.01, 0.04))
 TASK_KEYS = st.sampled_from([None, 0, 1, 2, 3, 4, 5, 6, 7])
 ACTION_ENTRY = st.floats(-1.0, 1.0, allow_nan=False, width=32)
 ACTIONS = st.lists(ACTION_ENTRY, min_size=K_MAX + 3, max_size=K_MAX + 3).map(lambda a: np.array(a, np.float32))
+#: Actions for any registered id: K_MAX_V1 corner entries and three poles, cut to an env by :func:`fit`.
+ANY_ACTIONS = st.lists(ACTION_ENTRY, min_size=K_MAX_V1 + 3, max_size=K_MAX_V1 + 3).map(
+    lambda a: np.array(a, np.float32)
+)
+
+
+def fit(action: np.ndarray, env: gym.Env) -> np.ndarray:
+    """``action``'s first K corner entries and its last three (the poles), for an env of K corners."""
+    k = env.action_space.shape[0] - 3
+    return np.concatenate([action[:k], action[-3:]])
 
 
 def make(env_id: str, **kw) -> gym.Env:
@@ -129,7 +139,9 @@ def assert_one_line(exc: pytest.ExceptionInfo, *needles: str) -> str:
 
 
 def test_env_ids_are_registered():
-    assert len(mk3s_gym.ENV_IDS) == 2 and len(set(mk3s_gym.ENV_IDS)) == 2
+    # The v0 ids keep their places (agents index them); the v1 ids follow.
+    assert mk3s_gym.ENV_IDS == ("mk3s_gym/ChapterPath-v0", "mk3s_gym/RandomPath-v0",
+                                "mk3s_gym/ChapterPath-v1", "mk3s_gym/RandomPath-v1")  # fmt: skip
     for env_id in mk3s_gym.ENV_IDS:
         assert env_id in gym.registry
         env = gym.make(env_id)
@@ -164,7 +176,7 @@ def run_episodes(env_id: str, seed: int, actions: list[np.ndarray]) -> list[tupl
     for i, a in enumerate(actions):
         if i:
             obs0, _ = env.reset()
-        obs, r, _, _, info = env.step(a)
+        obs, r, _, _, info = env.step(fit(a, env))
         out.append((obs.tobytes(), reward_bytes(r), metrics_text(info), obs0.tobytes()))
     env.close()
     return out
@@ -172,7 +184,7 @@ def run_episodes(env_id: str, seed: int, actions: list[np.ndarray]) -> list[tupl
 
 @pytest.mark.parametrize("env_id", mk3s_gym.ENV_IDS)
 @SLOW
-@given(seed=st.integers(0, 2**31 - 1), actions=st.lists(ACTIONS, min_size=1, max_size=3))
+@given(seed=st.integers(0, 2**31 - 1), actions=st.lists(ANY_ACTIONS, min_size=1, max_size=3))
 def test_same_seed_and_actions_give_identical_results(env_id, seed, actions):
     assert run_episodes(env_id, seed, actions) == run_episodes(env_id, seed, actions)
 
@@ -202,8 +214,8 @@ def test_chapter_path_reset_is_the_same_task_for_any_seed():
 @pytest.mark.parametrize("env_id", mk3s_gym.ENV_IDS)
 def test_pickled_env_steps_like_the_original(env_id):
     rng = np.random.default_rng(7)
-    a1, a2 = (rng.uniform(-1, 1, K_MAX + 3).astype(np.float32) for _ in range(2))
     env = make(env_id).unwrapped
+    a1, a2 = (rng.uniform(-1, 1, env.action_space.shape).astype(np.float32) for _ in range(2))
     env.reset(seed=3)
     before = pickle.loads(pickle.dumps(env))  # after reset, before any step
     r_orig = env.step(a1)
@@ -227,7 +239,8 @@ def test_pickled_env_steps_like_the_original(env_id):
 
 @pytest.mark.parametrize("env_id", mk3s_gym.ENV_IDS)
 def test_sync_and_async_vector_envs_agree(env_id):
-    actions = np.stack([np.zeros(K_MAX + 3, np.float32), np.full(K_MAX + 3, 0.3, np.float32)])
+    shape = make(env_id).action_space.shape
+    actions = np.stack([np.zeros(shape, np.float32), np.full(shape, 0.3, np.float32)])
     results = {}
     for mode in ("sync", "async"):
         venv = gym.make_vec(env_id, num_envs=2, vectorization_mode=mode)
@@ -252,9 +265,10 @@ def test_sync_and_async_vector_envs_agree(env_id):
 
 @pytest.mark.parametrize("env_id", mk3s_gym.ENV_IDS)
 @FAST
-@given(seed=st.integers(0, 2**31 - 1), action=ACTIONS)
+@given(seed=st.integers(0, 2**31 - 1), action=ANY_ACTIONS)
 def test_one_step_episode_and_info(env_id, seed, action):
     env = make(env_id).unwrapped
+    action = fit(action, env)
     obs0, info0 = env.reset(seed=seed)
     assert set(info0) == {"task_seed"}
     obs0[:] = 7.0  # the returned observation is a copy
@@ -438,13 +452,15 @@ def test_decoding_is_monotone_per_entry(k, a, b):
 
 @pytest.mark.parametrize("env_id", mk3s_gym.ENV_IDS)
 @SLOW
-@given(seed=st.integers(0, 2**31 - 1), action=ACTIONS, padding=st.lists(ACTION_ENTRY, min_size=K_MAX, max_size=K_MAX))
+@given(seed=st.integers(0, 2**31 - 1), action=ANY_ACTIONS,
+       padding=st.lists(ACTION_ENTRY, min_size=K_MAX_V1, max_size=K_MAX_V1))  # fmt: skip
 def test_entries_past_the_corner_count_are_ignored(env_id, seed, action, padding):
     env = make(env_id).unwrapped
     env.reset(seed=seed)
+    action, k = fit(action, env), env.max_corners
     n = len(env.task.corner_velocity)
     other = action.copy()
-    other[n:K_MAX] = np.asarray(padding[: K_MAX - n], np.float32)
+    other[n:k] = np.asarray(padding[: k - n], np.float32)
     assert decode_action(other, env.task) == decode_action(action, env.task)
     r1 = env.step(action)[1]
     r2 = env.step(other)[1]
@@ -475,12 +491,12 @@ def test_bad_action_entry_raises_value_error_naming_it(k, bad, where):
 
 @pytest.mark.parametrize("env_id", mk3s_gym.ENV_IDS)
 @pytest.mark.parametrize("bad", [1.5, -2.0, 1.1, 1e30, math.nan, -math.inf])
-@pytest.mark.parametrize("where", [0, K_MAX + 2])
+@pytest.mark.parametrize("where", [0, -1])
 def test_env_step_rejects_bad_action(env_id, bad, where):
     """The message prints the entry as a plain float (1.5, not np.float32(1.5))."""
     env = make(env_id).unwrapped
     env.reset(seed=0)
-    a = np.zeros(K_MAX + 3, np.float32)
+    a = np.zeros(env.action_space.shape, np.float32)
     a[where] = bad
     with pytest.raises(ValueError) as exc:
         env.step(a)
@@ -490,16 +506,22 @@ def test_env_step_rejects_bad_action(env_id, bad, where):
     assert env.last is None
 
 
-WRONG_SHAPES = [(K_MAX + 2,), (K_MAX + 4,), (2 * K_MAX + 6,), (1, K_MAX + 3), (K_MAX + 3, 1), (), (0,)]
+#: Wrong action shapes for an env of K corners (K + 3 entries).
+WRONG_SHAPES = {
+    "short": lambda k: (k + 2,), "long": lambda k: (k + 4,), "double": lambda k: (2 * k + 6,),
+    "row": lambda k: (1, k + 3), "column": lambda k: (k + 3, 1), "scalar": lambda k: (), "empty": lambda k: (0,),
+}  # fmt: skip
 
 
 @pytest.mark.parametrize("env_id", mk3s_gym.ENV_IDS)
-@pytest.mark.parametrize("shape", WRONG_SHAPES, ids=str)
-def test_env_step_rejects_an_action_of_the_wrong_shape(env_id, shape):
+@pytest.mark.parametrize("kind", list(WRONG_SHAPES))
+def test_env_step_rejects_an_action_of_the_wrong_shape(env_id, kind):
     """Only action_space.shape: longer actions, which decode_action would take, are rejected too."""
     env = make(env_id).unwrapped
     env.reset(seed=0)
-    assert env.action_space.shape == (K_MAX + 3,)
+    k = env_task_params(env_id)[0]
+    assert env.max_corners == k and env.action_space.shape == (k + 3,)
+    shape = WRONG_SHAPES[kind](k)
     with pytest.raises(ValueError) as exc:
         env.step(np.zeros(shape, np.float32))
     assert_one_line(exc, f"shape {shape}", str(env.action_space.shape))
@@ -929,6 +951,8 @@ UNREACHABLE_PATHS = {
     "interior": [[0.35, 0.0, 0.1], UNREACHABLE, [0.3, 0.0, 0.3]],
     "last": [[0.35, 0.0, 0.1], [0.3, 0.0, 0.3], UNREACHABLE],
 }
+
+
 @pytest.mark.parametrize("source", ["mapping", "task", "str", "path"])
 @pytest.mark.parametrize("where", list(UNREACHABLE_PATHS))
 def test_unreachable_waypoint_error_names_the_task_source(tmp_path, source, where):
@@ -1012,7 +1036,7 @@ def test_rgb_array_frames(env_id):
     env = make(env_id, render_mode="rgb_array")
     env.reset(seed=1)
     before = env.render()
-    env.step(np.zeros(K_MAX + 3, np.float32))
+    env.step(np.zeros(env.action_space.shape, np.float32))
     after = env.render()
     for f in (before, after):
         assert isinstance(f, np.ndarray) and f.dtype == np.uint8
