@@ -138,6 +138,15 @@ def test_tune_writes_settings_taught_data_and_the_simulate_outputs(tuned) -> Non
         assert len(doc["corner_velocity"]) == 2 and all(v > 0 for v in doc["corner_velocity"])
         assert METRIC_KEYS <= set(doc["metrics"])
         assert doc["reward"] == pytest.approx(doc["reward_terms"]["total"])
+        # Verified: the written settings' simulation keeps (5)-(7) (exit 0); one simulation here.
+        assert doc["verified"] is True and doc["simulations"] == 1
+        if method == "policy":  # observation, network and verification
+            assert type(doc["seconds"]) is float and doc["seconds"] > 0 and doc["units"]["seconds"] == "s"
+            assert doc["verification"]["step"] == "proposed" and doc["verification"]["proposal_broken"] == []
+            assert doc["verification"]["policy"] == {k: doc[k] for k in ("corner_velocity", "poles")}
+            assert "proposed settings kept the constraints (1 simulation)" in doc["note"]
+        else:  # no timing: these outputs are byte-identical run to run
+            assert "seconds" not in doc and "verification" not in doc
         with open(d / "taught_data.csv", newline="") as fh:
             rows = list(csv.reader(fh))
         assert rows[0] == ["t", "u1", "u2", "u3"]
@@ -162,6 +171,7 @@ def test_tune_prints_the_comparison_with_the_hand_picked_settings(tmp_path, caps
     assert main(["tune", "--out", str(tmp_path)]) == 0  # the default method is the shipped policy
     out = capsys.readouterr().out
     assert "hand-picked" in out and "policy" in out and "0.02000 0.02000" in out
+    assert "(network and 1 simulation verifying its settings)" in out
     assert json.loads((tmp_path / "settings.json").read_text())["method"] == "policy"
 
 

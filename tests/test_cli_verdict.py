@@ -111,6 +111,17 @@ def test_exit_3_tune_on_a_task_no_setting_can_run(tmp_path, capsys) -> None:
     assert json.loads((out / "metrics.json").read_text())["headroom"]["feasible"] is False
 
 
+def test_exit_3_policy_on_a_task_no_setting_can_run(tmp_path, capsys) -> None:
+    task = _write(tmp_path, "slow.yaml", PATH + "servo: {kp: 40.0, kv: 40.0}\nsample_time: 2.0e-3\n")
+    out = tmp_path / "out"
+    assert main(["tune", str(task), "--method", "policy", "--out", str(out)]) == 3
+    line = _verdict_line(capsys.readouterr().err)
+    assert line.startswith("mk3s: no setting can keep the constraints")
+    doc = json.loads((out / "settings.json").read_text())
+    assert doc["verified"] is False and doc["simulations"] in (1, 4) and doc["verdict"]["exit_code"] == 3
+    assert (out / "taught_data.csv").exists()
+
+
 def test_exit_2_policy_on_more_corners_than_it_takes(tmp_path, capsys) -> None:
     task = _write(tmp_path, "zigzag.yaml", ZIGZAG)
     out = tmp_path / "out"
