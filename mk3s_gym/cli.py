@@ -48,6 +48,16 @@ metrics.json
     time-optimal line whose speed the joints limit; false: the chapter's
     forward / middle / reverse), ``peak_planned_speed_mps``,
     ``peak_simulated_speed_mps``).
+settings.json (tune)
+    ``method``; ``task``; ``verified`` (the written settings' simulation keeps (5)-(7) on a
+    task with planning headroom: exactly exit code 0); ``simulations`` (of that check: 1, or
+    up to :data:`mk3s_gym.verify.MAX_SIMULATIONS` when a policy's settings are backed off,
+    :func:`mk3s_gym.verify.verify_settings`); policy only: ``seconds`` (observation, network
+    and verification) and ``verification`` (``step``, ``weight``, ``proposal_broken``, the
+    ``policy``'s own settings, ``seconds``); ``units``; ``corner_velocity`` and ``poles`` (as
+    the taught data ran them); ``reward``, ``reward_terms``, ``metrics``, ``note``,
+    ``hand_picked``, ``verdict``.  The analytic and search files hold no timing (their
+    outputs are byte-identical from run to run).
 """
 
 from __future__ import annotations
