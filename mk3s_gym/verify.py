@@ -114,14 +114,6 @@ class Verified:
     proposal_broken: tuple[str, ...]
     weight: float
 
-    def to_dict(self) -> dict[str, object]:
-        """The verification as settings.json reports it (JSON-serialisable)."""
-        return {
-            "verified": self.verified,
-            "simulations": self.simulations,
-            "verification": {"step": self.step, "weight": self.weight, "proposal_broken": list(self.proposal_broken)},
-        }
-
 
 def broken_constraints(outcome: Outcome) -> tuple[str, ...]:
     """The constraints (5)-(7) the run breaks, in the chapter's order ("acceleration", "velocity",
