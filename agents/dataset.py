@@ -43,7 +43,8 @@ def _label(args: tuple[int, RandomTaskParams, int, ActionScaling]) -> tuple[NDAr
     seed, params, max_corners, scaling = args
     task = random_task(seed, params)
     settings, _ = analytic_settings(task)
-    return observe(task, max_corners), encode_settings(settings, task, max_corners, scaling, np.float64)
+    # clip: a very sharp corner's analytical v_t can lie below the action range (1 % of v_r).
+    return observe(task, max_corners), encode_settings(settings, task, max_corners, scaling, np.float64, clip=True)
 
 
 def analytic_dataset(

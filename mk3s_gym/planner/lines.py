@@ -8,7 +8,6 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
-import scipy.optimize
 from numpy.typing import NDArray
 
 from .. import kinematics
@@ -61,36 +60,43 @@ class CornerSpeedLimit:
     phi: float
 
 
+#: Refinement of :func:`corner_speed_limit` around each joint's worst grid point: rounds of
+#: REFINE_POINTS points spanning the previous round's neighbours (a shrink of (REFINE_POINTS - 1) / 2 per round).
+REFINE_ROUNDS, REFINE_POINTS = 5, 17
+
+
 def corner_speed_limit(
     geom: CornerGeometry, accel_limit: Sequence[float], arm: ArmParams, n_grid: int = 257
 ) -> CornerSpeedLimit:
     """Kinematic corner limit: ``min over arc and joints of sqrt(a_j / |c_j|)``.
 
-    A dense grid over the arc (entry and exit included) is refined by a
-    bounded scalar search around the worst grid point of each joint.
+    A dense grid over the arc (entry and exit included) is refined around the
+    worst grid point of each joint by :data:`REFINE_ROUNDS` rounds of
+    :data:`REFINE_POINTS`-point grids (all three joints in one evaluation per round),
+    each spanning the previous best point's neighbours: the binding angle to
+    ``grid step / 8**5`` (about 1e-7 of the arc), so ``|c|`` near its smooth maximum
+    to about 1e-14 relative.
     """
     amax = np.asarray(accel_limit, dtype=float)
     phis = np.linspace(0.0, geom.angle, n_grid)
     c = np.abs(arc_accel_coefficients(geom, phis, arm))
-    best = (math.inf, 0, 0.0)
-    h = phis[1] - phis[0]
-    for j in range(3):
-        i = int(np.argmax(c[:, j]))
-        cj, pj = float(c[i, j]), float(phis[i])
-        lo, hi = max(0.0, pj - h), min(geom.angle, pj + h)
-        if hi > lo:
-            res = scipy.optimize.minimize_scalar(
-                lambda x, j=j: -abs(float(arc_accel_coefficients(geom, np.array([x]), arm)[0, j])),
-                bounds=(lo, hi),
-                method="bounded",
-                options={"xatol": 1e-10 * max(geom.angle, 1e-12)},
-            )
-            if -res.fun > cj:
-                cj, pj = float(-res.fun), float(res.x)
-        v = math.sqrt(amax[j] / cj) if cj > 0 else math.inf
-        if v < best[0]:
-            best = (v, j, pj)
-    return CornerSpeedLimit(v_max=best[0], joint=best[1], phi=best[2])
+    idx = np.argmax(c, axis=0)
+    cj = c[idx, np.arange(3)]
+    pj = phis[idx]
+    h = np.full(3, phis[1] - phis[0])
+    t = np.linspace(-1.0, 1.0, REFINE_POINTS)
+    for _ in range(REFINE_ROUNDS):
+        cand = np.clip(pj[:, None] + h[:, None] * t[None, :], 0.0, geom.angle)  # (3, P)
+        cc = np.abs(arc_accel_coefficients(geom, cand.ravel(), arm)).reshape(3, REFINE_POINTS, 3)
+        own = cc[np.arange(3), :, np.arange(3)]  # joint j's |c_j| at its own candidates, (3, P)
+        k = np.argmax(own, axis=1)
+        better = own[np.arange(3), k] > cj
+        cj = np.where(better, own[np.arange(3), k], cj)
+        pj = np.where(better, cand[np.arange(3), k], pj)
+        h = h * 2.0 / (REFINE_POINTS - 1)
+    v = np.where(cj > 0, np.sqrt(amax / np.where(cj > 0, cj, 1.0)), math.inf)
+    j = int(np.argmin(v))
+    return CornerSpeedLimit(v_max=float(v[j]), joint=j, phi=float(pj[j]))
 
 
 class LinePrep(NamedTuple):
