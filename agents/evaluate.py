@@ -1,4 +1,4 @@
-"""Score a tuning policy on held-out tasks against the analytical and the search settings.
+"""Score a tuning policy, as proposed and verified, on held-out tasks against the analytical and the search settings.
 
 The command line of ``mk3s evaluate`` (and ``python agents/evaluate.py``):
 options, progress bar, exit codes.  The work is in three modules, one concept
@@ -7,7 +7,7 @@ each:
 :mod:`mk3s_gym.agents.records`
     The typed results (per method, per task, summary, report) and their JSON form.
 :mod:`mk3s_gym.agents.evaluation`
-    Running the learned, analytical and search settings on the held-out tasks.
+    Running the learned, verified, analytical and search settings on the held-out tasks.
 :mod:`mk3s_gym.agents.report`
     report.md's tables, the three figures, and writing the report files.
 
@@ -59,7 +59,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="ID",
         default=RANDOM_ENV,
         choices=ENV_IDS,
-        help=f"env whose held-out tasks are scored: {', '.join(ENV_IDS)} (default: %(default)s)",
+        help=f"env whose held-out tasks are scored, one of: {', '.join(ENV_IDS)}; RandomPath-vN: its test "
+        f"tasks, ChapterPath-vN: the env's one task (default: %(default)s)",
     )
     parser.add_argument(
         "--episodes",
@@ -114,7 +115,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--reference",
         metavar="REPORT.json",
         default=None,
-        help="reuse the analytical + search results of a previous report where task and budget match",
+        help="reuse the analytical + search results of a previous report where env, task and budget match",
     )
 
 
@@ -122,9 +123,11 @@ def build_parser() -> argparse.ArgumentParser:
     """The parser of ``mk3s evaluate`` (one-line usage errors, exit code 2)."""
     p = _Parser(
         prog="mk3s evaluate",
-        description="Score a tuning policy on held-out tasks against the analytical settings and a search "
-        "from them: per task v_t (m/s), poles (1/s), reward, cycle time (s), max contour error (m), "
-        "saturation, constraints and regret vs search.  Writes report.json, report.md and three PNGs.",
+        description="Score a tuning policy on held-out tasks, its proposal as it is (learned) and verified "
+        "(simulated, backed off toward the analytical settings where it breaks a constraint, as mk3s tune "
+        "--method policy does), against the analytical settings and a search from them: per task v_t (m/s), "
+        "poles (1/s), reward, cycle time (s), max contour error (m), saturation, constraints, regret vs search "
+        "and times.  Writes report.json, report.md and three PNGs.",
     )
     add_arguments(p)
     return p

@@ -3,12 +3,18 @@
 Small frozen dataclasses, each with ``to_dict`` (plain JSON data, units in the
 key names, an unsettled cycle time as None) and, for the parts a later run
 reads back from report.json (the cacheable analytical and search results),
-``from_dict``.  Nothing here runs a task: :mod:`mk3s_gym.agents.evaluation`
-fills them, :mod:`mk3s_gym.agents.report` renders them.
+``from_dict``.
+
+The four methods (:data:`METHODS`): ``learned`` (the policy's proposal as it
+is), ``verified`` (that proposal through :func:`mk3s_gym.verify.verify_settings`,
+what ``mk3s tune --method policy`` writes), ``analytic`` and ``search``.
+Nothing here runs a task: :mod:`mk3s_gym.agents.evaluation` fills them,
+:mod:`mk3s_gym.agents.report` renders them.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import platform
@@ -22,13 +28,25 @@ import numpy as np
 
 import mk3s_gym
 from mk3s_gym.compensator import Poles
+from mk3s_gym.config import Task
 from mk3s_gym.core import Settings
 from mk3s_gym.envs import Outcome, RewardParams
 from mk3s_gym.search import SearchBudget
 
-#: Identifies the layout of report.json (bump on an incompatible change).
-REPORT_FORMAT = "mk3s-evaluate-1"
-METHODS = ("learned", "analytic", "search")
+#: Identifies the layout of report.json (bump on an incompatible change).  2: the ``verified``
+#: method and ``verification`` records, ``env_id`` and ``task_digest`` in each reference entry.
+REPORT_FORMAT = "mk3s-evaluate-2"
+#: Earlier layouts whose ``reference`` section :func:`load_reference` still reads (their
+#: analytical and search results have the same fields; the entries lack env id and digest).
+READABLE_REFERENCE_FORMATS = ("mk3s-evaluate-1", REPORT_FORMAT)
+METHODS = ("learned", "verified", "analytic", "search")
+
+
+def task_digest(task: Task) -> str:
+    """A short fingerprint of a task (its resolved task-file data): a cached reference is reused
+    only for the very task it was computed on, even if a task distribution changed since."""
+    text = json.dumps(task.to_dict(), sort_keys=True, allow_nan=False)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def constraints_kept(outcome: Outcome) -> bool:
@@ -159,6 +177,10 @@ class Reference:
     ----------
     key : str
         Task key: the RandomPath seed as a string, or ``"chapter"``.
+    env_id : str
+        The env id whose task it is (keys repeat across ids: every ChapterPath is ``"chapter"``).
+    task_digest : str or None
+        :func:`task_digest` of the task; None in an entry read from a format-1 report.
     budget : SearchBudget
         The search budget (seed included) it was computed with.
     analytic, search : MethodResult
@@ -171,6 +193,8 @@ class Reference:
     """
 
     key: str
+    env_id: str
+    task_digest: str | None
     budget: SearchBudget
     analytic: MethodResult
     search: MethodResult
@@ -182,6 +206,8 @@ class Reference:
     def to_dict(self) -> dict[str, Any]:
         return {
             "key": self.key,
+            "env_id": self.env_id,
+            "task_digest": self.task_digest,
             "budget": asdict(self.budget),
             "analytic": self.analytic.to_dict(),
             "search": self.search.to_dict(),
@@ -192,8 +218,11 @@ class Reference:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> Reference:
+        digest = d.get("task_digest")
         return cls(
             key=str(d["key"]),
+            env_id=str(d["env_id"]),
+            task_digest=None if digest is None else str(digest),
             budget=SearchBudget(**d["budget"]),
             analytic=MethodResult.from_dict(d["analytic"]),
             search=MethodResult.from_dict(d["search"]),
@@ -214,6 +243,58 @@ def regret(r_search: float, r: float) -> float:
 
 
 @dataclass(frozen=True)
+class Verification:
+    """What :func:`mk3s_gym.verify.verify_settings` did with the policy's proposal on one task.
+
+    Attributes
+    ----------
+    verified : bool
+        :attr:`mk3s_gym.verify.Verified.verified`: the chosen run keeps (5)-(7) and the task
+        has planning headroom (``mk3s tune``'s exit code 0).
+    simulations : int
+        Simulations run, the proposal's included (1, or 4 after a back-off).
+    step : str
+        Which candidate won: "proposed", "back-off w=0.33", ... or "analytical".
+    weight : float
+        Its w: 0 for the proposal, 1 for the analytical settings.
+    proposal_broken : tuple of str
+        The constraints the proposal broke ("acceleration", "velocity", "tolerance"); empty
+        when it kept them.
+    ms : float
+        Wall time (ms) of observation, network, decoding and verification on a fresh copy of
+        the task (its geometry and headroom recomputed, as ``mk3s tune`` pays them): the
+        median of ``repeats`` runs.
+    repeats : int
+        Runs timed: :data:`mk3s_gym.agents.evaluation.VERIFY_REPEATS`, or 1 when the first
+        took longer than :data:`mk3s_gym.agents.evaluation.VERIFY_REPEAT_BELOW_MS`.
+    """
+
+    verified: bool
+    simulations: int
+    step: str
+    weight: float
+    proposal_broken: tuple[str, ...]
+    ms: float
+    repeats: int
+
+    @property
+    def backed_off(self) -> bool:
+        """The proposal broke a constraint, so the back-off candidates were simulated."""
+        return bool(self.proposal_broken)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON data without the timing (:meth:`TaskRecord.to_dict` puts that under ``timing``)."""
+        return {
+            "verified": self.verified,
+            "simulations": self.simulations,
+            "step": self.step,
+            "weight": self.weight,
+            "proposal_broken": list(self.proposal_broken),
+            "backed_off": self.backed_off,
+        }
+
+
+@dataclass(frozen=True)
 class TaskRecord:
     """Everything measured on one held-out task.
 
@@ -225,6 +306,12 @@ class TaskRecord:
         RandomPath task seed (None for the chapter's task).
     n_corners : int
     learned : MethodResult
+        The policy's proposal, executed as it is.
+    verified : MethodResult
+        The run :func:`mk3s_gym.verify.verify_settings` chose (the proposal, a back-off
+        candidate or the analytical settings).
+    verification : Verification
+        How it was chosen, and what it cost.
     reference : Reference
         The analytical and search results.
     reference_cached : bool
@@ -238,6 +325,8 @@ class TaskRecord:
     seed: int | None
     n_corners: int
     learned: MethodResult
+    verified: MethodResult
+    verification: Verification
     reference: Reference
     reference_cached: bool
     policy_ms: float
@@ -252,11 +341,17 @@ class TaskRecord:
 
     def method(self, name: str) -> MethodResult:
         """The result of ``name`` in :data:`METHODS`."""
-        return {"learned": self.learned, "analytic": self.analytic, "search": self.search}[name]
+        return {"learned": self.learned, "verified": self.verified, "analytic": self.analytic, "search": self.search}[
+            name
+        ]
 
     @property
     def regret_learned(self) -> float:
         return regret(self.search.reward, self.learned.reward)
+
+    @property
+    def regret_verified(self) -> float:
+        return regret(self.search.reward, self.verified.reward)
 
     @property
     def regret_analytic(self) -> float:
@@ -273,13 +368,20 @@ class TaskRecord:
             "seed": self.seed,
             "n_corners": self.n_corners,
             **{name: self.method(name).to_dict() for name in METHODS},
+            "verification": self.verification.to_dict(),
             "analytic_feasible": self.reference.analytic_feasible,
             "search_evaluations": self.reference.search_evaluations,
-            "regret_vs_search": {"learned": self.regret_learned, "analytic": self.regret_analytic},
+            "regret_vs_search": {
+                "learned": self.regret_learned,
+                "verified": self.regret_verified,
+                "analytic": self.regret_analytic,
+            },
             "vt_ratio_learned_over_analytic": list(self.vt_ratio),
             "reference_cached": self.reference_cached,
             "timing": {
                 "policy_ms": self.policy_ms,
+                "verified_ms": self.verification.ms,
+                "verified_repeats": self.verification.repeats,
                 "analytic_s": self.reference.analytic_s,
                 "search_s": self.reference.search_s,
             },
@@ -300,7 +402,7 @@ class Summary:
     constraints_kept_pct : dict of str to float
         Share of tasks (%) whose run kept every constraint.
     regret : dict of str to dict
-        ``learned`` and ``analytic``: ``median``, ``p90`` and ``max`` of the regret vs search.
+        ``learned``, ``verified`` and ``analytic``: ``median``, ``p90`` and ``max`` of the regret vs search.
     median_reward : dict of str to float
     median_cycle_time_s : dict of str to float
         (inf when at least half the runs never settled.)
@@ -309,8 +411,16 @@ class Summary:
     vt_ratio : dict of str to float
         Learned / analytic v_t over all corners of all tasks: ``median``,
         ``p10``, ``p90``, ``min``, ``max``.
+    verification : dict of str to float
+        ``backed_off_tasks`` and ``backed_off_pct`` (the proposal broke a constraint, so
+        verification backed off), ``not_kept_tasks`` (the verified run still broke one: every
+        candidate did), ``verified_pct`` (:attr:`Verification.verified`: kept and planning
+        headroom), ``simulations_mean`` and ``simulations_max``.
     policy_ms_median : float
         Median over tasks of the per-task median inference time (ms).
+    verified_ms_median, verified_ms_max : float
+        Median and largest per-task time (ms) of observation, network and verification
+        (:attr:`Verification.ms`).
     analytic_s_median, search_s_median : float
         Median per-task wall time (s) of the analytical derivation and of the search
         (cached references report the time they took when computed).
@@ -326,7 +436,10 @@ class Summary:
     median_max_contour_error_m: dict[str, float]
     mean_saturated_fraction: dict[str, float]
     vt_ratio: dict[str, float]
+    verification: dict[str, float]
     policy_ms_median: float
+    verified_ms_median: float
+    verified_ms_max: float
     analytic_s_median: float
     search_s_median: float
     cached_tasks: int
@@ -344,11 +457,14 @@ class Summary:
             return {"median": _q(x, 50), "p90": _q(x, 90), "max": float(max(x))}
 
         ratios = [v for r in records for v in r.vt_ratio]
+        ver = [r.verification for r in records]
+        backed = sum(v.backed_off for v in ver)
         return cls(
             tasks=len(records),
             constraints_kept_pct=per(lambda m: 100.0 * m.constraints_kept, statistics.fmean),
             regret={
                 "learned": stats([r.regret_learned for r in records]),
+                "verified": stats([r.regret_verified for r in records]),
                 "analytic": stats([r.regret_analytic for r in records]),
             },
             median_reward=per(lambda m: m.reward, statistics.median),
@@ -367,7 +483,17 @@ class Summary:
                 if ratios
                 else {k: math.nan for k in ("median", "p10", "p90", "min", "max")}
             ),
+            verification={
+                "backed_off_tasks": backed,
+                "backed_off_pct": 100.0 * backed / len(records),
+                "not_kept_tasks": sum(not r.verified.constraints_kept for r in records),
+                "verified_pct": 100.0 * statistics.fmean(v.verified for v in ver),
+                "simulations_mean": statistics.fmean(v.simulations for v in ver),
+                "simulations_max": max(v.simulations for v in ver),
+            },
             policy_ms_median=float(statistics.median(r.policy_ms for r in records)),
+            verified_ms_median=float(statistics.median(v.ms for v in ver)),
+            verified_ms_max=float(max(v.ms for v in ver)),
             analytic_s_median=float(statistics.median(r.reference.analytic_s for r in records)),
             search_s_median=float(statistics.median(r.reference.search_s for r in records)),
             cached_tasks=sum(r.reference_cached for r in records),
@@ -388,9 +514,12 @@ class Summary:
             "median_max_contour_error_m": dict(self.median_max_contour_error_m),
             "mean_saturated_fraction": dict(self.mean_saturated_fraction),
             "vt_ratio_learned_over_analytic": clean(self.vt_ratio),
+            "verification": dict(self.verification),
             "cached_tasks": self.cached_tasks,
             "timing": {
                 "policy_ms_median": self.policy_ms_median,
+                "verified_ms_median": self.verified_ms_median,
+                "verified_ms_max": self.verified_ms_max,
                 "analytic_s_median": self.analytic_s_median,
                 "search_s_median": self.search_s_median,
             },
@@ -409,10 +538,11 @@ class Report:
     budget : SearchBudget
     policy_env_id : str
         The env the policy was trained on.
-    policy_max_corners : int
+    policy_max_corners : int or None
+        The most corners the policy takes (None: any count).
     policy_parameters : int
     policy_meta : dict
-        How the policy was trained (:attr:`mk3s_gym.policy.MlpPolicy.meta`).
+        How the policy was trained (its ``meta``).
     tasks : tuple of TaskRecord
         Ordered by task seed.
     summary : Summary
@@ -425,7 +555,7 @@ class Report:
     episodes: int
     budget: SearchBudget
     policy_env_id: str
-    policy_max_corners: int
+    policy_max_corners: int | None
     policy_parameters: int
     policy_meta: dict[str, Any]
     tasks: tuple[TaskRecord, ...]
@@ -460,6 +590,7 @@ class Report:
                 "reward": "dimensionless",
                 "regret": "(r_search - r) / |r_search|",
                 "policy_ms": "ms",
+                "verified_ms": "ms",
             },
             "notes": list(self.notes),
             "summary": self.summary.to_dict(),
@@ -482,12 +613,24 @@ def _versions() -> dict[str, str]:
 
 
 def load_reference(path: str | Path) -> dict[str, Any]:
-    """The ``reference`` section of a previous report.json (ValueError naming the file if it has none)."""
+    """The ``reference`` section of a previous report.json (ValueError naming the file if it has none).
+
+    A format-1 report's entries (before the verified method) are read too: they get the
+    report's ``env_id`` and no task digest, so they match on env id, key, budget and corner count.
+    """
     p = Path(path)
     try:
         doc = json.loads(p.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"cannot read reference report {str(p)!r}: {exc}") from None
-    if not isinstance(doc, dict) or doc.get("format") != REPORT_FORMAT or not isinstance(doc.get("reference"), dict):
+    if (
+        not isinstance(doc, dict)
+        or doc.get("format") not in READABLE_REFERENCE_FORMATS
+        or not isinstance(doc.get("reference"), dict)
+    ):
         raise ValueError(f"{p}: not a report.json of mk3s evaluate (format {REPORT_FORMAT})")
-    return dict(doc["reference"])
+    env_id = doc.get("env_id")
+    return {
+        k: ({"env_id": env_id, **v} if isinstance(v, dict) and "env_id" not in v else v)
+        for k, v in doc["reference"].items()
+    }

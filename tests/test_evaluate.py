@@ -1,5 +1,5 @@
 """mk3s evaluate (agents/evaluate.py, records.py, evaluation.py, report.py): held-out scoring of a
-policy against the analytical and search settings."""
+policy, as proposed and verified, against the analytical and search settings, on every env id."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import gymnasium
 import numpy as np
 import pytest
 from mk3s_gym.agents import evaluate as cli
@@ -17,16 +18,21 @@ from mk3s_gym.agents import evaluation as ev
 from mk3s_gym.agents import records
 from mk3s_gym.agents import report as rp
 
+from mk3s_gym import ENV_IDS
 from mk3s_gym.analytic import analytic_settings
+from mk3s_gym.corner_policy import random_corner_policy
 from mk3s_gym.envs import decode_action, encode_settings, execute
 from mk3s_gym.fleet import TaskError
 from mk3s_gym.policy import MlpPolicy
 from mk3s_gym.search import SearchBudget
-from mk3s_gym.tasks import TEST_TASK_SEED, random_task
+from mk3s_gym.tasks import TEST_TASK_SEED, V1_TASK_PARAMS, random_task
+from mk3s_gym.verify import verify_settings
 
 ROOT = Path(__file__).resolve().parents[1]
 
 RANDOM = "mk3s_gym/RandomPath-v0"
+RANDOM_V1 = "mk3s_gym/RandomPath-v1"
+CHAPTER, CHAPTER_V1 = "mk3s_gym/ChapterPath-v0", "mk3s_gym/ChapterPath-v1"
 TINY = SearchBudget(maxiter=1, popsize=2, polish_evals=10)
 N_TASKS = 3
 K = 6
@@ -97,7 +103,7 @@ def test_regret_and_vt_ratio_follow_their_formulas(report) -> None:
     doc = report.to_dict()
     for r, d in zip(report.tasks, doc["tasks"]):
         rs = d["search"]["reward"]
-        for m in ("learned", "analytic"):
+        for m in ("learned", "verified", "analytic"):
             assert d["regret_vs_search"][m] == pytest.approx((rs - d[m]["reward"]) / abs(rs), rel=1e-12)
         ratio = np.array(d["learned"]["corner_velocity_mps"]) / np.array(d["analytic"]["corner_velocity_mps"])
         assert d["vt_ratio_learned_over_analytic"] == pytest.approx(list(ratio), rel=1e-12)
@@ -105,11 +111,42 @@ def test_regret_and_vt_ratio_follow_their_formulas(report) -> None:
         task = random_task(r.seed)
         assert execute(task, r.learned.settings).reward == pytest.approx(r.learned.reward, rel=1e-12)
         assert execute(task, analytic_settings(task)[0]).reward == pytest.approx(r.analytic.reward, rel=1e-12)
+        assert execute(task, r.verified.settings).reward == pytest.approx(r.verified.reward, rel=1e-12)
     s = doc["summary"]
     assert s["tasks"] == N_TASKS
     regrets = [d["regret_vs_search"]["learned"] for d in doc["tasks"]]
     assert s["regret_vs_search"]["learned"]["median"] == pytest.approx(float(np.median(regrets)))
     assert s["regret_vs_search"]["learned"]["max"] == pytest.approx(max(regrets))
+    verified = [d["regret_vs_search"]["verified"] for d in doc["tasks"]]
+    assert s["regret_vs_search"]["verified"]["p90"] == pytest.approx(float(np.percentile(verified, 90)))
+
+
+def test_verified_is_what_verify_settings_chooses(report) -> None:
+    """The fourth method is verify_settings of the learned proposal: the same step, simulations and run."""
+    for r in report.tasks:
+        ver = verify_settings(random_task(r.seed), r.learned.settings)
+        v = r.verification
+        assert (v.step, v.simulations, v.verified, v.proposal_broken) == (
+            ver.step, ver.simulations, ver.verified, ver.proposal_broken
+        )  # fmt: skip
+        assert r.verified.reward == ver.outcome.reward
+        assert v.backed_off == (v.simulations > 1)
+        if not v.backed_off:  # the proposal kept (5)-(7): verification left it as it was
+            assert r.verified.reward == r.learned.reward
+        assert v.ms > 0.0 and v.repeats in (1, ev.VERIFY_REPEATS)
+        assert v.repeats == 1 or v.ms <= 10 * ev.VERIFY_REPEAT_BELOW_MS
+    s = report.to_dict()["summary"]
+    backed = sum(r.verification.backed_off for r in report.tasks)
+    assert s["verification"]["backed_off_tasks"] == backed
+    assert s["verification"]["backed_off_pct"] == pytest.approx(100.0 * backed / N_TASKS)
+    assert s["verification"]["not_kept_tasks"] == sum(not r.verified.constraints_kept for r in report.tasks)
+    assert s["constraints_kept_pct"]["verified"] == pytest.approx(
+        100.0 * np.mean([r.verified.constraints_kept for r in report.tasks])
+    )
+    # the two times a user chooses between, in one report
+    t = s["timing"]
+    assert t["verified_ms_median"] == pytest.approx(float(np.median([r.verification.ms for r in report.tasks])))
+    assert t["search_s_median"] > 0.0
 
 
 def test_constraints_kept_is_the_four_violation_terms(report) -> None:
@@ -164,6 +201,95 @@ def test_reference_is_reused_when_the_budget_matches_and_recomputed_otherwise(re
     monkeypatch.undo()
     more = ev.evaluate(random_policy(), RANDOM, N_TASKS + 1, TINY, workers=1, reference=ref)
     assert [r.reference_cached for r in more.tasks] == [True] * N_TASKS + [False]
+
+
+@pytest.fixture(scope="module")
+def report_v1() -> records.Report:
+    """A random-weight corner policy (any corner count) on RandomPath-v1's first two test tasks."""
+    return ev.evaluate(random_corner_policy(0), RANDOM_V1, 2, TINY, workers=1)
+
+
+def test_random_path_v1_tasks_and_verified_results(report_v1, tmp_path) -> None:
+    rep = report_v1
+    assert [r.seed for r in rep.tasks] == [TEST_TASK_SEED, TEST_TASK_SEED + 1]
+    for r in rep.tasks:
+        task = random_task(r.seed, V1_TASK_PARAMS)
+        assert r.reference.task_digest == records.task_digest(task)
+        assert r.reference.env_id == RANDOM_V1
+        assert r.n_corners == len(task.corner_velocity)
+        for m in records.METHODS:
+            assert len(r.method(m).corner_velocity_mps) == r.n_corners
+    s = rep.summary
+    # verification keeps the constraints, or the summary counts the tasks where it could not
+    assert s.verification["not_kept_tasks"] == sum(not r.verified.constraints_kept for r in rep.tasks)
+    assert s.constraints_kept_pct["verified"] == pytest.approx(100.0 * (1 - s.verification["not_kept_tasks"] / 2))
+    assert set(s.regret["verified"]) == {"median", "p90", "max"}
+    assert all(np.isfinite(v) for v in s.regret["verified"].values())
+    # random weights break a constraint, and the back-off is what keeps it
+    assert s.verification["backed_off_tasks"] >= 1
+    assert rep.policy_max_corners is None
+    doc = json.loads(json.dumps(rep.to_dict(), allow_nan=False))
+    assert doc["format"] == records.REPORT_FORMAT and doc["policy"]["max_corners"] is None
+    assert doc["summary"]["regret_vs_search"]["verified"]["max"] == pytest.approx(s.regret["verified"]["max"])
+    written = rp.write_report(rep, tmp_path)
+    assert [p.name for p in written] == list(rp.REPORT_FILES)
+    md = (tmp_path / "report.md").read_text()
+    assert "| regret vs search" in md and "verified" in md and "backed off" in md
+
+
+@pytest.mark.filterwarnings("ignore:.*out of date:DeprecationWarning")  # gymnasium on the v0 id
+def test_chapter_path_tasks_are_the_envs() -> None:
+    for env_id in (CHAPTER, CHAPTER_V1):
+        assert ev.held_out_tasks(env_id, 5) == [(ev.CHAPTER_KEY, None)]
+        env = gymnasium.make(env_id)
+        try:
+            assert ev.task_of(env_id, None).to_dict() == env.unwrapped.task.to_dict()
+        finally:
+            env.close()
+    # v0 applies its fixed margins, v1 keeps the task's own (auto): different tasks, different digests
+    v0, v1 = ev.task_of(CHAPTER, None), ev.task_of(CHAPTER_V1, None)
+    assert v1.accel_margin is None and v0.accel_margin is not None
+    assert records.task_digest(v0) != records.task_digest(v1)
+    assert ev.held_out_tasks(RANDOM_V1, 2) == [(str(TEST_TASK_SEED + i), TEST_TASK_SEED + i) for i in range(2)]
+    assert ev.task_of(RANDOM_V1, TEST_TASK_SEED).to_dict() == random_task(TEST_TASK_SEED, V1_TASK_PARAMS).to_dict()
+
+
+def test_reference_is_matched_on_the_env_id_and_the_task() -> None:
+    v0 = ev.evaluate(random_policy(), CHAPTER, 1, TINY, workers=1)
+    ref = json.loads(json.dumps(v0.to_dict()))["reference"]
+    assert list(ref) == [ev.CHAPTER_KEY]  # the same key as ChapterPath-v1's task...
+    v1 = ev.evaluate(random_corner_policy(0), CHAPTER_V1, 1, TINY, workers=1, reference=ref)
+    assert not v1.tasks[0].reference_cached  # ...but another env's task: recomputed
+    assert v1.tasks[0].reference.env_id == CHAPTER_V1
+    again = ev.evaluate(random_policy(), CHAPTER, 1, TINY, workers=1, reference=ref)
+    assert again.tasks[0].reference_cached
+    # an entry whose task changed since (its digest differs) is recomputed too
+    changed = {ev.CHAPTER_KEY: {**ref[ev.CHAPTER_KEY], "task_digest": "0" * 16}}
+    assert not ev.evaluate(random_policy(), CHAPTER, 1, TINY, workers=1, reference=changed).tasks[0].reference_cached
+
+
+def test_a_format_1_reference_is_still_read(report, tmp_path) -> None:
+    doc = json.loads(json.dumps(report.to_dict()))
+    doc["format"] = "mk3s-evaluate-1"
+    for entry in doc["reference"].values():  # format 1 had neither
+        del entry["env_id"], entry["task_digest"]
+    old = tmp_path / "old.json"
+    old.write_text(json.dumps(doc))
+    ref = records.load_reference(old)
+    assert all(e["env_id"] == RANDOM for e in ref.values())
+    cached = ev.evaluate(random_policy(), RANDOM, N_TASKS, TINY, workers=1, reference=ref)
+    assert all(r.reference_cached for r in cached.tasks)
+    assert [r.search.reward for r in cached.tasks] == [r.search.reward for r in report.tasks]
+    # but not for another env id's tasks
+    other = ev.evaluate(random_corner_policy(0), RANDOM_V1, 1, TINY, workers=1, reference=ref)
+    assert not other.tasks[0].reference_cached
+
+
+def test_a_fixed_k_policy_on_a_task_with_more_corners_is_a_value_error() -> None:
+    n = len(random_task(TEST_TASK_SEED, V1_TASK_PARAMS).corner_velocity)
+    assert n > K
+    with pytest.raises(ValueError, match=rf"{n} corners, but the policy takes at most {K}"):
+        ev.evaluate(random_policy(), RANDOM_V1, 1, TINY, workers=1)
 
 
 def test_bad_arguments_raise_value_error() -> None:
@@ -280,6 +406,22 @@ def test_script_help() -> None:
                          capture_output=True, text=True)  # fmt: skip
     assert res.returncode == 0, res.stderr
     assert "--search-generations" in res.stdout and "--reference" in res.stdout
+    flat = "".join(res.stdout.split())  # argparse wraps the help text anywhere between words
+    assert all(env_id in flat for env_id in ENV_IDS)
+
+
+def test_cli_accepts_every_env_id(tmp_path, capsys) -> None:
+    """ChapterPath-v1 (two corners: cheap) through the command line, with a corner policy file."""
+    model = random_corner_policy(0).save(tmp_path / "corner.npz")
+    out = tmp_path / "o"
+    assert cli.main(["--model", str(model), "--env", CHAPTER_V1, "--workers", "1", "--out", str(out), *TINY_ARGS]) == 0
+    doc = json.loads((out / "report.json").read_text())
+    assert doc["env_id"] == CHAPTER_V1 and doc["task_seeds"] == [None]
+    assert set(doc["tasks"][0]) >= set(records.METHODS) | {"verification"}
+    assert "verified" in capsys.readouterr().out
+    parser = cli.build_parser()
+    assert [parser.parse_args(["--env", e]).env for e in ENV_IDS] == list(ENV_IDS)
+    assert parser.parse_args([]).model is None  # the shipped policy
 
 
 def test_evaluate_modules_import_no_private_names() -> None:
