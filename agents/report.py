@@ -150,6 +150,8 @@ def report_markdown(report: Report) -> str:
 COLORS = {"learned": "tab:blue", "verified": "tab:orange", "analytic": "tab:green", "search": "tab:purple"}
 #: Line style per method in the figures: verified often coincides with learned or analytic, so dashed.
 STYLES = {"learned": "-", "verified": "--", "analytic": "-", "search": "-"}
+#: ... and drawn on top, so that it stays visible where it runs over another method's line.
+ZORDER = {"learned": 2.0, "verified": 3.0, "analytic": 2.0, "search": 2.0}
 
 
 def fig_vt(report: Report) -> bytes:
@@ -213,7 +215,8 @@ def fig_regret(report: Report) -> bytes:
         # start the staircase at 0: the fraction of tasks with a regret below the smallest one
         x = np.concatenate((x[:1], x))
         y = np.arange(x.size) / (x.size - 1)
-        ax.step(x, y, where="post", color=COLORS[name], ls=STYLES[name], label=f"{name} (median {np.median(vals):.3g})")
+        ax.step(x, y, where="post", color=COLORS[name], ls=STYLES[name], zorder=ZORDER[name],
+                label=f"{name} (median {np.median(vals):.3g})")  # fmt: skip
     ax.set_xscale("symlog", linthresh=1e-3)
     ax.set_ylim(0.0, 1.02)
     ax.set_xlabel("regret vs search, (r_search - r) / |r_search|")
@@ -252,6 +255,7 @@ def fig_speed_profile(report: Report) -> bytes:
             np.linalg.norm(run.v, axis=1),
             color=COLORS[name],
             ls=STYLES[name],
+            zorder=ZORDER[name],
             lw=1.0,
             label=f"{name}: reward {m.reward:.4f}, cycle {_f(m.cycle_time_s, '.3f')} s",
         )
