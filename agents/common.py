@@ -20,6 +20,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 from torch import nn
 
+from mk3s_gym.core.codec import ActionScaling
 from mk3s_gym.core.layout import ObservationLayout
 from mk3s_gym.envs import observe
 from mk3s_gym.policy import MlpPolicy, prior_action
@@ -63,6 +64,7 @@ class ArcPriorWrapper(gym.Wrapper):
         super().__init__(env)
         self.k = int(env.unwrapped.max_corners)  # type: ignore[attr-defined]
         self.accel_fraction, self.velocity_margin = accel_fraction, velocity_margin
+        self.scaling = env.unwrapped.scaling  # type: ignore[attr-defined]  # the prior in the env's own codec
         base = env.observation_space
         assert isinstance(base, gym.spaces.Box)
         low = np.concatenate([base.low, -np.ones(self.k, np.float32)])
@@ -71,7 +73,7 @@ class ArcPriorWrapper(gym.Wrapper):
         self._prior = np.zeros(self.k + 3)
 
     def _augment(self, obs: NDArray[Any]) -> NDArray[np.float32]:
-        self._prior = prior_action(obs, self.k, self.accel_fraction, self.velocity_margin)
+        self._prior = prior_action(obs, self.k, self.accel_fraction, self.velocity_margin, self.scaling)
         return np.concatenate([obs, self._prior[: self.k]]).astype(np.float32)
 
     def reset(self, **kwargs: Any) -> tuple[NDArray[np.float32], dict[str, Any]]:
@@ -111,6 +113,7 @@ class VecArcPrior(VecEnvWrapper):
     def __init__(self, venv: VecEnv, accel_fraction: float = 0.8, velocity_margin: float = 0.01) -> None:
         self.k = int(venv.get_attr("max_corners", 0)[0])
         self.accel_fraction, self.velocity_margin = accel_fraction, velocity_margin
+        self.scaling = venv.get_attr("scaling", 0)[0]  # the prior in the env's own codec
         base = venv.observation_space
         assert isinstance(base, gym.spaces.Box)
         low = np.concatenate([base.low, -np.ones(self.k, np.float32)])
@@ -119,7 +122,7 @@ class VecArcPrior(VecEnvWrapper):
         self._prior = np.zeros((venv.num_envs, self.k + 3))
 
     def _prior_of(self, obs: NDArray[Any]) -> NDArray[np.float64]:
-        return prior_action(obs, self.k, self.accel_fraction, self.velocity_margin)
+        return prior_action(obs, self.k, self.accel_fraction, self.velocity_margin, self.scaling)
 
     def _augment(self, obs: NDArray[Any], prior: NDArray[np.float64]) -> NDArray[np.float32]:
         # float64 concatenation then float32, as ArcPriorWrapper: the observation entries stay exact.
@@ -146,10 +149,12 @@ class VecArcPrior(VecEnvWrapper):
         return self._augment(obs, self._prior), rewards, dones, infos
 
 
-def augment_observations(obs: NDArray[Any], max_corners: int, accel_fraction: float) -> NDArray[np.float32]:
+def augment_observations(
+    obs: NDArray[Any], max_corners: int, accel_fraction: float, scaling: ActionScaling = ActionScaling()  # noqa: B008
+) -> NDArray[np.float32]:
     """Observations (n, d) followed by the arc prior's K v_t entries, as :class:`ArcPriorWrapper` gives them."""
     o = np.atleast_2d(np.asarray(obs, dtype=np.float64))
-    pr = np.stack([prior_action(row, max_corners, accel_fraction, 0.01)[:max_corners] for row in o])
+    pr = np.stack([prior_action(row, max_corners, accel_fraction, 0.01, scaling)[:max_corners] for row in o])
     return np.concatenate([o, pr], axis=1).astype(np.float32)
 
 

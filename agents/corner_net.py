@@ -22,6 +22,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
+from mk3s_gym.core.codec import ActionScaling
 from mk3s_gym.core.layout import TASK_FEATURES, ObservationLayout
 from mk3s_gym.corner_policy import (
     CORNER_INPUTS,
@@ -146,18 +147,20 @@ class CornerActorCriticPolicy(ActorCriticPolicy):
 
     Extra keywords: ``pole_bias`` (3 floats, action units): the pole head's initial output;
     ``prior_accel_fraction``: the arc prior's share of the joint limits that the agent's
-    observations and actions are built with (saved with the model, so an exported model
-    needs no other file).
+    observations and actions are built with, and ``vt_fraction``: the env's action codec
+    (:class:`~mk3s_gym.core.codec.ActionScaling`); both are saved with the model, so an
+    exported model needs no other file.
     ``features_extractor_class`` must be :class:`CornerExtractor` and ``net_arch``
     ``{"pi": [], "vf": [...]}`` (the actor's trunk is the extractor itself).
     """
 
     def __init__(
         self, *args: Any, pole_bias: Sequence[float] = (0.0, 0.0, 0.0), prior_accel_fraction: float = 0.8,
-        **kwargs: Any,
+        vt_fraction: Sequence[float] = ActionScaling().vt_fraction, **kwargs: Any,
     ) -> None:  # fmt: skip
         self.pole_bias = tuple(float(x) for x in pole_bias)
         self.prior_accel_fraction = float(prior_accel_fraction)
+        self.vt_fraction = (float(vt_fraction[0]), float(vt_fraction[1]))
         super().__init__(*args, **kwargs)
 
     def _build(self, lr_schedule: Any) -> None:
@@ -175,6 +178,7 @@ class CornerActorCriticPolicy(ActorCriticPolicy):
         data = super()._get_constructor_parameters()
         data["pole_bias"] = self.pole_bias
         data["prior_accel_fraction"] = self.prior_accel_fraction
+        data["vt_fraction"] = self.vt_fraction
         return data
 
 
@@ -272,6 +276,7 @@ def export_corner_policy(
         conv_w=tuple(_np(c.weight) for c in fx.convs), conv_b=tuple(_np(c.bias) for c in fx.convs),  # type: ignore[arg-type]
         vt_w=_np(head.vt.weight), vt_b=_np(head.vt.bias), pool_w=_np(fx.pool.weight), pool_b=_np(fx.pool.bias),
         pole_w=_np(head.poles.weight), pole_b=_np(head.poles.bias),
-        prior_accel_fraction=policy.prior_accel_fraction, prior_velocity_margin=float(prior_velocity_margin),
+        prior_accel_fraction=policy.prior_accel_fraction, vt_fraction=policy.vt_fraction,
+        prior_velocity_margin=float(prior_velocity_margin),
         meta=dict(meta or {}),
     )  # fmt: skip

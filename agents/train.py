@@ -112,12 +112,15 @@ class EnvTasks:
     task_params : RandomTaskParams
     task : Task
         Its fixed task (ChapterPath) or a placeholder (RandomPath).
+    scaling : ActionScaling
+        Its action codec.
     """
 
     max_corners: int
     random_tasks: bool
     task_params: Any
     task: Any
+    scaling: Any
 
     @staticmethod
     def of(env_id: str) -> EnvTasks:
@@ -126,7 +129,7 @@ class EnvTasks:
         import mk3s_gym  # noqa: F401  (registers the ids)
 
         env: Any = gym.make(env_id).unwrapped
-        return EnvTasks(int(env.max_corners), bool(env.random_tasks), env.task_params, env.task)
+        return EnvTasks(int(env.max_corners), bool(env.random_tasks), env.task_params, env.task, env.scaling)
 
     def random_task(self, seed: int) -> Any:
         from mk3s_gym.tasks import random_task
@@ -151,6 +154,7 @@ class HeldOut:
         from mk3s_gym.planner import path_geometry
 
         info = EnvTasks.of(env_id)
+        self.scaling = info.scaling
         if info.random_tasks:
             self.seeds: list[int | None] = [VALIDATION_TASK_SEED + i for i in range(n_tasks)]
             self.tasks = [info.random_task(s) for s in self.seeds if s is not None]
@@ -171,7 +175,7 @@ class HeldOut:
 
         rewards, kept, regret = [], [], []
         for t, g, s, a, ra in zip(self.tasks, self.geometry, self.scales, actions, self.analytic_reward):
-            out = execute(t, decode_action(a, t), geometry=g, scales=s)
+            out = execute(t, decode_action(a, t, self.scaling), geometry=g, scales=s)
             tr = out.terms
             rewards.append(out.reward)
             kept.append(tr.saturation == 0 and tr.overspeed == 0 and tr.tube == 0 and tr.unplannable == 0)
@@ -399,15 +403,15 @@ def build_model(spec: RunSpec, env: Any, run: Path, log: Any) -> Any:
     if hp["pretrain_tasks"] and info.random_tasks:
         seeds = _training_seeds(spec, hp["pretrain_tasks"], 1)
         log(f"labelling {len(seeds)} training tasks with their analytical settings ({hp['pretrain_workers']} workers)")
-        data = analytic_dataset(seeds, params=info.task_params, max_corners=k, workers=hp["pretrain_workers"],
-                                progress=_bar_fn("labelled"))  # fmt: skip
+        data = analytic_dataset(seeds, params=info.task_params, max_corners=k, scaling=info.scaling,
+                                workers=hp["pretrain_workers"], progress=_bar_fn("labelled"))  # fmt: skip
         obs = data.obs
     elif info.random_tasks:
         obs = random_observations(_training_seeds(spec, hp["obs_stats_tasks"], 0), k, info.task_params)
     else:
         obs = observe(info.task, k)[None]
     if hp["prior"] == "arc":
-        obs = augment_observations(obs, k, hp["prior_accel_fraction"])
+        obs = augment_observations(obs, k, hp["prior_accel_fraction"], info.scaling)
     arch = list(hp["net_arch"])
     policy_kwargs: dict[str, Any] = {"activation_fn": ACTIVATION_FNS[hp["activation"]]}
     if corner:
@@ -420,6 +424,7 @@ def build_model(spec: RunSpec, env: Any, run: Path, log: Any) -> Any:
         }  # fmt: skip
         policy_kwargs["pole_bias"] = POLE_BIAS
         policy_kwargs["prior_accel_fraction"] = hp["prior_accel_fraction"]
+        policy_kwargs["vt_fraction"] = info.scaling.vt_fraction
     else:
         shift, scale = observation_stats(obs)
         policy_kwargs["features_extractor_class"] = AffineExtractor

@@ -14,6 +14,7 @@ __version__ = "0.5.0"
 
 import gymnasium as _gym  # noqa: E402
 
+from .core.codec import V1_ACTION_SCALING as _V1_ACTION_SCALING  # noqa: E402
 from .tasks import V1_TASK_PARAMS as _V1_TASK_PARAMS  # noqa: E402
 
 #: Registered environment ids (one-step tuning episodes; see mk3s_gym.envs.Mk3sEnv): the v0 ids
@@ -22,8 +23,9 @@ ENV_IDS: tuple[str, ...] = (
     "mk3s_gym/ChapterPath-v0", "mk3s_gym/RandomPath-v0", "mk3s_gym/ChapterPath-v1", "mk3s_gym/RandomPath-v1",
 )  # fmt: skip
 
-# v1: each task's own margins, K sized to the tasks (24, or a ChapterPath task's corner count if more).
-_V1 = {"legacy_margins": False, "max_corners": None}
+# v1: each task's own margins, K sized to the tasks (24, or a ChapterPath task's corner count if more),
+# v_t down to 0.2 % of v_plan.
+_V1 = {"legacy_margins": False, "max_corners": None, "scaling": _V1_ACTION_SCALING}
 _ENV_KWARGS: tuple[dict[str, object], ...] = (
     {}, {"random_tasks": True}, dict(_V1), {**_V1, "random_tasks": True, "task_params": _V1_TASK_PARAMS},
 )  # fmt: skip

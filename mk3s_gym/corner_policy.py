@@ -117,6 +117,9 @@ class CornerPolicy:
     pole_w : ndarray, shape (3, H); pole_b : (3,)
     prior_accel_fraction, prior_velocity_margin : float
         The arc prior's share of the joint limits and v_r margin (dimensionless).
+    vt_fraction : tuple of float
+        The action codec's v_t range as fractions of v_plan (:class:`~mk3s_gym.core.codec.ActionScaling`)
+        of the env it was trained on: its actions decode with it.
     meta : dict
         How it was trained (algorithm, steps, command); JSON-serialisable.
     """
@@ -138,6 +141,7 @@ class CornerPolicy:
     pole_b: FloatArray
     prior_accel_fraction: float = 0.8
     prior_velocity_margin: float = 0.01
+    vt_fraction: tuple[float, float] = ActionScaling().vt_fraction
     meta: dict[str, Any] = field(default_factory=dict)
 
     #: No limit on the corner count (``mk3s tune`` checks policies that have one).
@@ -161,6 +165,11 @@ class CornerPolicy:
         for name, (got, want) in shapes.items():
             if got != want:
                 raise ValueError(f"{name} has shape {got}; a hidden width of {h} needs {want}")
+
+    @property
+    def scaling(self) -> ActionScaling:
+        """The action codec its actions are decoded with."""
+        return ActionScaling(vt_fraction=self.vt_fraction)
 
     @property
     def hidden(self) -> int:
@@ -193,17 +202,17 @@ class CornerPolicy:
         """Actions in [-1, 1], shape (..., K + 3) float32, for observations (..., 14 K + 13) of layout K."""
         o = np.asarray(obs, dtype=np.float64)
         o2 = np.atleast_2d(o)
-        prior = np.stack([prior_action(r, max_corners, self.prior_accel_fraction, self.prior_velocity_margin)
-                          for r in o2])  # fmt: skip
+        prior = np.stack([prior_action(r, max_corners, self.prior_accel_fraction, self.prior_velocity_margin,
+                                       self.scaling) for r in o2])  # fmt: skip
         # SB3 clips PPO's action to the action space before the prior wrapper adds the prior.
         raw = np.clip(self.network_output(o2, prior[:, :max_corners], max_corners), -1.0, 1.0)
         out = np.clip(raw + prior, -1.0, 1.0)
         return (out if o.ndim == 2 else out[0]).astype(np.float32)
 
-    def settings(self, task: Task, scaling: ActionScaling = ActionScaling()) -> Settings:  # noqa: B008
+    def settings(self, task: Task) -> Settings:
         """The policy's settings for ``task``, any corner count (v_t in m/s, poles in 1/s)."""
         k = max(len(task.waypoints) - 2, 1)
-        return decode_action(self.act(observe(task, k), k), task, scaling)
+        return decode_action(self.act(observe(task, k), k), task, self.scaling)
 
     def save(self, path: str | Path) -> Path:
         """Write the policy as ``.npz``, whole or not at all (temporary file, then rename)."""
@@ -219,7 +228,7 @@ class CornerPolicy:
         header = {
             "format": CORNER_POLICY_FORMAT, "env_id": self.env_id, "n_conv": len(self.conv_w),
             "prior_accel_fraction": self.prior_accel_fraction, "prior_velocity_margin": self.prior_velocity_margin,
-            "meta": self.meta,
+            "vt_fraction": list(self.vt_fraction), "meta": self.meta,
         }  # fmt: skip
         arrays["header"] = np.frombuffer(json.dumps(header, sort_keys=True).encode(), dtype=np.uint8)
         buf = io.BytesIO()
@@ -245,6 +254,7 @@ def corner_policy_from_npz(z: Any, header: dict[str, Any]) -> CornerPolicy:
         pole_w=arr("pole_w"), pole_b=arr("pole_b"),
         prior_accel_fraction=float(header["prior_accel_fraction"]),
         prior_velocity_margin=float(header["prior_velocity_margin"]),
+        vt_fraction=(float(header["vt_fraction"][0]), float(header["vt_fraction"][1])),
         meta=dict(header.get("meta", {})),
     )  # fmt: skip
 

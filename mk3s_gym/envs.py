@@ -154,7 +154,7 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
 
     | Index   | Setting                    | Decoded (log-linear in the action)           | Unit |
     |---------|----------------------------|----------------------------------------------|------|
-    | 0..K-1  | v_t of corner i (*)        | ``v_plan * f``, f in [0.01, 1]               | m/s  |
+    | 0..K-1  | v_t of corner i (*)        | ``v_plan * f``, f in [0.01, 1] (v1: [0.002, 1]) | m/s |
     | K       | mu1                        | ``-m``, m in [1, 1000]                       | 1/s  |
     | K+1     | mu2                        | ``-m``, m in [1, 1000]                       | 1/s  |
     | K+2     | gamma                      | ``-m``, m in [1, 1000]                       | 1/s  |
@@ -266,7 +266,9 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
       (:mod:`mk3s_gym.core`) and has a native vector env (:class:`Mk3sVectorEnv`):
       the same bytes for a seed, faster.
     * v1: a wider task distribution, more corners and the physics' margins; the
-      reward, the action codec and the observation features are v0's.
+      reward and the observation features are v0's, and the action codec reaches
+      v_t down to 0.2 % of v_plan (``V1_ACTION_SCALING``; v0: 1 %), since about 3 %
+      of v1 tasks need a corner below 1 %.
       RandomPath-v1 draws ``random_task(k, V1_TASK_PARAMS)``: 1-24 corners of
       10-178 deg on 1-15 cm legs, v_r 0.03-0.3 m/s, per-joint acceleration limits
       0.3-2 rad/s^2, per-joint Kp and Kv 5-40 1/s, sample times 0.5-2 ms and

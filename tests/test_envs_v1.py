@@ -252,3 +252,20 @@ def test_make_vec_v1_equals_single_envs(env_id: str, big_task_file: Path) -> Non
             np.testing.assert_array_equal(info["final_obs"][i], o1)
             np.testing.assert_array_equal(obs[i], e.reset()[0])
     venv.close()
+
+
+@pytest.mark.parametrize("i", [27, 57, 93])
+def test_v1_action_range_holds_the_analytical_corner_speeds_of_sharp_corners(i: int) -> None:
+    # These test tasks need a corner below v0's lowest v_t (1 % of v_plan); v1's codec reaches 0.2 %.
+    from mk3s_gym.analytic import analytic_settings
+    from mk3s_gym.core.codec import ActionScaling, decode_action, encode_settings
+    from mk3s_gym.tasks import TEST_TASK_SEED, V1_TASK_PARAMS, random_task
+
+    task = random_task(TEST_TASK_SEED + i, V1_TASK_PARAMS)
+    settings, _ = analytic_settings(task)
+    env = gym.make("mk3s_gym/RandomPath-v1").unwrapped
+    with pytest.raises(ValueError, match="outside the action range"):
+        encode_settings(settings, task, 24, ActionScaling(), np.float64)
+    a = encode_settings(settings, task, 24, env.scaling, np.float64)
+    back = decode_action(a, task, env.scaling)
+    np.testing.assert_allclose(back.corner_velocity, settings.corner_velocity, rtol=1e-12)

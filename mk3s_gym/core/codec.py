@@ -30,6 +30,11 @@ class ActionScaling:
     pole_magnitude: tuple[float, float] = (1.0, 1000.0)
 
 
+#: The v1 envs' codec: v_t down to 0.2 % of v_plan.  With v1's sharp corners, low limits and
+#: fast v_r, about 3 % of RandomPath-v1 tasks need a corner below v0's 1 % (0.6-0.9 % seen).
+V1_ACTION_SCALING = ActionScaling(vt_fraction=(0.002, 1.0))
+
+
 def lerp_log(a: FloatArray, lo: float, hi: float) -> FloatArray:
     """``exp`` of the point of [ln lo, ln hi] that ``a`` in [-1, 1] maps to linearly."""
     return np.exp(math.log(lo) + (np.asarray(a, dtype=float) + 1.0) * 0.5 * (math.log(hi) - math.log(lo)))
