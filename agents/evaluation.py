@@ -240,7 +240,7 @@ def _check_corners(policy: TuningPolicy, env_id: str, key: str, task: Task) -> N
     if policy.max_corners is not None and n > policy.max_corners:
         raise ValueError(
             f"{env_id} task {key} has {n} corners, but the policy takes at most {policy.max_corners}; "
-            "evaluate a policy of any corner count (a corner policy) or a larger max_corners"
+            "a corner policy (mk3s_gym.corner_policy) takes any corner count"
         )
 
 
