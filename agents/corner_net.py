@@ -42,7 +42,8 @@ def _buffer(values: Sequence[float], n: int) -> th.Tensor:
 
 
 class CornerExtractor(BaseFeaturesExtractor):
-    """Per-corner embedding, ``n_conv`` width-3 convolutions over the corners, and the pooled summary.
+    """Per-corner embedding, ``n_conv`` width-3 convolutions over the corners, and the pooled summary
+    (masked mean and maximum, then the task features).
 
     Parameters
     ----------
@@ -86,7 +87,7 @@ class CornerExtractor(BaseFeaturesExtractor):
         self.register_buffer("keep", th.as_tensor([TASK_FEATURES.index(f) for f in GLOBAL_TASK_FEATURES]))
         self.embed = nn.Linear(nc, hidden)
         self.convs = nn.ModuleList(nn.Conv1d(hidden, hidden, 3, padding=1) for _ in range(n_conv))
-        self.pool = nn.Linear(hidden + ng, hidden)
+        self.pool = nn.Linear(2 * hidden + ng, hidden)
 
     def corners_and_summary(self, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """``h`` (B, K, H) and ``z`` (B, H) of observations (B, 14 K + 13 + K)."""
@@ -107,7 +108,10 @@ class CornerExtractor(BaseFeaturesExtractor):
         h = th.tanh(self.embed(x)) * m
         for conv in self.convs:
             h = th.tanh(conv(h.transpose(1, 2)).transpose(1, 2)) * m
-        pooled = h.sum(dim=1) / th.clamp(count, min=1.0)
+        mean = h.sum(dim=1) / th.clamp(count, min=1.0)
+        # as mk3s_gym.corner_policy.masked_pools: padding at -2 never wins the maximum
+        top = th.where(count > 0, (h + 2.0 * (m - 1.0)).amax(dim=1), th.zeros_like(mean))
+        pooled = th.cat([mean, top], dim=1)
         gs: th.Tensor = self.global_shift  # type: ignore[assignment]
         gc: th.Tensor = self.global_scale  # type: ignore[assignment]
         g = (glob - gs) / gc

@@ -17,8 +17,9 @@ observation of :class:`~mk3s_gym.core.layout.ObservationLayout` with any K:
    Padding corners are zero, so a task gives the same output for every K >= its
    corner count.
 4. **v_t**: ``w . h_i + b`` per corner, a residual on the prior (action units).
-5. **Poles**: the masked mean of the ``h_i`` and the normalised task features,
-   ``z = tanh(W [mean h, g] + b)``, then three outputs.
+5. **Poles**: the masked mean and the masked maximum of the ``h_i`` (the poles answer
+   to the path's worst corner or line as much as to its typical one) and the
+   normalised task features, ``z = tanh(W [mean h, max h, g] + b)``, then three outputs.
 
 The action is the network's output clipped to [-1, 1] (as SB3 clips PPO's
 Gaussian mean), plus the prior (v_t entries; the poles have none), clipped again.  Inference needs
@@ -91,6 +92,18 @@ def split_inputs(
     return corners, glob, mask
 
 
+def masked_pools(h: FloatArray, mask: FloatArray) -> FloatArray:
+    """``[mean, max]`` over the real corners of features h (B, K, H) in (-1, 1): shape (B, 2 H).
+
+    A task with no corner pools to zeros.
+    """
+    count = mask.sum(axis=1)[:, None]
+    mean = h.sum(axis=1) / np.maximum(count, 1.0)
+    # Padding sits at -2, below any tanh feature, so it never wins the maximum.
+    top = np.where(count > 0, (h + 2.0 * (mask[..., None] - 1.0)).max(axis=1), 0.0)
+    return np.concatenate([mean, top], axis=1)
+
+
 def _conv3(h: FloatArray, w: FloatArray, b: FloatArray) -> FloatArray:
     """Width-3 convolution over axis 1 with zero padding: h (B, K, H), w (H_out, H, 3) as torch's Conv1d."""
     pad = np.zeros_like(h[:, :1])
@@ -113,7 +126,7 @@ class CornerPolicy:
     embed_w : ndarray, shape (H, len(CORNER_INPUTS)); embed_b : (H,)
     conv_w : tuple of ndarray, each (H, H, 3); conv_b : tuple of (H,)
     vt_w : ndarray, shape (1, H); vt_b : (1,)
-    pool_w : ndarray, shape (H, H + len(GLOBAL_INPUTS)); pool_b : (H,)
+    pool_w : ndarray, shape (H, 2 H + len(GLOBAL_INPUTS)); pool_b : (H,)
     pole_w : ndarray, shape (3, H); pole_b : (3,)
     prior_accel_fraction, prior_velocity_margin : float
         The arc prior's share of the joint limits and v_r margin (dimensionless).
@@ -157,7 +170,7 @@ class CornerPolicy:
             "global_scale": (self.global_scale.shape, (len(GLOBAL_INPUTS),)),
             "embed_w": (self.embed_w.shape, (h, len(CORNER_INPUTS))),
             "vt_w": (self.vt_w.shape, (1, h)),
-            "pool_w": (self.pool_w.shape, (h, h + len(GLOBAL_INPUTS))),
+            "pool_w": (self.pool_w.shape, (h, 2 * h + len(GLOBAL_INPUTS))),
             "pole_w": (self.pole_w.shape, (3, h)),
         }
         for i, w in enumerate(self.conv_w):
@@ -191,8 +204,7 @@ class CornerPolicy:
         for w, b in zip(self.conv_w, self.conv_b):
             h = np.tanh(_conv3(h, w, b)) * m
         vt = (h @ self.vt_w.T + self.vt_b)[..., 0]
-        count = np.maximum(mask.sum(axis=1, keepdims=True), 1.0)
-        pooled = h.sum(axis=1) / count
+        pooled = masked_pools(h, mask)
         g = (glob - self.global_shift) / self.global_scale
         z = np.tanh(np.concatenate([pooled, g], axis=1) @ self.pool_w.T + self.pool_b)
         poles = z @ self.pole_w.T + self.pole_b
@@ -274,6 +286,6 @@ def random_corner_policy(seed: int, hidden: int = 32, n_conv: int = 2, scale: fl
         global_scale=np.ones(ng), embed_w=w(hidden, nc), embed_b=w(hidden, 1)[:, 0],
         conv_w=tuple(w(hidden, hidden, 3) for _ in range(n_conv)),
         conv_b=tuple(w(hidden, 1)[:, 0] for _ in range(n_conv)),
-        vt_w=w(1, hidden), vt_b=w(1, 1)[:, 0], pool_w=w(hidden, hidden + ng), pool_b=w(hidden, 1)[:, 0],
+        vt_w=w(1, hidden), vt_b=w(1, 1)[:, 0], pool_w=w(hidden, 2 * hidden + ng), pool_b=w(hidden, 1)[:, 0],
         pole_w=w(3, hidden), pole_b=w(3, 1)[:, 0], meta={"random_seed": seed, "scale": scale},
     )  # fmt: skip

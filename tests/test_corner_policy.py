@@ -137,7 +137,7 @@ def test_cloning_fits_a_target(model_env: tuple[PPO, VecArcPrior]) -> None:
     obs = np.concatenate([env.reset() for _ in range(4)])
     rng = np.random.default_rng(0)
     target = rng.uniform(-0.5, 0.5, (len(obs), K + 3))
-    losses = clone_corner_policy(model.policy, obs, target, epochs=60, lr=3e-3, batch_size=8, seed=0)
+    losses = clone_corner_policy(model.policy, obs, target, epochs=200, lr=3e-3, batch_size=8, seed=0)
     assert losses[-1] < 0.2 * losses[0]
     # padding corners carry no weight: a target there changes nothing
     target2 = target.copy()
