@@ -59,6 +59,12 @@ _DEFAULTS: dict[str, dict[str, Any]] = {
         "policy": "mlp",
         "corner_hidden": 64,  # H: per-corner and pooled feature width
         "corner_convs": 2,  # width-3 convolutions over the corner sequence
+        # The corner policy clones the analytical settings scaled by these (v_t in m/s, pole
+        # magnitudes): the analytical poles sit on a constraint's boundary, and a clone that
+        # misses them by a few per cent on the fast side saturates; slightly slower poles
+        # and corners keep it inside (docs/training.md).
+        "pretrain_vt_scale": 1.0,
+        "pretrain_pole_scale": 1.0,
     },
     "sac": {
         **_COMMON,
@@ -123,7 +129,7 @@ def _check(key: str, value: Any, default: Any, where: str) -> Any:
             raise ConfigError(f"{where}.{key} = {value!r} must be a number{hint}")
         if not math.isfinite(value):
             raise ConfigError(f"{where}.{key} = {value!r} must be finite")
-        if key == "prior_accel_fraction" and not 0 < value <= 1:
+        if key in ("prior_accel_fraction", "pretrain_vt_scale", "pretrain_pole_scale") and not 0 < value <= 1:
             raise ConfigError(f"{where}.{key} = {value} must be in (0, 1]")
         if key not in ("log_std_init", "pole_log_std_init") and value < 0:
             raise ConfigError(f"{where}.{key} = {value} must be >= 0")

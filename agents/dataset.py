@@ -15,6 +15,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mk3s_gym.analytic import analytic_settings
+from mk3s_gym.compensator import Poles
+from mk3s_gym.core import Settings
 from mk3s_gym.core.layout import ObservationLayout
 from mk3s_gym.envs import ActionScaling, encode_settings, observe
 from mk3s_gym.tasks import K_MAX, RandomTaskParams, random_task
@@ -39,10 +41,15 @@ class Dataset:
     seeds: NDArray[np.int64]
 
 
-def _label(args: tuple[int, RandomTaskParams, int, ActionScaling]) -> tuple[NDArray[np.float32], NDArray[np.float64]]:
-    seed, params, max_corners, scaling = args
+def _label(
+    args: tuple[int, RandomTaskParams, int, ActionScaling, float, float],
+) -> tuple[NDArray[np.float32], NDArray[np.float64]]:
+    seed, params, max_corners, scaling, vt_scale, pole_scale = args
     task = random_task(seed, params)
     settings, _ = analytic_settings(task)
+    if vt_scale != 1.0 or pole_scale != 1.0:
+        settings = Settings(tuple(vt_scale * v for v in settings.corner_velocity),
+                            Poles(*(pole_scale * p for p in settings.poles.as_tuple())))  # fmt: skip
     # clip: a very sharp corner's analytical v_t can lie below the action range (1 % of v_r).
     return observe(task, max_corners), encode_settings(settings, task, max_corners, scaling, np.float64, clip=True)
 
@@ -54,9 +61,14 @@ def analytic_dataset(
     scaling: ActionScaling = ActionScaling(),  # noqa: B008
     workers: int = 1,
     progress: Callable[[int, int], None] | None = None,
+    vt_scale: float = 1.0,
+    pole_scale: float = 1.0,
 ) -> Dataset:
-    """Label ``seeds`` with their analytical settings (``workers`` processes; same result for any count)."""
-    jobs = [(int(s), params, max_corners, scaling) for s in seeds]
+    """Label ``seeds`` with their analytical settings (``workers`` processes; same result for any count).
+
+    ``vt_scale`` and ``pole_scale`` multiply the analytical v_t (m/s) and pole magnitudes before encoding.
+    """
+    jobs = [(int(s), params, max_corners, scaling, float(vt_scale), float(pole_scale)) for s in seeds]
     out: list[tuple[NDArray[np.float32], NDArray[np.float64]]] = []
     if workers > 1:
         with mp.get_context("spawn").Pool(workers) as pool:

@@ -404,7 +404,9 @@ def build_model(spec: RunSpec, env: Any, run: Path, log: Any) -> Any:
         seeds = _training_seeds(spec, hp["pretrain_tasks"], 1)
         log(f"labelling {len(seeds)} training tasks with their analytical settings ({hp['pretrain_workers']} workers)")
         data = analytic_dataset(seeds, params=info.task_params, max_corners=k, scaling=info.scaling,
-                                workers=hp["pretrain_workers"], progress=_bar_fn("labelled"))  # fmt: skip
+                                workers=hp["pretrain_workers"], progress=_bar_fn("labelled"),
+                                vt_scale=hp.get("pretrain_vt_scale", 1.0),
+                                pole_scale=hp.get("pretrain_pole_scale", 1.0))  # fmt: skip
         obs = data.obs
     elif info.random_tasks:
         obs = random_observations(_training_seeds(spec, hp["obs_stats_tasks"], 0), k, info.task_params)
@@ -432,7 +434,7 @@ def build_model(spec: RunSpec, env: Any, run: Path, log: Any) -> Any:
     skip = {"n_envs", "total_timesteps", "net_arch", "activation", "eval_freq", "eval_tasks", "checkpoint_freq",
             "obs_stats_tasks", "pretrain_tasks", "pretrain_epochs", "pretrain_lr", "pretrain_workers",
             "log_std_init", "action_noise_sigma", "prior", "prior_accel_fraction", "pole_log_std_init",
-            "policy", "corner_hidden", "corner_convs"}  # fmt: skip
+            "policy", "corner_hidden", "corner_convs", "pretrain_vt_scale", "pretrain_pole_scale"}  # fmt: skip
     kwargs = {k: v for k, v in hp.items() if k not in skip}
     if spec.algo == "ppo":
         policy_kwargs["net_arch"] = {"pi": [] if corner else arch, "vf": arch}

@@ -74,3 +74,34 @@ mk3s_gym/RandomPath-v0:
     action_noise_sigma: 0.05
     eval_freq: 5000
     checkpoint_freq: 10000
+
+mk3s_gym/RandomPath-v1:
+  ppo:
+    # The shipped policy (mk3s_gym/policies/randompath_v1.npz is this run's best_policy.npz): the
+    # per-corner network (mk3s_gym.corner_policy; any corner count).  It clones the analytical
+    # settings of pretrain_tasks training tasks, scaled to 0.95 v_t and 0.875 of the pole magnitudes
+    # (the analytical ones sit on a constraint's boundary; docs/training.md), as a residual on the
+    # arc prior; then PPO runs a short fine-tuning with a small exploration (std ~0.007 action units),
+    # and the best held-out evaluation is kept.
+    n_envs: 4
+    total_timesteps: 4000
+    policy: corner
+    prior: arc
+    corner_hidden: 64
+    corner_convs: 2
+    net_arch: [64, 64]
+    learning_rate: 3.0e-5
+    n_steps: 128
+    batch_size: 128
+    n_epochs: 5
+    log_std_init: -5.0
+    pole_log_std_init: -5.0
+    pretrain_tasks: 1500
+    pretrain_epochs: 200
+    pretrain_lr: 1.0e-3
+    pretrain_workers: 2
+    pretrain_vt_scale: 0.95
+    pretrain_pole_scale: 0.875
+    eval_freq: 2000
+    eval_tasks: 50
+    checkpoint_freq: 4000

@@ -76,9 +76,9 @@ def scales_of(k: int | None) -> RewardScales:
     return reward_scales(task_of(k))
 
 
-def cost_of(task: Task, params: RewardParams = RewardParams()) -> float:  # noqa: B008
-    """C, what one broken constraint costs on ``task``."""
-    return reward_scales(task).violation_cost(params)
+def cost_of(task: Task, params: RewardParams = RewardParams(), scaling: ActionScaling | None = None) -> float:  # noqa: B008
+    """C, what one broken constraint costs on ``task`` (with the env's action codec ``scaling``)."""
+    return reward_scales(task, scaling or ActionScaling()).violation_cost(params)
 
 
 def keeps_all(info: dict) -> bool:
@@ -283,7 +283,7 @@ def test_one_step_episode_and_info(env_id, seed, action):
     assert terms["total"] == r
     parts = [v for k, v in terms.items() if k != "total"]
     assert math.fsum(parts) == pytest.approx(r, rel=0, abs=1e-12 * max(1.0, abs(r)))
-    requested = decode_action(action, env.task)
+    requested = decode_action(action, env.task, env.scaling)
     assert info["settings"] == requested.to_dict()
     # Every step runs: metrics is always the run's dict, the Outcome holds the run.
     out = env.last
@@ -293,7 +293,7 @@ def test_one_step_episode_and_info(env_id, seed, action):
     )
     assert out.settings == requested and info["executed"] == out.executed.to_dict()
     assert out.terms.to_dict() == terms and out.error == info["error"]
-    C = cost_of(env.task)
+    C = cost_of(env.task, scaling=env.scaling)
     if info["error"] is None:
         assert out.executed == requested and terms["unplannable"] == 0.0
     else:
@@ -313,7 +313,7 @@ def test_one_step_episode_and_info(env_id, seed, action):
 def check_rejected_step(env: Mk3sEnv, action: np.ndarray) -> dict:
     """Step a setting the planner rejects; check it ran lowered and paid exactly one C. Returns info."""
     task = env.task
-    requested = decode_action(action, task)
+    requested = decode_action(action, task, env.scaling)
     with pytest.raises(ValueError):  # the premise: the planner rejects it as requested
         plan(task.planner_input(requested.corner_velocity))
     _, r, term, trunc, info = env.step(action)
@@ -332,7 +332,7 @@ def check_rejected_step(env: Mk3sEnv, action: np.ndarray) -> dict:
     direct = execute(task, executed)
     assert direct.error is None and direct.executed == executed
     assert json.dumps(direct.run.metrics.to_dict(), sort_keys=True) == metrics_text(info)
-    C = cost_of(task)
+    C = cost_of(task, scaling=env.scaling)
     terms = info["reward_terms"]
     assert terms["unplannable"] == -C
     assert direct.terms.unplannable == 0.0
@@ -461,7 +461,7 @@ def test_entries_past_the_corner_count_are_ignored(env_id, seed, action, padding
     n = len(env.task.corner_velocity)
     other = action.copy()
     other[n:k] = np.asarray(padding[: k - n], np.float32)
-    assert decode_action(other, env.task) == decode_action(action, env.task)
+    assert decode_action(other, env.task, env.scaling) == decode_action(action, env.task, env.scaling)
     r1 = env.step(action)[1]
     r2 = env.step(other)[1]
     assert reward_bytes(r1) == reward_bytes(r2)
