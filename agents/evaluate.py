@@ -23,7 +23,7 @@ from collections.abc import Sequence
 from dataclasses import replace
 from typing import Any
 
-from mk3s_gym.agents.evaluation import RANDOM_ENV, evaluate
+from mk3s_gym.agents.evaluation import evaluate
 from mk3s_gym.agents.records import load_reference
 from mk3s_gym.agents.report import summary_table, write_report
 
@@ -57,7 +57,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--env",
         metavar="ID",
-        default=RANDOM_ENV,
+        default="mk3s_gym/RandomPath-v1",  # the shipped policy's env
         choices=ENV_IDS,
         help=f"env whose held-out tasks are scored, one of: {', '.join(ENV_IDS)}; RandomPath-vN: its test "
         f"tasks, ChapterPath-vN: the env's one task (default: %(default)s)",

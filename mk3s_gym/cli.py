@@ -955,9 +955,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("task", nargs="*", default=[], metavar="TASK.yaml",
                    help="task files: none (the chapter's path), one, or several (a fleet, below)")  # fmt: skip
     t.add_argument("--method", choices=("policy", "analytic", "search"), default="policy",
-                   help="default: %(default)s (the shipped policy's settings keep the constraints on 99.0 %% "
-                        "of 200 held-out RandomPath tasks, with a median regret of 2.82 %% against the search "
-                        "tuner's reward; it takes paths of up to 6 corners)")  # fmt: skip
+                   help="default: %(default)s (the shipped per-corner policy, any corner count and servo; its "
+                        "settings are simulated and, where they break a constraint, backed off toward the "
+                        "analytical ones, so exit 0 means verified; docs/tuning.md)")  # fmt: skip
     t.add_argument("--model", default=None, metavar="PATH",
                    help="policy: a policy.npz or model.zip of 'mk3s train' (default: the shipped policy)")  # fmt: skip
     t.add_argument("--out", default="out/tune", metavar="DIR", help="output directory (default: %(default)s)")

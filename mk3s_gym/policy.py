@@ -2,8 +2,11 @@
 
 Inference needs neither torch nor Stable-Baselines3: :func:`mk3s_gym.agents.common.export_policy`
 copies the deterministic actor of an SB3 model (PPO, SAC or TD3) into an
-:class:`MlpPolicy`, saved as a small ``.npz``.  The package ships one, trained on
-``mk3s_gym/RandomPath-v0`` (:data:`SHIPPED_POLICY`; the README gives its training command).
+:class:`MlpPolicy`, saved as a small ``.npz``; the per-corner network of
+:mod:`mk3s_gym.corner_policy` (any corner count) is saved the same way.  The package ships
+:data:`SHIPPED_POLICY`, a corner policy trained on ``mk3s_gym/RandomPath-v1``, and keeps
+:data:`SHIPPED_POLICY_V0`, the fixed-K MLP of ``mk3s_gym/RandomPath-v0`` that earlier
+results refer to (docs/training.md gives both training commands).
 """
 
 from __future__ import annotations
@@ -28,8 +31,10 @@ from .io import atomic_write_bytes
 if TYPE_CHECKING:
     from .corner_policy import CornerPolicy
 
-#: The policy shipped inside the package (trained on RandomPath-v0; see the README).
-SHIPPED_POLICY = Path(__file__).with_name("policies") / "randompath_v0.npz"
+#: The policy ``mk3s tune`` runs by default: a corner policy (any corner count) trained on RandomPath-v1.
+SHIPPED_POLICY = Path(__file__).with_name("policies") / "randompath_v1.npz"
+#: The first shipped policy: an MLP of RandomPath-v0 (at most 6 corners), kept for its published results.
+SHIPPED_POLICY_V0 = Path(__file__).with_name("policies") / "randompath_v0.npz"
 ACTIVATIONS = ("tanh", "relu")
 SQUASHES = ("clip", "tanh")
 PRIORS = ("none", "arc")

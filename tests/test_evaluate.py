@@ -341,7 +341,7 @@ PNGS = ("vt_learned_vs_analytic.png", "regret.png", "speed_profile.png")
 def cli_run(tmp_path_factory, model) -> tuple[list[str], Path, str]:
     """``mk3s evaluate`` on N_TASKS tiny tasks with ``--workers 1``: (arguments but --out and
     --workers, output directory, stdout)."""
-    base = ["--model", str(model), "--episodes", str(N_TASKS), *TINY_ARGS]
+    base = ["--model", str(model), "--env", "mk3s_gym/RandomPath-v0", "--episodes", str(N_TASKS), *TINY_ARGS]
     out = tmp_path_factory.mktemp("cli") / "w1"
     printed = io.StringIO()
     with contextlib.redirect_stdout(printed):

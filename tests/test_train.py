@@ -475,19 +475,27 @@ def test_tune_with_the_shipped_policy(tmp_path) -> None:
     out = tmp_path / "tune"
     assert cli.main(["tune", "--method", "policy", "--out", str(out)]) == 0
     doc = json.loads((out / "settings.json").read_text())
-    assert doc["method"] == "policy" and "shipped policy" in doc["note"]
-    want = load_policy().settings(experiment_task()).to_dict()
-    assert doc["poles"] == pytest.approx(want["poles"], rel=1e-9)
+    assert doc["method"] == "policy" and "shipped policy" in doc["note"] and doc["verified"] is True
+    want = load_policy().settings(experiment_task()).to_dict()  # the proposal, before verification
+    assert doc["verification"]["policy"]["poles"] == pytest.approx(want["poles"], rel=1e-9)
+    if doc["verification"]["step"] == "proposed":
+        assert doc["poles"] == pytest.approx(want["poles"], rel=1e-9)
 
 
-def test_shipped_policy_is_a_small_randompath_policy_that_keeps_the_chapter_constraints() -> None:
-    from mk3s_gym.envs import execute
+def test_shipped_policies_are_randompath_corner_and_mlp_policies() -> None:
+    from mk3s_gym.corner_policy import CornerPolicy
+    from mk3s_gym.policy import SHIPPED_POLICY_V0, MlpPolicy
+    from mk3s_gym.tasks import V1_TASK_PARAMS, random_task
+    from mk3s_gym.verify import verify_settings
 
     pol = load_policy()
-    assert pol.env_id == RANDOM and pol.meta["algo"] == "ppo" and pol.n_parameters < 20_000
-    out = execute(experiment_task(), pol.settings(experiment_task()))
-    t = out.terms
-    assert t.saturation == 0 and t.overspeed == 0 and t.tube == 0 and t.unplannable == 0, t
+    assert isinstance(pol, CornerPolicy) and pol.env_id == "mk3s_gym/RandomPath-v1" and pol.max_corners is None
+    assert pol.meta["algo"] == "ppo" and pol.vt_fraction == (0.002, 1.0)
+    for task in (experiment_task(), random_task(3, V1_TASK_PARAMS)):  # any corner count, any servo
+        v = verify_settings(task, pol.settings(task))
+        assert v.verified and all(v.outcome.metrics.satisfies.values())
+    v0 = load_policy(SHIPPED_POLICY_V0)
+    assert isinstance(v0, MlpPolicy) and v0.env_id == RANDOM and v0.n_parameters < 20_000
 
 
 def test_best_policy_is_the_best_evaluation(trained) -> None:

@@ -18,12 +18,13 @@ from mk3s_gym.cli import SUMMARY_COLUMNS, TuneJob, main, tune_task
 from mk3s_gym.compensator import Poles
 from mk3s_gym.config import Task, experiment_task
 from mk3s_gym.core import Settings, prepare, transition
+from mk3s_gym.corner_policy import CornerPolicy, random_corner_policy
 from mk3s_gym.io import taught_data_csv
-from mk3s_gym.policy import MlpPolicy, load_policy
-from mk3s_gym.tasks import WIDE_TASK_PARAMS, random_task
+from mk3s_gym.policy import SHIPPED_POLICY_V0, MlpPolicy, load_policy
+from mk3s_gym.tasks import V1_TASK_PARAMS, WIDE_TASK_PARAMS, random_task
 from mk3s_gym.verify import MAX_SIMULATIONS, backoff, backoff_weights, broken_constraints, verify_settings
 
-#: 9 waypoints, 7 corners: more than the shipped policy takes.
+#: 9 waypoints, 7 corners: more than a v0 (6-corner) policy takes.
 ZIGZAG = "waypoints: [" + ", ".join(
     f"[{0.30 + 0.01 * i:.2f}, {-0.12 + 0.03 * i:.2f}, {0.19 if i % 2 else 0.15:.2f}]" for i in range(9)
 ) + "]\nrated_velocity: 0.1\ntolerance: 1.0e-3\n"  # fmt: skip
@@ -34,11 +35,16 @@ SLOW = settings(max_examples=15, deadline=None, suppress_health_check=[HealthChe
 
 @lru_cache(maxsize=1)
 def shipped() -> MlpPolicy:
-    return load_policy()
+    policy = load_policy(SHIPPED_POLICY_V0)
+    assert isinstance(policy, MlpPolicy)
+    return policy
 
 
-def random_policy(seed: int, scale: float) -> MlpPolicy:
-    """The shipped policy's shapes with random weights: ``N(0, scale^2 / fan_in)``, biases ``N(0, scale^2)``."""
+def random_policy(seed: int, scale: float) -> MlpPolicy | CornerPolicy:
+    """Random weights ``N(0, scale^2 / fan_in)``: an odd seed gives a corner policy (any corner count), an
+    even one the first shipped MLP's shapes (biases ``N(0, scale^2)``; at most 6 corners)."""
+    if seed % 2:
+        return random_corner_policy(seed, hidden=16, scale=scale)
     base = shipped()
     rng = np.random.default_rng(seed)
     ws = tuple(rng.normal(0.0, scale / np.sqrt(w.shape[1]), w.shape) for w in base.weights)
@@ -52,7 +58,14 @@ def task_of(kind: str, seed: int) -> Task:
         return experiment_task()
     if kind == "v0":
         return random_task(seed)
+    if kind == "v1":
+        return random_task(seed, V1_TASK_PARAMS)
     return random_task(seed, WIDE_TASK_PARAMS)  # per-joint gains and limits, other sample times
+
+
+def fits(policy: MlpPolicy | CornerPolicy, task: Task) -> bool:
+    """The policy takes the task's corner count (a corner policy takes any)."""
+    return policy.max_corners is None or len(task.corner_velocity) <= policy.max_corners
 
 
 def keeps(metrics_satisfies: dict[str, bool]) -> bool:
@@ -61,7 +74,7 @@ def keeps(metrics_satisfies: dict[str, bool]) -> bool:
 
 tasks = st.one_of(
     st.just(("chapter", 0)),
-    st.tuples(st.sampled_from(["v0", "wide"]), st.integers(0, 10**6)),
+    st.tuples(st.sampled_from(["v0", "wide", "v1"]), st.integers(0, 10**6)),
 )
 policies = st.tuples(st.integers(0, 2**32 - 1), st.sampled_from([1.0, 3.0, 10.0]))
 
@@ -161,7 +174,7 @@ def test_a_back_off_step_that_beats_the_analytical_settings_wins() -> None:
 @given(task=tasks, policy=policies, n=st.integers(1, 6))
 def test_simulations_never_exceed_the_bound(task, policy, n) -> None:
     t = task_of(*task)
-    assume(len(t.corner_velocity) <= shipped().max_corners)
+    assume(fits(random_policy(*policy), t))
     calls = []
 
     def analytic() -> Settings:
@@ -177,7 +190,7 @@ def test_simulations_never_exceed_the_bound(task, policy, n) -> None:
 @given(task=tasks, policy=policies)
 def test_random_weights_are_verified_or_the_last_resort_breaks_a_constraint(task, policy) -> None:
     t = task_of(*task)
-    assume(len(t.corner_velocity) <= shipped().max_corners)
+    assume(fits(random_policy(*policy), t))
     proposed = random_policy(*policy).settings(t)
     v = verify_settings(t, proposed)
     assert 1 <= v.simulations <= MAX_SIMULATIONS
@@ -204,7 +217,7 @@ def _job(task: Task, policy: object) -> TuneJob:
 @given(task=tasks, policy=policies)
 def test_tune_writes_verified_settings_or_exits_3(task, policy) -> None:
     t = task_of(*task)
-    assume(len(t.corner_velocity) <= shipped().max_corners)
+    assume(fits(random_policy(*policy), t))
     res = tune_task(_job(t, random_policy(*policy)))
     doc = json.loads(res.files["settings.json"])
     assert isinstance(doc["verified"], bool) and isinstance(doc["simulations"], int)
