@@ -95,9 +95,10 @@ def trained(tmp_path_factory, small_config):
 
 def test_packaged_config_loads() -> None:
     cfg = load_agents(ROOT / "configs" / "agents.yaml")
-    assert set(cfg) == {CHAPTER, RANDOM}
+    assert set(cfg) == {CHAPTER, RANDOM, "mk3s_gym/RandomPath-v1"}
     for env_id in cfg:
-        assert set(cfg[env_id]) == set(ALGO_NAMES)
+        # RandomPath-v1's entry is the corner policy, a PPO policy only
+        assert set(cfg[env_id]) == ({"ppo"} if env_id.endswith("-v1") else set(ALGO_NAMES))
         for algo in ALGO_NAMES:
             hp = resolve(cfg, env_id, algo)
             assert set(hp) == set(defaults(algo))
