@@ -291,6 +291,40 @@ def _actor_forward(model: BaseAlgorithm) -> tuple[list[nn.Parameter], Any]:
     return list(actor.mu.parameters()), fwd_td3
 
 
+def fit_mse(
+    params: Sequence[nn.Parameter],
+    fwd: Any,
+    x: th.Tensor,
+    y: th.Tensor,
+    weight: th.Tensor | None,
+    epochs: int,
+    lr: float,
+    batch_size: int,
+    seed: int,
+) -> list[float]:
+    """Adam on ``params`` so that ``fwd(x)`` fits ``y`` by (``weight``-ed) mean-squared error.
+
+    ``weight`` (the shape of y, or None for all ones) zeroes entries that must not count.
+    The batches' order is drawn from ``seed``.  Returns the mean loss per epoch.
+    """
+    gen = th.Generator().manual_seed(seed)
+    opt = th.optim.Adam(params, lr=lr)
+    losses = []
+    for _ in range(epochs):
+        perm = th.randperm(len(x), generator=gen)
+        total = 0.0
+        for i in range(0, len(x), batch_size):
+            idx = perm[i : i + batch_size]
+            sq = (fwd(x[idx]) - y[idx]) ** 2
+            loss = th.mean(sq) if weight is None else (sq * weight[idx]).sum() / weight[idx].sum()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total += float(loss.item()) * len(idx)
+        losses.append(total / max(len(x), 1))
+    return losses
+
+
 def behaviour_clone(
     model: BaseAlgorithm,
     obs: NDArray[Any],
@@ -306,22 +340,9 @@ def behaviour_clone(
     synchronised afterwards.  Deterministic for a seed (torch CPU).
     """
     params, fwd = _actor_forward(model)
-    gen = th.Generator().manual_seed(seed)
     x = th.as_tensor(np.asarray(obs, dtype=np.float32))
     y = th.as_tensor(np.clip(np.asarray(actions, dtype=np.float32), -1.0, 1.0))
-    opt = th.optim.Adam(params, lr=lr)
-    losses = []
-    for _ in range(epochs):
-        perm = th.randperm(len(x), generator=gen)
-        total = 0.0
-        for i in range(0, len(x), batch_size):
-            idx = perm[i : i + batch_size]
-            loss = th.mean((fwd(x[idx]) - y[idx]) ** 2)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            total += float(loss.item()) * len(idx)
-        losses.append(total / max(len(x), 1))
+    losses = fit_mse(params, fwd, x, y, None, epochs, lr, batch_size, seed)
     if isinstance(model, TD3):
         model.policy.actor_target.load_state_dict(model.policy.actor.state_dict())
     return losses

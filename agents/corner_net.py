@@ -18,6 +18,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch as th
+from mk3s_gym.agents.common import fit_mse
 from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
@@ -238,22 +239,7 @@ def clone_corner_policy(
     corner_mask = x[:, : lay.corners_end].reshape(-1, k, lay.n_corner_features)[..., lay.corner_index("mask")]
     w = th.cat([corner_mask, th.ones(len(x), 3)], dim=1)  # padding entries weigh 0
     params = list(fx.parameters()) + list(head.parameters())
-    opt = th.optim.Adam(params, lr=lr)
-    gen = th.Generator().manual_seed(seed)
-    losses = []
-    for _ in range(epochs):
-        perm = th.randperm(len(x), generator=gen)
-        total = 0.0
-        for i in range(0, len(x), batch_size):
-            idx = perm[i : i + batch_size]
-            err = (head(fx(x[idx])) - y[idx]) ** 2 * w[idx]
-            loss = err.sum() / w[idx].sum()
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            total += float(loss.item()) * len(idx)
-        losses.append(total / max(len(x), 1))
-    return losses
+    return fit_mse(params, lambda obs: head(fx(obs)), x, y, w, epochs, lr, batch_size, seed)
 
 
 def _np(t: th.Tensor) -> np.ndarray:

@@ -28,8 +28,6 @@ neither torch nor SB3.
 
 from __future__ import annotations
 
-import io
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -41,8 +39,7 @@ from .config import Task
 from .core import Settings
 from .core.codec import ActionScaling, decode_action
 from .core.layout import CORNER_FEATURES, TASK_FEATURES, ObservationLayout, observe
-from .io import atomic_write_bytes
-from .policy import prior_action
+from .policy import prior_action, write_policy_npz
 
 FloatArray = NDArray[np.float64]
 
@@ -242,11 +239,7 @@ class CornerPolicy:
             "prior_accel_fraction": self.prior_accel_fraction, "prior_velocity_margin": self.prior_velocity_margin,
             "vt_fraction": list(self.vt_fraction), "meta": self.meta,
         }  # fmt: skip
-        arrays["header"] = np.frombuffer(json.dumps(header, sort_keys=True).encode(), dtype=np.uint8)
-        buf = io.BytesIO()
-        np.savez(buf, **arrays)
-        atomic_write_bytes(path, buf.getvalue())
-        return path
+        return write_policy_npz(path, arrays, header)
 
 
 def corner_policy_from_npz(z: Any, header: dict[str, Any]) -> CornerPolicy:

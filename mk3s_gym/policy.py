@@ -244,11 +244,17 @@ class MlpPolicy:
             "prior": self.prior, "prior_accel_fraction": self.prior_accel_fraction,
             "prior_velocity_margin": self.prior_velocity_margin,
         }  # fmt: skip
-        arrays["header"] = np.frombuffer(json.dumps(header, sort_keys=True).encode(), dtype=np.uint8)
-        buf = io.BytesIO()
-        np.savez(buf, **arrays)
-        atomic_write_bytes(path, buf.getvalue())
-        return path
+        return write_policy_npz(path, arrays, header)
+
+
+def write_policy_npz(path: Path, arrays: dict[str, Any], header: dict[str, Any]) -> Path:
+    """A policy file: ``arrays`` plus the JSON ``header`` (its ``format`` tells :func:`load_policy`
+    the kind), written whole or not at all (temporary file, then rename)."""
+    arrays = {**arrays, "header": np.frombuffer(json.dumps(header, sort_keys=True).encode(), dtype=np.uint8)}
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    atomic_write_bytes(path, buf.getvalue())
+    return path
 
 
 def load_policy(path: str | Path | None = None) -> MlpPolicy | CornerPolicy:
