@@ -10,7 +10,7 @@ from .config import ConfigError, Task, experiment_task, load_task
 from .planner import PlannerInput, RealizableTrajectory, corner_speed_limit, plan
 from .servo import ServoParams, ServoResponse, simulate
 
-__version__ = "0.5.0"
+__version__ = "0.6.0"
 
 import gymnasium as _gym  # noqa: E402
 
