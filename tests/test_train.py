@@ -540,3 +540,38 @@ def test_pole_log_std_init_sets_the_pole_entries_only(tmp_path) -> None:
     ls = model.policy.log_std.detach().numpy()
     np.testing.assert_allclose(ls[:-3], -4.0)
     np.testing.assert_allclose(ls[-3:], -1.5)
+
+
+CORNER_V1 = {
+    "mk3s_gym/RandomPath-v1": {
+        "ppo": {
+            "n_envs": 2, "policy": "corner", "prior": "arc", "corner_hidden": 8, "corner_convs": 1,
+            "net_arch": [16], "n_steps": 16, "batch_size": 16, "n_epochs": 1, "eval_freq": 32, "eval_tasks": 2,
+            "checkpoint_freq": 64, "pretrain_tasks": 3, "pretrain_epochs": 2, "pretrain_workers": 1,
+            "pretrain_vt_scale": 0.95, "pretrain_pole_scale": 0.875, "log_std_init": -5.0,
+        },  # fmt: skip
+    }
+}
+
+
+def test_a_corner_policy_run_on_random_path_v1_is_deterministic_and_exports_a_corner_policy(tmp_path) -> None:
+    from mk3s_gym.corner_policy import CornerPolicy
+
+    cfg = write_yaml(tmp_path / "agents.yaml", CORNER_V1)
+    runs = []
+    out = tmp_path / "run"  # the same command twice (the policy's meta holds the command)
+    for name in ("a", "b"):
+        argv = ["--env", "mk3s_gym/RandomPath-v1", "--config", str(cfg), "--total-timesteps", "64", "--out", str(out),
+                "--no-progress"]  # fmt: skip
+        assert exit_code(argv) == 0
+        runs.append(out.rename(tmp_path / name))
+    for f in ("policy.npz", "best_policy.npz", "evaluations.csv"):
+        assert (runs[0] / f).read_bytes() == (runs[1] / f).read_bytes(), f
+    pol = load_policy(runs[0] / "policy.npz")
+    assert isinstance(pol, CornerPolicy) and pol.env_id == "mk3s_gym/RandomPath-v1" and len(pol.conv_w) == 1
+    assert pol.vt_fraction == (0.002, 1.0)  # the v1 codec, carried by the policy
+    task = random_task(5, __import__("mk3s_gym.tasks", fromlist=["V1_TASK_PARAMS"]).V1_TASK_PARAMS)
+    assert len(pol.settings(task).corner_velocity) == len(task.corner_velocity)
+    # model.zip alone loads as the same corner policy
+    z = load_policy(runs[0] / "model.zip")
+    assert isinstance(z, CornerPolicy) and z.settings(task) == pol.settings(task)
