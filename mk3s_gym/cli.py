@@ -548,7 +548,8 @@ def _constraint_text(keys: Sequence[str]) -> str:
     from .verdict import CONSTRAINTS
 
     number = dict(CONSTRAINTS)
-    return ", ".join(f"({number[k]}) {k}" for k in keys)
+    return ", ".join(f"({number[k]}) {k}" if k in number else "the corner speeds (a line too short to join them)"
+                     for k in keys)  # fmt: skip
 
 
 def _plural(n: int, word: str) -> str:

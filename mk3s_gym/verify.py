@@ -7,7 +7,9 @@ proposal on the task (the functional core, the same run ``mk3s tune`` writes)
 and, when it breaks a constraint, backs off by this rule:
 
 1. Simulate the proposal P.  If it keeps (5) no saturation, (6) speed <= v_r
-   and (7) contour error <= rho (``Outcome.metrics.satisfies``), it is the
+   and (7) contour error <= rho (``Outcome.metrics.satisfies``) and runs its
+   corner speeds as requested (:data:`PLANNABLE`: no line too short to join
+   them, which the planner would lower and the reward charge P_plan), it is the
    result: one simulation.
 2. Otherwise compute the fallback A (by default the analytical settings,
    :func:`mk3s_gym.analytic.analytic_settings`; only now, as they take 10-500 ms
@@ -18,7 +20,8 @@ and, when it breaks a constraint, backs off by this rule:
    (default :data:`MAX_SIMULATIONS` = 4: w = 1/3, 2/3, 1).  ``S_1`` is A
    itself, exactly.
 3. Simulate all candidates in one batched call (:func:`~mk3s_gym.core.transition_batch`,
-   parallel across cores).  Of those that keep the constraints, the one with
+   parallel across cores).  Of those that keep the constraints (and plan as
+   requested), the one with
    the highest reward (the envs' reward, :mod:`mk3s_gym.core.reward`) is the
    result.  When none does, A is: the last resort, and the result is not
    verified.
@@ -99,8 +102,8 @@ class Verified:
         Which candidate won: "proposed", "back-off w=0.33" (its w), or at w = 1 "analytical"
         (the default fallback) or "fallback" (one given).
     proposal_broken : tuple of str
-        The constraints the proposal broke (keys of :data:`mk3s_gym.verdict.CONSTRAINTS`); empty
-        when it kept them.
+        What the proposal failed (:func:`failed_checks`: keys of :data:`mk3s_gym.verdict.CONSTRAINTS`,
+        and :data:`PLANNABLE`); empty when it kept them all.
     weight : float
         w of the chosen candidate: 0 for the proposal, 1 for the fallback.
     """
@@ -119,6 +122,17 @@ def broken_constraints(outcome: Outcome) -> tuple[str, ...]:
     """The constraints (5)-(7) the run breaks, in the chapter's order ("acceleration", "velocity",
     "tolerance"); empty when it keeps them all."""
     return tuple(k for k, _ in CONSTRAINTS if not outcome.metrics.satisfies[k])
+
+
+#: The check of :func:`failed_checks` beside (5)-(7): the corner speeds ran as requested.
+PLANNABLE = "plannable"
+
+
+def failed_checks(outcome: Outcome) -> tuple[str, ...]:
+    """:func:`broken_constraints`, then :data:`PLANNABLE` when the planner had to lower corner
+    speeds that a line is too short to join (the run used other settings than requested, and the
+    reward charges it the penalty P_plan).  Empty when the run is a verified one."""
+    return broken_constraints(outcome) + ((PLANNABLE,) if outcome.error is not None else ())
 
 
 def backoff_weights(max_simulations: int = MAX_SIMULATIONS) -> tuple[float, ...]:
@@ -207,7 +221,7 @@ def verify_settings(
     t0 = time.perf_counter()
     st = state if state is not None else prepare(task)
     first = transition(st, proposed)
-    broken = broken_constraints(first)
+    broken = failed_checks(first)
     chosen, w_chosen, sims = first, 0.0, 1
     if broken and weights:
         if fallback is None:
@@ -218,9 +232,9 @@ def verify_settings(
             last = fallback()
         outcomes = transition_batch(st, [backoff(proposed, last, w) for w in weights])
         sims += len(outcomes)
-        kept = [(o.reward, -j) for j, o in enumerate(outcomes) if not broken_constraints(o)]
+        kept = [(o.reward, -j) for j, o in enumerate(outcomes) if not failed_checks(o)]
         j = -max(kept)[1] if kept else len(outcomes) - 1  # the last resort when none keeps them
         chosen, w_chosen = outcomes[j], weights[j]
-    ok = not broken_constraints(chosen) and task.headroom.feasible
+    ok = not failed_checks(chosen) and task.headroom.feasible
     step = _step_name(w_chosen, "analytical" if fallback is None else "fallback")
     return Verified(chosen.executed, chosen, ok, sims, time.perf_counter() - t0, step, broken, w_chosen)

@@ -138,14 +138,19 @@ def test_tune_writes_settings_taught_data_and_the_simulate_outputs(tuned) -> Non
         assert len(doc["corner_velocity"]) == 2 and all(v > 0 for v in doc["corner_velocity"])
         assert METRIC_KEYS <= set(doc["metrics"])
         assert doc["reward"] == pytest.approx(doc["reward_terms"]["total"])
-        # Verified: the written settings' simulation keeps (5)-(7) (exit 0); one simulation here.
-        assert doc["verified"] is True and doc["simulations"] == 1
+        # Verified: the written settings' simulation keeps (5)-(7) (exit 0).
+        assert doc["verified"] is True
         if method == "policy":  # observation, network and verification
             assert type(doc["seconds"]) is float and doc["seconds"] > 0 and doc["units"]["seconds"] == "s"
-            assert doc["verification"]["step"] == "proposed" and doc["verification"]["proposal_broken"] == []
-            assert doc["verification"]["policy"] == {k: doc[k] for k in ("corner_velocity", "poles")}
-            assert "proposed settings kept the constraints (1 simulation)" in doc["note"]
+            ver = doc["verification"]
+            if ver["step"] == "proposed":
+                assert doc["simulations"] == 1 and ver["proposal_broken"] == []
+                assert ver["policy"] == {k: doc[k] for k in ("corner_velocity", "poles")}
+                assert "proposed settings kept the constraints (1 simulation)" in doc["note"]
+            else:  # the shipped policy's own settings break one here: backed off, and the note says so
+                assert doc["simulations"] == 4 and ver["proposal_broken"] and "backed off" in doc["note"]
         else:  # no timing: these outputs are byte-identical run to run
+            assert doc["simulations"] == 1
             assert "seconds" not in doc and "verification" not in doc
         with open(d / "taught_data.csv", newline="") as fh:
             rows = list(csv.reader(fh))
@@ -171,8 +176,10 @@ def test_tune_prints_the_comparison_with_the_hand_picked_settings(tmp_path, caps
     assert main(["tune", "--out", str(tmp_path)]) == 0  # the default method is the shipped policy
     out = capsys.readouterr().out
     assert "hand-picked" in out and "policy" in out and "0.02000 0.02000" in out
-    assert "(network and 1 simulation verifying its settings)" in out
-    assert json.loads((tmp_path / "settings.json").read_text())["method"] == "policy"
+    doc = json.loads((tmp_path / "settings.json").read_text())
+    assert doc["method"] == "policy"
+    sims = doc["simulations"]
+    assert f"(network and {sims} simulation{'' if sims == 1 else 's'} verifying its settings)" in out
 
 
 @pytest.mark.parametrize(

@@ -123,13 +123,24 @@ def test_exit_3_policy_on_a_task_no_setting_can_run(tmp_path, capsys) -> None:
 
 
 def test_exit_2_policy_on_more_corners_than_it_takes(tmp_path, capsys) -> None:
+    from mk3s_gym.policy import SHIPPED_POLICY_V0  # a fixed-K policy: at most 6 corners
+
     task = _write(tmp_path, "zigzag.yaml", ZIGZAG)
     out = tmp_path / "out"
-    assert main(["tune", str(task), "--method", "policy", "--out", str(out)]) == 2
+    assert main(["tune", str(task), "--method", "policy", "--model", str(SHIPPED_POLICY_V0), "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("mk3s: error:")
     assert "7 corners" in err[0] and "at most 6" in err[0] and "--method analytic" in err[0]
     assert not out.exists()
+
+
+def test_the_shipped_policy_tunes_a_path_of_seven_corners(tmp_path, capsys) -> None:
+    task = _write(tmp_path, "zigzag.yaml", ZIGZAG)
+    out = tmp_path / "out"
+    code = main(["tune", str(task), "--out", str(out)])
+    assert code in (0, 3) and "Traceback" not in capsys.readouterr().err
+    doc = json.loads((out / "settings.json").read_text())
+    assert len(doc["corner_velocity"]) == 7 and doc["verdict"]["exit_code"] == code == (0 if doc["verified"] else 3)
 
 
 def test_search_tunes_a_path_of_seven_corners(tmp_path, capsys) -> None:
@@ -192,7 +203,7 @@ def test_help_documents_the_exit_codes_and_states_figures_not_targets(command, c
     low = text.lower()
     assert "issue" not in low and "target" not in low
     if command == "tune":
-        assert "99.0 %" in text and "200 held-out" in text and "2.82 %" in text
+        assert "backed off toward the analytical" in " ".join(text.split()) and "verified" in text
 
 
 # ----------------------------------------------------------------------------- the compile notice

@@ -22,7 +22,15 @@ from mk3s_gym.corner_policy import CornerPolicy, random_corner_policy
 from mk3s_gym.io import taught_data_csv
 from mk3s_gym.policy import SHIPPED_POLICY_V0, MlpPolicy, load_policy
 from mk3s_gym.tasks import V1_TASK_PARAMS, WIDE_TASK_PARAMS, random_task
-from mk3s_gym.verify import MAX_SIMULATIONS, backoff, backoff_weights, broken_constraints, verify_settings
+from mk3s_gym.verify import (
+    MAX_SIMULATIONS,
+    PLANNABLE,
+    backoff,
+    backoff_weights,
+    broken_constraints,
+    failed_checks,
+    verify_settings,
+)
 
 #: 9 waypoints, 7 corners: more than a v0 (6-corner) policy takes.
 ZIGZAG = "waypoints: [" + ", ".join(
@@ -194,9 +202,9 @@ def test_random_weights_are_verified_or_the_last_resort_breaks_a_constraint(task
     proposed = random_policy(*policy).settings(t)
     v = verify_settings(t, proposed)
     assert 1 <= v.simulations <= MAX_SIMULATIONS
-    kept = keeps(v.outcome.metrics.satisfies)
+    kept = keeps(v.outcome.metrics.satisfies) and v.outcome.error is None  # (5)-(7), and planned as requested
     assert v.verified == (kept and t.headroom.feasible)
-    assert v.proposal_broken == broken_constraints(transition(prepare(t), proposed))
+    assert v.proposal_broken == failed_checks(transition(prepare(t), proposed))
     if not kept:  # nothing kept the constraints: the analytical settings, the last resort
         assert v.step == "analytical" and v.outcome.settings == analytic_settings(t)[0]
     # The result is exactly what was simulated: a fresh run of the returned settings is the same run.
@@ -292,3 +300,16 @@ def test_a_fleet_summary_reports_verified_and_simulations(tmp_path, capsys) -> N
         assert int(r["simulations"]) == doc["simulations"] and r["exit_code"] == str(doc["verdict"]["exit_code"])
     assert code == (0 if all(r["verified"] == "yes" for r in rows) else 3)
     assert "verified" in capsys.readouterr().out and "| verified | simulations |" in (out / "summary.md").read_text()
+
+
+def test_corner_speeds_the_planner_must_lower_are_backed_off_too() -> None:
+    # Every corner at v_plan: the first line is too short to reach that speed from rest, so the
+    # planner would run the corners lowered (and the reward charge P_plan), though (5)-(7) may hold.
+    task = random_task(0, V1_TASK_PARAMS)
+    a = analytic_settings(task)[0]
+    fast = Settings((task.planning_rated_velocity,) * len(task.corner_velocity), a.poles)
+    first = transition(prepare(task), fast)
+    assert first.error is not None and PLANNABLE in failed_checks(first)
+    v = verify_settings(task, fast)
+    assert PLANNABLE in v.proposal_broken and v.simulations == MAX_SIMULATIONS
+    assert v.outcome.error is None and v.verified and v.settings == v.outcome.settings
