@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import io
 import json
 import math
@@ -123,7 +124,9 @@ class EnvTasks:
     scaling: Any
 
     @staticmethod
+    @functools.cache
     def of(env_id: str) -> EnvTasks:
+        """Read once per env id: building the env prepares its task."""
         import gymnasium as gym
 
         import mk3s_gym  # noqa: F401  (registers the ids)
