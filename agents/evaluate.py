@@ -24,7 +24,7 @@ from dataclasses import replace
 from typing import Any
 
 from mk3s_gym.agents.evaluation import evaluate
-from mk3s_gym.agents.records import load_reference
+from mk3s_gym.agents.records import PACKAGED_REFERENCE, load_reference
 from mk3s_gym.agents.report import summary_table, write_report
 
 from mk3s_gym import ENV_IDS
@@ -115,7 +115,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--reference",
         metavar="REPORT.json",
         default=None,
-        help="reuse the analytical + search results of a previous report where env, task and budget match",
+        help="reuse the analytical + search results of a previous report where env, task and budget match; "
+        f"'{PACKAGED_REFERENCE}': those shipped with mk3s_gym for --env (its test tasks, the default budget: "
+        "docs/reference.md)",
     )
 
 
@@ -138,7 +140,7 @@ def run(args: argparse.Namespace) -> int:
     prog = "mk3s evaluate"
     try:
         policy = load_policy(args.model)
-        reference = None if args.reference is None else load_reference(args.reference)
+        reference = None if args.reference is None else load_reference(args.reference, args.env)
         budget = SearchBudget(
             maxiter=args.search_generations,
             popsize=args.search_popsize,

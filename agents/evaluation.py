@@ -158,16 +158,45 @@ def _run_job(job: _Job) -> tuple[MethodResult, Reference]:
     learned = MethodResult.from_outcome(execute(task, job.learned, geometry=geometry, scales=scales))
     if job.cached is not None:
         return learned, job.cached
+    return learned, reference_of(job.env_id, job.key, task, job.budget)
+
+
+def reference_of(env_id: str, key: str, task: Task, budget: SearchBudget) -> Reference:
+    """The analytical and search results of one task, as ``mk3s evaluate`` computes and caches them.
+
+    The analytical settings (:func:`mk3s_gym.analytic.analytic_settings`) and a search from them
+    (:func:`mk3s_gym.search.search_settings` with ``budget``, the default action scaling), each
+    executed with the float64 pipeline and the default reward (:func:`mk3s_gym.envs.execute`).
+    :mod:`mk3s_gym.reference` packages these records per env id, so that ``--reference packaged``
+    reuses exactly what a run would compute.
+
+    Parameters
+    ----------
+    env_id : str
+        The env id the task belongs to (recorded, not checked).
+    key : str
+        Task key: the RandomPath seed as a string, or :data:`CHAPTER_KEY`.
+    task : Task
+    budget : SearchBudget
+
+    Returns
+    -------
+    Reference
+    """
+    # One geometry and reward scale per task: the search derives the same ones, so the
+    # analytic run here and the search's own run of its start score identically.
+    geometry = path_geometry(task.planner_input())
+    scales = reward_scales(task, geometry=geometry)
     t0 = time.perf_counter()
     a_settings, selection = analytic_settings(task)
     analytic_s = time.perf_counter() - t0
     analytic = MethodResult.from_outcome(execute(task, a_settings, geometry=geometry, scales=scales))
-    res = search_settings(task, budget=job.budget, start=a_settings)
-    ref = Reference(
-        key=job.key,
-        env_id=job.env_id,
+    res = search_settings(task, budget=budget, start=a_settings)
+    return Reference(
+        key=key,
+        env_id=env_id,
         task_digest=task_digest(task),
-        budget=job.budget,
+        budget=budget,
         analytic=analytic,
         search=MethodResult.from_outcome(res.outcome),
         analytic_feasible=bool(selection.feasible),
@@ -175,10 +204,9 @@ def _run_job(job: _Job) -> tuple[MethodResult, Reference]:
         analytic_s=float(analytic_s),
         search_s=float(res.seconds),
     )
-    return learned, ref
 
 
-def _cached(
+def cached_reference(
     reference: Mapping[str, Any] | None, env_id: str, key: str, task: Task, budget: SearchBudget
 ) -> Reference | None:
     """The cached entry for ``key`` if it was computed on this env id's task with ``budget``
@@ -335,9 +363,16 @@ def evaluate(
             repeats=repeats,
         )
         verified.append((MethodResult.from_outcome(ver.outcome), record))
-        jobs.append(_Job(key, env_id, task, learned, budget, _cached(reference, env_id, key, task, budget)))
+        cached = cached_reference(reference, env_id, key, task, budget)
+        jobs.append(_Job(key, env_id, task, learned, budget, cached))
         seeds.append(seed)
         timing.append(ms)
+    if reference is not None and any(j.cached is None for j in jobs):
+        reused = sum(j.cached is not None for j in jobs)
+        notes.append(
+            f"reference: reused {reused} of {len(jobs)} tasks; computed the others (not in it, or another "
+            "task or search budget)"
+        )
     n_workers = None if workers is None else int(workers)
     if ray_address is None and sum(j.cached is None for j in jobs) <= 1:
         n_workers = 1  # at most one search to run: starting worker processes costs more than it saves

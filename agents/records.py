@@ -612,12 +612,35 @@ def _versions() -> dict[str, str]:
     }
 
 
-def load_reference(path: str | Path) -> dict[str, Any]:
-    """The ``reference`` section of a previous report.json (ValueError naming the file if it has none).
+#: The ``--reference`` value that reads the env's packaged records (:func:`load_reference`).
+PACKAGED_REFERENCE = "packaged"
+
+
+def load_reference(path: str | Path, env_id: str | None = None) -> dict[str, Any]:
+    """The ``reference`` section (task key -> :meth:`Reference.to_dict`) of a previous report.json,
+    of a reference file of :mod:`mk3s_gym.reference`, or, for ``path`` = :data:`PACKAGED_REFERENCE`,
+    the one packaged for ``env_id`` (:func:`mk3s_gym.reference.packaged_reference`).
 
     A format-1 report's entries (before the verified method) are read too: they get the
     report's ``env_id`` and no task digest, so they match on env id, key, budget and corner count.
+
+    Raises
+    ------
+    ValueError
+        Naming the file if it cannot be read or has no reference section; for
+        ``"packaged"`` without an env id or for an id that has no packaged records.
     """
+    if str(path) == PACKAGED_REFERENCE:  # a file of that name: pass ./packaged
+        if env_id is None:
+            raise ValueError(f"reference {PACKAGED_REFERENCE!r} needs the env id")
+        from mk3s_gym.reference import packaged_reference
+
+        section = packaged_reference(env_id)
+        if not section:
+            raise ValueError(f"{env_id} has no packaged mk3s evaluate records")
+        return section
+    from mk3s_gym.reference import REFERENCE_FORMAT
+
     p = Path(path)
     try:
         doc = json.loads(p.read_text())
@@ -625,10 +648,13 @@ def load_reference(path: str | Path) -> dict[str, Any]:
         raise ValueError(f"cannot read reference report {str(p)!r}: {exc}") from None
     if (
         not isinstance(doc, dict)
-        or doc.get("format") not in READABLE_REFERENCE_FORMATS
+        or doc.get("format") not in (*READABLE_REFERENCE_FORMATS, REFERENCE_FORMAT)
         or not isinstance(doc.get("reference"), dict)
     ):
-        raise ValueError(f"{p}: not a report.json of mk3s evaluate (format {REPORT_FORMAT})")
+        raise ValueError(
+            f"{p}: not a report.json of mk3s evaluate (format {REPORT_FORMAT}) or a reference file "
+            f"(format {REFERENCE_FORMAT})"
+        )
     env_id = doc.get("env_id")
     return {
         k: ({"env_id": env_id, **v} if isinstance(v, dict) and "env_id" not in v else v)
