@@ -22,7 +22,7 @@ _LAZY = {
     "ObservationLayout": "layout", "observe": "layout",
     "RewardParams": "reward", "RewardScales": "reward", "RewardTerms": "reward", "reward_terms": "reward",
     "Outcome": "functional", "TaskState": "functional", "prepare": "functional", "transition": "functional",
-    "transition_batch": "functional",
+    "transition_batch": "functional", "Plant": "plant", "NOMINAL_PLANT": "plant",
 }  # fmt: skip
 
 __all__ = ["Settings", *_LAZY]

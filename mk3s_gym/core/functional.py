@@ -8,6 +8,11 @@ many at once in one compiled, parallel call (:mod:`mk3s_gym.core.kernel`).
 A batch equals its elements run one by one, bit for bit: :func:`transition`
 *is* a batch of one.
 
+Each element may run on its own :class:`~mk3s_gym.core.plant.Plant` (``plant=``,
+``plants=``): the compensator stays designed for the task's nominal gains while
+the taught data runs on a servo with scaled gains and a transport delay.  The
+default, the nominal plant, gives the plain transition bit for bit.
+
 The steps are those of the reference pipeline
 (:func:`mk3s_gym.pipeline.run_proposed`, :func:`mk3s_gym.compensator.design`,
 :func:`mk3s_gym.metrics.compute_metrics`), compiled; the tests check that both
@@ -45,6 +50,7 @@ from ..servo import SUBSTEPS, ServoResponse, zoh_transitions
 from . import kernel as K
 from .codec import ActionScaling
 from .layout import ObservationLayout
+from .plant import NOMINAL_PLANT, Plant
 from .reward import RewardParams, RewardScales, RewardTerms, path_time_scale, reward_terms
 from .settings import Settings
 
@@ -268,6 +274,7 @@ class Outcome:
     error: str | None
     horizon_s: float
     state: TaskState
+    plant: Plant = NOMINAL_PLANT
 
     @property
     def reward(self) -> float:
@@ -276,7 +283,10 @@ class Outcome:
     @functools.cached_property
     def run(self) -> RunResult:
         """The executed run with its trajectory, by the reference pipeline (computed on first use:
-        the same numbers, which no step keeps)."""
+        the same numbers, which no step keeps); on another plant than the nominal one, the compiled
+        run's arrays (:func:`run_arrays`), since the reference pipeline knows only the nominal servo."""
+        if not self.plant.nominal:
+            return run_arrays(self.state, self.executed, self.metrics, self.plant)
         return run_proposed(self.state.task, self.executed.corner_velocity, poles=self.executed.poles,
                             geometry=self.state.geometry)  # fmt: skip
 
@@ -295,10 +305,31 @@ def _check(state: TaskState, st: Settings) -> None:
             raise ValueError(f"corner_velocity[{i}] = {v!r} m/s must lie in (0, v_r] = (0, {vr!r}] m/s")
 
 
+def plant_row(state: TaskState, plant: Plant) -> FloatArray:
+    """The kernel's plant row (``PL_*`` columns) of ``plant`` on the task of ``state``."""
+    row = np.empty(K.PL_WIDTH)
+    if plant.nominal:  # the packed nominal servo: the very numbers of the plain transition
+        tf = state.packed.task_f
+        row[K.PL_KP : K.PL_KP + 3] = tf[K.TF_KP : K.TF_KP + 3]
+        row[K.PL_KV : K.PL_KV + 3] = tf[K.TF_KV : K.TF_KV + 3]
+        row[K.PL_ZOH :] = state.packed.zoh.ravel()
+        return row
+    servo = plant.servo(state.task.servo)
+    tr = zoh_transitions(servo, SUBSTEPS)
+    row[K.PL_KP : K.PL_KP + 3] = servo.kp
+    row[K.PL_KV : K.PL_KV + 3] = servo.kv
+    row[K.PL_ZOH :] = np.concatenate([tr.Ad.reshape(3, 4), tr.Bd, tr.Ah.reshape(3, 4), tr.Bh], axis=1).ravel()
+    return row
+
+
 def _assemble(
-    states: Sequence[TaskState], task_of: NDArray[np.int64], settings: Sequence[Settings]
+    states: Sequence[TaskState],
+    task_of: NDArray[np.int64],
+    settings: Sequence[Settings],
+    plants: Sequence[Plant] | None = None,
 ) -> tuple[object, ...]:
-    """The arguments of :func:`~mk3s_gym.core.kernel.run_batch` for these elements."""
+    """The arguments of :func:`~mk3s_gym.core.kernel.run_batch` for these elements (``plants``: one per
+    element; None: all nominal)."""
     pk = [s.packed for s in states]
     nt = len(pk)
     ti = np.zeros((nt + 1, K.TI_WIDTH), dtype=np.int64)
@@ -316,9 +347,14 @@ def _assemble(
     width = max(1, max(p.n_vt for p in pk))
     vt = np.zeros((n, width))
     poles = np.zeros((n, 3))
+    plant = np.empty((n, K.PL_WIDTH))
+    delay = np.zeros(n, dtype=np.int64)
     for e, st in enumerate(settings):
         vt[e, : len(st.corner_velocity)] = st.corner_velocity
         poles[e] = st.poles.as_tuple()
+        pl = NOMINAL_PLANT if plants is None else plants[e]
+        plant[e] = plant_row(states[int(task_of[e])], pl)
+        delay[e] = pl.delay_samples
     return (
         task_of, np.stack([p.task_f for p in pk]), ti,
         cat([p.corner_wp for p in pk]), cat([p.corner_len for p in pk]),
@@ -326,21 +362,30 @@ def _assemble(
         cat([p.line_a for p in pk]), cat([p.line_holds for p in pk]), cat([p.line_len for p in pk]),
         cat([p.line_dir for p in pk]), via_off, cat([p.s for p in pk]), cat([p.q for p in pk]),
         cat([p.J for p in pk]), fine_off, cat([p.q1 for p in pk]), cat([p.q2 for p in pk]),
-        cat([p.waypoints for p in pk]), vt, poles, np.stack([p.zoh for p in pk]),
+        cat([p.waypoints for p in pk]), vt, poles, plant, delay,
     )  # fmt: skip
 
 
-def _run_rows(states: Sequence[TaskState], task_of: NDArray[np.int64], settings: Sequence[Settings]) -> FloatArray:
+def _run_rows(
+    states: Sequence[TaskState],
+    task_of: NDArray[np.int64],
+    settings: Sequence[Settings],
+    plants: Sequence[Plant] | None = None,
+) -> FloatArray:
     out = np.zeros((len(settings), K.OUT_WIDTH))
     if len(settings) > 1:
-        K.run_batch(*_assemble(states, task_of, settings), out)  # type: ignore[arg-type,call-arg]
+        K.run_batch(*_assemble(states, task_of, settings, plants), out)  # type: ignore[arg-type,call-arg]
     elif settings:  # one element: its samples may spread over threads instead (SINGLE_STEP_THREADS)
-        _run_one(_assemble(states, task_of, settings), out, min(SINGLE_STEP_THREADS, numba.get_num_threads()))
+        args = _assemble(states, task_of, settings, plants)
+        _run_one(args, out, min(SINGLE_STEP_THREADS, numba.get_num_threads()))
     return out
 
 
 def _run_one(args: tuple[object, ...], out: FloatArray, chunks: int) -> None:
     """Element 0 of ``args`` (:func:`_assemble`) into ``out[0]``, keeping no arrays."""
+    # run_element calls parallel kernels (chunks > 1): numba's threading layer must be up before
+    # the first such call, or a process whose first run is this one crashes; this launches it.
+    numba.get_num_threads()
     e3, e1, eb = np.empty((0, 3)), np.empty(0), np.empty(0, dtype=np.bool_)
     K.run_element(0, *args, out, False, e1, e3, e3, e3, e3, e3, e3, e3, eb, e3, e3, e3, chunks)  # type: ignore[arg-type,call-arg]
 
@@ -398,6 +443,7 @@ def transition_batch(
     states: TaskState | Sequence[TaskState],
     settings: Sequence[Settings],
     params: RewardParams = RewardParams(),  # noqa: B008
+    plants: Plant | Sequence[Plant] | None = None,
 ) -> list[Outcome]:
     """:func:`transition` of many settings in one compiled call, parallel across cores.
 
@@ -407,20 +453,30 @@ def transition_batch(
         One task for every setting, or one task per setting.
     settings : sequence of Settings
     params : RewardParams
+    plants : Plant or sequence of Plant, optional
+        The servo each setting runs on: one for all, or one per setting (None: the nominal one).
+        One task times M plant draws is ``transition_batch(state, [s] * M, plants=draws)``.
 
     Returns
     -------
     list of Outcome
-        Equal, bit for bit, to ``[transition(s, x, params) for s, x in zip(...)]``.
+        Equal, bit for bit, to ``[transition(s, x, params, p) for s, x, p in zip(...)]``.
     """
     one = isinstance(states, TaskState)
     sts: list[TaskState] = [states] if one else list(states)  # type: ignore[list-item,arg-type]
     if not one and len(sts) != len(settings):
         raise ValueError(f"{len(sts)} task states for {len(settings)} settings; give one per setting or one in all")
+    pls: list[Plant] | None
+    if plants is None or isinstance(plants, Plant):
+        pls = None if plants is None or plants.nominal else [plants] * len(settings)
+    else:
+        pls = list(plants)
+        if len(pls) != len(settings):
+            raise ValueError(f"{len(pls)} plants for {len(settings)} settings; give one per setting or one in all")
     task_of = np.zeros(len(settings), dtype=np.int64) if one else np.arange(len(settings), dtype=np.int64)
     for e, st in enumerate(settings):
         _check(sts[int(task_of[e])], st)
-    rows = _run_rows(sts, task_of, settings)
+    rows = _run_rows(sts, task_of, settings, pls)
     executed = list(settings)
     errors: list[str | None] = [None] * len(settings)
     bad = [e for e in range(len(settings)) if int(rows[e, K.OUT_STATUS]) != 0]
@@ -431,7 +487,7 @@ def transition_batch(
             errors[e] = _plan_error(state, settings[e].corner_velocity, rows[e])
             vt = reachable_corner_velocity(state.task, settings[e].corner_velocity)
             executed[e] = Settings(vt, settings[e].poles)
-        again = _run_rows(sts, task_of[bad], [executed[e] for e in bad])
+        again = _run_rows(sts, task_of[bad], [executed[e] for e in bad], None if pls is None else [pls[e] for e in bad])
         for i, e in enumerate(bad):
             if int(again[i, K.OUT_STATUS]) != 0:
                 raise ValueError(_plan_error(sts[int(task_of[e])], executed[e].corner_velocity, again[i]))
@@ -445,14 +501,21 @@ def transition_batch(
             m.cycle_time_s, m.max_contour_error_m, m.saturated_fraction, m.max_speed_mps, horizon, state.task,
             params, state.scales, unplannable=errors[e] is not None,
         )  # fmt: skip
-        out.append(Outcome(st, executed[e], m, terms, errors[e], horizon, state))
+        out.append(Outcome(st, executed[e], m, terms, errors[e], horizon, state,
+                           NOMINAL_PLANT if pls is None else pls[e]))  # fmt: skip
     return out
 
 
 def transition(
-    state: TaskState, settings: Settings, params: RewardParams = RewardParams()  # noqa: B008
+    state: TaskState,
+    settings: Settings,
+    params: RewardParams = RewardParams(),  # noqa: B008
+    plant: Plant | None = None,
 ) -> Outcome:
     """Plan, compensate, simulate and score ``settings`` on the prepared task.
+
+    ``plant`` (default: the nominal servo) is the servo the taught data runs on; the
+    compensator is designed for the task's nominal gains either way.
 
     A setting the planner rejects (a line too short to join its two corner
     speeds) runs with those speeds lowered by
@@ -460,13 +523,16 @@ def transition(
     violation (``unplannable``).  Raises ValueError for corner velocities
     outside (0, v_plan] or of the wrong count.
     """
-    return transition_batch(state, [settings], params)[0]
+    return transition_batch(state, [settings], params, plant)[0]
 
 
-def run_arrays(state: TaskState, settings: Settings, metrics: Metrics | None = None) -> RunResult:
-    """The arrays of one compiled run (the :class:`~mk3s_gym.pipeline.RunResult` of the reference pipeline)."""
+def run_arrays(
+    state: TaskState, settings: Settings, metrics: Metrics | None = None, plant: Plant | None = None
+) -> RunResult:
+    """The arrays of one compiled run (the :class:`~mk3s_gym.pipeline.RunResult` of the reference pipeline),
+    on ``plant`` (default: the nominal servo; ``u`` is the taught data before any delay)."""
     _check(state, settings)
-    args = _assemble([state], np.zeros(1, dtype=np.int64), [settings])
+    args = _assemble([state], np.zeros(1, dtype=np.int64), [settings], None if plant is None else [plant])
     out = np.zeros((1, K.OUT_WIDTH))
     _run_one(args, out, 1)
     if int(out[0, K.OUT_STATUS]) != 0:

@@ -15,6 +15,13 @@ through the same compiled steps as the reference pipeline
    effector (:func:`~mk3s_gym.kinematics.fk_velocity`) and the scores
    (:func:`~mk3s_gym.metrics.scores`).
 
+The compensator is designed for the task's gains (``TF_KP``, ``TF_KV``: the
+nominal servo), while the taught data runs on the element's *plant*: its own
+gains and exact zero-order-hold transitions (a row of ``plant``, columns
+``PL_*``) and a transport delay of ``delay[e]`` whole samples (the servo sees
+``u[k - d]``, ``u[0]`` before the start).  For the nominal plant (the task's
+gains and transitions, no delay) the run is the nominal one, bit for bit.
+
 Elements are independent and run in parallel (numba ``prange``); each writes only
 its own row of the outputs, so a batch equals its elements run one by one, bit
 for bit.  Scalars per element go to one row of ``out`` (columns ``OUT_*``).
@@ -43,10 +50,16 @@ if "NUMBA_THREADING_LAYER" not in os.environ:
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
-#: Columns of a task's scalar row ``task_f``.
+#: Columns of a task's scalar row ``task_f``.  ``TF_KP``, ``TF_KV``: the gains the compensator is
+#: designed for (the task's nominal servo); the servo that runs is the element's plant (``PL_*``).
 TF_TS, TF_VR_PLAN, TF_TOL, TF_SETTLE = 0, 1, 2, 3
 TF_AMAX_PLAN, TF_KP, TF_KV, TF_AMAX_SERVO, TF_LINKS, TF_WP0, TF_END_Q, TF_END_P = 4, 7, 10, 13, 16, 19, 22, 25
 TF_WIDTH = 28
+#: Columns of an element's plant row ``plant``: its Kp and Kv (1/s) per joint, then per joint the
+#: 12 numbers of its exact ZOH transitions (Ad (2, 2), Bd (2,), Ah (2, 2), Bh (2,), row-major).
+PL_KP, PL_KV, PL_ZOH = 0, 3, 6
+PL_ZOH_JOINT = 12
+PL_WIDTH = PL_ZOH + 3 * PL_ZOH_JOINT
 #: Columns of a task's offsets row ``task_i`` into the ragged arrays.
 TI_CORNER, TI_LINE, TI_VIA, TI_FINE, TI_WP, TI_VT, TI_MAXPIECES, TI_MAXROWS = 0, 1, 2, 3, 4, 5, 6, 7
 TI_WIDTH = 8
@@ -136,7 +149,7 @@ def run_element(
     corner_wp: IntArray, corner_len: FloatArray, corner_arc: FloatArray,
     line_a: FloatArray, line_holds: NDArray[np.bool_], line_len: FloatArray, line_dir: FloatArray,
     via_off: IntArray, s: FloatArray, q: FloatArray, J: FloatArray, fine_off: IntArray, q1: FloatArray, q2: FloatArray,
-    waypoints: FloatArray, vt: FloatArray, poles: FloatArray, zoh: FloatArray, out: FloatArray,
+    waypoints: FloatArray, vt: FloatArray, poles: FloatArray, plant: FloatArray, delay: IntArray, out: FloatArray,
     keep: bool, t_keep: FloatArray, q_keep: FloatArray, p_keep: FloatArray, u_keep: FloatArray,
     th_keep: FloatArray, thd_keep: FloatArray, thdd_keep: FloatArray, z_keep: FloatArray, sat_keep: NDArray[np.bool_],
     ze_keep: FloatArray, ps_keep: FloatArray, vs_keep: FloatArray, chunks: int,
@@ -231,19 +244,33 @@ def run_element(
     z = np.empty((n, 3))
     z_end = np.empty((n, 3))
     sat = np.zeros(n, dtype=np.bool_)
+    # The plant: its own gains and transitions (the compensator above used the design gains).
+    pl = plant[e]
+    kp_pl = pl[PL_KP: PL_KP + 3].copy()
+    kv_pl = pl[PL_KV: PL_KV + 3].copy()
     Ad = np.empty((3, 2, 2))
     Ah = np.empty((3, 2, 2))
     Bd = np.empty((3, 2))
     Bh = np.empty((3, 2))
     for j in range(3):
+        o = PL_ZOH + PL_ZOH_JOINT * j
         for i in range(2):
             for c in range(2):
-                Ad[j, i, c] = zoh[k, j, 2 * i + c]
-                Ah[j, i, c] = zoh[k, j, 6 + 2 * i + c]
-            Bd[j, i] = zoh[k, j, 4 + i]
-            Bh[j, i] = zoh[k, j, 10 + i]
-    simulate_kernel(u, q0.copy(), np.zeros(3), kp, kv, tf[TF_AMAX_SERVO: TF_AMAX_SERVO + 3].copy(), Ad, Bd, Ah, Bh,
-                    ts / SUBSTEPS, SUBSTEPS, th, thd, thdd, z, sat, z_end)  # fmt: skip
+                Ad[j, i, c] = pl[o + 2 * i + c]
+                Ah[j, i, c] = pl[o + 6 + 2 * i + c]
+            Bd[j, i] = pl[o + 4 + i]
+            Bh[j, i] = pl[o + 10 + i]
+    d = delay[e]
+    if d > 0:  # transport delay: the servo holds u[0] (at rest at the start) for the first d samples
+        ud = np.empty((n, 3))
+        for i in range(n):
+            src = i - d if i >= d else 0
+            for j in range(3):
+                ud[i, j] = u[src, j]
+    else:
+        ud = u
+    simulate_kernel(ud, q0.copy(), np.zeros(3), kp_pl, kv_pl, tf[TF_AMAX_SERVO: TF_AMAX_SERVO + 3].copy(), Ad, Bd,
+                    Ah, Bh, ts / SUBSTEPS, SUBSTEPS, th, thd, thdd, z, sat, z_end)  # fmt: skip
     p = np.empty((n, 3))
     v = np.empty((n, 3))
     err = np.empty(n)
@@ -290,7 +317,7 @@ def run_batch(
     corner_wp: IntArray, corner_len: FloatArray, corner_arc: FloatArray,
     line_a: FloatArray, line_holds: NDArray[np.bool_], line_len: FloatArray, line_dir: FloatArray,
     via_off: IntArray, s: FloatArray, q: FloatArray, J: FloatArray, fine_off: IntArray, q1: FloatArray, q2: FloatArray,
-    waypoints: FloatArray, vt: FloatArray, poles: FloatArray, zoh: FloatArray, out: FloatArray,
+    waypoints: FloatArray, vt: FloatArray, poles: FloatArray, plant: FloatArray, delay: IntArray, out: FloatArray,
 ) -> None:
     """Every element of the batch, in parallel, into ``out`` (shape (N, OUT_WIDTH))."""
     e3 = np.empty((0, 3))
@@ -298,7 +325,7 @@ def run_batch(
     eb = np.empty(0, dtype=np.bool_)
     for e in numba.prange(task_of.shape[0]):
         run_element(e, task_of, task_f, task_i, corner_wp, corner_len, corner_arc, line_a, line_holds, line_len,
-                    line_dir, via_off, s, q, J, fine_off, q1, q2, waypoints, vt, poles, zoh, out,
+                    line_dir, via_off, s, q, J, fine_off, q1, q2, waypoints, vt, poles, plant, delay, out,
                     False, e1, e3, e3, e3, e3, e3, e3, e3, eb, e3, e3, e3, 1)  # fmt: skip
 
 
