@@ -26,6 +26,7 @@ Poles
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,7 +39,7 @@ from .core.settings import Settings
 from .metrics import polyline_distance
 from .pipeline import SETTLE_TIME_S, kinematic_corner_limits, sample_grid
 from .planner import TrajectorySample, line_reach_speed, plan, polyline_corners
-from .servo import linear_response
+from .servo import ServoParams, linear_response
 
 FloatArray = NDArray[np.float64]
 
@@ -53,7 +54,7 @@ LAMBDA_GRID = 47
 #: regulator pole (found on the wide-distribution servos of ``bench_tuners.py``).
 FALLBACK_SHAPES: tuple[tuple[float, float], ...] = (
     (1.0, 6.0), (1.0, 10.0), (0.3, 3.33), (0.3, 2.0), (0.3, 6.0), (0.1, 3.33), (0.3, 1.0),
-)
+)  # fmt: skip
 #: The fastest pole magnitude (1/s) the fallback shapes use: the envs' action range.
 POLE_LIMIT = 1000.0
 #: Bisection steps between the fastest feasible grid point and the next one.
@@ -210,10 +211,14 @@ def reference_sample(task: Task, corner_velocity: tuple[float, ...]) -> Trajecto
     return traj.sample(sample_grid(traj.duration, task.servo.ts, SETTLE_TIME_S))
 
 
-def linear_check(task: Task, ref: TrajectorySample, poles: Poles) -> LinearCheck:
-    """Constraints (5)-(7) on the linear response of the compensated servo to ``ref``."""
+def linear_check(task: Task, ref: TrajectorySample, poles: Poles, plant: ServoParams | None = None) -> LinearCheck:
+    """Constraints (5)-(7) on the linear response of the compensated servo to ``ref``.
+
+    The compensator is designed for the task's servo; ``plant`` (default: that servo) is the
+    servo whose linear response to the taught data is checked (:mod:`mk3s_gym.mismatch`).
+    """
     comp = design(task.servo.kp, task.servo.kv, poles, task.servo.ts)
-    lin = linear_response(comp.apply(ref.q), task.servo, th0=ref.q[0])
+    lin = linear_response(comp.apply(ref.q), task.servo if plant is None else plant, th0=ref.q[0])
     amax = np.asarray(task.servo.accel_limit)
     ratio = float(max(np.max(np.abs(lin.z) / amax), np.max(np.abs(lin.z_end) / amax)))
     p, v = kinematics.fk_velocity(lin.th, lin.thd, np.asarray(task.arm.links, dtype=float))
@@ -229,8 +234,16 @@ def shaped_poles(lam: float, shape: tuple[float, float]) -> Poles:
     return Poles(-lam, -shape[0] * lam, -shape[1] * lam)
 
 
+#: A constraint check of one set of poles: (5)-(7) on some linear response (:func:`linear_check`).
+PoleCheck = Callable[[Poles], LinearCheck]
+
+
 def _select_in_shape(
-    task: Task, ref: TrajectorySample, shape: tuple[float, float], lam_range: tuple[float, float]
+    task: Task,
+    check: PoleCheck,
+    shape: tuple[float, float],
+    lam_range: tuple[float, float],
+    bisection_steps: int = BISECTION_STEPS,
 ) -> tuple[PoleSelection, list[LinearCheck]]:
     """The fastest lam of one pole shape whose linear response keeps (5)-(7): a log grid of
     ``LAMBDA_GRID`` points from the fast end, then bisection towards the failing neighbour."""
@@ -238,7 +251,7 @@ def _select_in_shape(
     checks: list[LinearCheck] = []
     first: int | None = None
     for k, lam in enumerate(grid):
-        checks.append(linear_check(task, ref, shaped_poles(float(lam), shape)))
+        checks.append(check(shaped_poles(float(lam), shape)))
         if checks[-1].ok:
             first = k
             break
@@ -249,9 +262,9 @@ def _select_in_shape(
     lo, best_check = float(grid[first]), checks[first]
     if first > 0:  # refine between the fastest feasible grid point and its faster neighbour
         hi = float(grid[first - 1])
-        for _ in range(BISECTION_STEPS):
+        for _ in range(bisection_steps):
             mid = math.sqrt(lo * hi)
-            cm = linear_check(task, ref, shaped_poles(mid, shape))
+            cm = check(shaped_poles(mid, shape))
             if cm.ok:
                 lo, best_check = mid, cm
             else:
@@ -272,12 +285,23 @@ def select_poles(task: Task, corner_velocity: tuple[float, ...]) -> PoleSelectio
     with the chapter shape's closest lam.
     """
     ref = reference_sample(task, corner_velocity)
-    primary, _ = _select_in_shape(task, ref, (1.0, POLE_RATIO), LAMBDA_RANGE)
+    return select_poles_by(task, lambda poles: linear_check(task, ref, poles))
+
+
+def select_poles_by(
+    task: Task,
+    check: PoleCheck,
+    bisection_steps: int = BISECTION_STEPS,
+    shapes: tuple[tuple[float, float], ...] = FALLBACK_SHAPES,
+) -> PoleSelection:
+    """:func:`select_poles`'s search (the chapter's shape, then ``shapes``) with another constraint
+    check, e.g. one over several servos (:mod:`mk3s_gym.robust`)."""
+    primary, _ = _select_in_shape(task, check, (1.0, POLE_RATIO), LAMBDA_RANGE, bisection_steps)
     if primary.feasible:
         return primary
-    for shape in FALLBACK_SHAPES:
+    for shape in shapes:
         top = POLE_LIMIT / max(1.0, *shape)
-        sel, _ = _select_in_shape(task, ref, shape, (LAMBDA_RANGE[0], top))
+        sel, _ = _select_in_shape(task, check, shape, (LAMBDA_RANGE[0], top), bisection_steps)
         if sel.feasible:
             return sel
     return primary

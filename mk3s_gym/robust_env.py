@@ -1,0 +1,212 @@
+"""``mk3s_gym/RobustPath-v0``: RandomPath-v1's tasks, scored on the worst of M mismatched servos.
+
+:class:`RobustPathEnv` is :class:`~mk3s_gym.envs.Mk3sEnv` with RandomPath-v1's
+arguments; only the step differs: the decoded setting runs on the task's M plant
+draws (:func:`~mk3s_gym.mismatch.draw_plants`) in one
+:func:`~mk3s_gym.core.transition_batch` call, and the reward is the lowest of the
+M rewards.  :class:`RobustPathVectorEnv` steps N tasks times M draws in one call.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from numpy.typing import NDArray
+
+from .core.codec import V1_ACTION_SCALING, decode_action
+from .core.functional import Outcome, transition_batch
+from .core.plant import Plant
+from .envs import VECTOR_INFO_KEYS, Mk3sEnv, Mk3sVectorEnv
+from .mismatch import ROBUST_V0_MISMATCH, MismatchParams, draw_plants
+from .tasks import V1_TASK_PARAMS
+
+__all__ = ["ROBUST_ENV_KWARGS", "RobustPathEnv", "RobustPathVectorEnv", "worst_draw"]
+
+#: The Mk3sEnv arguments RobustPath-v0 fixes: RandomPath-v1's.
+ROBUST_ENV_KWARGS: dict[str, Any] = {
+    "random_tasks": True, "task_params": V1_TASK_PARAMS, "max_corners": None, "scaling": V1_ACTION_SCALING,
+    "legacy_margins": False,
+}  # fmt: skip
+
+
+def worst_draw(outcomes: list[Outcome]) -> int:
+    """Index of the lowest reward among one setting's draws (the first of equal ones)."""
+    return int(np.argmin([o.reward for o in outcomes]))
+
+
+def robust_info(outcomes: list[Outcome], plants: tuple[Plant, ...], task_seed: int | None) -> dict[str, Any]:
+    """A step's ``info``: the worst draw's entries as :class:`~mk3s_gym.envs.Mk3sEnv` reports them,
+    and every draw's reward, constraints and plant."""
+    w = worst_draw(outcomes)
+    out = outcomes[w]
+    return {
+        "reward_terms": out.terms.to_dict(),
+        "settings": out.settings.to_dict(),
+        "executed": out.executed.to_dict(),
+        "metrics": out.metrics.to_dict(),
+        "error": out.error,
+        "task_seed": task_seed,
+        "worst_draw": w,
+        "draw_rewards": [float(o.reward) for o in outcomes],
+        "draw_satisfies": [dict(o.metrics.satisfies) for o in outcomes],
+        "draw_plants": [p.to_dict() for p in plants],
+    }
+
+
+class RobustPathEnv(Mk3sEnv):
+    """Choose settings that hold when the servo is not the one the compensator is designed for.
+
+    ## Description
+
+    RandomPath-v1 (:class:`~mk3s_gym.envs.Mk3sEnv`) with a mismatched servo.  The
+    compensator is designed for the task's nominal gains, which the observation
+    shows; the taught data then runs on M = 8 *plants*, servos whose per-joint Kp
+    and Kv are each the nominal value times ``(1 + delta)``, delta uniform in
+    [-0.2, 0.2] and drawn on its own for every gain, with a transport delay of
+    0, 1 or 2 samples on the taught data (:mod:`mk3s_gym.mismatch`).  The M plants
+    are drawn from the task seed (``np.random.default_rng([task_seed,
+    MISMATCH_STREAM])``), so the reward is a function of the task and the action
+    alone.  The setting is scored on its worst plant.
+
+    The delay only shifts the response (cycle time + d ts); the gains are what
+    break constraints: a plant's ramp lag ``1 / Kp'`` differs from the
+    ``1 / Kp`` the compensator cancels, by a different amount on each joint, which
+    bends the end effector off the path, also on the lines, which run at v_r
+    whatever the setting (docs/robust.md).
+
+    ## Action Space
+
+    RandomPath-v1's: ``Box(-1, 1, (27,), float32)``, 24 corner velocities then mu1, mu2 and
+    gamma, decoded by ``V1_ACTION_SCALING`` (see :class:`~mk3s_gym.envs.Mk3sEnv`).
+
+    ## Observation Space
+
+    RandomPath-v1's: ``Box(-1000, 1000, (349,), float32)``, with the nominal gains.  The
+    mismatch fraction is not observed: it is fixed for the id, and the plants are unknown to
+    the agent, as they would be on a real arm.
+
+    ## Rewards
+
+    ``r = min over the M plants of r_v1(task, action, plant)``, where ``r_v1`` is
+    RandomPath-v1's reward of the run on that plant (penalties P5-P7, P_settle and
+    P_plan included).  So ``r`` keeps every constraint only if all M runs do.
+
+    ## Starting State
+
+    RandomPath-v1's: task ``k = np_random.integers(*task_seeds)`` of
+    ``random_task(k, V1_TASK_PARAMS)``, or ``options={"task_seed": k}``; the same
+    seeds, test set (``TEST_TASK_SEED + i``) and validation set.
+
+    ## Episode End
+
+    One step per episode: terminated after the M runs; never truncated.
+
+    ## Arguments
+
+    ``mismatch`` (:class:`~mk3s_gym.mismatch.MismatchParams`; default f = 0.2, delays
+    (0, 1, 2), M = 8), and those of :class:`~mk3s_gym.envs.Mk3sEnv` but ``task``
+    (``task_seeds``, ``reward``, ``render_mode``; the others are RandomPath-v1's by
+    default).  ``MismatchParams(0.0, (0,), M)`` is RandomPath-v1 exactly.
+
+    ``info`` holds RandomPath-v1's keys for the worst plant's run (``reward_terms``,
+    ``settings``, ``executed``, ``metrics``, ``error``, ``task_seed``), and
+    ``worst_draw`` (its index), ``draw_rewards`` (M floats), ``draw_satisfies``
+    (M dicts of (5)-(7)) and ``draw_plants`` (M dicts: ``kp_scale``, ``kv_scale``,
+    ``delay_samples``).  ``render`` draws the worst plant's run.
+
+    ## Version History
+
+    * v0: initial version: RandomPath-v1's tasks, observation and action; gains within
+      +-20 %, delays 0-2 samples, 8 plants per task, the worst one scored.
+    """
+
+    def __init__(self, mismatch: MismatchParams = ROBUST_V0_MISMATCH, **kwargs: Any) -> None:
+        if "task" in kwargs:
+            raise ValueError("RobustPath draws its own tasks (RandomPath-v1's); task= is not taken")
+        if not isinstance(mismatch, MismatchParams):
+            raise ValueError(f"mismatch = {mismatch!r} must be a MismatchParams")
+        super().__init__(**{**ROBUST_ENV_KWARGS, **kwargs})
+        self.mismatch = mismatch
+        self.plants: tuple[Plant, ...] = draw_plants(self.task_seed, mismatch)
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[NDArray[np.float32], dict[str, Any]]:
+        obs, info = super().reset(seed=seed, options=options)
+        self.plants = draw_plants(self.task_seed, self.mismatch)
+        return obs, info
+
+    def step(self, action: NDArray[np.float32]) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
+        a = np.asarray(action)
+        if a.shape != self.action_space.shape:
+            raise ValueError(f"action has shape {a.shape}; this env takes {self.action_space.shape}")
+        settings = decode_action(a, self.task, self.scaling)
+        outs = transition_batch(self.state, [settings] * len(self.plants), self.reward_params, plants=self.plants)
+        info = robust_info(outs, self.plants, self.task_seed)
+        self.last = outs[info["worst_draw"]]
+        assert self.state.observation is not None
+        return self.state.observation.copy(), float(self.last.reward), True, False, info
+
+
+class RobustPathVectorEnv(Mk3sVectorEnv):
+    """N :class:`RobustPathEnv` tasks, N x M runs in one :func:`~mk3s_gym.core.transition_batch` call.
+
+    As :class:`~mk3s_gym.envs.Mk3sVectorEnv` (SAME_STEP autoreset, ``reset(seed=s)`` seeds
+    sub-env i with ``s + i``), with each sub-env's reward its worst plant's; the
+    ``final_info`` scalars (:data:`~mk3s_gym.envs.VECTOR_INFO_KEYS`) are the worst plant's run's.
+    Its results equal N single :class:`RobustPathEnv` steps bit for bit.
+    """
+
+    def __init__(self, num_envs: int = 1, **kwargs: Any) -> None:
+        # Mk3sVectorEnv builds Mk3sEnv sub-envs; the same attributes, with RobustPathEnv ones.
+        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+            raise ValueError(f"num_envs = {num_envs!r} must be a positive integer")
+        if kwargs.get("render_mode") is not None:
+            raise ValueError("the vector env does not render; render a single RobustPathEnv instead")
+        self.num_envs = int(num_envs)
+        self.envs = [RobustPathEnv(**kwargs) for _ in range(self.num_envs)]  # type: ignore[misc]
+        e0 = self.envs[0]
+        self.single_observation_space = e0.observation_space
+        self.single_action_space = e0.action_space
+        self.observation_space = gym.vector.utils.batch_space(e0.observation_space, self.num_envs)
+        self.action_space = gym.vector.utils.batch_space(e0.action_space, self.num_envs)
+        self.random_tasks = e0.random_tasks
+        self.reward_params = e0.reward_params
+
+    def step(  # type: ignore[override]
+        self, actions: NDArray[np.float32]
+    ) -> tuple[NDArray[np.float32], NDArray[np.float64], NDArray[np.bool_], NDArray[np.bool_], dict[str, Any]]:
+        a = np.asarray(actions)
+        if a.shape != self.action_space.shape:
+            raise ValueError(f"actions have shape {a.shape}; this vector env takes {self.action_space.shape}")
+        envs: list[RobustPathEnv] = self.envs  # type: ignore[assignment]
+        states, settings, plants, spans = [], [], [], []
+        for i, e in enumerate(envs):
+            s = decode_action(a[i], e.task, e.scaling)
+            lo = len(settings)
+            states += [e.state] * len(e.plants)
+            settings += [s] * len(e.plants)
+            plants += list(e.plants)
+            spans.append((lo, len(settings)))
+        outs = transition_batch(states, settings, self.reward_params, plants=plants)
+        worst = [outs[lo:hi][worst_draw(outs[lo:hi])] for lo, hi in spans]
+        final_obs = self._obs()
+        rewards = np.array([o.reward for o in worst], dtype=np.float64)
+        final_info: dict[str, Any] = {"reward": rewards.copy()}
+        for key in VECTOR_INFO_KEYS:
+            if key == "unplannable":
+                final_info[key] = np.array([o.error is not None for o in worst])
+            else:
+                final_info[key] = np.array([getattr(o.metrics, key) for o in worst], dtype=np.float64)
+        for e in envs:  # SAME_STEP autoreset: every episode ended with this step
+            e.reset()
+        n = self.num_envs
+        every = np.ones(n, dtype=np.bool_)
+        info = {
+            "task_seed": self._seeds(), "_task_seed": every.copy(),
+            "final_obs": final_obs, "_final_obs": every.copy(),
+            "final_info": final_info, "_final_info": every.copy(),
+        }  # fmt: skip
+        return self._obs(), rewards, every.copy(), np.zeros(n, dtype=np.bool_), info
