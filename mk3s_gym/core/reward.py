@@ -25,6 +25,19 @@ class RewardParams:
     tube_weight: float = 1.0
     unsettled_penalty: float = 10.0
 
+    @property
+    def penalizes(self) -> bool:
+        """Is any penalty weight non-zero?  With none (``violation_penalty``, the saturation,
+        overspeed and tube weights and ``unsettled_penalty`` all 0) the reward has no
+        penalty at all: the violation cost C is 0 too (:meth:`RewardScales.violation_cost`)."""
+        return any(
+            w != 0.0
+            for w in (
+                self.violation_penalty, self.saturation_weight, self.overspeed_weight, self.tube_weight,
+                self.unsettled_penalty,
+            )
+        )  # fmt: skip
+
 
 @dataclass(frozen=True)
 class RewardScales:
@@ -46,7 +59,14 @@ class RewardScales:
     def violation_cost(self, params: RewardParams) -> float:
         """What one broken constraint costs: more than a run that keeps them all can lose
         to time (at most t_slow / t_ref), contour error (at most the weight, e <= 1) and
-        not settling together, so such a run always scores higher."""
+        not settling together, so such a run always scores higher.
+
+        0 for params with no penalty weight (:attr:`RewardParams.penalizes` False): the
+        margin above exists to rank violations below compliant runs, which such params
+        ask not to do, so their reward is the time and contour terms alone.
+        """
+        if not params.penalizes:
+            return 0.0
         return (
             params.violation_penalty + params.unsettled_penalty + params.contour_weight
             + self.slowest_s / self.t_ref_s
@@ -76,7 +96,9 @@ def path_time_scale(task: Task) -> float:
 
 
 def reward_scales(
-    task: Task, scaling: ActionScaling = ActionScaling(), geometry: PathGeometry | None = None  # noqa: B008
+    task: Task,
+    scaling: ActionScaling = ActionScaling(),  # noqa: B008
+    geometry: PathGeometry | None = None,
 ) -> RewardScales:
     """The task's :class:`RewardScales` (plans the slowest setting once)."""
     vmin = task.planning_rated_velocity * scaling.vt_fraction[0]
