@@ -7,7 +7,9 @@ the env's reward for three policies:
     The mean reward of :data:`RANDOM_ACTIONS` actions drawn uniformly from the action space
     ``[-1, 1]^(K + 3)``: action ``j`` on test task ``i`` is row ``j`` of
     ``np.random.default_rng([RANDOM_SEED, i]).uniform(-1, 1, (RANDOM_ACTIONS, K + 3))``,
-    cast to float32.
+    cast to float32.  An action for which ``env.step`` raises ValueError (a few on RandomPath-v1:
+    corner speeds the planner cannot join even when lowered) has no reward: it is left out of the
+    mean and counted (``refused``).
 ``analytic``
     The analytical settings (:func:`mk3s_gym.analytic.analytic_settings`).
 ``search``
@@ -488,7 +490,8 @@ class TaskScores:
     task_digest : str
         :func:`mk3s_gym.agents.records.task_digest` of the task.
     random : dict
-        ``reward`` (mean), ``min``, ``max`` over the random actions, ``constraints_kept_pct``.
+        ``reward`` (mean), ``min``, ``max`` and ``constraints_kept_pct`` over the random actions
+        the env ran, and ``refused``: those for which ``env.step`` raised ValueError (not scored).
     analytic, search : dict
         ``reward`` (the env's), ``constraints_kept``, ``clipped`` (the settings lay outside the
         action range and were clipped into it), ``settings`` (v_t m/s, poles 1/s).
@@ -589,15 +592,25 @@ def score_task(job: _Job) -> TaskScores:
         analytic, search = run(sourced.analytic), run(sourced.search)
         rng = np.random.default_rng([RANDOM_SEED, job.index])
         actions = rng.uniform(-1.0, 1.0, (job.random_actions, k + 3)).astype(np.float32)
-        runs = [step(a) for a in actions]
+        runs, raised = [], 0
+        for a in actions:
+            try:
+                runs.append(step(a))
+            except ValueError:
+                # The env refuses a few actions outright (RandomPath-v1: corner speeds that a short
+                # line cannot join even lowered): no reward to average; counted, not scored.
+                raised += 1
     finally:
         env.close()
+    if not runs:
+        raise ValueError(f"the env refused all {len(actions)} random actions")
     rewards = [r for r, _ in runs]
     random = {
         "reward": _mean(rewards),
         "min": min(rewards),
         "max": max(rewards),
         "constraints_kept_pct": 100.0 * sum(kept for _, kept in runs) / len(runs),
+        "refused": raised,
     }
     return TaskScores(
         key=job.key,
@@ -730,6 +743,7 @@ def generate(
             "actions_per_task": int(random_actions),
             "seed": RANDOM_SEED,
             "distribution": "uniform in [-1, 1]^(K+3), float32; task i: np.random.default_rng([seed, i])",
+            "refused": sum(int(r.random["refused"]) for r in results),
         },
         "search": {
             "source": src.description,
