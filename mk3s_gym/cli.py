@@ -6,6 +6,9 @@
     The proposed pipeline (and the conventional baseline) on a user's task.
 ``mk3s tune [TASK.yaml] --method policy|analytic|search [--out DIR]``
     Corner velocities and poles for a task (default: the chapter's path).
+``mk3s tune [TASK.yaml] --robust FRACTION [--out DIR]``
+    Robust analytical settings for servo gains within +-FRACTION of the task's
+    (:mod:`mk3s_gym.robust`), verified on 16 fixed plants (docs/robust.md).
 ``mk3s tune A.yaml B.yaml ... [--workers N | --ray ADDRESS] [--out DIR]``
     A fleet: each task tuned on its own (:func:`mk3s_gym.fleet.run_map`), into
     ``DIR/NAME/`` as a single ``tune`` writes it, with ``DIR/summary.csv``,
@@ -57,7 +60,13 @@ settings.json (tune)
     ``policy``'s own settings, ``seconds``); ``units``; ``corner_velocity`` and ``poles`` (as
     the taught data ran them); ``reward``, ``reward_terms``, ``metrics``, ``note``,
     ``hand_picked``, ``verdict``.  The analytic and search files hold no timing (their
-    outputs are byte-identical from run to run).
+    outputs are byte-identical from run to run).  ``--robust``: ``method`` "analytic",
+    ``verified`` and ``simulations`` of the verification on the plants, ``seconds`` (rule and
+    verification), and ``robust`` (``fraction``; ``verification_plants``, each ``kp_scale``,
+    ``kv_scale``, ``delay_samples``; ``verified``, ``simulations``, ``seconds``, ``step``,
+    ``proposal_broken``, ``failing_plants``, ``worst_plant``, ``vt_scale``,
+    ``poles_feasible``, ``rule`` (the rule's settings before the back-off)); ``metrics`` and
+    ``reward`` are the nominal servo's run, the taught data the same on every plant.
 """
 
 from __future__ import annotations
@@ -373,6 +382,8 @@ class TuneJob:
         The loaded policy (method "policy"), so that a worker need not read ``--model``.
     name : str
         The task's directory name in a fleet ("" for a single task).
+    robust : float or None
+        ``--robust``: the gain uncertainty of the robust analytical rule (method "analytic").
     """
 
     task: Task
@@ -384,6 +395,7 @@ class TuneJob:
     seed: int
     policy: Any = None
     name: str = ""
+    robust: float | None = None
 
     def __repr__(self) -> str:
         return f"task {self.name} ({self.where})" if self.name else f"task {self.where}"
@@ -445,7 +457,7 @@ def _prepare_tune(args: argparse.Namespace, file: str | None, policy: Any) -> Tu
                 "use --method analytic (or --method search) for this path"
             )
     return TuneJob(task, where, args.method, args.model, args.generations, args.popsize, args.seed,
-                   policy if args.method == "policy" else None)  # fmt: skip
+                   policy if args.method == "policy" else None, robust=args.robust)  # fmt: skip
 
 
 def tune_task(job: TuneJob, progress: bool = False) -> TuneResult:
@@ -465,7 +477,11 @@ def tune_task(job: TuneJob, progress: bool = False) -> TuneResult:
     task, method = job.task, job.method
     t_task = t0 = time.perf_counter()
     note = ""
-    if method == "analytic":
+    rob: dict[str, Any] | None = None
+    verdict_rob: Verdict | None = None
+    if job.robust is not None:
+        settings, rob, verdict_rob = _robust_tune(task, job.robust)
+    elif method == "analytic":
         settings, sel = analytic_settings(task)
         if not sel.feasible:
             note = "no pole of the family keeps the constraints in the linear response; the closest is used"
@@ -479,7 +495,12 @@ def tune_task(job: TuneJob, progress: bool = False) -> TuneResult:
         res = search_settings(task, budget, progress=bar)
         settings = res.settings
         note = f"{res.evaluations} evaluations from the analytical start"
-    if method == "policy":
+    if rob is not None:
+        seconds = time.perf_counter() - t0
+        rob["seconds"] = seconds
+        ver = verify_settings(task, settings, max_simulations=1)  # the nominal servo's run, as written
+        note = rob.pop("note")
+    elif method == "policy":
         # Simulated, and backed off toward the analytical settings where they break a constraint.
         ver = verify_settings(task, settings)
         seconds = chose + ver.seconds
@@ -495,21 +516,25 @@ def tune_task(job: TuneJob, progress: bool = False) -> TuneResult:
     advice = TUNE_ADVICE if method == "search" else {
         k: f"--method search, or {v}" for k, v in TUNE_ADVICE.items()
     }  # fmt: skip
-    verdict = judge(task, tuned.metrics, advice)
+    verdict = judge(task, tuned.metrics, advice) if verdict_rob is None else verdict_rob
+    verified = ver.verified if rob is None else bool(rob["verified"])
+    simulations = ver.simulations if rob is None else int(rob["simulations"])
+    timed = method == "policy" or rob is not None
     doc = {
         "method": method,
         "task": job.where,
-        "verified": ver.verified,
-        "simulations": ver.simulations,
+        "verified": verified,
+        "simulations": simulations,
         # The policy's time, simulations included; the other methods' outputs stay byte-identical.
-        **({"seconds": seconds} if method == "policy" else {}),
-        "units": {"corner_velocity": "m/s", "poles": "1/s", **({"seconds": "s"} if method == "policy" else {})},
+        **({"seconds": seconds} if timed else {}),
+        "units": {"corner_velocity": "m/s", "poles": "1/s", **({"seconds": "s"} if timed else {})},
         **tuned.executed.to_dict(),  # what the taught data was made with
         "reward": tuned.reward,
         "reward_terms": tuned.terms.to_dict(),
         "metrics": tuned.run.metrics.to_dict(),
         "note": note,
         **({"verification": _verification_doc(settings, ver)} if method == "policy" else {}),
+        **({"robust": rob} if rob is not None else {}),
         "hand_picked": {**Settings(task.corner_velocity, task.poles).to_dict(), "reward": hand.reward},
         **_verdict_doc("tuned", verdict),
     }
@@ -517,7 +542,7 @@ def tune_task(job: TuneJob, progress: bool = False) -> TuneResult:
         "settings.json": (json.dumps(doc, indent=2, allow_nan=False) + "\n").encode(),
         "taught_data.csv": taught_data_csv(tuned.run).encode(),
     }
-    command = f"tune {job.where} --method {method}"
+    command = f"tune {job.where} --method {method}" + ("" if job.robust is None else f" --robust {job.robust:g}")
     files = _render_outputs(
         task, runs, command, extra,
         info=_verdict_doc("tuned", verdict),
@@ -528,8 +553,46 @@ def tune_task(job: TuneJob, progress: bool = False) -> TuneResult:
     return TuneResult(
         files, command, comparison_table({"hand-picked": hand, method: tuned}), note, seconds,
         time.perf_counter() - t_task, verdict, m.cycle_time_s, m.max_contour_error_m, m.saturated_fraction,
-        ver.verified, ver.simulations,
+        verified, simulations,
     )  # fmt: skip
+
+
+def _robust_tune(task: Task, fraction: float) -> tuple[Settings, dict[str, Any], Verdict]:
+    """``--robust``: the robust rule, its verification on the fixed plants, and the verdict on them."""
+    from .robust import robust_settings, verification_plants, verify_robust
+    from .verdict import TUNE_ADVICE, Verdict, judge
+
+    sel = robust_settings(task, fraction)
+    plants = verification_plants(fraction)
+    rv = verify_robust(task, sel.settings, plants)
+    failing = rv.failing_plants
+    doc: dict[str, Any] = {
+        "fraction": fraction,
+        "verification_plants": [p.to_dict() for p in plants],
+        "verified": rv.verified, "simulations": rv.simulations, "step": rv.step,
+        "proposal_broken": list(rv.proposal_broken), "failing_plants": list(failing), "worst_plant": rv.worst,
+        "vt_scale": sel.vt_scale, "poles_feasible": sel.poles.feasible, "rule": sel.settings.to_dict(),
+    }  # fmt: skip
+    bad = rv.outcomes[failing[0]] if failing else rv.worst_outcome
+    v = judge(task, bad.metrics, {k: f"a smaller --robust, or {a}" for k, a in TUNE_ADVICE.items()})
+    where = f"on {len(failing)} of {len(plants)} verification plants"
+    if rv.verified:
+        verdict = Verdict(True, None)
+    elif v.ok:  # only the corner speeds: a line too short to join them on some plant's run
+        verdict = Verdict(
+            False, f"{where} the planner lowered corner speeds a line is too short to join", ("plannable",)
+        )
+    else:
+        p = plants[failing[0]] if failing else plants[rv.worst]
+        kp, kv = (", ".join(f"{x:.3g}" for x in scales) for scales in (p.kp_scale, p.kv_scale))
+        which = f"first: Kp x({kp}), Kv x({kv}), delay {p.delay_samples}"
+        verdict = Verdict(False, f"{where} ({which}): {v.message}", v.broken)
+    note = (f"robust rule for gains within +-{fraction:g}: v_t x{sel.vt_scale:.3g}, poles "
+            f"{'kept' if sel.poles.feasible else 'closest to keeping'} (5)-(7) on the plants' linear response; "
+            f"{rv.simulations} simulations on {len(plants)} plants, {rv.step}"
+            + ("" if rv.verified else f", {len(failing)} plants break a constraint"))  # fmt: skip
+    doc["note"] = note
+    return rv.settings, doc, verdict
 
 
 def _policy_text(job: TuneJob) -> str:
@@ -586,7 +649,18 @@ def _load_policy(args: argparse.Namespace) -> Any:
     return load_policy(args.model)  # ValueError (one line) for a bad file, before any output
 
 
+def _resolve_method(args: argparse.Namespace) -> None:
+    """``--method``'s default: "analytic" with ``--robust``, else "policy"; ``--robust`` takes no other."""
+    robust = getattr(args, "robust", None)
+    if args.method is None:
+        args.method = "policy" if robust is None else "analytic"
+    elif robust is not None and args.method != "analytic":
+        raise ConfigError(f"--robust is an analytical rule; drop --method {args.method} (or give --method analytic)")
+    args.robust = robust
+
+
 def cmd_tune(args: argparse.Namespace) -> int:
+    _resolve_method(args)
     files: list[str] = list(args.task or [])
     if len(files) > 1:
         return _tune_fleet(args, files)
@@ -854,6 +928,17 @@ def int_at_least(lo: int) -> Callable[[str], int]:
     return parse
 
 
+def fraction_below_one(text: str) -> float:
+    """An argparse ``type``: a number in [0, 1) (``--robust``); ArgumentTypeError (exit 2) otherwise."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(v) and 0.0 <= v < 1.0):
+        raise argparse.ArgumentTypeError(f"{text} must be a fraction in [0, 1) (0.2: gains within +-20 %)")
+    return v
+
+
 _positive_int = int_at_least(1)
 _seed = int_at_least(0)
 
@@ -955,10 +1040,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     t.add_argument("task", nargs="*", default=[], metavar="TASK.yaml",
                    help="task files: none (the chapter's path), one, or several (a fleet, below)")  # fmt: skip
-    t.add_argument("--method", choices=("policy", "analytic", "search"), default="policy",
-                   help="default: %(default)s (the shipped per-corner policy, any corner count and servo; its "
+    t.add_argument("--method", choices=("policy", "analytic", "search"), default=None,
+                   help="default: policy (the shipped per-corner policy, any corner count and servo; its "
                         "settings are simulated and, where they break a constraint, backed off toward the "
                         "analytical ones, so exit 0 means verified; docs/tuning.md)")  # fmt: skip
+    t.add_argument("--robust", type=fraction_below_one, default=None, metavar="FRACTION",
+                   help="robust analytical settings for servo gains (Kp, Kv per joint) anywhere within "
+                        "+-FRACTION of the task's (0 <= FRACTION < 1), verified on 16 fixed corner plants at a "
+                        "2-sample delay; exit 3 if they break a constraint on one (docs/robust.md); takes "
+                        "--method analytic only")  # fmt: skip
     t.add_argument("--model", default=None, metavar="PATH",
                    help="policy: a policy.npz or model.zip of 'mk3s train' (default: the shipped policy)")  # fmt: skip
     t.add_argument("--out", default="out/tune", metavar="DIR", help="output directory (default: %(default)s)")

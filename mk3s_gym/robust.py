@@ -17,7 +17,8 @@ its headroom taken from the gain bounds:
    the chapter's shape, then the fallback shapes), with its linear check run on
    every plant of :func:`~mk3s_gym.mismatch.box_corners`: the taught data the
    nominal compensator makes, through each plant's linear loop (shapes: the
-   chapter's, then :data:`ROBUST_SHAPES`).  The slowest
+   chapter's, then :data:`ROBUST_SHAPES`).  When no lam keeps every plant, the
+   nominal rule's poles for these v_t (:func:`~mk3s_gym.analytic.select_poles`).  The slowest
    loop (Kp low) lags most, the fastest (Kp Kv high) commands the most
    acceleration; a corner of the box is the worst case for both.
 
@@ -51,6 +52,7 @@ from .analytic import (
     linear_check,
     reachable_corner_velocity,
     reference_sample,
+    select_poles,
     select_poles_by,
 )
 from .compensator import Poles
@@ -164,6 +166,11 @@ def robust_settings(task: Task, fraction: float) -> RobustSelection:
     # The delay only shifts the linear response; the linear check runs on the gains.
     plants = box_corners(f, 0)
     sel = select_poles_by(task, plants_check(task, vt, plants), ROBUST_BISECTION_STEPS, ROBUST_SHAPES)
+    if not sel.feasible:
+        # No lam keeps every plant: the search's "closest" lam is judged on the plants checked
+        # before the first failure only, so take the nominal rule's poles for these v_t instead.
+        nominal = select_poles(task, vt)
+        sel = PoleSelection(nominal.poles, nominal.lam, False, nominal.check, nominal.shape)
     return RobustSelection(Settings(vt, sel.poles), f, scale, sel)
 
 
