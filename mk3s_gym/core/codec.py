@@ -45,11 +45,43 @@ def unlerp_log(x: FloatArray, lo: float, hi: float) -> FloatArray:
     return 2.0 * (np.log(np.asarray(x, dtype=float)) - math.log(lo)) / (math.log(hi) - math.log(lo)) - 1.0
 
 
+def clip_action(action: ArrayLike) -> tuple[FloatArray, int]:
+    """The action clipped to the box [-1, 1], and how many entries were outside it.
+
+    The envs' rule for a finite entry outside the action space, as gymnasium's continuous
+    envs clip theirs: it acts as the nearest bound.  Raises ValueError for a NaN or infinite
+    entry, which has no nearest action.
+
+    Parameters
+    ----------
+    action : array_like
+        Any shape (the envs check theirs first).
+
+    Returns
+    -------
+    clipped : ndarray of float64
+        The same shape, each entry in [-1, 1]; entries inside are unchanged.
+    n_clipped : int
+        Entries that lay outside [-1, 1] (0 for any action of the box).
+    """
+    a = np.asarray(action, dtype=float)
+    finite = np.isfinite(a)
+    if not finite.all():
+        i = int(np.flatnonzero(~finite.ravel())[0])
+        raise ValueError(
+            f"action entry {i} is {float(a.ravel()[i])!r}; actions must be finite "
+            "(finite entries outside [-1, 1] are clipped to it)"
+        )
+    outside = int(np.count_nonzero(np.abs(a) > 1.0))
+    return np.clip(a, -1.0, 1.0), outside
+
+
 def decode_action(action: ArrayLike, task: Task, scaling: ActionScaling = ActionScaling()) -> Settings:
     """Settings from an action of shape (K + 3,): K corner entries then mu1, mu2, gamma.
 
     Entries past the task's corner count are ignored.  Raises ValueError for
-    a wrong shape or an entry outside [-1, 1] or not finite.
+    a wrong shape or an entry outside [-1, 1] or not finite (the envs clip an action with
+    :func:`clip_action` first).
     """
     a = np.asarray(action, dtype=float)
     n = len(task.corner_velocity)
