@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .config import ConfigError, Task, experiment_task, load_task, parse_task
-from .core.codec import ActionScaling, decode_action, encode_settings, lerp_log, unlerp_log
+from .core.codec import ActionScaling, clip_action, decode_action, encode_settings, lerp_log, unlerp_log
 from .core.functional import Outcome, TaskState, prepare, transition, transition_batch
 from .core.layout import (
     CORNER_FEATURES,
@@ -34,14 +34,16 @@ from .core.layout import (
 from .core.reward import RewardParams, RewardScales, RewardTerms, path_time_scale, reward_scales, reward_terms
 from .core.settings import Settings
 from .planner import PathGeometry
+from .safety import outcome_cost_terms, unpenalized_reward
 from .tasks import K_MAX, K_MAX_V1, V0_VELOCITY_MARGIN, RandomTaskParams, env_task_params, random_task
 
 __all__ = [
     "CORNER_FEATURES", "CORNER_SCALES", "OBS_LIMIT", "RADIUS_CAP_M", "TASK_FEATURES", "TASK_SCALES",
     "ActionScaling", "Mk3sEnv", "Mk3sVectorEnv", "ObservationLayout", "Outcome", "RewardParams", "RewardScales",
-    "RewardTerms", "Settings", "TaskState", "V0_ACCEL_MARGIN", "chapter_task_v0", "decode_action", "encode_settings",
-    "env_task", "execute", "lerp_log", "observe", "path_time_scale", "resolve_task", "reward_scales", "reward_terms",
-    "unlerp_log", "v0_task",
+    "RewardTerms", "Settings", "TaskState", "V0_ACCEL_MARGIN", "VECTOR_INFO_KEYS", "VECTOR_SAFETY_KEYS",
+    "chapter_task_v0", "clip_action", "decode_action", "encode_settings", "env_task", "execute", "lerp_log",
+    "observe", "path_time_scale", "resolve_task", "reward_scales", "reward_terms", "step_info", "unlerp_log",
+    "v0_task", "vector_info_column",
 ]  # fmt: skip
 
 
@@ -126,6 +128,33 @@ def draw_task_seed(
     return int(k)
 
 
+def step_info(outcome: Outcome, task_seed: int | None, action_clipped: int = 0) -> dict[str, Any]:
+    """The ``info`` of an env step that ran ``outcome`` (the keys listed in :class:`Mk3sEnv`).
+
+    Parameters
+    ----------
+    outcome : Outcome
+        The executed setting.
+    task_seed : int or None
+        The RandomPath task number (None for ChapterPath).
+    action_clipped : int
+        How many action entries were clipped to the box (:func:`~mk3s_gym.core.codec.clip_action`).
+    """
+    costs = outcome_cost_terms(outcome)
+    return {
+        "reward_terms": outcome.terms.to_dict(),
+        "settings": outcome.settings.to_dict(),
+        "executed": outcome.executed.to_dict(),
+        "metrics": outcome.metrics.to_dict(),
+        "error": outcome.error,
+        "task_seed": task_seed,
+        "reward_unpenalized": unpenalized_reward(outcome.terms),
+        "cost": costs.total,
+        "cost_terms": costs.to_dict(),
+        "action_clipped": int(action_clipped),
+    }
+
+
 class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     """Choose the corner velocities and compensator poles of one trajectory task.
 
@@ -169,6 +198,11 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     chapter's settings (0.02 m/s = f 0.135; -60, -60, -200) decode from
     about (+0.13; 0.19, 0.19, 0.53).  See :class:`ActionScaling`.
 
+    Actions outside the box are clipped to it, as gymnasium's continuous envs
+    clip theirs: a finite entry outside [-1, 1] acts as the nearest bound, and
+    ``info["action_clipped"]`` counts such entries (0 for an action of the box;
+    padding entries count too).  A NaN or infinite entry raises ValueError.
+
     ## Observation Space
 
     ``Box(-1000, 1000, (14 K + 13,), float32)``: per corner (padding corners are
@@ -211,7 +245,43 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
       short to join them): the run then uses them lowered to what the lines
       can reach (``info["executed"]``).
 
-    Weights: :class:`RewardParams`; scales: :func:`reward_scales`.
+    Weights: :class:`RewardParams`; scales: :func:`reward_scales`.  With every
+    penalty weight 0 (``violation_penalty``, ``saturation_weight``,
+    ``overspeed_weight``, ``tube_weight``, ``unsettled_penalty``) C is 0 as
+    well, and r is the time and contour terms alone.
+
+    **Constrained formulation (safe RL).**  The same task as a constrained MDP
+    of one-step episodes:
+
+    ``maximise E[r_u]  subject to  E[c] <= 0``  (equivalently c = 0 in every episode)
+
+    with ``r_u = -t_cycle / t_ref - 0.2 e`` (``info["reward_unpenalized"]``)
+    and the cost ``c`` (``info["cost"]``, dimensionless, >= 0) the sum over
+    the broken constraints of their violations: the saturated fraction s for
+    (5), ``v_max / v_r - 1`` for (6) and ``e - 1`` for (7)
+    (``info["cost_terms"]``, keys as ``info["metrics"]["satisfies"]``; each at
+    least :data:`~mk3s_gym.safety.MIN_COST_TERM` when broken).  c is 0
+    exactly when every entry of ``satisfies`` is true; inside the 1e-6
+    slack of (6) the speed is within v_r and costs nothing.  The penalised
+    reward is
+
+    ``r = r_u - sum over broken constraints of (C + w_i c_i) + P_settle + P_plan``
+
+    with w = (10, 10, 1): a Lagrangian with fixed multipliers w_i plus the
+    fixed C that ranks every violating run below every compliant one.  So on
+    each task r's best setting keeps every constraint when any setting does,
+    and among the compliant runs r and r_u differ only by P_settle and P_plan
+    (up to rounding at the constraints' boundaries).  A constrained learner (a Lagrangian
+    or a CPO-style method) reads r_u and c instead; a cost budget above 0
+    admits runs that break a constraint by that much on average.  Two cases
+    are not constraints and cost nothing: a run that never settles (its time
+    term is already the whole simulated horizon; P_settle is a penalty of r
+    only), and a setting the planner rejects.  Such a setting runs at the
+    lowered corner speeds, and r_u and c are those of that run: the same as
+    requesting the lowered speeds directly, like a clipped action.  P_plan,
+    which discourages the request, is in r only, and ``info["error"]`` says
+    that it happened.  :class:`~mk3s_gym.safety.SafetyStepWrapper` returns
+    safety-gymnasium's ``(obs, r_u, c, terminated, truncated, info)``.
 
     ## Starting State
 
@@ -253,7 +323,9 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     ``info`` after a step holds ``reward_terms``, ``settings`` (decoded: v_t
     m/s, poles 1/s), ``executed`` (the settings run; see P_plan),
     ``metrics`` (the dict of ``mk3s simulate``'s metrics.json), ``error``
-    (the planner's reason for P_plan, else None) and ``task_seed``.
+    (the planner's reason for P_plan, else None), ``task_seed``,
+    ``reward_unpenalized``, ``cost`` and ``cost_terms`` (see Rewards) and
+    ``action_clipped`` (see Action Space); :func:`step_info` builds it.
 
     ## Version History
 
@@ -280,6 +352,12 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
       physics where it leaves them out (the chapter's task does).  Task seeds as
       v0 (train ``[0, 1_000_000)``, test ``TEST_TASK_SEED + i``, validation
       ``VALIDATION_TASK_SEED + i``).
+    * Later additions to both versions, which change no result of an action of
+      the box (so no new version): finite actions outside the box are clipped
+      to it (``info["action_clipped"]``) rather than rejected; the step info
+      carries ``cost``, ``cost_terms`` and ``reward_unpenalized``; and reward
+      params with every penalty weight 0 have C = 0 (the default weights' C is
+      unchanged).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 1}
@@ -363,23 +441,22 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         assert self.state.observation is not None
         return self.state.observation.copy(), {"task_seed": self.task_seed}
 
-    def step(self, action: NDArray[np.float32]) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
+    def action_settings(self, action: NDArray[np.float32]) -> tuple[Settings, int]:
+        """The settings an action decodes to on the current task, clipped to the box first, and
+        the number of entries clipped.  Raises ValueError for a shape other than the action
+        space's or a NaN or infinite entry."""
         a = np.asarray(action)
         if a.shape != self.action_space.shape:
             raise ValueError(f"action has shape {a.shape}; this env takes {self.action_space.shape}")
-        settings = decode_action(a, self.task, self.scaling)
+        clipped, n = clip_action(a)
+        return decode_action(clipped, self.task, self.scaling), n
+
+    def step(self, action: NDArray[np.float32]) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
+        settings, clipped = self.action_settings(action)
         out = transition(self.state, settings, self.reward_params)
         self.last = out
-        info = {
-            "reward_terms": out.terms.to_dict(),
-            "settings": settings.to_dict(),
-            "executed": out.executed.to_dict(),
-            "metrics": out.metrics.to_dict(),
-            "error": out.error,
-            "task_seed": self.task_seed,
-        }
         assert self.state.observation is not None
-        return self.state.observation.copy(), float(out.reward), True, False, info
+        return self.state.observation.copy(), float(out.reward), True, False, step_info(out, self.task_seed, clipped)
 
     def render(self) -> NDArray[np.uint8] | None:  # type: ignore[override]
         if self.render_mode != "rgb_array":
@@ -389,10 +466,31 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         return env_frame(self.task, None if self.last is None else self.last.run)
 
 
-#: Per-sub-env scalars a vector step reports in ``info["final_info"]`` (arrays of shape (N,)).
+#: Per-sub-env scalars a vector step reports in ``info["final_info"]`` (arrays of shape (N,)): the
+#: metrics of those names and ``unplannable`` (bool: ``info["error"]`` is not None).
 VECTOR_INFO_KEYS = (
     "cycle_time_s", "max_contour_error_m", "saturated_fraction", "max_speed_mps", "unplannable",
 )  # fmt: skip
+
+#: The constrained view's scalars a vector step adds to ``info["final_info"]``, as the single env's
+#: ``info`` has them: ``reward_unpenalized``, ``cost`` (float64) and ``action_clipped`` (int64).
+#: Apart from :data:`VECTOR_INFO_KEYS`, whose entries are all metrics or ``unplannable``.
+VECTOR_SAFETY_KEYS = ("reward_unpenalized", "cost", "action_clipped")
+
+
+def vector_info_column(key: str, outcomes: list[Outcome], clipped: list[int]) -> NDArray[Any]:
+    """``final_info[key]`` of a vector step (a key of :data:`VECTOR_INFO_KEYS` or
+    :data:`VECTOR_SAFETY_KEYS`), one entry per outcome, each as :func:`step_info` computes it for
+    a single env (``clipped``: each sub-env's count of clipped action entries)."""
+    if key == "unplannable":
+        return np.array([o.error is not None for o in outcomes])
+    if key == "action_clipped":
+        return np.array(clipped, dtype=np.int64)
+    if key == "reward_unpenalized":
+        return np.array([unpenalized_reward(o.terms) for o in outcomes], dtype=np.float64)
+    if key == "cost":
+        return np.array([outcome_cost_terms(o).total for o in outcomes], dtype=np.float64)
+    return np.array([getattr(o.metrics, key) for o in outcomes], dtype=np.float64)
 
 
 class Mk3sVectorEnv(gym.vector.VectorEnv[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32]]):
@@ -410,7 +508,8 @@ class Mk3sVectorEnv(gym.vector.VectorEnv[NDArray[np.float32], NDArray[np.float32
     reward 0.  Here a step terminates every sub-env, resets it at once (drawing
     its next task) and returns the *new* tasks' observations; the stepped
     observations are in ``info["final_obs"]`` and the stepped runs' scalars in
-    ``info["final_info"]`` (keys :data:`VECTOR_INFO_KEYS` plus ``reward``), with
+    ``info["final_info"]`` (keys :data:`VECTOR_INFO_KEYS`, :data:`VECTOR_SAFETY_KEYS`
+    and ``reward``), with
     ``info["task_seed"]`` the new tasks' numbers (-1 for ChapterPath).
 
     Arguments: ``num_envs`` and those of :class:`Mk3sEnv`.
@@ -460,16 +559,14 @@ class Mk3sVectorEnv(gym.vector.VectorEnv[NDArray[np.float32], NDArray[np.float32
         a = np.asarray(actions)
         if a.shape != self.action_space.shape:
             raise ValueError(f"actions have shape {a.shape}; this vector env takes {self.action_space.shape}")
-        settings = [decode_action(a[i], e.task, e.scaling) for i, e in enumerate(self.envs)]
-        outs = transition_batch([e.state for e in self.envs], settings, self.reward_params)
+        decoded = [e.action_settings(a[i]) for i, e in enumerate(self.envs)]
+        clipped = [n for _, n in decoded]
+        outs = transition_batch([e.state for e in self.envs], [s for s, _ in decoded], self.reward_params)
         final_obs = self._obs()
         rewards = np.array([o.reward for o in outs], dtype=np.float64)
         final_info: dict[str, Any] = {"reward": rewards.copy()}
-        for key in VECTOR_INFO_KEYS:
-            if key == "unplannable":
-                final_info[key] = np.array([o.error is not None for o in outs])
-            else:
-                final_info[key] = np.array([getattr(o.metrics, key) for o in outs], dtype=np.float64)
+        for key in VECTOR_INFO_KEYS + VECTOR_SAFETY_KEYS:
+            final_info[key] = vector_info_column(key, outs, clipped)
         for e in self.envs:  # SAME_STEP autoreset: every episode ended with this step
             e.reset()
         n = self.num_envs

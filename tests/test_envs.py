@@ -52,7 +52,10 @@ from mk3s_gym.tasks import K_MAX, K_MAX_V1, RandomTaskParams, env_task_params, r
 
 CHAPTER, RANDOM = mk3s_gym.ENV_IDS[:2]  # the v0 ids (tests/test_envs_v1.py: the v1 ones)
 CHAPTER_WAYPOINTS = [[0.35, 0.0, 0.1], [0.41, 0.1, 0.15], [0.28, -0.1, 0.3], [0.35, 0.0, 0.35]]
-INFO_KEYS = {"reward_terms", "settings", "executed", "metrics", "error", "task_seed"}
+INFO_KEYS = {
+    "reward_terms", "settings", "executed", "metrics", "error", "task_seed",
+    "reward_unpenalized", "cost", "cost_terms", "action_clipped",
+}  # fmt: skip
 TERM_KEYS = {"time", "contour", "saturation", "overspeed", "tube", "unsettled", "unplannable", "total"}
 #: The reward terms that charge a broken constraint (each at least C).
 VIOLATION_TERMS = ("saturation", "overspeed", "tube", "unplannable")
@@ -489,19 +492,19 @@ def test_bad_action_entry_raises_value_error_naming_it(k, bad, where):
     assert assert_one_line(exc) == action_entry_message(bad)
 
 
-@pytest.mark.parametrize("env_id", mk3s_gym.ENV_IDS)
-@pytest.mark.parametrize("bad", [1.5, -2.0, 1.1, 1e30, math.nan, -math.inf])
+@pytest.mark.parametrize("env_id", mk3s_gym.ENV_IDS[:4])  # the Mk3sEnv ids
+@pytest.mark.parametrize("bad", [math.nan, -math.inf, math.inf])
 @pytest.mark.parametrize("where", [0, -1])
-def test_env_step_rejects_bad_action(env_id, bad, where):
-    """The message prints the entry as a plain float (1.5, not np.float32(1.5))."""
+def test_env_step_rejects_a_non_finite_action(env_id, bad, where):
+    """The message names the entry and prints it as a plain float (nan, not np.float32(nan)).
+    Finite entries outside the box are clipped instead (tests/test_safety.py)."""
     env = make(env_id).unwrapped
     env.reset(seed=0)
     a = np.zeros(env.action_space.shape, np.float32)
     a[where] = bad
     with pytest.raises(ValueError) as exc:
         env.step(a)
-    msg = assert_one_line(exc)
-    assert msg == action_entry_message(np.float32(bad)), msg
+    msg = assert_one_line(exc, f"action entry {where % a.size} is {bad!r}", "finite")
     assert "np." not in msg and "float32" not in msg
     assert env.last is None
 

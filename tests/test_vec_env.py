@@ -78,6 +78,9 @@ def test_the_adapter_speaks_sb3s_vec_env_api() -> None:
                 "saturated_fraction",
                 "max_speed_mps",
                 "unplannable",
+                "reward_unpenalized",
+                "cost",
+                "action_clipped",
             }
             assert np.float32(info["reward"]) == rewards[i]
         # SAME_STEP: the returned observation is the next task's; the stepped one is the terminal observation
