@@ -438,3 +438,39 @@ def test_evaluate_modules_import_no_private_names() -> None:
             if a.name.startswith("_")
         ]
         assert not private, (name, private)
+
+
+def test_the_packaged_reference_is_reused_without_a_search(monkeypatch) -> None:
+    """``--reference packaged``: the records shipped with mk3s_gym (mk3s_gym.reference), for the default budget."""
+
+    def no_search(*args, **kwargs):
+        raise AssertionError("search_settings called for a packaged task")
+
+    monkeypatch.setattr(ev, "search_settings", no_search)
+    ref = records.load_reference(records.PACKAGED_REFERENCE, CHAPTER)
+    rep = ev.evaluate(random_policy(), CHAPTER, 1, SearchBudget(), workers=1, reference=ref)
+    assert rep.tasks[0].reference_cached and not [n for n in rep.notes if n.startswith("reference:")]
+    assert rep.tasks[0].reference.to_dict() == ref[ev.CHAPTER_KEY]
+    # another budget does not match: computed, and a note says how many were reused
+    monkeypatch.undo()
+    other = ev.evaluate(random_policy(), CHAPTER, 1, TINY, workers=1, reference=ref)
+    assert not other.tasks[0].reference_cached
+    assert any("reused 0 of 1" in n for n in other.notes)
+    with pytest.raises(ValueError, match="needs the env id"):
+        records.load_reference(records.PACKAGED_REFERENCE)
+    with pytest.raises(ValueError, match="no packaged reference"):
+        records.load_reference(records.PACKAGED_REFERENCE, "mk3s_gym/Nope-v0")
+
+
+def test_cli_reference_packaged(tmp_path, model, monkeypatch) -> None:
+    def no_search(*args, **kwargs):
+        raise AssertionError("search_settings called for a packaged task")
+
+    monkeypatch.setattr(ev, "search_settings", no_search)
+    out = tmp_path / "o"
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        assert cli.main(["--model", str(model), "--env", CHAPTER, "--reference", "packaged", "--out", str(out)]) == 0
+    doc = json.loads((out / "report.json").read_text())
+    assert doc["summary"]["cached_tasks"] == 1
+    assert doc["reference"] == records.load_reference("packaged", CHAPTER)
