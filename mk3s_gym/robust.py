@@ -18,7 +18,7 @@ its headroom taken from the gain bounds:
    every plant of :func:`~mk3s_gym.mismatch.box_corners`: the taught data the
    nominal compensator makes, through each plant's linear loop (shapes: the
    chapter's, then :data:`ROBUST_SHAPES`).  When no lam keeps every plant, the
-   nominal rule's poles for these v_t (:func:`~mk3s_gym.analytic.select_poles`).  The slowest
+   chapter-shape lam whose worst plant exceeds the limits least (:func:`closest_poles`).  The slowest
    loop (Kp low) lags most, the fastest (Kp Kv high) commands the most
    acceleration; a corner of the box is the worst case for both.
 
@@ -44,15 +44,18 @@ import math
 import time
 from dataclasses import dataclass
 
+import numpy as np
+
 from .analytic import (
     FALLBACK_SHAPES,
+    LAMBDA_RANGE,
     LinearCheck,
     PoleSelection,
     analytic_corner_velocity,
     linear_check,
+    pole_family,
     reachable_corner_velocity,
     reference_sample,
-    select_poles,
     select_poles_by,
 )
 from .compensator import Poles
@@ -168,10 +171,34 @@ def robust_settings(task: Task, fraction: float) -> RobustSelection:
     sel = select_poles_by(task, plants_check(task, vt, plants), ROBUST_BISECTION_STEPS, ROBUST_SHAPES)
     if not sel.feasible:
         # No lam keeps every plant: the search's "closest" lam is judged on the plants checked
-        # before the first failure only, so take the nominal rule's poles for these v_t instead.
-        nominal = select_poles(task, vt)
-        sel = PoleSelection(nominal.poles, nominal.lam, False, nominal.check, nominal.shape)
+        # before the first failure only; take the lam whose worst plant exceeds the limits least.
+        sel = closest_poles(task, vt, plants)
     return RobustSelection(Settings(vt, sel.poles), f, scale, sel)
+
+
+#: Grid of lam (1/s) over which :func:`closest_poles` compares every plant (log-spaced, LAMBDA_RANGE).
+CLOSEST_GRID = 12
+
+
+def closest_poles(task: Task, corner_velocity: tuple[float, ...], plants: tuple[Plant, ...]) -> PoleSelection:
+    """The chapter-shape poles whose worst plant's linear response exceeds (5)-(7) least.
+
+    ``CLOSEST_GRID`` log-spaced lam over ``LAMBDA_RANGE``, each checked on every plant; the
+    excess of a lam is the largest :meth:`~mk3s_gym.analytic.LinearCheck.excess` over the plants
+    (the sum of the relative excesses over the three limits).  ``feasible`` is False.
+    """
+    ref = reference_sample(task, corner_velocity)
+    servos = [p.servo(task.servo) for p in plants]
+    best: tuple[float, float, LinearCheck] | None = None
+    for lam in np.geomspace(LAMBDA_RANGE[1], LAMBDA_RANGE[0], CLOSEST_GRID):
+        checks = [linear_check(task, ref, pole_family(float(lam)), sv) for sv in servos]
+        worst = max(c.excess(task) for c in checks)
+        if best is None or worst < best[0]:
+            c = LinearCheck(max(c.command_ratio for c in checks), max(c.max_speed_mps for c in checks),
+                            max(c.max_contour_error_m for c in checks), False)  # fmt: skip
+            best = (worst, float(lam), c)
+    assert best is not None
+    return PoleSelection(pole_family(best[1]), best[1], False, best[2])
 
 
 @dataclass(frozen=True)

@@ -20,6 +20,7 @@ from .core.functional import Outcome, transition_batch
 from .core.plant import Plant
 from .envs import VECTOR_INFO_KEYS, Mk3sEnv, Mk3sVectorEnv
 from .mismatch import ROBUST_V0_MISMATCH, MismatchParams, draw_plants
+from .safety import outcome_cost_terms, unpenalized_reward
 from .tasks import V1_TASK_PARAMS
 
 __all__ = ["ROBUST_ENV_KWARGS", "RobustPathEnv", "RobustPathVectorEnv", "worst_draw"]
@@ -41,6 +42,7 @@ def robust_info(outcomes: list[Outcome], plants: tuple[Plant, ...], task_seed: i
     and every draw's reward, constraints and plant."""
     w = worst_draw(outcomes)
     out = outcomes[w]
+    costs = [outcome_cost_terms(o) for o in outcomes]
     return {
         "reward_terms": out.terms.to_dict(),
         "settings": out.settings.to_dict(),
@@ -52,6 +54,12 @@ def robust_info(outcomes: list[Outcome], plants: tuple[Plant, ...], task_seed: i
         "draw_rewards": [float(o.reward) for o in outcomes],
         "draw_satisfies": [dict(o.metrics.satisfies) for o in outcomes],
         "draw_plants": [p.to_dict() for p in plants],
+        # The constrained view (mk3s_gym.safety) of the worst case: the largest cost of any draw (per
+        # term, and in all), and the lowest unpenalised reward.
+        "cost": max(c.total for c in costs),
+        "cost_terms": {k: max(c.to_dict()[k] for c in costs) for k in costs[0].to_dict()},
+        "reward_unpenalized": min(unpenalized_reward(o.terms) for o in outcomes),
+        "draw_costs": [c.total for c in costs],
     }
 
 
@@ -114,7 +122,10 @@ class RobustPathEnv(Mk3sEnv):
     ``settings``, ``executed``, ``metrics``, ``error``, ``task_seed``), and
     ``worst_draw`` (its index), ``draw_rewards`` (M floats), ``draw_satisfies``
     (M dicts of (5)-(7)) and ``draw_plants`` (M dicts: ``kp_scale``, ``kv_scale``,
-    ``delay_samples``).  ``render`` draws the worst plant's run.
+    ``delay_samples``).  The constrained view (:mod:`mk3s_gym.safety`) is the worst
+    case's: ``cost`` is the largest cost of the M runs (0 exactly when all keep
+    (5)-(7)), ``cost_terms`` each term's largest, ``reward_unpenalized`` the lowest
+    unpenalised reward, ``draw_costs`` the M costs.  ``render`` draws the worst plant's run.
 
     ## Version History
 

@@ -87,6 +87,9 @@ def test_robust_step_scores_the_worst_draw() -> None:
     assert r == min(info["draw_rewards"]) == info["draw_rewards"][info["worst_draw"]]
     assert len(info["draw_rewards"]) == len(info["draw_satisfies"]) == len(info["draw_plants"]) == 8
     assert info["metrics"]["satisfies"] == info["draw_satisfies"][info["worst_draw"]]
+    assert info["cost"] == max(info["draw_costs"]) >= 0.0
+    assert (info["cost"] == 0.0) == all(all(d.values()) for d in info["draw_satisfies"])
+    assert info["reward_unpenalized"] >= r
     # The same task and action give the same reward: the draws are the task's.
     env.reset(seed=123, options={"task_seed": TEST_TASK_SEED + 5})
     assert _bytes(env.step(np.zeros(env.action_space.shape, np.float32))[1]) == _bytes(r)
