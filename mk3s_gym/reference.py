@@ -225,7 +225,8 @@ def _document_text(env_id: str) -> str:
     try:
         return resource.read_text(encoding="utf-8")
     except (FileNotFoundError, IsADirectoryError):
-        have = ", ".join(packaged_ids()) or "none"
+        # the files' names, not their contents: a missing id costs no parse of the others
+        have = ", ".join(sorted(n.removesuffix(".json") for n in _packaged_files() if n.endswith(".json"))) or "none"
         raise ValueError(
             f"no packaged reference scores for env id {env_id!r} (packaged: {have}); make them with "
             f"python -m mk3s_gym.reference --env {env_id}"
