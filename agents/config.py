@@ -1,12 +1,29 @@
-"""Agent hyperparameters: ``configs/agents.yaml``, keyed by env id then algorithm (rl-baselines3-zoo style).
+"""Agent hyperparameters: rl-baselines3-zoo's files ``configs/{ppo,sac,td3}.yml`` plus ``configs/mk3s_train.yaml``.
 
-The loader rejects unknown keys and checks every value's type; an entry's
-missing keys take the defaults below.  :func:`resolve` gives the complete
-mapping that ``mk3s train`` saves next to its model.
+``python -m rl_zoo3.train --conf-file configs/ppo.yml`` and ``mk3s train`` read
+the same zoo files: one per algorithm, keyed by env id, in zoo's own keys
+(``n_timesteps``, ``policy``, ``n_envs``, ``policy_kwargs`` as zoo's string,
+``env_wrapper``, ``noise_type`` / ``noise_std`` and the SB3 constructor's
+keywords).  What zoo's format cannot hold (zoo passes every key it does not
+consume to the algorithm's constructor) is in ``configs/mk3s_train.yaml``, keyed
+by env id then algorithm: the held-out evaluation, the fixed observation
+normaliser, behaviour cloning, the per-corner policy and the poles' own
+exploration std.
+
+Both loaders reject unknown keys and check every value's type with a one-line
+:class:`~mk3s_gym.config.ConfigError`.  :func:`resolve` turns an entry into the
+flat mapping that ``mk3s train`` runs with and saves as its run's
+``config.yaml`` (keys of :func:`keys`).  A key that an entry leaves out takes
+SB3's default for the SB3 keys, as in zoo, or the project default of
+``_PROJECT`` for the keys of ``mk3s_train.yaml``; ``n_timesteps``, ``policy``
+and ``policy_kwargs``' ``net_arch`` are required.
 """
 
 from __future__ import annotations
 
+import ast
+import functools
+import inspect
 import math
 from collections.abc import Mapping
 from pathlib import Path
@@ -18,44 +35,62 @@ from mk3s_gym import ENV_IDS
 from mk3s_gym.config import ConfigError
 
 ALGO_NAMES = ("ppo", "sac", "td3")
+#: File names of the built-in configs (package ``mk3s_gym.configs``, the repository's ``configs/``).
+ZOO_FILES = {algo: f"{algo}.yml" for algo in ALGO_NAMES}
+EXTRAS_FILE = "mk3s_train.yaml"
+#: The zoo ``env_wrapper`` that is the ``"arc"`` prior (a residual policy on the arc-speed limit).
+ARC_WRAPPER = "mk3s_gym.agents.common.ArcPriorWrapper"
+#: The only ``policy`` of a zoo entry that mk3s train takes (``policy: corner`` of mk3s_train.yaml swaps it).
+ZOO_POLICY = "MlpPolicy"
 
-# Keys of ours (not SB3 constructor arguments), for every algorithm.
-_COMMON: dict[str, Any] = {
-    "n_envs": 1,  # sub-envs of the native vector env (or DummyVecEnv with --vec dummy)
-    "total_timesteps": 20_000,  # the default of --total-timesteps
-    "net_arch": [64, 64],  # hidden layers of the actor (and of the critic)
-    "activation": "tanh",  # tanh | relu
-    "eval_freq": 2_000,  # env steps between held-out evaluations (0: none)
-    "eval_tasks": 50,  # held-out validation tasks per evaluation (RandomPath)
-    "checkpoint_freq": 5_000,  # env steps between checkpoints
+# Value kinds: "pos" int >= 1, "int" int >= 0, "float" finite >= 0, "real" finite, "unit" in (0, 1],
+# "arch" non-empty list of positive ints; the rest are choices or special cases of _check.
+_HEAD = (("n_envs", "pos"), ("total_timesteps", "pos"), ("net_arch", "arch"), ("activation", "activation"),
+         ("eval_freq", "int"), ("eval_tasks", "pos"), ("checkpoint_freq", "pos"), ("obs_stats_tasks", "pos"),
+         ("pretrain_tasks", "int"), ("pretrain_epochs", "pos"), ("pretrain_lr", "float"),
+         ("pretrain_workers", "pos"), ("prior", "prior"), ("prior_accel_fraction", "unit"))  # fmt: skip
+_OFF_POLICY = (("learning_rate", "float"), ("buffer_size", "pos"), ("learning_starts", "int"),
+               ("batch_size", "pos"), ("tau", "float"), ("gamma", "float"), ("train_freq", "pos"),
+               ("gradient_steps", "pos"))  # fmt: skip
+#: Every resolved key and its kind, in the order of a run's config.yaml.
+_KINDS: dict[str, dict[str, str]] = {
+    "ppo": dict(_HEAD + (
+        ("learning_rate", "float"), ("n_steps", "pos"), ("batch_size", "pos"), ("n_epochs", "pos"),
+        ("gamma", "float"), ("gae_lambda", "float"), ("clip_range", "float"), ("ent_coef", "float"),
+        ("vf_coef", "float"), ("max_grad_norm", "float"), ("log_std_init", "real"), ("pole_log_std_init", "real"),
+        ("policy", "policy"), ("corner_hidden", "pos"), ("corner_convs", "int"), ("pretrain_vt_scale", "unit"),
+        ("pretrain_pole_scale", "unit"),
+    )),
+    "sac": dict(_HEAD + _OFF_POLICY + (("ent_coef", "ent_coef"), ("log_std_init", "real"))),
+    "td3": dict(_HEAD + _OFF_POLICY + (("policy_delay", "pos"), ("target_policy_noise", "float"),
+                                       ("target_noise_clip", "float"), ("action_noise_sigma", "float"))),
+}  # fmt: skip
+#: Keys that are SB3 constructor keywords under the same name in a zoo entry.
+SB3_KEYS: dict[str, tuple[str, ...]] = {
+    "ppo": ("learning_rate", "n_steps", "batch_size", "n_epochs", "gamma", "gae_lambda", "clip_range", "ent_coef",
+            "vf_coef", "max_grad_norm"),
+    "sac": tuple(k for k, _ in _OFF_POLICY) + ("ent_coef",),
+    "td3": tuple(k for k, _ in _OFF_POLICY) + ("policy_delay", "target_policy_noise", "target_noise_clip"),
+}  # fmt: skip
+# Project-only settings (mk3s_train.yaml) and their defaults: zoo has no key for them.
+_PROJECT_COMMON: dict[str, Any] = {
+    "eval_freq": 2_000,  # env steps between held-out evaluations (0: none); zoo: --eval-freq
+    "eval_tasks": 50,  # held-out validation tasks per evaluation (RandomPath); zoo: --eval-episodes
+    "checkpoint_freq": 5_000,  # env steps between checkpoints; zoo: --save-freq
     "obs_stats_tasks": 2_000,  # training tasks that fix the observation normaliser
     "pretrain_tasks": 0,  # training tasks labelled with analytical settings for cloning (0: none)
     "pretrain_epochs": 100,
     "pretrain_lr": 1.0e-3,
     "pretrain_workers": 2,
-    # "arc": residual policy on the arc-speed prior (mk3s_gym.policy.prior_action); "none": plain
-    "prior": "none",
-    "prior_accel_fraction": 0.8,  # share of the joint limits the prior's arcs use (RandomPath plans with 0.8)
 }
-_DEFAULTS: dict[str, dict[str, Any]] = {
+_PROJECT: dict[str, dict[str, Any]] = {
     "ppo": {
-        **_COMMON,
-        "learning_rate": 3.0e-4,
-        "n_steps": 256,
-        "batch_size": 64,
-        "n_epochs": 10,
-        "gamma": 0.99,
-        "gae_lambda": 0.95,
-        "clip_range": 0.2,
-        "ent_coef": 0.0,
-        "vf_coef": 0.5,
-        "max_grad_norm": 0.5,
-        "log_std_init": -1.0,
-        # Initial log std of the three pole entries (the v_t entries use log_std_init): the
-        # reward falls off a cliff just above the best v_t, but the poles need a wide search.
+        **_PROJECT_COMMON,
+        # Initial log std of the three pole entries (the v_t entries use policy_kwargs' log_std_init):
+        # the reward falls off a cliff just above the best v_t, but the poles need a wide search.
         "pole_log_std_init": -1.0,
         # "mlp": one MLP on the whole observation (fixed K); "corner": the per-corner network
-        # (mk3s_gym.corner_policy: any corner count; needs prior "arc").  net_arch is then the critic's.
+        # (mk3s_gym.corner_policy: any corner count; needs the arc prior).  net_arch is then the critic's.
         "policy": "mlp",
         "corner_hidden": 64,  # H: per-corner and pooled feature width
         "corner_convs": 2,  # width-3 convolutions over the corner sequence
@@ -66,100 +101,293 @@ _DEFAULTS: dict[str, dict[str, Any]] = {
         "pretrain_vt_scale": 1.0,
         "pretrain_pole_scale": 1.0,
     },
-    "sac": {
-        **_COMMON,
-        "activation": "relu",
-        "learning_rate": 3.0e-4,
-        "buffer_size": 100_000,
-        "learning_starts": 500,
-        "batch_size": 256,
-        "tau": 0.005,
-        "gamma": 0.99,
-        "train_freq": 1,
-        "gradient_steps": 1,
-        "ent_coef": "auto",
-        "log_std_init": -3.0,
-    },
-    "td3": {
-        **_COMMON,
-        "activation": "relu",
-        "learning_rate": 1.0e-3,
-        "buffer_size": 100_000,
-        "learning_starts": 500,
-        "batch_size": 256,
-        "tau": 0.005,
-        "gamma": 0.99,
-        "train_freq": 1,
-        "gradient_steps": 1,
-        "policy_delay": 2,
-        "target_policy_noise": 0.2,
-        "target_noise_clip": 0.5,
-        "action_noise_sigma": 0.1,
-    },
+    "sac": dict(_PROJECT_COMMON),
+    "td3": dict(_PROJECT_COMMON),
 }
-# Keys whose value must be a positive integer (the rest of the ints may be 0).
-_POSITIVE = {"n_envs", "total_timesteps", "eval_tasks", "checkpoint_freq", "n_steps", "batch_size", "n_epochs",
-             "buffer_size", "train_freq", "gradient_steps", "policy_delay", "pretrain_epochs", "obs_stats_tasks",
-             "pretrain_workers", "corner_hidden"}  # fmt: skip
+# Where a resolved key that is not a project setting is written in a zoo entry (for the hints).
+_ZOO_SPELLING = {"total_timesteps": "n_timesteps", "net_arch": "policy_kwargs' net_arch",
+                 "activation": "policy_kwargs' activation_fn", "log_std_init": "policy_kwargs' log_std_init",
+                 "prior": f"env_wrapper: {ARC_WRAPPER}", "prior_accel_fraction": "env_wrapper's accel_fraction",
+                 "action_noise_sigma": "noise_type: normal with noise_std"}  # fmt: skip
+# How errors name a resolved key in a zoo entry.
+_SHOWN = {"total_timesteps": "n_timesteps", "net_arch": "policy_kwargs.net_arch",
+          "activation": "policy_kwargs.activation_fn", "log_std_init": "policy_kwargs.log_std_init",
+          "prior_accel_fraction": "env_wrapper.accel_fraction", "action_noise_sigma": "noise_std"}  # fmt: skip
+# Zoo keys that mk3s train cannot honour, with the reason.
+_ZOO_UNSUPPORTED = {
+    "normalize": "mk3s train fixes its observation normaliser on training tasks (obs_stats_tasks in "
+    "mk3s_train.yaml) and exports it with the policy; VecNormalize's running statistics are not",
+    "frame_stack": "episodes are one step long: there is nothing to stack",
+    "callback": "mk3s train has its own callbacks (held-out evaluation, checkpoints, Ctrl-C)",
+    "vec_env_wrapper": "mk3s train builds its vector env itself (--vec)",
+    "env_kwargs": "mk3s train builds the env id as registered (RandomPath: on the training task range)",
+    "monitor_kwargs": "mk3s train logs its own episode statistics",
+    "replay_buffer_class": "mk3s train uses SB3's default replay buffer",
+    "replay_buffer_kwargs": "mk3s train uses SB3's default replay buffer",
+    "normalize_kwargs": "see normalize",
+}
+_ACTIVATIONS = {"Tanh": "tanh", "ReLU": "relu"}  # torch.nn class names (as in zoo's policy_kwargs) -> ours
+
+
+def keys(algo: str) -> tuple[str, ...]:
+    """The keys of a resolved entry of ``algo`` (a run's ``config.yaml`` hyperparams), in order."""
+    _algo(algo)
+    return tuple(_KINDS[algo])
+
+
+def _algo(algo: str) -> None:
+    if algo not in ALGO_NAMES:
+        raise ConfigError(f"algo = {algo!r}; valid: {', '.join(ALGO_NAMES)}")
+
+
+@functools.cache
+def _sb3_defaults(algo: str) -> dict[str, Any]:
+    """SB3's own defaults of the keys a zoo entry may leave out, as zoo gets them: from the constructors."""
+    import torch.nn as nn
+    from mk3s_gym.agents.common import ALGOS, ArcPriorWrapper
+
+    cls = ALGOS[algo]
+    sig = inspect.signature(cls.__init__).parameters
+    out = {k: sig[k].default for k in SB3_KEYS[algo]}
+    pol = inspect.signature(cls.policy_aliases[ZOO_POLICY].__init__).parameters
+    act = pol["activation_fn"].default
+    names = {nn.Tanh: "tanh", nn.ReLU: "relu"}
+    assert act in names, act
+    out["activation"] = names[act]
+    if "log_std_init" in _KINDS[algo]:
+        out["log_std_init"] = pol["log_std_init"].default
+    if algo == "td3":
+        out["action_noise_sigma"] = 0.0  # SB3's TD3 explores without noise unless it is given some
+    out["n_envs"] = 1  # zoo's default
+    out["prior"] = "none"
+    out["prior_accel_fraction"] = inspect.signature(ArcPriorWrapper.__init__).parameters["accel_fraction"].default
+    return out
 
 
 def defaults(algo: str) -> dict[str, Any]:
-    """A copy of the default hyperparameters of ``algo``."""
-    if algo not in _DEFAULTS:
-        raise ConfigError(f"algo = {algo!r}; valid: {', '.join(ALGO_NAMES)}")
-    return {k: (list(v) if isinstance(v, list) else v) for k, v in _DEFAULTS[algo].items()}
+    """A copy of the defaults of ``algo``'s keys: SB3's (zoo entries) and the project's (mk3s_train.yaml).
+
+    ``total_timesteps`` and ``net_arch`` have none: a zoo entry must give them.
+    """
+    _algo(algo)
+    merged = {**_sb3_defaults(algo), **_PROJECT[algo]}
+    return {k: _check(k, merged[k], _KINDS[algo][k], "defaults") for k in _KINDS[algo] if k in merged}
 
 
-def _check(key: str, value: Any, default: Any, where: str) -> Any:
-    if isinstance(default, bool) or isinstance(value, bool):
-        raise ConfigError(f"{where}.{key} = {value!r}: booleans are not hyperparameters here")
-    if key == "ent_coef" and isinstance(default, str) and isinstance(value, str):
+# --------------------------------------------------------------------------------------------
+# Values
+
+
+def _check(key: str, value: Any, kind: str, where: str) -> Any:
+    """``value`` of ``key`` validated against ``kind``, normalised (ints of float keys become floats)."""
+    w = f"{where}.{key}"
+    if isinstance(value, bool):
+        raise ConfigError(f"{w} = {value!r}: booleans are not hyperparameters here")
+    if kind == "ent_coef" and isinstance(value, str):
         if value == "auto" or value.startswith("auto_"):
             return value
-        raise ConfigError(f"{where}.{key} = {value!r} must be a number, 'auto' or 'auto_<init>'")
-    if isinstance(default, int) and not isinstance(default, bool):
+        raise ConfigError(f"{w} = {value!r} must be a number, 'auto' or 'auto_<init>'")
+    if kind in ("pos", "int"):
+        least = 1 if kind == "pos" else 0
         if not isinstance(value, int):
-            raise ConfigError(f"{where}.{key} = {value!r} must be an integer")
-        if value < (1 if key in _POSITIVE else 0):
-            raise ConfigError(f"{where}.{key} = {value} must be >= {1 if key in _POSITIVE else 0}")
+            raise ConfigError(f"{w} = {value!r} must be an integer")
+        if value < least:
+            raise ConfigError(f"{w} = {value} must be >= {least}")
         return value
-    if isinstance(default, float):
+    if kind in ("float", "real", "unit", "ent_coef"):
         if not isinstance(value, (int, float)):
-            hint = " (write floats as 1.0e-3: PyYAML reads 1e-3 as a string)" if isinstance(value, str) else ""
-            raise ConfigError(f"{where}.{key} = {value!r} must be a number{hint}")
+            hint = ""
+            if isinstance(value, str):
+                hint = " (write floats as 1.0e-3: PyYAML reads 1e-3 as a string)"
+                if value.startswith("lin_"):
+                    hint = " (mk3s train takes constant values, not rl-zoo3's lin_<value> schedules)"
+            raise ConfigError(f"{w} = {value!r} must be a number{hint}")
         if not math.isfinite(value):
-            raise ConfigError(f"{where}.{key} = {value!r} must be finite")
-        if key in ("prior_accel_fraction", "pretrain_vt_scale", "pretrain_pole_scale") and not 0 < value <= 1:
-            raise ConfigError(f"{where}.{key} = {value} must be in (0, 1]")
-        if key not in ("log_std_init", "pole_log_std_init") and value < 0:
-            raise ConfigError(f"{where}.{key} = {value} must be >= 0")
+            raise ConfigError(f"{w} = {value!r} must be finite")
+        if kind == "unit" and not 0 < value <= 1:
+            raise ConfigError(f"{w} = {value} must be in (0, 1]")
+        if kind in ("float", "ent_coef") and value < 0:
+            raise ConfigError(f"{w} = {value} must be >= 0")
         return float(value)
-    if isinstance(default, list):
+    if kind == "arch":
         if not (isinstance(value, list) and value and all(isinstance(x, int) and not isinstance(x, bool) and x > 0
                                                          for x in value)):  # fmt: skip
-            raise ConfigError(f"{where}.{key} = {value!r} must be a non-empty list of positive integers")
+            raise ConfigError(f"{w} = {value!r} must be a non-empty list of positive integers")
         return list(value)
-    if key == "prior":
-        if value not in ("none", "arc"):
-            raise ConfigError(f"{where}.{key} = {value!r}; valid: 'none', 'arc'")
-        return value
-    if key == "policy":
-        if value not in ("mlp", "corner"):
-            raise ConfigError(f"{where}.{key} = {value!r}; valid: 'mlp', 'corner'")
-        return value
-    if key == "activation":
-        if value not in ("tanh", "relu"):
-            raise ConfigError(f"{where}.{key} = {value!r}; valid: 'tanh', 'relu'")
-        return value
-    if isinstance(default, str):
-        if not isinstance(value, (str, int, float)):
-            raise ConfigError(f"{where}.{key} = {value!r} must be a string or a number")
-        return value
-    raise ConfigError(f"{where}.{key}: no type known")  # pragma: no cover
+    choices = {"prior": ("none", "arc"), "policy": ("mlp", "corner"), "activation": ("tanh", "relu")}[kind]
+    if value not in choices:
+        raise ConfigError(f"{w} = {value!r}; valid: {', '.join(repr(c) for c in choices)}")
+    return value
 
 
-def parse_agents(doc: Any, where: str) -> dict[str, dict[str, dict[str, Any]]]:
-    """Validate a whole agents config mapping ``{env_id: {algo: {key: value}}}``."""
+def check_resolved(hp: Any, algo: str, where: str) -> dict[str, Any]:
+    """Validate a resolved mapping (a run's ``config.yaml`` hyperparams); missing keys take :func:`defaults`."""
+    _algo(algo)
+    if not isinstance(hp, Mapping):
+        raise ConfigError(f"{where}: expected a mapping of hyperparameters")
+    kinds = _KINDS[algo]
+    for key in hp:
+        if key not in kinds:
+            raise ConfigError(f"{where}: unknown key {key!r}; valid: {', '.join(kinds)}")
+    merged = {**defaults(algo), **hp}
+    missing = [k for k in kinds if k not in merged]
+    if missing:
+        raise ConfigError(f"{where}: missing {', '.join(missing)}")
+    return {k: _check(k, merged[k], kinds[k], where) for k in kinds}
+
+
+# --------------------------------------------------------------------------------------------
+# rl-zoo3's files
+
+
+def _literal(node: ast.expr, where: str) -> Any:
+    try:
+        return ast.literal_eval(node)
+    except ValueError:
+        raise ConfigError(f"{where} = {ast.unparse(node)!r} must be a literal (a number or a list)") from None
+
+
+def _policy_kwargs(value: Any, algo: str, where: str) -> dict[str, Any]:
+    """zoo's ``policy_kwargs`` (the string ``"dict(net_arch=[64, 64], ...)"`` or a mapping) -> resolved keys.
+
+    The string is parsed, not evaluated: ``dict(...)`` of literals, and ``activation_fn=nn.Tanh``
+    or ``nn.ReLU``, which is what zoo's ``eval`` of it can see as ``nn``.
+    """
+    valid = ("net_arch", "activation_fn") + (("log_std_init",) if "log_std_init" in _KINDS[algo] else ())
+    items: dict[str, Any] = {}
+    if isinstance(value, str):
+        try:
+            node = ast.parse(value.strip(), mode="eval").body
+        except SyntaxError:
+            raise ConfigError(f"{where} = {value!r} is not a Python expression") from None
+        if not (isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "dict"
+                and not node.args and all(kw.arg for kw in node.keywords)):  # fmt: skip
+            raise ConfigError(f"{where} = {value!r} must be written dict(key=value, ...)")
+        for kw in node.keywords:
+            assert kw.arg is not None
+            v = kw.value
+            if kw.arg == "activation_fn":
+                if not (isinstance(v, ast.Attribute) and isinstance(v.value, ast.Name) and v.value.id == "nn"
+                        and v.attr in _ACTIVATIONS):  # fmt: skip
+                    raise ConfigError(f"{where}.activation_fn = {ast.unparse(v)}; valid: nn.Tanh, nn.ReLU")
+                items[kw.arg] = _ACTIVATIONS[v.attr]
+            else:
+                items[kw.arg] = _literal(v, f"{where}.{kw.arg}")
+    elif isinstance(value, Mapping):
+        items = dict(value)
+        if "activation_fn" in items:
+            raise ConfigError(f'{where}: activation_fn needs the string form, e.g. "dict(activation_fn=nn.ReLU)"')
+    else:
+        raise ConfigError(f'{where} = {value!r} must be a string such as "dict(net_arch=[64, 64])"')
+    out: dict[str, Any] = {}
+    for key, v in items.items():
+        if key not in valid:
+            raise ConfigError(f"{where}: key {key!r} is not supported by mk3s train; valid: {', '.join(valid)}")
+        if key == "net_arch" and isinstance(v, dict):
+            raise ConfigError(f"{where}.net_arch = {v!r}: write one list, the actor's and the critic's layers")
+        out["activation" if key == "activation_fn" else key] = v
+    if "net_arch" not in out:
+        raise ConfigError(f"{where}: net_arch is missing (mk3s train needs the layer sizes)")
+    return out
+
+
+def _env_wrapper(value: Any, where: str) -> dict[str, Any]:
+    """zoo's ``env_wrapper`` -> ``prior`` (and ``prior_accel_fraction``): the arc prior is the only wrapper."""
+    if value is None:
+        return {"prior": "none"}
+    items = value if isinstance(value, list) else [value]
+    if len(items) != 1:
+        raise ConfigError(f"{where}: mk3s train takes one wrapper, {ARC_WRAPPER}")
+    item = items[0]
+    kwargs: Any = {}
+    if isinstance(item, Mapping):
+        if len(item) != 1:
+            raise ConfigError(f"{where}: a wrapper with keyword arguments is {{name: {{key: value}}}}")
+        item, kwargs = next(iter(item.items()))
+        kwargs = kwargs or {}
+    if item != ARC_WRAPPER:
+        raise ConfigError(f"{where} = {item!r}: mk3s train takes only {ARC_WRAPPER} (the arc prior)")
+    if not isinstance(kwargs, Mapping) or set(kwargs) - {"accel_fraction"}:
+        raise ConfigError(f"{where}: {ARC_WRAPPER}'s keyword for mk3s train is accel_fraction only, got {kwargs!r}")
+    out: dict[str, Any] = {"prior": "arc"}
+    if "accel_fraction" in kwargs:
+        out["prior_accel_fraction"] = kwargs["accel_fraction"]
+    return out
+
+
+def parse_zoo_entry(entry: Any, algo: str, where: str) -> dict[str, Any]:
+    """One env's entry of ``algo``'s zoo file -> the resolved keys it sets, validated.
+
+    Raises
+    ------
+    ConfigError
+        Unknown or unsupported keys, wrong types, or a missing ``n_timesteps``, ``policy``
+        or ``policy_kwargs`` (its ``net_arch``).
+    """
+    _algo(algo)
+    if not isinstance(entry, Mapping):
+        raise ConfigError(f"{where}: expected a mapping of hyperparameters")
+    if entry and set(entry) <= set(ALGO_NAMES):
+        raise ConfigError(f"{where}: keyed by algorithm as the old agents.yaml was; an rl-zoo3 file is one "
+                          f"algorithm's, keyed by env id (configs/{algo}.yml)")  # fmt: skip
+    kinds = _KINDS[algo]
+    extras = set(_PROJECT[algo])
+    valid = ["n_timesteps", "policy", "n_envs", "policy_kwargs", "env_wrapper", *SB3_KEYS[algo]]
+    if algo == "td3":
+        valid += ["noise_type", "noise_std"]
+    out: dict[str, Any] = {}
+    for key, value in entry.items():
+        w = f"{where}.{key}"
+        if key == "n_timesteps":
+            out["total_timesteps"] = value
+        elif key == "policy":
+            if value != ZOO_POLICY:
+                raise ConfigError(f"{w} = {value!r}: mk3s train takes {ZOO_POLICY} (the per-corner "
+                                  f"network is policy: corner in {EXTRAS_FILE})")  # fmt: skip
+        elif key == "policy_kwargs":
+            out.update(_policy_kwargs(value, algo, w))
+        elif key == "env_wrapper":
+            out.update(_env_wrapper(value, w))
+        elif key in ("n_envs", *SB3_KEYS[algo]):
+            out[key] = value
+        elif key in ("noise_type", "noise_std") and algo == "td3":
+            pass  # below, as a pair
+        elif key in _ZOO_UNSUPPORTED:
+            raise ConfigError(f"{w}: not supported by mk3s train: {_ZOO_UNSUPPORTED[key]}")
+        elif key in extras:
+            raise ConfigError(f"{w}: not an rl-zoo3 key (zoo would pass it to {algo.upper()}); "
+                              f"it belongs in {EXTRAS_FILE}")  # fmt: skip
+        else:
+            hint = f" (write it as {_ZOO_SPELLING[key]})" if key in _ZOO_SPELLING else ""
+            raise ConfigError(f"{where}: unknown key {key!r}{hint}; valid: {', '.join(valid)}")
+    if algo == "td3" and ("noise_type" in entry or "noise_std" in entry):
+        kind, std = entry.get("noise_type"), entry.get("noise_std")
+        if kind != "normal" or std is None:
+            raise ConfigError(f"{where}: mk3s train's TD3 noise is noise_type: normal with a noise_std, "
+                              f"got noise_type {kind!r}, noise_std {std!r}")  # fmt: skip
+        out["action_noise_sigma"] = std
+    checked = {k: _check(_SHOWN.get(k, k), v, kinds[k], where) for k, v in out.items()}
+    for zoo_key, why in (("n_timesteps", "rl-zoo3 needs it too"), ("policy", "rl-zoo3 needs it too"),
+                         ("policy_kwargs", "mk3s train needs its net_arch")):  # fmt: skip
+        if zoo_key not in entry:
+            raise ConfigError(f"{where}: {zoo_key} is missing ({why})")
+    return checked
+
+
+def parse_zoo(doc: Any, algo: str, where: str) -> dict[str, dict[str, Any]]:
+    """A whole zoo file of ``algo`` ``{env_id: entry}`` -> ``{env_id: resolved keys it sets}``."""
+    if not isinstance(doc, Mapping):
+        raise ConfigError(f"{where}: expected a mapping of env ids, got {type(doc).__name__}")
+    out = {}
+    for env_id, entry in doc.items():
+        if env_id not in ENV_IDS:
+            raise ConfigError(f"{where}: unknown env id {env_id!r}; valid: {', '.join(ENV_IDS)}")
+        out[env_id] = parse_zoo_entry(entry, algo, f"{where}: {env_id}")
+    return out
+
+
+def parse_extras(doc: Any, where: str) -> dict[str, dict[str, dict[str, Any]]]:
+    """``mk3s_train.yaml`` ``{env_id: {algo: {key: value}}}``, validated (project settings only)."""
     if not isinstance(doc, Mapping):
         raise ConfigError(f"{where}: expected a mapping of env ids, got {type(doc).__name__}")
     out: dict[str, dict[str, dict[str, Any]]] = {}
@@ -167,40 +395,129 @@ def parse_agents(doc: Any, where: str) -> dict[str, dict[str, dict[str, Any]]]:
         if env_id not in ENV_IDS:
             raise ConfigError(f"{where}: unknown env id {env_id!r}; valid: {', '.join(ENV_IDS)}")
         if not isinstance(algos, Mapping):
-            raise ConfigError(f"{where}.{env_id}: expected a mapping of algorithms")
+            raise ConfigError(f"{where}: {env_id}: expected a mapping of algorithms")
         out[env_id] = {}
         for algo, hp in algos.items():
             if algo not in ALGO_NAMES:
-                raise ConfigError(f"{where}.{env_id}: unknown algorithm {algo!r}; valid: {', '.join(ALGO_NAMES)}")
+                raise ConfigError(f"{where}: {env_id}: unknown algorithm {algo!r}; valid: {', '.join(ALGO_NAMES)}")
             hp = hp or {}
+            w = f"{where}: {env_id}.{algo}"
             if not isinstance(hp, Mapping):
-                raise ConfigError(f"{where}.{env_id}.{algo}: expected a mapping of hyperparameters")
-            base = _DEFAULTS[algo]
+                raise ConfigError(f"{w}: expected a mapping of settings")
+            valid = _PROJECT[algo]
             entry = {}
             for key, value in hp.items():
-                if key not in base:
-                    raise ConfigError(
-                        f"{where}.{env_id}.{algo}: unknown key {key!r}; valid: {', '.join(sorted(base))}"
-                    )
-                entry[key] = _check(key, value, base[key], f"{where}.{env_id}.{algo}")
+                if key not in valid:
+                    zoo = _ZOO_SPELLING.get(key, key if key in _KINDS[algo] else None)
+                    hint = f" (an rl-zoo3 key: {zoo} in configs/{algo}.yml)" if zoo else ""
+                    raise ConfigError(f"{w}: unknown key {key!r}{hint}; valid: {', '.join(valid)}")
+                entry[key] = _check(key, value, _KINDS[algo][key], w)
             out[env_id][algo] = entry
     return out
 
 
-def load_agents(path: str | Path) -> dict[str, dict[str, dict[str, Any]]]:
-    """Load and validate ``configs/agents.yaml`` (or another file of its schema)."""
-    p = Path(path)
+def _read(path: str | Path | None, name: str) -> tuple[Any, str]:
+    """The YAML document of ``path`` (None: the built-in ``name``) and how errors name it."""
+    from mk3s_gym.defaults import config_text
+
+    if path is None:
+        where, text = f"configs/{name}", config_text(name)
+    else:
+        where = str(path)
+        try:
+            text = Path(path).read_text()
+        except OSError as exc:
+            raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
     try:
-        doc = yaml.safe_load(p.read_text())
-    except OSError as exc:
-        raise ConfigError(f"{p}: cannot read: {exc.strerror}") from None
+        return yaml.safe_load(text) or {}, where
     except yaml.YAMLError as exc:
-        raise ConfigError(f"{p}: not valid YAML: {str(exc).splitlines()[0]}") from None
-    return parse_agents(doc or {}, str(p))
+        raise ConfigError(f"{where}: not valid YAML: {str(exc).splitlines()[0]}") from None
+
+
+def load_zoo(path: str | Path | None, algo: str) -> dict[str, dict[str, Any]]:
+    """Load and validate a zoo file of ``algo`` (None: the built-in ``configs/<algo>.yml``)."""
+    _algo(algo)
+    doc, where = _read(path, ZOO_FILES[algo])
+    return parse_zoo(doc, algo, where)
+
+
+def load_extras(path: str | Path | None = None) -> dict[str, dict[str, dict[str, Any]]]:
+    """Load and validate a project-settings file (None: the built-in ``configs/mk3s_train.yaml``)."""
+    doc, where = _read(path, EXTRAS_FILE)
+    return parse_extras(doc, where)
+
+
+def load_config(
+    algo: str, conf_file: str | Path | None = None, extras: str | Path | None = None
+) -> dict[str, dict[str, dict[str, Any]]]:
+    """``{env_id: {algo: entry}}`` of one zoo file and a project-settings file (None: the built-in ones).
+
+    Only the env ids of the zoo file get an entry: as zoo, mk3s train has no hyperparameters for the others.
+    """
+    zoo = load_zoo(conf_file, algo)
+    more = load_extras(extras)
+    return {env_id: {algo: {**hp, **more.get(env_id, {}).get(algo, {})}} for env_id, hp in zoo.items()}
+
+
+def load_agents(directory: str | Path | None = None) -> dict[str, dict[str, dict[str, Any]]]:
+    """``{env_id: {algo: entry}}`` of every algorithm: ``ppo.yml``, ``sac.yml``, ``td3.yml`` and
+    ``mk3s_train.yaml`` of ``directory`` (None: the built-in configs)."""
+    d = Path(directory) if directory is not None else None
+    out: dict[str, dict[str, dict[str, Any]]] = {}
+    extras = d / EXTRAS_FILE if d is not None else None
+    for algo in ALGO_NAMES:
+        for env_id, entry in load_config(algo, d / ZOO_FILES[algo] if d is not None else None, extras).items():
+            out.setdefault(env_id, {}).update(entry)
+    return out
+
+
+def to_zoo(hp: Mapping[str, Any], algo: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Resolved keys ``hp`` (all or some) as a zoo entry of ``algo`` and a ``mk3s_train.yaml`` entry.
+
+    The inverse of :func:`parse_zoo_entry` and :func:`parse_extras`: e.g. to turn a run's
+    ``config.yaml`` hyperparams into files that zoo and mk3s train read.  The zoo entry always
+    gets ``policy: MlpPolicy``; it needs ``total_timesteps`` and ``net_arch`` in ``hp`` to be complete.
+    """
+    _algo(algo)
+    zoo: dict[str, Any] = {"policy": ZOO_POLICY}
+    extras: dict[str, Any] = {}
+    kwargs: list[str] = []
+    for key, value in hp.items():
+        if key in _PROJECT[algo]:
+            extras[key] = value
+        elif key == "total_timesteps":
+            zoo["n_timesteps"] = value
+        elif key == "n_envs" or key in SB3_KEYS[algo]:
+            zoo[key] = value
+        elif key == "net_arch":
+            kwargs.insert(0, f"net_arch={list(value)!r}")
+        elif key == "activation":
+            kwargs.append(f"activation_fn=nn.{dict(zip(_ACTIVATIONS.values(), _ACTIVATIONS))[value]}")
+        elif key == "log_std_init":
+            kwargs.append(f"log_std_init={float(value)!r}")
+        elif key == "prior":
+            if value == "arc" and "prior_accel_fraction" in hp:
+                zoo["env_wrapper"] = [{ARC_WRAPPER: {"accel_fraction": hp["prior_accel_fraction"]}}]
+            elif value == "arc":
+                zoo["env_wrapper"] = ARC_WRAPPER
+        elif key == "action_noise_sigma":
+            zoo["noise_type"], zoo["noise_std"] = "normal", value
+        elif key != "prior_accel_fraction":
+            raise ConfigError(f"{key!r} is not a key of {algo}; valid: {', '.join(_KINDS[algo])}")
+    if kwargs:
+        zoo["policy_kwargs"] = f"dict({', '.join(kwargs)})"
+    return zoo, extras
 
 
 def resolve(config: Mapping[str, Mapping[str, Mapping[str, Any]]], env_id: str, algo: str) -> dict[str, Any]:
-    """Defaults of ``algo`` updated with the config's entry for (env_id, algo), if any."""
-    hp = defaults(algo)
-    hp.update(config.get(env_id, {}).get(algo, {}))
-    return hp
+    """The complete hyperparameters of (env_id, algo): the config's entry over :func:`defaults`.
+
+    Raises
+    ------
+    ConfigError
+        The config has no entry for them (zoo would have none either).
+    """
+    entry = config.get(env_id, {}).get(algo)
+    if entry is None:
+        raise ConfigError(f"no {algo} hyperparameters for {env_id} (add its entry to configs/{ZOO_FILES[algo]})")
+    return check_resolved(entry, algo, f"{env_id}.{algo}")

@@ -2,7 +2,9 @@
 
 A run directory ``runs/NAME`` gets:
 
-* ``config.yaml``: the resolved hyperparameters, env id, algorithm, seed and step count;
+* ``config.yaml``: the resolved hyperparameters (of the rl-baselines3-zoo file ``configs/<algo>.yml``
+  and the project-only ``configs/mk3s_train.yaml``; :mod:`mk3s_gym.agents.config`), env id,
+  algorithm, seed and step count;
 * ``model.zip`` (SB3) and ``policy.npz`` (the numpy actor that ``mk3s tune --method policy`` loads);
 * ``best_policy.npz`` / ``best_model.zip`` / ``best.json``: the periodic evaluation with the highest
   held-out mean reward;
@@ -44,7 +46,8 @@ from mk3s_gym.config import ConfigError
 from mk3s_gym.io import atomic_write_bytes
 from mk3s_gym.tasks import TRAIN_TASK_SEEDS, VALIDATION_TASK_SEED
 
-DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "agents.yaml"
+#: The built-in configs in a source tree (else the package ``mk3s_gym.configs``).
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 RANDOM_ENV = "mk3s_gym/RandomPath-v0"
 CHAPTER_ENV = "mk3s_gym/ChapterPath-v0"
 #: Initial pole outputs of the corner policy (action units): the analytical family
@@ -52,15 +55,17 @@ CHAPTER_ENV = "mk3s_gym/ChapterPath-v0"
 POLE_BIAS = (0.5340, 0.5340, 0.8826)
 #: Exit code after Ctrl-C (128 + SIGINT), as a shell reports it.
 EXIT_INTERRUPTED = 130
+ALGO_CHOICES = ("ppo", "sac", "td3")
 
 
 def packaged_config() -> Path:
-    """configs/agents.yaml in a source tree, else the copy installed as package data."""
-    if DEFAULT_CONFIG.is_file():
-        return DEFAULT_CONFIG
+    """The directory of the built-in configs (``ppo.yml``, ``sac.yml``, ``td3.yml``, ``mk3s_train.yaml``):
+    configs/ in a source tree, else the package data, for :func:`mk3s_gym.agents.config.load_agents`."""
+    if (CONFIG_DIR / "mk3s_train.yaml").is_file():
+        return CONFIG_DIR
     from importlib.resources import files
 
-    return Path(str(files("mk3s_gym.configs") / "agents.yaml"))
+    return Path(str(files("mk3s_gym.configs")))
 
 
 @dataclass(frozen=True)
@@ -82,7 +87,7 @@ class RunSpec:
 
     @staticmethod
     def from_yaml(path: Path) -> RunSpec:
-        from mk3s_gym.agents.config import defaults, parse_agents
+        from mk3s_gym.agents.config import check_resolved
 
         try:
             doc = yaml.safe_load(path.read_text())
@@ -90,10 +95,10 @@ class RunSpec:
             raise ConfigError(f"{path}: cannot read the run's config: {exc}") from None
         if not isinstance(doc, dict) or set(doc) != {"algo", "env", "seed", "total_timesteps", "hyperparams"}:
             raise ConfigError(f"{path}: not a config.yaml written by mk3s train")
-        hp = parse_agents({doc["env"]: {doc["algo"]: doc["hyperparams"]}}, str(path))[doc["env"]][doc["algo"]]
-        full = defaults(doc["algo"])
-        full.update(hp)
-        return RunSpec(doc["algo"], doc["env"], int(doc["seed"]), int(doc["total_timesteps"]), full)
+        if doc["algo"] not in ALGO_CHOICES or doc["env"] not in ENV_IDS:
+            raise ConfigError(f"{path}: algo {doc['algo']!r} on env {doc['env']!r} is not a run of mk3s train")
+        hp = check_resolved(doc["hyperparams"], doc["algo"], f"{path}: hyperparams")
+        return RunSpec(doc["algo"], doc["env"], int(doc["seed"]), int(doc["total_timesteps"]), hp)
 
 
 # --------------------------------------------------------------------------------------------
@@ -633,15 +638,27 @@ def train(
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from mk3s_gym.cli import int_at_least as _int_at_least
 
-    p.add_argument("--algo", choices=("ppo", "sac", "td3"), default="ppo", help="algorithm (default: ppo)")
-    p.add_argument("--env", default=CHAPTER_ENV, metavar="ID", help=f"env id (default: {CHAPTER_ENV}); one of {', '.join(ENV_IDS)}")  # noqa: E501
+    p.add_argument("--algo", choices=ALGO_CHOICES, default="ppo", help="algorithm (default: ppo)")
+    p.add_argument(
+        "--env", default=CHAPTER_ENV, metavar="ID", help=f"env id (default: {CHAPTER_ENV}); one of {', '.join(ENV_IDS)}"
+    )  # noqa: E501
     p.add_argument("--seed", type=_int_at_least(0), default=0, help="seed of the agent and the env (default: 0)")
     p.add_argument("--total-timesteps", type=_int_at_least(1), default=None, metavar="N",
                    help="env steps (one trajectory each); default: the config's total_timesteps")  # fmt: skip
-    p.add_argument("--config", type=Path, default=None, metavar="YAML",
-                   help="hyperparameters keyed by env id and algorithm (default: configs/agents.yaml)")  # fmt: skip
-    p.add_argument("--out", type=Path, default=None, metavar="DIR", help="run directory (default: runs/<env>-<algo>-<seed>)")  # noqa: E501
-    p.add_argument("--resume", type=Path, default=None, metavar="DIR", help="continue the run in DIR to its total step count")  # noqa: E501
+    p.add_argument("--conf-file", type=Path, default=None, metavar="YML",
+                   help="rl-baselines3-zoo hyperparameters of --algo, keyed by env id, as "
+                        "python -m rl_zoo3.train --conf-file reads them (default: configs/<algo>.yml)")  # fmt: skip
+    p.add_argument("--mk3s-config", type=Path, default=None, metavar="YAML",
+                   help="project-only settings keyed by env id and algorithm, which zoo's format cannot hold "
+                        "(default: configs/mk3s_train.yaml)")  # fmt: skip
+    # Renamed: the old file (env id -> algorithm) is split into zoo's files and mk3s_train.yaml.
+    p.add_argument("--config", type=Path, default=None, help=argparse.SUPPRESS)
+    p.add_argument(
+        "--out", type=Path, default=None, metavar="DIR", help="run directory (default: runs/<env>-<algo>-<seed>)"
+    )  # noqa: E501
+    p.add_argument(
+        "--resume", type=Path, default=None, metavar="DIR", help="continue the run in DIR to its total step count"
+    )  # noqa: E501
     p.add_argument("--vec", choices=VEC_BACKENDS, default="native",
                    help="vector env: the env's native one, one batched call per step (default), or SB3's "
                         "DummyVecEnv of single envs (same observations and rewards)")  # fmt: skip
@@ -649,7 +666,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mk3s_gym.agents.config import load_agents, resolve
+    from mk3s_gym.agents.config import load_config, resolve
 
     argv = getattr(args, "argv", None)
     if argv is None:
@@ -665,9 +682,18 @@ def run(args: argparse.Namespace) -> int:
                 print(f"mk3s train: {spec.algo} on {spec.env}, {spec.total_timesteps} steps", file=sys.stderr)
             summary = train(spec, run_dir, resume=True, progress=not args.no_progress, command=command, vec=args.vec)
         else:
+            if getattr(args, "config", None) is not None:
+                raise ConfigError(
+                    f"--config {args.config} is gone: the hyperparameters are rl-baselines3-zoo files now; pass "
+                    f"--conf-file configs/{args.algo}.yml (zoo's format) and --mk3s-config configs/mk3s_train.yaml "
+                    "(the project-only settings); docs/training.md"
+                )
             if args.env not in ENV_IDS:
                 raise ConfigError(f"--env {args.env!r} is not an env id; valid: {', '.join(ENV_IDS)}")
-            cfg = load_agents(args.config or packaged_config())
+            cfg = load_config(args.algo, args.conf_file, args.mk3s_config)
+            if args.env not in cfg:
+                where = args.conf_file or f"configs/{args.algo}.yml"
+                raise ConfigError(f"{where}: no entry for {args.env} (rl-zoo3 needs one too)")
             hp = resolve(cfg, args.env, args.algo)
             total = args.total_timesteps or hp["total_timesteps"]
             spec = RunSpec(args.algo, args.env, args.seed, total, hp)

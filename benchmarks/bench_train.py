@@ -7,9 +7,9 @@ the same ``n_envs``, ``n_steps``, ``batch_size``, ``n_epochs``, learning rate,
 network (``net_arch``, activation) and total timesteps, on the CPU with one
 torch thread (as ``mk3s train`` runs):
 
-* ``mk3s``: the model ``mk3s train`` builds for ``--env`` (the PPO entry of
-  ``configs/agents.yaml``: residual policy on the arc prior, fixed observation
-  normaliser) on the env's native vector env through
+* ``mk3s``: the model ``mk3s train`` builds for ``--env`` (its entry of
+  ``configs/ppo.yml`` and ``configs/mk3s_train.yaml``: residual policy on the arc
+  prior, fixed observation normaliser) on the env's native vector env through
   :class:`mk3s_gym.agents.vec_env.VectorEnvAdapter`; periodic evaluation,
   checkpoints and TensorBoard off, so only learning is timed;
 * ``cartpole``: SB3's ``MlpPolicy`` on ``CartPole-v1`` in SB3's
@@ -48,8 +48,8 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import code_version, machine_info  # noqa: E402
-from mk3s_gym.agents.config import load_agents, resolve  # noqa: E402
-from mk3s_gym.agents.train import VEC_BACKENDS, RunSpec, build_model, make_env, packaged_config  # noqa: E402
+from mk3s_gym.agents.config import load_config, resolve  # noqa: E402
+from mk3s_gym.agents.train import VEC_BACKENDS, RunSpec, build_model, make_env  # noqa: E402
 
 import mk3s_gym  # noqa: E402,F401
 
@@ -159,7 +159,7 @@ def main() -> None:
                    help="the mk3s run's vector env (mk3s train --vec; default: native)")  # fmt: skip
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args()
-    hp = resolve(load_agents(packaged_config()), a.env, "ppo")
+    hp = resolve(load_config("ppo"), a.env, "ppo")
     hp.update(eval_freq=0, pretrain_tasks=0, obs_stats_tasks=50)  # the normaliser's setup is not timed
     if a.n_envs is not None:
         hp["n_envs"] = a.n_envs

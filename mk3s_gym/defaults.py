@@ -69,7 +69,8 @@ class ConfigError(ValueError):
 
 
 def config_text(name: str) -> str:
-    """Text of a built-in config (``robot.yaml``, ``experiment.yaml`` or ``agents.yaml``)."""
+    """Text of a built-in config: ``robot.yaml``, ``experiment.yaml``, or the training hyperparameters
+    (rl-baselines3-zoo's ``ppo.yml``, ``sac.yml``, ``td3.yml`` and the project-only ``mk3s_train.yaml``)."""
     return resources.files("mk3s_gym.configs").joinpath(name).read_text(encoding="utf-8")
 
 

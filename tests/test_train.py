@@ -21,7 +21,15 @@ pytest.importorskip("stable_baselines3")
 import gymnasium as gym  # noqa: E402
 from mk3s_gym.agents import train as tr  # noqa: E402
 from mk3s_gym.agents.common import ALGOS, AffineExtractor, behaviour_clone, observation_stats  # noqa: E402
-from mk3s_gym.agents.config import defaults, load_agents, parse_agents, resolve  # noqa: E402
+from mk3s_gym.agents.config import (  # noqa: E402
+    keys,
+    load_agents,
+    load_zoo,
+    parse_extras,
+    parse_zoo,
+    resolve,
+    to_zoo,
+)
 
 import mk3s_gym  # noqa: E402,F401  (registers the env ids)
 from mk3s_gym import cli  # noqa: E402
@@ -58,6 +66,31 @@ def write_yaml(path: Path, doc: object) -> Path:
     return path
 
 
+def write_configs(directory: Path, doc: dict) -> Path:
+    """``doc`` ({env: {algo: resolved keys}}) as zoo files and mk3s_train.yaml in ``directory``; the directory.
+
+    Entries get ``total_timesteps`` 20000 and ``net_arch`` [64, 64] unless they set them (zoo needs both).
+    """
+    directory.mkdir(parents=True, exist_ok=True)
+    zoo: dict = {algo: {} for algo in ALGO_NAMES}
+    extras: dict = {}
+    for env_id, algos in doc.items():
+        for algo, hp in algos.items():
+            z, e = to_zoo({"total_timesteps": 20_000, "net_arch": [64, 64], **hp}, algo)
+            zoo[algo][env_id] = z
+            if e:
+                extras.setdefault(env_id, {})[algo] = e
+    for algo in ALGO_NAMES:
+        write_yaml(directory / f"{algo}.yml", zoo[algo])
+    write_yaml(directory / "mk3s_train.yaml", extras)
+    return directory
+
+
+def conf_args(directory: Path, algo: str = "ppo") -> list[str]:
+    """The CLI arguments of mk3s train for ``algo``'s files in ``directory``."""
+    return ["--conf-file", str(directory / f"{algo}.yml"), "--mk3s-config", str(directory / "mk3s_train.yaml")]
+
+
 def exit_code(argv: list[str]) -> int:
     """train.main's return value, or argparse's SystemExit code."""
     try:
@@ -74,7 +107,7 @@ def one_line_error(err: str, prefix: str) -> None:
 
 @pytest.fixture(scope="module")
 def small_config(tmp_path_factory) -> Path:
-    return write_yaml(tmp_path_factory.mktemp("cfg") / "agents.yaml", SMALL)
+    return write_configs(tmp_path_factory.mktemp("cfg"), SMALL)
 
 
 @pytest.fixture(scope="module")
@@ -85,7 +118,7 @@ def trained(tmp_path_factory, small_config):
     def get(algo: str) -> tuple[Path, int]:
         if algo not in cache:
             run = tmp_path_factory.mktemp(f"run-{algo}") / "run"
-            rc = tr.main(["--algo", algo, "--env", CHAPTER, "--config", str(small_config), "--out", str(run),
+            rc = tr.main(["--algo", algo, "--env", CHAPTER, *conf_args(small_config, algo), "--out", str(run),
                           "--total-timesteps", str(TOTAL), "--no-progress"])  # fmt: skip
             cache[algo] = (run, rc)
         return cache[algo]
@@ -94,14 +127,15 @@ def trained(tmp_path_factory, small_config):
 
 
 def test_packaged_config_loads() -> None:
-    cfg = load_agents(ROOT / "configs" / "agents.yaml")
-    assert set(cfg) == {CHAPTER, RANDOM, "mk3s_gym/RandomPath-v1"}
+    cfg = load_agents(ROOT / "configs")
+    assert cfg == load_agents() == load_agents(tr.packaged_config())  # the built-in files
+    # every id with hyperparameters (an id added later has none until its entries are written)
+    assert set(cfg) <= set(mk3s_gym.ENV_IDS) and set(mk3s_gym.ENV_IDS[:4]) <= set(cfg)
     for env_id in cfg:
-        # RandomPath-v1's entry is the corner policy, a PPO policy only
-        assert set(cfg[env_id]) == ({"ppo"} if env_id.endswith("-v1") else set(ALGO_NAMES))
+        assert set(cfg[env_id]) == set(ALGO_NAMES)
         for algo in ALGO_NAMES:
-            hp = resolve(cfg, env_id, algo)
-            assert set(hp) == set(defaults(algo))
+            assert tuple(resolve(cfg, env_id, algo)) == keys(algo)
+    assert not (ROOT / "configs" / "agents.yaml").exists()  # one source of each value
 
 
 # --------------------------------------------------------------------------------------------
@@ -210,69 +244,148 @@ def test_behaviour_clone_fits_targets(algo) -> None:
 # 4. Config loader
 
 
+MLP = {"n_timesteps": 100, "policy": "MlpPolicy", "policy_kwargs": "dict(net_arch=[16])"}
+
+
+@pytest.mark.parametrize(
+    "algo, entry, named",
+    [
+        ("ppo", {**MLP, "n_step": 32}, "n_step"),
+        ("ppo", {**MLP, "learning_rate": "1e-3"}, "learning_rate"),
+        ("ppo", {**MLP, "learning_rate": "lin_3e-4"}, "lin_"),
+        ("sac", {**MLP, "gamma": "high"}, "gamma"),
+        ("ppo", {**MLP, "n_steps": -1}, "n_steps"),
+        ("ppo", {**MLP, "batch_size": 0}, "batch_size"),
+        ("ppo", {**MLP, "n_epochs": 2.5}, "n_epochs"),
+        ("ppo", {**MLP, "n_epochs": True}, "n_epochs"),
+        ("sac", {**MLP, "learning_rate": True}, "learning_rate"),
+        ("ppo", {**MLP, "n_timesteps": 0}, "n_timesteps"),
+        ("ppo", {**MLP, "policy_kwargs": "dict(net_arch=[])"}, "net_arch"),
+        ("ppo", {**MLP, "policy_kwargs": "dict(net_arch=[16, 0])"}, "net_arch"),
+        ("ppo", {**MLP, "policy_kwargs": "dict(net_arch=dict(pi=[8], vf=[8]))"}, "net_arch"),
+        ("ppo", {**MLP, "policy_kwargs": "dict(net_arch=[8], activation_fn=nn.GELU)"}, "activation_fn"),
+        ("ppo", {**MLP, "policy_kwargs": "dict(net_arch=[8], ortho_init=False)"}, "ortho_init"),
+        ("ppo", {**MLP, "policy_kwargs": "dict(log_std_init=-1.0)"}, "net_arch"),
+        ("ppo", {**MLP, "policy_kwargs": "[64, 64]"}, "dict"),
+        ("ppo", {**MLP, "policy_kwargs": "dict(net_arch=[8]"}, "policy_kwargs"),
+        ("td3", {**MLP, "policy_kwargs": "dict(net_arch=[8], log_std_init=-1.0)"}, "log_std_init"),
+        ("ppo", {**MLP, "gamma": -0.5}, "gamma"),
+        ("sac", {**MLP, "ent_coef": "manual"}, "ent_coef"),
+        ("ppo", {**MLP, "policy": "CnnPolicy"}, "policy"),
+        ("ppo", {k: v for k, v in MLP.items() if k != "policy"}, "policy"),
+        ("ppo", {k: v for k, v in MLP.items() if k != "n_timesteps"}, "n_timesteps"),
+        ("ppo", {k: v for k, v in MLP.items() if k != "policy_kwargs"}, "policy_kwargs"),
+        ("ppo", {**MLP, "normalize": True}, "normalize"),
+        ("ppo", {**MLP, "env_wrapper": "rl_zoo3.wrappers.TimeFeatureWrapper"}, "env_wrapper"),
+        ("ppo", {**MLP, "env_wrapper": [{"mk3s_gym.agents.common.ArcPriorWrapper": {"velocity_margin": 0.1}}]},
+         "accel_fraction"),
+        ("ppo", {**MLP, "env_wrapper": [{"mk3s_gym.agents.common.ArcPriorWrapper": {"accel_fraction": 1.5}}]},
+         "accel_fraction"),
+        ("ppo", {**MLP, "eval_freq": 100}, "mk3s_train.yaml"),  # a project setting in the zoo file
+        ("ppo", {**MLP, "prior": "arc"}, "env_wrapper"),  # the old key: the hint says where it went
+        ("sac", {**MLP, "noise_type": "normal", "noise_std": 0.1}, "noise_type"),
+        ("td3", {**MLP, "noise_type": "ornstein-uhlenbeck", "noise_std": 0.1}, "noise_type"),
+        ("td3", {**MLP, "noise_type": "normal"}, "noise_std"),
+        ("ppo", {"ppo": {}, "sac": {}}, "agents.yaml"),  # the old layout, env id -> algorithm
+        ("ppo", [1, 2], "mapping"),
+    ],
+)  # fmt: skip
+def test_bad_zoo_entry_names_the_key(algo, entry, named) -> None:
+    with pytest.raises(ConfigError, match=named):
+        parse_zoo({CHAPTER: entry}, algo, "cfg.yml")
+
+
+def test_a_zoo_file_of_an_unknown_env_id_is_rejected() -> None:
+    with pytest.raises(ConfigError, match="Foo-v0"):
+        parse_zoo({"Foo-v0": MLP}, "ppo", "cfg.yml")
+
+
 @pytest.mark.parametrize(
     "doc, named",
     [
         ({"Foo-v0": {"ppo": {}}}, "Foo-v0"),
         ({CHAPTER: {"a2c": {}}}, "a2c"),
-        ({CHAPTER: {"ppo": {"n_step": 32}}}, "n_step"),
-        ({CHAPTER: {"ppo": {"learning_rate": "1e-3"}}}, "learning_rate"),
-        ({CHAPTER: {"sac": {"gamma": "high"}}}, "gamma"),
-        ({CHAPTER: {"ppo": {"n_steps": -1}}}, "n_steps"),
-        ({CHAPTER: {"ppo": {"batch_size": 0}}}, "batch_size"),
         ({CHAPTER: {"td3": {"checkpoint_freq": 0}}}, "checkpoint_freq"),
-        ({CHAPTER: {"ppo": {"n_epochs": 2.5}}}, "n_epochs"),
-        ({CHAPTER: {"ppo": {"n_epochs": True}}}, "n_epochs"),
-        ({CHAPTER: {"sac": {"learning_rate": True}}}, "learning_rate"),
-        ({CHAPTER: {"ppo": {"net_arch": []}}}, "net_arch"),
-        ({CHAPTER: {"ppo": {"net_arch": [16, 0]}}}, "net_arch"),
-        ({CHAPTER: {"ppo": {"activation": "gelu"}}}, "activation"),
-        ({CHAPTER: {"ppo": {"gamma": -0.5}}}, "gamma"),
-        ({CHAPTER: {"sac": {"ent_coef": "manual"}}}, "ent_coef"),
+        ({CHAPTER: {"ppo": {"eval_tasks": 2.0}}}, "eval_tasks"),
+        ({CHAPTER: {"ppo": {"policy": "lstm"}}}, "policy"),
+        ({CHAPTER: {"sac": {"policy": "corner"}}}, "policy"),  # the corner policy is PPO's
+        ({CHAPTER: {"ppo": {"pretrain_vt_scale": 1.5}}}, "pretrain_vt_scale"),
+        ({CHAPTER: {"ppo": {"learning_rate": 1.0e-3}}}, "configs/ppo.yml"),  # a zoo key: the hint says so
+        ({CHAPTER: {"ppo": {"net_arch": [8]}}}, "policy_kwargs"),
         ({CHAPTER: {"ppo": [1, 2]}}, "ppo"),
     ],
 )
-def test_bad_config_names_the_key(doc, named) -> None:
+def test_bad_project_settings_name_the_key(doc, named) -> None:
     with pytest.raises(ConfigError, match=named):
-        parse_agents(doc, "cfg.yaml")
+        parse_extras(doc, "mk3s_train.yaml")
 
 
 def test_good_config_values_are_accepted() -> None:
-    cfg = parse_agents({CHAPTER: {"ppo": {"learning_rate": 1, "eval_freq": 0, "log_std_init": -2.0},
-                                  "sac": {"ent_coef": "auto_0.1"}, "td3": None}}, "cfg.yaml")  # fmt: skip
-    assert cfg[CHAPTER]["ppo"] == {"learning_rate": 1.0, "eval_freq": 0, "log_std_init": -2.0}
-    assert isinstance(cfg[CHAPTER]["ppo"]["learning_rate"], float)
-    assert cfg[CHAPTER]["sac"] == {"ent_coef": "auto_0.1"} and cfg[CHAPTER]["td3"] == {}
+    zoo = parse_zoo({CHAPTER: {**MLP, "learning_rate": 1, "policy_kwargs": "dict(net_arch=[8], log_std_init=-2)"}},
+                    "ppo", "cfg.yml")  # fmt: skip
+    assert zoo[CHAPTER] == {"total_timesteps": 100, "learning_rate": 1.0, "net_arch": [8], "log_std_init": -2.0}
+    assert isinstance(zoo[CHAPTER]["learning_rate"], float)
+    sac = parse_zoo({CHAPTER: {**MLP, "ent_coef": "auto_0.1", "policy_kwargs": {"net_arch": [8]}}}, "sac", "c")
+    assert sac[CHAPTER]["ent_coef"] == "auto_0.1" and sac[CHAPTER]["net_arch"] == [8]
+    wrapped = parse_zoo({CHAPTER: {**MLP, "env_wrapper": "mk3s_gym.agents.common.ArcPriorWrapper"}}, "ppo", "c")
+    assert wrapped[CHAPTER]["prior"] == "arc" and "prior_accel_fraction" not in wrapped[CHAPTER]
+    extras = parse_extras({CHAPTER: {"ppo": {"eval_freq": 0}, "td3": None}}, "mk3s_train.yaml")
+    assert extras[CHAPTER] == {"ppo": {"eval_freq": 0}, "td3": {}}
 
 
 def test_ppo_ent_coef_must_be_a_number() -> None:
     with pytest.raises(ConfigError, match="ent_coef"):
-        parse_agents({CHAPTER: {"ppo": {"ent_coef": "auto"}}}, "cfg.yaml")
+        parse_zoo({CHAPTER: {**MLP, "ent_coef": "auto"}}, "ppo", "cfg.yml")
+
+
+def test_to_zoo_is_the_inverse_of_the_loader() -> None:
+    cfg = load_agents()
+    for env_id in cfg:
+        for algo in ALGO_NAMES:
+            hp = resolve(cfg, env_id, algo)
+            zoo, extras = to_zoo(hp, algo)
+            back = {**parse_zoo({env_id: zoo}, algo, "z")[env_id], **parse_extras({env_id: {algo: extras}}, "e")[
+                env_id][algo]}  # fmt: skip
+            assert resolve({env_id: {algo: back}}, env_id, algo) == hp
+
+
+def test_an_entry_missing_from_the_zoo_file_is_an_error(tmp_path, capsys) -> None:
+    d = write_configs(tmp_path / "cfg", {RANDOM: {"ppo": {}}})
+    with pytest.raises(ConfigError, match="no ppo hyperparameters"):
+        resolve(load_agents(d), CHAPTER, "ppo")
+    assert tr.main([*conf_args(d), "--env", CHAPTER, "--out", str(tmp_path / "run"), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and CHAPTER in err and "ppo.yml" in err
 
 
 def test_yaml_1e_minus_3_is_a_string_and_the_error_says_so(tmp_path) -> None:
-    p = tmp_path / "agents.yaml"
-    p.write_text(f"{CHAPTER}:\n  ppo:\n    learning_rate: 1e-3\n")
+    p = tmp_path / "ppo.yml"
+    p.write_text(f"{CHAPTER}:\n  n_timesteps: 10\n  policy: MlpPolicy\n  learning_rate: 1e-3\n")
     with pytest.raises(ConfigError, match=r"learning_rate.*1\.0e-3"):
-        load_agents(p)
+        load_zoo(p, "ppo")
     p.write_text(f"{CHAPTER}:\n  ppo: [\n")
     with pytest.raises(ConfigError, match="not valid YAML"):
-        load_agents(p)
+        load_zoo(p, "ppo")
 
 
 def test_bad_config_through_the_cli_exits_2_and_writes_nothing(tmp_path, capsys) -> None:
-    p = tmp_path / "agents.yaml"
-    p.write_text(f"{CHAPTER}:\n  ppo:\n    learning_rate: 1e-3\n")
+    p = tmp_path / "ppo.yml"
+    p.write_text(f"{CHAPTER}:\n  n_timesteps: 10\n  policy: MlpPolicy\n  learning_rate: 1e-3\n")
     out = tmp_path / "run"
-    rc = tr.main(["--config", str(p), "--out", str(out), "--total-timesteps", "10", "--no-progress"])
+    rc = tr.main(["--conf-file", str(p), "--out", str(out), "--total-timesteps", "10", "--no-progress"])
     err = capsys.readouterr().err
     assert rc == 2
     assert len(err.strip().splitlines()) == 1 and err.startswith("mk3s train: error:") and "learning_rate" in err
     assert not out.exists() or not any(out.iterdir())
     # the same through `mk3s train`
-    assert cli.main(["train", "--config", str(tmp_path / "missing.yaml"), "--out", str(out), "--no-progress"]) == 2
+    assert cli.main(["train", "--conf-file", str(tmp_path / "missing.yml"), "--out", str(out), "--no-progress"]) == 2
     err = capsys.readouterr().err
-    assert len(err.strip().splitlines()) == 1 and err.startswith("mk3s train: error:") and "missing.yaml" in err
+    assert len(err.strip().splitlines()) == 1 and err.startswith("mk3s train: error:") and "missing.yml" in err
+    assert not out.exists() or not any(out.iterdir())
+    # the old option: renamed, with the new ones in its error
+    assert cli.main(["train", "--config", str(p), "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "--conf-file" in err and "--mk3s-config" in err
     assert not out.exists() or not any(out.iterdir())
 
 
@@ -308,10 +421,10 @@ def _start(args: list[str], cwd: Path, log: Path) -> subprocess.Popen:
 
 def interrupt_after_first_checkpoint(algo: str, tmp_path: Path, total: int, hp: dict) -> Path:
     """Start a run in a subprocess, SIGINT it once the first periodic checkpoint is written; return its dir."""
-    cfg = write_yaml(tmp_path / "agents.yaml", {CHAPTER: {algo: hp}})
+    cfg = write_configs(tmp_path / "cfg", {CHAPTER: {algo: hp}})
     run = tmp_path / "run"
     log = tmp_path / "stderr.txt"
-    proc = _start(["--algo", algo, "--env", CHAPTER, "--config", str(cfg), "--out", str(run),
+    proc = _start(["--algo", algo, "--env", CHAPTER, *conf_args(cfg, algo), "--out", str(run),
                    "--total-timesteps", str(total), "--no-progress"], tmp_path, log)  # fmt: skip
     first = run / "checkpoints" / f"rl_model_{hp['checkpoint_freq']}_steps.zip"
     try:
@@ -357,7 +470,7 @@ def test_ppo_run_killed_with_sigint_resumes_and_finishes(tmp_path, capsys) -> No
     config = (run / "config.yaml").read_text()
 
     # a new run into the interrupted run's directory is refused, and leaves it as it was
-    assert tr.main(["--config", str(tmp_path / "agents.yaml"), "--out", str(run), "--no-progress"]) == 2
+    assert tr.main([*conf_args(tmp_path / "cfg"), "--out", str(run), "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("mk3s train: error:") and "--resume" in err and len(err.strip().splitlines()) == 1
     assert (run / "config.yaml").read_text() == config
@@ -411,7 +524,7 @@ def test_new_run_into_a_finished_run_is_refused(trained, small_config, capsys) -
     run, rc = trained("ppo")
     assert rc == 0
     before = {p.name: p.stat().st_mtime_ns for p in run.iterdir()}
-    rc = tr.main(["--config", str(small_config), "--out", str(run), "--total-timesteps", "10", "--no-progress"])
+    rc = tr.main([*conf_args(small_config), "--out", str(run), "--total-timesteps", "10", "--no-progress"])
     err = capsys.readouterr().err
     assert rc == 2 and err.startswith("mk3s train: error:") and "already holds a run" in err
     assert {p.name: p.stat().st_mtime_ns for p in run.iterdir()} == before
@@ -515,7 +628,7 @@ def test_same_seed_gives_byte_identical_policies_on_either_vector_env(tmp_path) 
 
     hp = {"n_envs": 2, "n_steps": 16, "batch_size": 16, "n_epochs": 2, "net_arch": [16, 16], "eval_freq": 32,
           "eval_tasks": 5, "checkpoint_freq": 32, "obs_stats_tasks": 20, "prior": "arc"}  # fmt: skip
-    cfg = write_yaml(tmp_path / "agents.yaml", {RANDOM: {"ppo": hp}})
+    cfg = write_configs(tmp_path / "cfg", {RANDOM: {"ppo": hp}})
     spec = tr.RunSpec("ppo", RANDOM, 3, 64, resolve(load_agents(cfg), RANDOM, "ppo"))
     runs = {}
     for name, vec in (("a", "native"), ("b", "native"), ("c", "dummy")):
@@ -533,8 +646,8 @@ def test_same_seed_gives_byte_identical_policies_on_either_vector_env(tmp_path) 
 
 
 def test_pole_log_std_init_sets_the_pole_entries_only(tmp_path) -> None:
-    cfg = write_yaml(tmp_path / "a.yaml", {CHAPTER: {"ppo": {"log_std_init": -4.0, "pole_log_std_init": -1.5,
-                                                             "net_arch": [8], "eval_freq": 0}}})  # fmt: skip
+    cfg = write_configs(tmp_path / "cfg", {CHAPTER: {"ppo": {"log_std_init": -4.0, "pole_log_std_init": -1.5,
+                                                              "net_arch": [8], "eval_freq": 0}}})  # fmt: skip
     spec = tr.RunSpec("ppo", CHAPTER, 0, 64, resolve(load_agents(cfg), CHAPTER, "ppo"))
     model = tr.build_model(spec, tr.make_env(spec), tmp_path, lambda m: None)
     ls = model.policy.log_std.detach().numpy()
@@ -545,10 +658,24 @@ def test_pole_log_std_init_sets_the_pole_entries_only(tmp_path) -> None:
 CORNER_V1 = {
     "mk3s_gym/RandomPath-v1": {
         "ppo": {
-            "n_envs": 2, "policy": "corner", "prior": "arc", "corner_hidden": 8, "corner_convs": 1,
-            "net_arch": [16], "n_steps": 16, "batch_size": 16, "n_epochs": 1, "eval_freq": 32, "eval_tasks": 2,
-            "checkpoint_freq": 64, "pretrain_tasks": 3, "pretrain_epochs": 2, "pretrain_workers": 1,
-            "pretrain_vt_scale": 0.95, "pretrain_pole_scale": 0.875, "log_std_init": -5.0,
+            "n_envs": 2,
+            "policy": "corner",
+            "prior": "arc",
+            "corner_hidden": 8,
+            "corner_convs": 1,
+            "net_arch": [16],
+            "n_steps": 16,
+            "batch_size": 16,
+            "n_epochs": 1,
+            "eval_freq": 32,
+            "eval_tasks": 2,
+            "checkpoint_freq": 64,
+            "pretrain_tasks": 3,
+            "pretrain_epochs": 2,
+            "pretrain_workers": 1,
+            "pretrain_vt_scale": 0.95,
+            "pretrain_pole_scale": 0.875,
+            "log_std_init": -5.0,
         },  # fmt: skip
     }
 }
@@ -557,11 +684,11 @@ CORNER_V1 = {
 def test_a_corner_policy_run_on_random_path_v1_is_deterministic_and_exports_a_corner_policy(tmp_path) -> None:
     from mk3s_gym.corner_policy import CornerPolicy
 
-    cfg = write_yaml(tmp_path / "agents.yaml", CORNER_V1)
+    cfg = write_configs(tmp_path / "cfg", CORNER_V1)
     runs = []
     out = tmp_path / "run"  # the same command twice (the policy's meta holds the command)
     for name in ("a", "b"):
-        argv = ["--env", "mk3s_gym/RandomPath-v1", "--config", str(cfg), "--total-timesteps", "64", "--out", str(out),
+        argv = ["--env", "mk3s_gym/RandomPath-v1", *conf_args(cfg), "--total-timesteps", "64", "--out", str(out),
                 "--no-progress"]  # fmt: skip
         assert exit_code(argv) == 0
         runs.append(out.rename(tmp_path / name))

@@ -1,0 +1,58 @@
+# Project-only settings of `mk3s train`, keyed by env id, then algorithm: what rl-baselines3-zoo's files
+# (configs/ppo.yml, sac.yml, td3.yml, which mk3s train reads too) cannot hold, since zoo hands every key it
+# does not know to the algorithm's constructor.  Missing keys take the defaults of agents/config.py;
+# unknown keys are rejected.  Steps are env steps (one trajectory each).
+#   eval_freq, eval_tasks: held-out evaluation every eval_freq steps on eval_tasks validation tasks, whose
+#     best is kept as best_policy.npz (zoo's nearest: --eval-freq, --eval-episodes on training tasks);
+#   checkpoint_freq: steps between checkpoints (zoo: --save-freq);
+#   obs_stats_tasks: training tasks that fix the observation normaliser (exported with the policy);
+#   pole_log_std_init: initial log std of the three pole entries (policy_kwargs' log_std_init is the v_t's);
+#   policy: corner, corner_hidden, corner_convs: the per-corner network (mk3s_gym.corner_policy) in place of
+#     the zoo file's MlpPolicy, whose net_arch is then the critic's;
+#   pretrain_*: behaviour cloning of the analytical settings of pretrain_tasks training tasks first.
+
+mk3s_gym/ChapterPath-v0:
+  ppo:
+    pole_log_std_init: -3.5
+    eval_freq: 1000
+    checkpoint_freq: 5000
+  sac:
+    eval_freq: 1000
+    checkpoint_freq: 5000
+  td3:
+    eval_freq: 1000
+    checkpoint_freq: 5000
+
+mk3s_gym/RandomPath-v0:
+  ppo:
+    # The poles explore with a std of 0.135 (about 60 %), the v_t entries with configs/ppo.yml's 0.011.
+    pole_log_std_init: -2.0
+    eval_freq: 5000
+    eval_tasks: 200
+    checkpoint_freq: 10000
+  sac:
+    eval_freq: 5000
+    checkpoint_freq: 10000
+  td3:
+    eval_freq: 5000
+    checkpoint_freq: 10000
+
+mk3s_gym/RandomPath-v1:
+  ppo:
+    # The shipped policy: the per-corner network (any corner count) clones the analytical settings of
+    # pretrain_tasks training tasks, scaled to 0.95 v_t and 0.875 of the pole magnitudes (the analytical
+    # ones sit on a constraint's boundary; docs/training.md), as a residual on the arc prior; then PPO
+    # fine-tunes it (configs/ppo.yml) and the best held-out evaluation is kept.
+    policy: corner
+    corner_hidden: 64
+    corner_convs: 2
+    pole_log_std_init: -5.0
+    pretrain_tasks: 1500
+    pretrain_epochs: 200
+    pretrain_lr: 1.0e-3
+    pretrain_workers: 2
+    pretrain_vt_scale: 0.95
+    pretrain_pole_scale: 0.875
+    eval_freq: 2000
+    eval_tasks: 50
+    checkpoint_freq: 4000
