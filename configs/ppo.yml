@@ -63,3 +63,11 @@ mk3s_gym/RandomPath-v1:
   n_steps: 128
   batch_size: 128
   n_epochs: 5
+
+mk3s_gym/RobustPath-v0:
+  # Untuned: what mk3s train took for an id without an entry before the zoo files.
+  n_timesteps: 20000
+  policy: MlpPolicy
+  n_envs: 1
+  policy_kwargs: "dict(net_arch=[64, 64], log_std_init=-1.0)"
+  n_steps: 256

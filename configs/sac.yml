@@ -39,3 +39,12 @@ mk3s_gym/RandomPath-v1:
   policy_kwargs: "dict(net_arch=[64, 64], log_std_init=-3.0)"
   buffer_size: 100000
   learning_starts: 500
+
+mk3s_gym/RobustPath-v0:
+  # Untuned: what mk3s train took for an id without an entry before the zoo files.
+  n_timesteps: 20000
+  policy: MlpPolicy
+  n_envs: 1
+  policy_kwargs: "dict(net_arch=[64, 64], log_std_init=-3.0)"
+  buffer_size: 100000
+  learning_starts: 500

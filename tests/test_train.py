@@ -129,8 +129,7 @@ def trained(tmp_path_factory, small_config):
 def test_packaged_config_loads() -> None:
     cfg = load_agents(ROOT / "configs")
     assert cfg == load_agents() == load_agents(tr.packaged_config())  # the built-in files
-    # every id with hyperparameters (an id added later has none until its entries are written)
-    assert set(cfg) <= set(mk3s_gym.ENV_IDS) and set(mk3s_gym.ENV_IDS[:4]) <= set(cfg)
+    assert set(cfg) == set(mk3s_gym.ENV_IDS)  # every id has hyperparameters (zoo needs an entry per id)
     for env_id in cfg:
         assert set(cfg[env_id]) == set(ALGO_NAMES)
         for algo in ALGO_NAMES:

@@ -35,6 +35,7 @@ CONFIGS = ROOT / "configs"
 # The cheapest id to train on (one fixed task, ~6 ms a step); RandomPath-v1 takes ~100 ms a step.
 CHAPTER_V1 = "mk3s_gym/ChapterPath-v1"
 RANDOM_V1 = "mk3s_gym/RandomPath-v1"
+ROBUST = "mk3s_gym/RobustPath-v0"
 
 # What `resolve(load_agents(configs/agents.yaml), env, algo)` gave before the hyperparameters moved to
 # zoo's files (computed by the old loader on the old file, for every env id and algorithm then).
@@ -173,6 +174,12 @@ def test_resolved_hyperparameters_are_those_of_the_old_agents_yaml(env_id, algo)
         assert hp == want
         assert list(hp) == list(want)  # the same config.yaml, key for key
         assert [type(v) for v in hp.values()] == [type(v) for v in want.values()]
+
+
+@pytest.mark.parametrize("algo", ALGO_NAMES)
+def test_an_id_added_since_resolves_to_the_old_defaults(algo) -> None:
+    """RobustPath-v0 had no entry in agents.yaml, so it took the defaults, as ChapterPath-v1 did."""
+    assert resolve(load_config(algo), ROBUST, algo) == FROZEN[CHAPTER_V1][algo]
 
 
 def test_the_shipped_policys_command_resolves_to_its_old_spec(tmp_path, monkeypatch) -> None:
