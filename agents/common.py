@@ -150,7 +150,10 @@ class VecArcPrior(VecEnvWrapper):
 
 
 def augment_observations(
-    obs: NDArray[Any], max_corners: int, accel_fraction: float, scaling: ActionScaling = ActionScaling()  # noqa: B008
+    obs: NDArray[Any],
+    max_corners: int,
+    accel_fraction: float,
+    scaling: ActionScaling = ActionScaling(),  # noqa: B008
 ) -> NDArray[np.float32]:
     """Observations (n, d) followed by the arc prior's K v_t entries, as :class:`ArcPriorWrapper` gives them."""
     o = np.atleast_2d(np.asarray(obs, dtype=np.float64))
