@@ -644,7 +644,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )  # noqa: E501
     p.add_argument("--seed", type=_int_at_least(0), default=0, help="seed of the agent and the env (default: 0)")
     p.add_argument("--total-timesteps", type=_int_at_least(1), default=None, metavar="N",
-                   help="env steps (one trajectory each); default: the config's total_timesteps")  # fmt: skip
+                   help="env steps (one trajectory each); default: the zoo entry's n_timesteps")  # fmt: skip
     p.add_argument("--conf-file", type=Path, default=None, metavar="YML",
                    help="rl-baselines3-zoo hyperparameters of --algo, keyed by env id, as "
                         "python -m rl_zoo3.train --conf-file reads them (default: configs/<algo>.yml)")  # fmt: skip
