@@ -15,10 +15,10 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
 
-from .core.codec import V1_ACTION_SCALING, decode_action
+from .core.codec import V1_ACTION_SCALING
 from .core.functional import Outcome, transition_batch
 from .core.plant import Plant
-from .envs import VECTOR_INFO_KEYS, Mk3sEnv, Mk3sVectorEnv
+from .envs import VECTOR_INFO_KEYS, VECTOR_SAFETY_KEYS, Mk3sEnv, Mk3sVectorEnv, step_info, vector_info_column
 from .mismatch import ROBUST_V0_MISMATCH, MismatchParams, draw_plants
 from .safety import outcome_cost_terms, unpenalized_reward
 from .tasks import V1_TASK_PARAMS
@@ -37,19 +37,16 @@ def worst_draw(outcomes: list[Outcome]) -> int:
     return int(np.argmin([o.reward for o in outcomes]))
 
 
-def robust_info(outcomes: list[Outcome], plants: tuple[Plant, ...], task_seed: int | None) -> dict[str, Any]:
-    """A step's ``info``: the worst draw's entries as :class:`~mk3s_gym.envs.Mk3sEnv` reports them,
-    and every draw's reward, constraints and plant."""
+def robust_info(
+    outcomes: list[Outcome], plants: tuple[Plant, ...], task_seed: int | None, action_clipped: int = 0
+) -> dict[str, Any]:
+    """A step's ``info``: the worst draw's entries as :class:`~mk3s_gym.envs.Mk3sEnv` reports them
+    (:func:`~mk3s_gym.envs.step_info`), the constrained view's worst case, and every draw's reward,
+    constraints, cost and plant."""
     w = worst_draw(outcomes)
-    out = outcomes[w]
     costs = [outcome_cost_terms(o) for o in outcomes]
     return {
-        "reward_terms": out.terms.to_dict(),
-        "settings": out.settings.to_dict(),
-        "executed": out.executed.to_dict(),
-        "metrics": out.metrics.to_dict(),
-        "error": out.error,
-        "task_seed": task_seed,
+        **step_info(outcomes[w], task_seed, action_clipped),
         "worst_draw": w,
         "draw_rewards": [float(o.reward) for o in outcomes],
         "draw_satisfies": [dict(o.metrics.satisfies) for o in outcomes],
@@ -118,8 +115,10 @@ class RobustPathEnv(Mk3sEnv):
     (``task_seeds``, ``reward``, ``render_mode``; the others are RandomPath-v1's by
     default).  ``MismatchParams(0.0, (0,), M)`` is RandomPath-v1 exactly.
 
+    Actions outside the box are clipped to it as in RandomPath-v1 (``info["action_clipped"]``).
+
     ``info`` holds RandomPath-v1's keys for the worst plant's run (``reward_terms``,
-    ``settings``, ``executed``, ``metrics``, ``error``, ``task_seed``), and
+    ``settings``, ``executed``, ``metrics``, ``error``, ``task_seed``, ``action_clipped``), and
     ``worst_draw`` (its index), ``draw_rewards`` (M floats), ``draw_satisfies``
     (M dicts of (5)-(7)) and ``draw_plants`` (M dicts: ``kp_scale``, ``kv_scale``,
     ``delay_samples``).  The constrained view (:mod:`mk3s_gym.safety`) is the worst
@@ -151,11 +150,9 @@ class RobustPathEnv(Mk3sEnv):
 
     def step(self, action: NDArray[np.float32]) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
         a = np.asarray(action)
-        if a.shape != self.action_space.shape:
-            raise ValueError(f"action has shape {a.shape}; this env takes {self.action_space.shape}")
-        settings = decode_action(a, self.task, self.scaling)
+        settings, clipped = self.action_settings(a)  # RandomPath-v1's shape check and clipping
         outs = transition_batch(self.state, [settings] * len(self.plants), self.reward_params, plants=self.plants)
-        info = robust_info(outs, self.plants, self.task_seed)
+        info = robust_info(outs, self.plants, self.task_seed, clipped)
         self.last = outs[info["worst_draw"]]
         assert self.state.observation is not None
         return self.state.observation.copy(), float(self.last.reward), True, False, info
@@ -166,7 +163,9 @@ class RobustPathVectorEnv(Mk3sVectorEnv):
 
     As :class:`~mk3s_gym.envs.Mk3sVectorEnv` (SAME_STEP autoreset, ``reset(seed=s)`` seeds
     sub-env i with ``s + i``), with each sub-env's reward its worst plant's; the
-    ``final_info`` scalars (:data:`~mk3s_gym.envs.VECTOR_INFO_KEYS`) are the worst plant's run's.
+    ``final_info`` scalars (:data:`~mk3s_gym.envs.VECTOR_INFO_KEYS`,
+    :data:`~mk3s_gym.envs.VECTOR_SAFETY_KEYS`) are the worst plant's run's, but ``cost`` (the
+    largest of the M runs) and ``reward_unpenalized`` (the lowest), as in the single env's info.
     Its results equal N single :class:`RobustPathEnv` steps bit for bit.
     """
 
@@ -193,9 +192,10 @@ class RobustPathVectorEnv(Mk3sVectorEnv):
         if a.shape != self.action_space.shape:
             raise ValueError(f"actions have shape {a.shape}; this vector env takes {self.action_space.shape}")
         envs: list[RobustPathEnv] = self.envs  # type: ignore[assignment]
-        states, settings, plants, spans = [], [], [], []
+        states, settings, plants, spans, clipped = [], [], [], [], []
         for i, e in enumerate(envs):
-            s = decode_action(a[i], e.task, e.scaling)
+            s, n_clipped = e.action_settings(a[i])
+            clipped.append(n_clipped)
             lo = len(settings)
             states += [e.state] * len(e.plants)
             settings += [s] * len(e.plants)
@@ -206,11 +206,13 @@ class RobustPathVectorEnv(Mk3sVectorEnv):
         final_obs = self._obs()
         rewards = np.array([o.reward for o in worst], dtype=np.float64)
         final_info: dict[str, Any] = {"reward": rewards.copy()}
-        for key in VECTOR_INFO_KEYS:
-            if key == "unplannable":
-                final_info[key] = np.array([o.error is not None for o in worst])
-            else:
-                final_info[key] = np.array([getattr(o.metrics, key) for o in worst], dtype=np.float64)
+        for key in (*VECTOR_INFO_KEYS, *VECTOR_SAFETY_KEYS):
+            final_info[key] = vector_info_column(key, worst, clipped)
+        # The constrained view's worst case, as the single env's info: the largest cost, the lowest r_u.
+        final_info["cost"] = np.array([max(outcome_cost_terms(o).total for o in outs[lo:hi]) for lo, hi in spans])
+        final_info["reward_unpenalized"] = np.array(
+            [min(unpenalized_reward(o.terms) for o in outs[lo:hi]) for lo, hi in spans], dtype=np.float64
+        )
         for e in envs:  # SAME_STEP autoreset: every episode ended with this step
             e.reset()
         n = self.num_envs

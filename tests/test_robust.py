@@ -74,6 +74,8 @@ def test_without_mismatch_the_robust_env_is_random_path_v1_bit_for_bit(seed: int
         assert s1[0].tobytes() == s2[0].tobytes() and _bytes(s1[1]) == _bytes(s2[1])
         assert json.dumps(s1[4]["metrics"], sort_keys=True) == json.dumps(s2[4]["metrics"], sort_keys=True)
         assert s1[4]["draw_rewards"] == [s2[1]] * 2
+        for key in ("cost", "cost_terms", "reward_unpenalized", "action_clipped", "reward_terms", "executed"):
+            assert s1[4][key] == s2[4][key], key
         env.reset()
         v1.reset()
 
@@ -108,6 +110,8 @@ def test_robust_vector_env_equals_single_envs() -> None:
         _, r1, *_, i1 = e.step(a[i])
         assert _bytes(r[i]) == _bytes(r1)
         assert info["final_info"]["max_contour_error_m"][i] == i1["metrics"]["max_contour_error_m"]
+        assert info["final_info"]["cost"][i] == i1["cost"]
+        assert info["final_info"]["reward_unpenalized"][i] == i1["reward_unpenalized"]
     venv.close()
 
 
