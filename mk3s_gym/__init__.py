@@ -38,6 +38,11 @@ _ENTRY_POINTS: tuple[tuple[str, str], ...] = (
     ("mk3s_gym.robust_env:RobustPathEnv", "mk3s_gym.robust_env:RobustPathVectorEnv"),
 )  # fmt: skip
 
+# RobustPath-v0 steps RandomPath-v1's tasks: the same K and distribution for env_task_params and env_task.
+from .tasks import ENV_TASK_PARAMS as _ENV_TASK_PARAMS  # noqa: E402
+
+_ENV_TASK_PARAMS.setdefault("mk3s_gym/RobustPath-v0", _ENV_TASK_PARAMS["mk3s_gym/RandomPath-v1"])
+
 for _env_id, _kwargs, (_entry, _vector_entry) in zip(ENV_IDS, _ENV_KWARGS, _ENTRY_POINTS, strict=True):
     if _env_id not in _gym.registry:
         _gym.register(id=_env_id, entry_point=_entry, vector_entry_point=_vector_entry, kwargs=_kwargs)
