@@ -18,9 +18,10 @@ servo.  Per setting:
 Settings compared:
 
 * ``nominal``: :func:`mk3s_gym.analytic.analytic_settings` (designed for the nominal servo);
-* ``robust``: ``mk3s tune --robust f``'s settings (:func:`mk3s_gym.robust.robust_settings`
-  then :func:`mk3s_gym.robust.verify_robust` on its own 16 box-corner plants at a
-  2-sample delay; it never sees the env's draws), with ``verified_rate`` (tune's exit 0);
+* ``robust``: ``mk3s tune --robust f``'s settings (:func:`mk3s_gym.robust.robust_tune`: the
+  robust rule, then :func:`mk3s_gym.robust.verify_robust` on its own 16 box-corner plants at a
+  2-sample delay, the nominal analytical settings a back-off candidate; it never sees the env's
+  draws), with ``verified_rate`` (tune's exit 0);
 * ``policy_raw`` and ``policy_verified``: the shipped RandomPath-v1 corner policy's
   settings as proposed, and after :func:`~mk3s_gym.robust.verify_robust`'s back-off on
   the box corners (a learned policy trained on the nominal servo, made robust by
@@ -89,7 +90,7 @@ def main() -> None:
     from mk3s_gym.analytic import analytic_settings
     from mk3s_gym.core import prepare, transition_batch
     from mk3s_gym.mismatch import ROBUST_V0_MISMATCH, MismatchParams, draw_plants
-    from mk3s_gym.robust import robust_settings, verification_plants, verify_robust
+    from mk3s_gym.robust import robust_tune, verification_plants, verify_robust
     from mk3s_gym.tasks import TEST_TASK_SEED, V1_TASK_PARAMS, random_task
 
     policy = None
@@ -114,8 +115,7 @@ def main() -> None:
         nominal = analytic_settings(task)[0]
         seconds["nominal"].append(time.perf_counter() - t0)
         t0 = time.perf_counter()
-        rob = robust_settings(task, args.fraction)
-        ver = verify_robust(task, rob.settings, vplants, state)
+        _, ver = robust_tune(task, args.fraction, state)
         seconds["robust"].append(time.perf_counter() - t0)
         verified["robust"] += ver.verified
         sims.append(ver.simulations)

@@ -559,12 +559,11 @@ def tune_task(job: TuneJob, progress: bool = False) -> TuneResult:
 
 def _robust_tune(task: Task, fraction: float) -> tuple[Settings, dict[str, Any], Verdict]:
     """``--robust``: the robust rule, its verification on the fixed plants, and the verdict on them."""
-    from .robust import robust_settings, verification_plants, verify_robust
+    from .robust import robust_tune
     from .verdict import TUNE_ADVICE, Verdict, judge
 
-    sel = robust_settings(task, fraction)
-    plants = verification_plants(fraction)
-    rv = verify_robust(task, sel.settings, plants)
+    sel, rv = robust_tune(task, fraction)
+    plants = rv.plants
     failing = rv.failing_plants
     doc: dict[str, Any] = {
         "fraction": fraction,

@@ -25,10 +25,12 @@ its headroom taken from the gain bounds:
 :func:`verify_robust` then simulates the settings on those plants at the
 largest delay (the saturating servo; 16 runs in one batch) and backs off toward
 a slower fallback as :func:`mk3s_gym.verify.verify_settings` does: candidates
-``proposed^(1 - w) fallback^w`` for w = 1/3, 2/3, 1 (48 runs in one batch), the
-best worst-plant reward of those that keep (5)-(7) on every plant winning.  The
-fallback is the proposal with every corner velocity times
-:data:`FALLBACK_VT_SCALE`.  At most 64 simulations.
+``proposed^(1 - w) fallback^w`` for w = 1/3, 2/3, 1, and the nominal analytical
+settings (64 runs in one batch), the best worst-plant reward of those that keep
+(5)-(7) on every plant winning; when none does, the best worst-plant reward of
+all, the proposal's included.  The fallback is the proposal with every corner
+velocity times :data:`FALLBACK_VT_SCALE`.  At most 80 simulations
+(:func:`robust_tune`).
 
 What no setting can fix: the lines run at the planned v_r whatever the
 setting, and a plant's ramp lag ``1 / Kp'`` differs from the nominal ``1 / Kp``
@@ -42,6 +44,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -215,11 +218,12 @@ class RobustVerified:
     verified : bool
         Every run keeps (5)-(7) and plans as requested, on a task with planning headroom.
     simulations : int
-        Runs simulated (``len(plants)``, or ``ROBUST_ROUNDS * len(plants)`` after a back-off).
+        Runs simulated (``len(plants)``, or ``ROBUST_ROUNDS * len(plants)`` after a back-off, plus
+        ``len(plants)`` with an alternative).
     seconds : float
         Wall time (s) of the verification.
     step : str
-        "proposed", "back-off w=0.33", ... or "fallback" (w = 1).
+        "proposed", "back-off w=0.33", ..., "fallback" (w = 1) or "alternative".
     proposal_broken : tuple of str
         What the proposal failed on some plant (:func:`~mk3s_gym.verify.failed_checks` keys).
     worst : int
@@ -256,6 +260,7 @@ def verify_robust(
     plants: tuple[Plant, ...],
     state: TaskState | None = None,
     rounds: int = ROBUST_ROUNDS,
+    alternative: Callable[[], Settings] | None = None,
 ) -> RobustVerified:
     """Simulate ``proposed`` on every plant and back off toward slower corners until all keep (5)-(7).
 
@@ -269,7 +274,12 @@ def verify_robust(
     state : TaskState, optional
         ``prepare(task)`` when at hand.
     rounds : int
-        Simulations per plant at most (>= 1; 1: the proposal is only checked).
+        Simulations per plant at most (>= 1; 1: the proposal is only checked), ``alternative``'s
+        not counted.
+    alternative : callable, optional
+        Returns one more candidate of the back-off (step "alternative"; called only when the
+        proposal fails a plant), e.g. the nominal analytical settings: the result is then never
+        worse on the plants than it.
 
     Returns
     -------
@@ -286,15 +296,33 @@ def verify_robust(
         vt = reachable_corner_velocity(task, tuple(v * FALLBACK_VT_SCALE for v in proposed.corner_velocity))
         last = Settings(vt, proposed.poles)
         cands = [backoff(proposed, last, w) for w in weights]
+        names = ["fallback" if w == 1.0 else f"back-off w={w:.2f}" for w in weights]
+        if alternative is not None:
+            cands.append(alternative())
+            names.append("alternative")
         outs = transition_batch(st, [c for c in cands for _ in plants], plants=list(plants) * len(cands))
         sims += len(outs)
-        groups = [outs[j * m : (j + 1) * m] for j in range(len(cands))]
+        groups = [first, *(outs[j * m : (j + 1) * m] for j in range(len(cands)))]
+        names.insert(0, "proposed")
+        # The best worst-plant reward of the candidates that hold on every plant; when none does, the
+        # best worst-plant reward of all (the reward ranks the smaller violations higher).
         kept = [(g[_worst(g)].reward, -j) for j, g in enumerate(groups) if not any(failed_checks(o) for o in g)]
-        j = -max(kept)[1] if kept else len(groups) - 1
-        chosen = groups[j]
-        step = "fallback" if weights[j] == 1.0 else f"back-off w={weights[j]:.2f}"
+        j = -max(kept or [(g[_worst(g)].reward, -j) for j, g in enumerate(groups)])[1]
+        chosen, step = groups[j], names[j]
     ok = not any(failed_checks(o) for o in chosen) and task.headroom.feasible
     w = _worst(chosen)
     return RobustVerified(
         chosen[w].executed, tuple(chosen), tuple(plants), ok, sims, time.perf_counter() - t0, step, broken, w
     )
+
+
+def robust_tune(task: Task, fraction: float, state: TaskState | None = None) -> tuple[RobustSelection, RobustVerified]:
+    """``mk3s tune --robust``: :func:`robust_settings`, then :func:`verify_robust` on
+    :func:`verification_plants` with the nominal analytical settings as the alternative (computed
+    only when the proposal fails a plant)."""
+    from .analytic import analytic_settings
+
+    sel = robust_settings(task, fraction)
+    ver = verify_robust(task, sel.settings, verification_plants(fraction), state,
+                        alternative=lambda: analytic_settings(task)[0])  # fmt: skip
+    return sel, ver

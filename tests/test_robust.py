@@ -24,7 +24,7 @@ from mk3s_gym.config import experiment_task
 from mk3s_gym.core import NOMINAL_PLANT, Plant, prepare, transition, transition_batch
 from mk3s_gym.core.codec import V1_ACTION_SCALING, decode_action
 from mk3s_gym.mismatch import ROBUST_V0_MISMATCH, MismatchParams, box_corners, draw_plants
-from mk3s_gym.robust import check_fraction, robust_settings, verification_plants, verify_robust
+from mk3s_gym.robust import check_fraction, robust_tune, verification_plants
 from mk3s_gym.tasks import TEST_TASK_SEED, V1_TASK_PARAMS, random_task
 from mk3s_gym.verify import failed_checks
 
@@ -217,10 +217,11 @@ def test_box_corners_are_sixteen_fixed_plants() -> None:
 @given(i=st.integers(0, 400), f=st.sampled_from([0.0, 0.02, 0.2]))
 def test_robust_settings_are_verified_on_their_plants_or_not_claimed(i: int, f: float) -> None:
     task = _v1_task(i)
-    sel = robust_settings(task, f)
     plants = verification_plants(f)
-    ver = verify_robust(task, sel.settings, plants)
-    assert ver.simulations in (16, 64)
+    sel, ver = robust_tune(task, f)
+    assert ver.simulations in (16, 80) and ver.plants == plants
+    if ver.simulations == 16:  # the proposal held on every plant: nothing was backed off
+        assert ver.step == "proposed" and ver.verified == task.headroom.feasible and not ver.proposal_broken
     # Re-simulated one plant at a time: the claim holds exactly when every run keeps (5)-(7).
     state = prepare(task)
     again = [transition(state, ver.settings, plant=p) for p in plants]
