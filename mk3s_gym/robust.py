@@ -27,9 +27,8 @@ largest delay (the saturating servo; 16 runs in one batch) and backs off toward
 a slower fallback as :func:`mk3s_gym.verify.verify_settings` does: candidates
 ``proposed^(1 - w) fallback^w`` for w = 1/3, 2/3, 1, and the nominal analytical
 settings (64 runs in one batch), the best worst-plant reward of those that keep
-(5)-(7) on every plant winning; when none does, the best worst-plant reward of
-all, the proposal's included.  The fallback is the proposal with every corner
-velocity times :data:`FALLBACK_VT_SCALE`.  At most 80 simulations
+(5)-(7) on every plant winning; when none does, the fallback, the proposal with
+every corner velocity times :data:`FALLBACK_VT_SCALE`.  At most 80 simulations
 (:func:`robust_tune`).
 
 What no setting can fix: the lines run at the planned v_r whatever the
@@ -305,9 +304,9 @@ def verify_robust(
         groups = [first, *(outs[j * m : (j + 1) * m] for j in range(len(cands)))]
         names.insert(0, "proposed")
         # The best worst-plant reward of the candidates that hold on every plant; when none does, the
-        # best worst-plant reward of all (the reward ranks the smaller violations higher).
+        # fallback, the slowest: on the plants inside the box it holds most often (docs/robust.md).
         kept = [(g[_worst(g)].reward, -j) for j, g in enumerate(groups) if not any(failed_checks(o) for o in g)]
-        j = -max(kept or [(g[_worst(g)].reward, -j) for j, g in enumerate(groups)])[1]
+        j = -max(kept)[1] if kept else names.index("fallback")
         chosen, step = groups[j], names[j]
     ok = not any(failed_checks(o) for o in chosen) and task.headroom.feasible
     w = _worst(chosen)
