@@ -10,7 +10,7 @@ from .config import ConfigError, Task, experiment_task, load_task
 from .planner import PlannerInput, RealizableTrajectory, corner_speed_limit, plan
 from .servo import ServoParams, ServoResponse, simulate
 
-__version__ = "0.6.0"
+__version__ = "0.7.0"
 
 import gymnasium as _gym  # noqa: E402
 
@@ -38,17 +38,20 @@ _ENTRY_POINTS: tuple[tuple[str, str], ...] = (
     ("mk3s_gym.robust_env:RobustPathEnv", "mk3s_gym.robust_env:RobustPathVectorEnv"),
 )  # fmt: skip
 
-# RobustPath-v0 steps RandomPath-v1's tasks: the same K and distribution for env_task_params and env_task.
-from .tasks import ENV_TASK_PARAMS as _ENV_TASK_PARAMS  # noqa: E402
+from .reference import normalized_score, reference_scores  # noqa: E402
+from .reference import reward_threshold as _reward_threshold  # noqa: E402
+from .safety import SafetyStepWrapper, cost_terms  # noqa: E402
 
-_ENV_TASK_PARAMS.setdefault("mk3s_gym/RobustPath-v0", _ENV_TASK_PARAMS["mk3s_gym/RandomPath-v1"])
-
+# reward_threshold: the analytical settings' mean reward on the id's packaged test tasks
+# (mk3s_gym.reference); None for an id without packaged scores.
 for _env_id, _kwargs, (_entry, _vector_entry) in zip(ENV_IDS, _ENV_KWARGS, _ENTRY_POINTS, strict=True):
     if _env_id not in _gym.registry:
-        _gym.register(id=_env_id, entry_point=_entry, vector_entry_point=_vector_entry, kwargs=_kwargs)
+        _gym.register(id=_env_id, entry_point=_entry, vector_entry_point=_vector_entry, kwargs=_kwargs,
+                      reward_threshold=_reward_threshold(_env_id, required=False))  # fmt: skip
 
 __all__ = [
-    "ENV_IDS", "ArmParams", "ConfigError", "PlannerInput", "Poles", "RealizableTrajectory", "ServoParams",
-    "ServoResponse", "Task", "closed_loop_tf", "compensator_tf", "corner_speed_limit", "design",
-    "experiment_task", "fk", "ik", "jacobian", "jdot_qd", "load_task", "plan", "simulate",
+    "ENV_IDS", "ArmParams", "ConfigError", "PlannerInput", "Poles", "RealizableTrajectory", "SafetyStepWrapper",
+    "ServoParams", "ServoResponse", "Task", "closed_loop_tf", "compensator_tf", "corner_speed_limit", "cost_terms",
+    "design", "experiment_task", "fk", "ik", "jacobian", "jdot_qd", "load_task", "normalized_score", "plan",
+    "reference_scores", "simulate",
 ]  # fmt: skip

@@ -243,7 +243,9 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
       end in the simulated time; t_cycle is then the simulated horizon;
     * ``P_plan = -C`` if the planner rejects the corner speeds (a line too
       short to join them): the run then uses them lowered to what the lines
-      can reach (``info["executed"]``).
+      can reach (``info["executed"]``; in the rare case that one lowering pass
+      still leaves a line that cannot join its corners, every speed is halved
+      until the path plans).
 
     Weights: :class:`RewardParams`; scales: :func:`reward_scales`.  With every
     penalty weight 0 (``violation_penalty``, ``saturation_weight``,
@@ -355,9 +357,10 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     * Later additions to both versions, which change no result of an action of
       the box (so no new version): finite actions outside the box are clipped
       to it (``info["action_clipped"]``) rather than rejected; the step info
-      carries ``cost``, ``cost_terms`` and ``reward_unpenalized``; and reward
+      carries ``cost``, ``cost_terms`` and ``reward_unpenalized``; reward
       params with every penalty weight 0 have C = 0 (the default weights' C is
-      unchanged).
+      unchanged); and an action whose lowered corner speeds still did not plan,
+      which raised ValueError, now runs them halved until they plan and pays P_plan.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 1}

@@ -17,21 +17,22 @@ the env's reward for three policies:
     uses (:class:`~mk3s_gym.search.SearchBudget` defaults), started from the analytical ones.
 
 Every reward is the env's own: the settings are encoded as the float32 action an agent would
-send (:func:`~mk3s_gym.core.codec.encode_settings`; a setting outside the action's range is
-clipped to it, and the file says so), and the reward is what ``env.step`` returns for it on the
-task ``env.reset`` set.  That is not quite the float64 pipeline's reward
-(:func:`mk3s_gym.envs.execute`, used by ``mk3s evaluate``): the float32 action rounds the settings
-by about 6e-8 relative, a v1 env scales its penalties with its own action range, and a setting
-that sits on a constraint's boundary (a corner speed at the most a short line can reach, a joint
-at its limit) can cross it.  The test tasks are those of ``mk3s evaluate``: RandomPath task seeds
+send (:func:`~mk3s_gym.core.codec.plannable_action`: :func:`~mk3s_gym.core.codec.encode_settings`,
+with a corner speed that rounding tipped over a short line's limit nudged back below it; a
+setting outside the action's range is clipped to it, and the file says so), and the reward is
+what ``env.step`` returns for it on the task ``env.reset`` set.  That is not quite the float64
+pipeline's reward (:func:`mk3s_gym.envs.execute`, used by ``mk3s evaluate``): the float32 action
+rounds the settings by about 2e-7 relative, a v1 env scales its penalties with its own action
+range, and a setting that sits on a constraint's boundary (a joint at its limit) can cross it.
+The test tasks are those of ``mk3s evaluate``: RandomPath task seeds
 ``TEST_TASK_SEED + i`` (:data:`mk3s_gym.tasks.TEST_TASK_SEED`), a ChapterPath id's one task.
 
 Reading (:func:`reference_scores`, :func:`normalized_score`, :func:`reward_threshold`) costs a
 JSON parse per id, once (cached), and imports nothing heavy.  The files are made by this
 module's command line::
 
-    python -m mk3s_gym.reference --env mk3s_gym/RandomPath-v0 --tasks 50
-    python -m mk3s_gym.reference --env mk3s_gym/RandomPath-v1 --tasks 20 \\
+    python -m mk3s_gym.references --env mk3s_gym/RandomPath-v0 --tasks 50
+    python -m mk3s_gym.references --env mk3s_gym/RandomPath-v1 --tasks 20 \\
         --from-report docs/policy_eval_v1/report.json
 
 Where the search settings come from is a :class:`SettingsSource`: :class:`EvaluateSearch` runs
@@ -229,7 +230,7 @@ def _document_text(env_id: str) -> str:
         have = ", ".join(sorted(n.removesuffix(".json") for n in _packaged_files() if n.endswith(".json"))) or "none"
         raise ValueError(
             f"no packaged reference scores for env id {env_id!r} (packaged: {have}); make them with "
-            f"python -m mk3s_gym.reference --env {env_id}"
+            f"python -m mk3s_gym.references --env {env_id}"
         ) from None
 
 
@@ -495,7 +496,9 @@ class TaskScores:
         the env ran, and ``refused``: those for which ``env.step`` raised ValueError (not scored).
     analytic, search : dict
         ``reward`` (the env's), ``constraints_kept``, ``clipped`` (the settings lay outside the
-        action range and were clipped into it), ``settings`` (v_t m/s, poles 1/s).
+        action range and were clipped into it), ``nudges`` (corner-speed nudges of
+        :func:`~mk3s_gym.core.codec.plannable_action` that float32 rounding needed; 0 for most),
+        ``settings`` (v_t m/s, poles 1/s).
     search_origin : str
     record : dict or None
         ``mk3s evaluate``'s reference entry.
@@ -557,13 +560,24 @@ def _kept(terms: Mapping[str, float]) -> bool:
     return all(terms.get(k, 0.0) == 0.0 for k in ("saturation", "overspeed", "tube", "unplannable"))
 
 
+def in_range(settings: Settings, task: Any, k: int, scaling: Any) -> bool:
+    """Whether ``settings`` lie inside the action's range (else they are clipped into it)."""
+    from .core.codec import encode_settings
+
+    try:
+        encode_settings(settings, task, k, scaling)
+    except ValueError:
+        return False
+    return True
+
+
 def score_task(job: _Job) -> TaskScores:
     """Score the random actions and the source's settings on one test task with the env.
 
     Module level, so that a worker process can run it (:func:`mk3s_gym.fleet.run_map`).
     """
     from .agents.records import task_digest
-    from .core.codec import encode_settings
+    from .core.codec import encode_settings, plannable_action
 
     t0 = time.perf_counter()
     env = _make_env(job.env_id)
@@ -583,12 +597,14 @@ def score_task(job: _Job) -> TaskScores:
         sourced = job.source(job.env_id, job.key, task)
 
         def run(settings: Settings) -> dict[str, Any]:
-            try:
-                a, clipped = encode_settings(settings, task, k, u.scaling), False
-            except ValueError:  # outside the action range: the nearest action an agent can send
-                a, clipped = encode_settings(settings, task, k, u.scaling, clip=True), True
+            clipped = not in_range(settings, task, k, u.scaling)
+            try:  # float32 rounding can tip a corner speed at a short line's limit over it
+                a, nudges = plannable_action(settings, task, k, u.scaling, u.state.geometry, clip=clipped)
+            except ValueError:  # they do not plan at all: the env scores them as sent
+                a, nudges = encode_settings(settings, task, k, u.scaling, clip=clipped), 0
             r, kept = step(a)
-            return {"reward": r, "constraints_kept": kept, "clipped": clipped, "settings": settings.to_dict()}
+            return {"reward": r, "constraints_kept": kept, "clipped": clipped, "nudges": nudges,
+                    "settings": settings.to_dict()}  # fmt: skip
 
         analytic, search = run(sourced.analytic), run(sourced.search)
         rng = np.random.default_rng([RANDOM_SEED, job.index])
@@ -751,7 +767,7 @@ def generate(
             "budget": asdict(src.budget),
             "origins": {o: origins.count(o) for o in sorted(set(origins))},
         },
-        "scoring": "settings -> encode_settings (float32 action) -> env.reset(task) -> env.step -> reward",
+        "scoring": "settings -> plannable_action (float32 action) -> env.reset(task) -> env.step -> reward",
         "notes": notes,
         "timing": {"seconds": time.perf_counter() - t0, "per_task_s": [r.seconds for r in results]},
         "entries": [r.to_dict() for r in results],
@@ -792,9 +808,9 @@ def _at_least(lo: int) -> Any:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The parser of ``python -m mk3s_gym.reference``."""
+    """The parser of ``python -m mk3s_gym.references``."""
     p = _Parser(
-        prog="python -m mk3s_gym.reference",
+        prog="python -m mk3s_gym.references",
         description="Make the packaged reference scores of an env id: per test task the env's reward of "
         "uniform random actions (mean), of the analytical settings and of the search's settings, each sent "
         "through the env as a float32 action.  The search is mk3s evaluate's (its default budget); "

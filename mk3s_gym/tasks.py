@@ -173,6 +173,8 @@ ENV_TASK_PARAMS: dict[str, tuple[int, RandomTaskParams]] = {
     "mk3s_gym/RandomPath-v0": (K_MAX, RandomTaskParams()),
     "mk3s_gym/ChapterPath-v1": (K_MAX_V1, V1_TASK_PARAMS),
     "mk3s_gym/RandomPath-v1": (K_MAX_V1, V1_TASK_PARAMS),
+    # RandomPath-v1's tasks, run on mismatched servos (mk3s_gym.robust_env)
+    "mk3s_gym/RobustPath-v0": (K_MAX_V1, V1_TASK_PARAMS),
 }
 
 

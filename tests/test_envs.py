@@ -142,9 +142,10 @@ def assert_one_line(exc: pytest.ExceptionInfo, *needles: str) -> str:
 
 
 def test_env_ids_are_registered():
-    # The v0 ids keep their places (agents index them); the v1 ids follow.
+    # The v0 ids keep their places (agents index them); the v1 ids follow, then RobustPath.
     assert mk3s_gym.ENV_IDS == ("mk3s_gym/ChapterPath-v0", "mk3s_gym/RandomPath-v0",
-                                "mk3s_gym/ChapterPath-v1", "mk3s_gym/RandomPath-v1")  # fmt: skip
+                                "mk3s_gym/ChapterPath-v1", "mk3s_gym/RandomPath-v1",
+                                "mk3s_gym/RobustPath-v0")  # fmt: skip
     for env_id in mk3s_gym.ENV_IDS:
         assert env_id in gym.registry
         env = gym.make(env_id)
@@ -279,7 +280,8 @@ def test_one_step_episode_and_info(env_id, seed, action):
     assert terminated is True and truncated is False
     assert isinstance(r, float) and math.isfinite(r)
     assert obs.tobytes() == observe(env.task, env.max_corners).tobytes()  # the task, unchanged by the step
-    assert set(info) == INFO_KEYS
+    # RobustPath adds its per-draw entries to the same keys
+    assert set(info) == INFO_KEYS if "Robust" not in env_id else set(info) >= INFO_KEYS
     assert info["task_seed"] == info0["task_seed"] == env.task_seed
     terms = info["reward_terms"]
     assert set(terms) == TERM_KEYS

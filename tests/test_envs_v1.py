@@ -56,7 +56,7 @@ def big_task_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_v1_ids_are_registered_after_the_v0_ids() -> None:
     assert mk3s_gym.ENV_IDS[:2] == ("mk3s_gym/ChapterPath-v0", "mk3s_gym/RandomPath-v0")
-    assert mk3s_gym.ENV_IDS[2:] == V1_IDS
+    assert mk3s_gym.ENV_IDS[2:4] == V1_IDS
     for env_id in V1_IDS:
         spec = gym.registry[env_id]
         assert spec.entry_point == "mk3s_gym.envs:Mk3sEnv"

@@ -28,7 +28,7 @@ from mk3s_gym import reference as ref
 from mk3s_gym.analytic import analytic_settings
 from mk3s_gym.compensator import Poles
 from mk3s_gym.core import Settings
-from mk3s_gym.core.codec import encode_settings
+from mk3s_gym.core.codec import plannable_action
 from mk3s_gym.search import SearchBudget
 from mk3s_gym.tasks import TEST_TASK_SEED
 
@@ -69,7 +69,8 @@ def env_reward(env: gymnasium.Env, seed: int | None, action: np.ndarray) -> floa
 def settings_reward(env: gymnasium.Env, seed: int | None, settings: Settings) -> float:
     reset(env, seed)
     u = env.unwrapped
-    return env_reward(env, seed, encode_settings(settings, u.task, env.action_space.shape[0] - 3, u.scaling))
+    k = env.action_space.shape[0] - 3
+    return env_reward(env, seed, plannable_action(settings, u.task, k, u.scaling, u.state.geometry)[0])
 
 
 def close(a: float, b: float) -> bool:
@@ -311,7 +312,7 @@ def test_report_settings_reuse_a_valid_entry_and_fall_back_otherwise() -> None:
 
 
 def _cli(args: list[str]) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "mk3s_gym.reference", *args], capture_output=True, text=True)
+    return subprocess.run([sys.executable, "-m", "mk3s_gym.references", *args], capture_output=True, text=True)
 
 
 def test_cli_help() -> None:
@@ -336,7 +337,7 @@ def test_cli_bad_input_exits_2_with_one_line_and_writes_nothing(tmp_path, capsys
     for args, needle in cases:
         assert ref.main([*args, "--out", str(out)]) == 2, args
         err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and err[0].startswith("python -m mk3s_gym.reference: error:"), err
+        assert len(err) == 1 and err[0].startswith("python -m mk3s_gym.references: error:"), err
         assert needle in err[0]
     assert ref.main(["--env", CHAPTERS[0], "--out", str(tmp_path)]) == 2  # a directory
     assert "not a file path" in capsys.readouterr().err

@@ -45,6 +45,53 @@ def unlerp_log(x: FloatArray, lo: float, hi: float) -> FloatArray:
     return 2.0 * (np.log(np.asarray(x, dtype=float)) - math.log(lo)) / (math.log(hi) - math.log(lo)) - 1.0
 
 
+#: At most this many corner-speed nudges in :func:`plannable_action`.
+PLANNABLE_NUDGES = 64
+
+
+def plannable_action(
+    settings: Settings,
+    task: Task,
+    max_corners: int = K_MAX,
+    scaling: ActionScaling = ActionScaling(),  # noqa: B008
+    geometry: Any = None,
+    clip: bool = False,
+) -> tuple[NDArray[np.float32], int]:
+    """The float32 action of ``settings`` that the planner accepts, and how many nudges it took.
+
+    A tuner's v_t often sits exactly at what a short line can reach between two corners.
+    float32 rounding (~2e-7 relative) can push such a pair past the line's limit, and the
+    env would then reject the whole setting.  Starting from :func:`encode_settings`, each
+    time the planner rejects a line this lowers the corner speed that the line could not
+    reach (the end corner of a line too short to speed up, the start corner of one too short
+    to slow down) by 1e-6 relative, doubling on each repeat at that corner, at most
+    :data:`PLANNABLE_NUDGES` times.  Settings that plan after rounding come back unchanged
+    (0 nudges).  ``geometry``: the task's :class:`~mk3s_gym.planner.PathGeometry`, if at hand
+    (saves recomputing it).
+
+    Raises ValueError if they still do not plan, or as :func:`encode_settings` does.
+    """
+    from ..planner import plan
+    from ..planner.lines import LineTooShort
+
+    vt = np.array(settings.corner_velocity, dtype=float)
+    tries = np.zeros(vt.size, dtype=int)
+    for nudges in range(PLANNABLE_NUDGES + 1):
+        a = encode_settings(Settings(tuple(vt), settings.poles), task, max_corners, scaling, clip=clip)
+        try:
+            plan(task.planner_input(decode_action(a, task, scaling).corner_velocity), geometry)
+        except LineTooShort as exc:
+            # segment k joins corner k - 1 to corner k
+            i = exc.segment - 1 if exc.slow else exc.segment
+            if not 0 <= i < vt.size or nudges == PLANNABLE_NUDGES:
+                raise ValueError(f"the corner speeds do not plan after {nudges} nudges: {exc}") from None
+            vt[i] *= 1.0 - 1e-6 * 2.0 ** tries[i]
+            tries[i] += 1
+            continue
+        return a.astype(np.float32), nudges
+    raise AssertionError("unreachable")
+
+
 def clip_action(action: ArrayLike) -> tuple[FloatArray, int]:
     """The action clipped to the box [-1, 1], and how many entries were outside it.
 
@@ -107,10 +154,11 @@ def encode_settings(
 ) -> NDArray[Any]:
     """The action (shape (max_corners + 3,), float32 as the action space) that decodes to ``settings``.
 
-    ``dtype=np.float64`` keeps the settings exact (float32 rounds them by ~6e-8
-    relative).  Raises ValueError if a setting lies outside the action's range,
-    unless ``clip`` is True: the nearest action in the range is returned then (the
-    search tuner starts from it; it decodes to other settings).
+    ``dtype=np.float64`` keeps the settings exact; float32 rounds them by ~2e-7 relative, which
+    can tip a corner speed that sits at a short line's limit over it (:func:`plannable_action`
+    nudges those back).  Raises ValueError if a setting lies outside the action's range, unless ``clip`` is True: the
+    nearest action in the range is returned then (the search tuner starts from it; it
+    decodes to other settings).
     """
     n = len(task.corner_velocity)
     if len(settings.corner_velocity) != n:

@@ -439,6 +439,10 @@ def _metrics(state: TaskState, row: FloatArray) -> Metrics:
     )
 
 
+#: How often a rejected setting's lowered corner speeds may be halved again before giving up.
+LOWER_HALVINGS = 30
+
+
 def transition_batch(
     states: TaskState | Sequence[TaskState],
     settings: Sequence[Settings],
@@ -487,11 +491,24 @@ def transition_batch(
             errors[e] = _plan_error(state, settings[e].corner_velocity, rows[e])
             vt = reachable_corner_velocity(state.task, settings[e].corner_velocity)
             executed[e] = Settings(vt, settings[e].poles)
-        again = _run_rows(sts, task_of[bad], [executed[e] for e in bad], None if pls is None else [pls[e] for e in bad])
-        for i, e in enumerate(bad):
-            if int(again[i, K.OUT_STATUS]) != 0:
-                raise ValueError(_plan_error(sts[int(task_of[e])], executed[e].corner_velocity, again[i]))
-            rows[e] = again[i]
+        todo = list(bad)
+        for halvings in range(LOWER_HALVINGS + 1):
+            again = _run_rows(sts, task_of[todo], [executed[e] for e in todo],
+                              None if pls is None else [pls[e] for e in todo])  # fmt: skip
+            left = []
+            for i, e in enumerate(todo):
+                if int(again[i, K.OUT_STATUS]) == 0:
+                    rows[e] = again[i]
+                    continue
+                if halvings == LOWER_HALVINGS:
+                    raise ValueError(_plan_error(sts[int(task_of[e])], executed[e].corner_velocity, again[i]))
+                # The one-pass lowering can still leave a pair of corners a line cannot join
+                # (its reach depends on both ends); halving every speed always ends in a plan.
+                executed[e] = Settings(tuple(0.5 * v for v in executed[e].corner_velocity), settings[e].poles)
+                left.append(e)
+            if not left:
+                break
+            todo = left
     out = []
     for e, st in enumerate(settings):
         state = sts[int(task_of[e])]
@@ -519,7 +536,8 @@ def transition(
 
     A setting the planner rejects (a line too short to join its two corner
     speeds) runs with those speeds lowered by
-    :func:`~mk3s_gym.analytic.reachable_corner_velocity` and is charged one
+    :func:`~mk3s_gym.analytic.reachable_corner_velocity` (halved, all of them,
+    until they plan, in the rare case they still do not) and is charged one
     violation (``unplannable``).  Raises ValueError for corner velocities
     outside (0, v_plan] or of the wrong count.
     """

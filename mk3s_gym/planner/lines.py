@@ -136,12 +136,30 @@ def line_prep(a: FloatArray, b: FloatArray, inp: PlannerInput) -> LinePrep:
     return prep if holds else with_profile(prep, a, inp)
 
 
-def too_short(seg: int, v_start: float, v_end: float, slow: bool) -> ValueError:
-    what = f"slow from {v_start:.6g} m/s to" if slow else f"speed up from {v_start:.6g} m/s to"
-    return ValueError(
-        f"segment {seg} (waypoints {seg}-{seg + 1}) is too short to {what} {v_end:.6g} m/s "
-        "within the joint acceleration limits; lower the corner velocity"
-    )
+class LineTooShort(ValueError):
+    """A line too short to join its two speeds within the joint acceleration limits.
+
+    Attributes
+    ----------
+    segment : int
+        The line: segment k joins waypoints k and k + 1 (corner k - 1 to corner k).
+    v_start, v_end : float
+        The speeds (m/s) it was asked to join.
+    slow : bool
+        True if it could not slow down to ``v_end``, False if it could not speed up.
+    """
+
+    def __init__(self, segment: int, v_start: float, v_end: float, slow: bool) -> None:
+        what = f"slow from {v_start:.6g} m/s to" if slow else f"speed up from {v_start:.6g} m/s to"
+        super().__init__(
+            f"segment {segment} (waypoints {segment}-{segment + 1}) is too short to {what} {v_end:.6g} m/s "
+            "within the joint acceleration limits; lower the corner velocity"
+        )
+        self.segment, self.v_start, self.v_end, self.slow = segment, v_start, v_end, slow
+
+
+def too_short(seg: int, v_start: float, v_end: float, slow: bool) -> LineTooShort:
+    return LineTooShort(seg, v_start, v_end, slow)
 
 
 def profile(prep: LinePrep, v_start: float, v_end_lo: float, v_end_hi: float,
