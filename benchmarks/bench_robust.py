@@ -91,6 +91,7 @@ def main() -> None:
     from mk3s_gym.core import prepare, transition_batch
     from mk3s_gym.mismatch import ROBUST_V0_MISMATCH, MismatchParams, draw_plants
     from mk3s_gym.robust import robust_tune, verification_plants, verify_robust
+    from mk3s_gym.robust_headroom import robust_task
     from mk3s_gym.tasks import TEST_TASK_SEED, V1_TASK_PARAMS, random_task
 
     policy = None
@@ -115,7 +116,10 @@ def main() -> None:
         nominal = analytic_settings(task)[0]
         seconds["nominal"].append(time.perf_counter() - t0)
         t0 = time.perf_counter()
-        _, ver = robust_tune(task, args.fraction, state)
+        # tune --robust plans the task with the robust margins (mk3s_gym.robust_headroom) first.
+        rtask = robust_task(task, args.fraction)
+        rstate = prepare(rtask)
+        _, ver = robust_tune(rtask, args.fraction, rstate)
         seconds["robust"].append(time.perf_counter() - t0)
         verified["robust"] += ver.verified
         sims.append(ver.simulations)
@@ -130,13 +134,16 @@ def main() -> None:
         plants = draw_plants(k, mm)
         m = len(plants)
         sets = [chosen[n] for n in names]
-        outs = transition_batch(state, [s for s in sets for _ in plants], plants=list(plants) * len(sets))
+        states = [rstate if n == "robust" else state for n in names]
+        outs = transition_batch(
+            [st for st in states for _ in plants], [s for s in sets for _ in plants], plants=list(plants) * len(sets)
+        )
         for j, n in enumerate(names):
             runs[n].append(outs[j * m : (j + 1) * m])
         for o, p in zip(runs["robust"][-1], plants):
             if not o.metrics.satisfies["tolerance"]:
                 fail7 += 1
-                line_fail += _line_share(state, o.executed, p)
+                line_fail += _line_share(rstate, o.executed, p)
         _log(
             f"task {k}: kept " + ", ".join(f"{n} {sum(map(_kept, runs[n][-1]))}/{m}" for n in names)
             + f"; robust verified {ver.verified} ({ver.step}, {ver.simulations} sims, {seconds['robust'][-1]:.1f} s)"

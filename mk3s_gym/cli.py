@@ -480,7 +480,9 @@ def tune_task(job: TuneJob, progress: bool = False) -> TuneResult:
     rob: dict[str, Any] | None = None
     verdict_rob: Verdict | None = None
     if job.robust is not None:
-        settings, rob, verdict_rob = _robust_tune(task, job.robust)
+        # The task is planned with the robust margins: the lines run slower, and every run below
+        # (the nominal servo's, the figures, taught_data.csv) is of that plan.
+        task, settings, rob, verdict_rob = _robust_tune(task, job.robust)
     elif method == "analytic":
         settings, sel = analytic_settings(task)
         if not sel.feasible:
@@ -557,11 +559,15 @@ def tune_task(job: TuneJob, progress: bool = False) -> TuneResult:
     )  # fmt: skip
 
 
-def _robust_tune(task: Task, fraction: float) -> tuple[Settings, dict[str, Any], Verdict]:
-    """``--robust``: the robust rule, its verification on the fixed plants, and the verdict on them."""
+def _robust_tune(task: Task, fraction: float) -> tuple[Task, Settings, dict[str, Any], Verdict]:
+    """``--robust``: the task planned with the robust margins, the robust rule on it, its verification
+    on the fixed plants, and the verdict on them."""
     from .robust import robust_tune
+    from .robust_headroom import plan_robust
     from .verdict import TUNE_ADVICE, Verdict, judge
 
+    nominal_vplan = task.planning_rated_velocity
+    task, margins = plan_robust(task, fraction)
     sel, rv = robust_tune(task, fraction)
     plants = rv.plants
     failing = rv.failing_plants
@@ -571,6 +577,9 @@ def _robust_tune(task: Task, fraction: float) -> tuple[Settings, dict[str, Any],
         "verified": rv.verified, "simulations": rv.simulations, "step": rv.step,
         "proposal_broken": list(rv.proposal_broken), "failing_plants": list(failing), "worst_plant": rv.worst,
         "vt_scale": sel.vt_scale, "poles_feasible": sel.poles.feasible, "rule": sel.settings.to_dict(),
+        "margins": None if margins is None else margins.to_dict(),
+        "planning_rated_velocity_mps": task.planning_rated_velocity,
+        "nominal_planning_rated_velocity_mps": nominal_vplan,
     }  # fmt: skip
     bad = rv.outcomes[failing[0]] if failing else rv.worst_outcome
     v = judge(task, bad.metrics, {k: f"a smaller --robust, or {a}" for k, a in TUNE_ADVICE.items()})
@@ -586,12 +595,14 @@ def _robust_tune(task: Task, fraction: float) -> tuple[Settings, dict[str, Any],
         kp, kv = (", ".join(f"{x:.3g}" for x in scales) for scales in (p.kp_scale, p.kv_scale))
         which = f"first: Kp x({kp}), Kv x({kv}), delay {p.delay_samples}"
         verdict = Verdict(False, f"{where} ({which}): {v.message}", v.broken)
-    note = (f"robust rule for gains within +-{fraction:g}: v_t x{sel.vt_scale:.3g}, poles "
+    note = (f"robust margins for gains within +-{fraction:g}: lines planned at "
+            f"{task.planning_rated_velocity:.4g} m/s (nominal {nominal_vplan:.4g} m/s), planning limits "
+            f"{1 - max(task.headroom.margin):.3g} of the joint limits; robust rule: poles "
             f"{'kept' if sel.poles.feasible else 'closest to keeping'} (5)-(7) on the plants' linear response; "
             f"{rv.simulations} simulations on {len(plants)} plants, {rv.step}"
             + ("" if rv.verified else f", {len(failing)} plants break a constraint"))  # fmt: skip
     doc["note"] = note
-    return rv.settings, doc, verdict
+    return task, rv.settings, doc, verdict
 
 
 def _policy_text(job: TuneJob) -> str:

@@ -1,8 +1,13 @@
-"""``mk3s_gym/RobustPath-v0``: RandomPath-v1's tasks, scored on the worst of M mismatched servos.
+"""``mk3s_gym/RobustPath-v0``: RandomPath-v1's paths and servos planned for a gain mismatch, scored on the worst plant.
 
 :class:`RobustPathEnv` is :class:`~mk3s_gym.envs.Mk3sEnv` with RandomPath-v1's
-arguments; only the step differs: the decoded setting runs on the task's M plant
-draws (:func:`~mk3s_gym.mismatch.draw_plants`) in one
+arguments, and two differences.  **Tasks:** each RandomPath-v1 task (path, servo,
+tolerance, v_r) is planned with the robust margins for the id's fraction f
+(:func:`~mk3s_gym.robust_headroom.plan_robust`: fixed ``accel_margin`` and
+``velocity_margin`` derived from the gain bounds, so that a setting keeping (5)-(7)
+on every plant of the box exists); the observation keeps RandomPath-v1's layout and
+shows that plan.  With f = 0 the tasks are RandomPath-v1's exactly.  **Step:** the
+decoded setting runs on the task's M plant draws (:func:`~mk3s_gym.mismatch.draw_plants`) in one
 :func:`~mk3s_gym.core.transition_batch` call, and the reward is the lowest of the
 M rewards.  :class:`RobustPathVectorEnv` steps N tasks times M draws in one call.
 """
@@ -15,11 +20,13 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
 
+from .config import Task
 from .core.codec import V1_ACTION_SCALING
-from .core.functional import Outcome, transition_batch
+from .core.functional import Outcome, TaskState, transition_batch
 from .core.plant import Plant
 from .envs import VECTOR_INFO_KEYS, VECTOR_SAFETY_KEYS, Mk3sEnv, Mk3sVectorEnv, step_info, vector_info_column
 from .mismatch import ROBUST_V0_MISMATCH, MismatchParams, draw_plants
+from .robust_headroom import robust_task
 from .safety import outcome_cost_terms, unpenalized_reward
 from .tasks import V1_TASK_PARAMS
 
@@ -66,7 +73,12 @@ class RobustPathEnv(Mk3sEnv):
     ## Description
 
     RandomPath-v1 (:class:`~mk3s_gym.envs.Mk3sEnv`) with a mismatched servo.  The
-    compensator is designed for the task's nominal gains, which the observation
+    tasks are RandomPath-v1's paths, servos, tolerances and rated velocities, each
+    planned with the robust margins for the id's f
+    (:func:`~mk3s_gym.robust_headroom.plan_robust`): planning acceleration limits
+    low enough that no plant of the gain box saturates, and a plan speed v_plan low
+    enough that the joints' differing lags keep the path within half the tolerance.
+    The compensator is designed for the task's nominal gains, which the observation
     shows; the taught data then runs on M = 8 *plants*, servos whose per-joint Kp
     and Kv are each the nominal value times ``(1 + delta)``, delta uniform in
     [-0.2, 0.2] and drawn on its own for every gain, with a transport delay of
@@ -128,8 +140,9 @@ class RobustPathEnv(Mk3sEnv):
 
     ## Version History
 
-    * v0: initial version: RandomPath-v1's tasks, observation and action; gains within
-      +-20 %, delays 0-2 samples, 8 plants per task, the worst one scored.
+    * v0: initial version: RandomPath-v1's paths and servos planned with the robust margins
+      for f = 0.2, RandomPath-v1's observation layout and action; gains within +-20 %, delays
+      0-2 samples, 8 plants per task, the worst one scored.
     """
 
     def __init__(self, mismatch: MismatchParams = ROBUST_V0_MISMATCH, **kwargs: Any) -> None:
@@ -137,9 +150,13 @@ class RobustPathEnv(Mk3sEnv):
             raise ValueError("RobustPath draws its own tasks (RandomPath-v1's); task= is not taken")
         if not isinstance(mismatch, MismatchParams):
             raise ValueError(f"mismatch = {mismatch!r} must be a MismatchParams")
+        self.mismatch = mismatch  # before Mk3sEnv prepares its first task with it
         super().__init__(**{**ROBUST_ENV_KWARGS, **kwargs})
-        self.mismatch = mismatch
         self.plants: tuple[Plant, ...] = draw_plants(self.task_seed, mismatch)
+
+    def _prepare(self, task: Task) -> TaskState:
+        # Every task (the first and each reset's) is planned with the robust margins of the id's f.
+        return super()._prepare(robust_task(task, self.mismatch.fraction))
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None

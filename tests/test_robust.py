@@ -25,6 +25,7 @@ from mk3s_gym.core import NOMINAL_PLANT, Plant, prepare, transition, transition_
 from mk3s_gym.core.codec import V1_ACTION_SCALING, decode_action
 from mk3s_gym.mismatch import ROBUST_V0_MISMATCH, MismatchParams, box_corners, draw_plants
 from mk3s_gym.robust import check_fraction, robust_tune, verification_plants
+from mk3s_gym.robust_headroom import plan_robust, robust_task, step_stats
 from mk3s_gym.tasks import TEST_TASK_SEED, V1_TASK_PARAMS, random_task
 from mk3s_gym.verify import failed_checks
 
@@ -210,6 +211,58 @@ def test_box_corners_are_sixteen_fixed_plants() -> None:
             check_fraction(bad)
 
 
+# --------------------------------------------------------------------------- robust margins
+
+
+def test_step_stats_of_t_alone_is_the_nominal_transient_gain() -> None:
+    from mk3s_gym.compensator import Poles
+    from mk3s_gym.headroom import step_characteristics
+    from mk3s_gym.robust_headroom import _t_polys
+
+    for kv in (5.0, 20.0, 40.0):
+        poles = Poles()
+        tv, area, last = step_stats(*_t_polys(kv, poles))
+        g, p = step_characteristics(kv, poles)
+        assert tv == pytest.approx(g, rel=1e-3) and area == pytest.approx(p, rel=1e-2, abs=1e-6)
+        assert last == pytest.approx(1.0, abs=1e-6)
+
+
+def test_zero_fraction_leaves_the_task_alone() -> None:
+    task = _v1_task(3)
+    planned, margins = plan_robust(task, 0.0)
+    assert planned is task and margins is None
+
+
+@pytest.mark.parametrize("i", [0, 2, 5])
+def test_robust_margins_bound_the_box_corners(i: int) -> None:
+    """On the 16 box corners (no delay: it only shifts the run) the planned task does not saturate,
+    and the contour error exceeds the nominal run's by at most the bound v_plan S + E_k."""
+    from mk3s_gym.analytic import analytic_settings
+
+    task, m = plan_robust(_v1_task(i), 0.2)
+    assert m is not None and 0.0 < m.velocity_margin < 1.0 and 0.0 < m.accel_margin < 1.0
+    bound = task.planning_rated_velocity * m.lag_sensitivity + m.transient_error
+    assert bound <= 0.5 * task.tolerance * (1.0 + 1e-9) or not m.feasible
+    state = prepare(task)
+    s = analytic_settings(task)[0]
+    nominal = transition(state, s)
+    runs = transition_batch(state, [s] * 16, plants=box_corners(0.2, 0))
+    assert all(o.metrics.satisfies["acceleration"] for o in [nominal, *runs])
+    worst = max(o.metrics.max_contour_error_m for o in runs)
+    assert worst - nominal.metrics.max_contour_error_m <= bound
+
+
+def test_robust_env_plans_its_tasks_with_the_robust_margins() -> None:
+    env = gym.make(ROBUST).unwrapped
+    v1 = gym.make(RANDOM_V1).unwrapped
+    env.reset(options={"task_seed": TEST_TASK_SEED + 4})
+    v1.reset(options={"task_seed": TEST_TASK_SEED + 4})
+    planned = robust_task(v1.task, 0.2)
+    assert env.task.to_dict() == planned.to_dict()
+    assert (env.task.accel_margin, env.task.velocity_margin) == (planned.accel_margin, planned.velocity_margin)
+    assert env.task.planning_rated_velocity < v1.task.planning_rated_velocity
+
+
 # --------------------------------------------------------------------------- tune --robust
 
 
@@ -238,8 +291,15 @@ def test_tune_robust_writes_the_fraction_and_its_plants(tmp_path, capsys) -> Non
     assert doc["method"] == "analytic" and rob["fraction"] == 0.02
     assert len(rob["verification_plants"]) == 16 and rob["verified"] == doc["verified"]
     assert doc["simulations"] == rob["simulations"] and doc["seconds"] > 0
+    # The task was planned with the robust margins, which settings.json records.
+    task = robust_task(experiment_task(), 0.02)
+    assert (
+        rob["margins"]["accel_margin"] == task.accel_margin
+        and rob["margins"]["velocity_margin"] == task.velocity_margin
+    )
+    assert rob["planning_rated_velocity_mps"] == task.planning_rated_velocity
+    assert rob["planning_rated_velocity_mps"] <= rob["nominal_planning_rated_velocity_mps"]
     # The written settings keep (5)-(7) on every verification plant when tune says so.
-    task = experiment_task()
     state = prepare(task)
     from mk3s_gym.compensator import Poles
     from mk3s_gym.core import Settings
@@ -249,7 +309,12 @@ def test_tune_robust_writes_the_fraction_and_its_plants(tmp_path, capsys) -> Non
     assert all(not failed_checks(o) for o in runs) == doc["verified"]
 
 
-def test_tune_robust_that_cannot_hold_exits_3_with_one_line(tmp_path, capsys) -> None:
+def test_tune_robust_that_cannot_hold_exits_3_with_one_line(tmp_path, capsys, monkeypatch) -> None:
+    # Planned at the nominal margins (the lines at the nominal v_plan), the chapter's path cannot hold
+    # on every +-20 % plant; with the robust margins it does.
+    import mk3s_gym.robust_headroom
+
+    monkeypatch.setattr(mk3s_gym.robust_headroom, "plan_robust", lambda task, fraction: (task, None))
     code = main(["tune", "--robust", "0.2", "--out", str(tmp_path)])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 3
