@@ -81,6 +81,8 @@ def _line_share(state: Any, settings: Any, plant: Any) -> bool:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--tasks", type=int, default=100, help="held-out test tasks (default: %(default)s)")
+    ap.add_argument("--start", type=int, default=0, help="first test task index (default: %(default)s)")
+    ap.add_argument("--log", default=None, help="append one JSON line per task to this file")
     ap.add_argument("--fraction", type=float, default=0.2, help="gain uncertainty f of draws and rule")
     ap.add_argument("--no-policy", action="store_true", help="skip the shipped corner policy")
     args = ap.parse_args()
@@ -108,7 +110,7 @@ def main() -> None:
     sims: list[int] = []
     line_fail = fail7 = 0
     t_all = time.perf_counter()
-    for i in range(args.tasks):
+    for i in range(args.start, args.start + args.tasks):
         k = TEST_TASK_SEED + i
         task = random_task(k, V1_TASK_PARAMS)
         state = prepare(task)
@@ -144,6 +146,12 @@ def main() -> None:
             if not o.metrics.satisfies["tolerance"]:
                 fail7 += 1
                 line_fail += _line_share(rstate, o.executed, p)
+        if args.log is not None:
+            row = {n: {"kept": sum(map(_kept, runs[n][-1])), "cycles": [o.metrics.cycle_time_s for o in runs[n][-1]],
+                       "satisfies": [dict(o.metrics.satisfies) for o in runs[n][-1]]} for n in names}  # fmt: skip
+            row.update(task_seed=k, verified=bool(ver.verified), seconds=seconds["robust"][-1])
+            with open(args.log, "a") as fh:
+                fh.write(json.dumps(row) + "\n")
         _log(
             f"task {k}: kept " + ", ".join(f"{n} {sum(map(_kept, runs[n][-1]))}/{m}" for n in names)
             + f"; robust verified {ver.verified} ({ver.step}, {ver.simulations} sims, {seconds['robust'][-1]:.1f} s)"
@@ -178,7 +186,7 @@ def main() -> None:
         "command": "python benchmarks/bench_robust.py " + " ".join(sys.argv[1:]),
         "date_utc": time.strftime("%Y-%m-%d %H:%M", time.gmtime()),
         "tasks": args.tasks,
-        "task_seeds": [TEST_TASK_SEED, TEST_TASK_SEED + args.tasks - 1],
+        "task_seeds": [TEST_TASK_SEED + args.start, TEST_TASK_SEED + args.start + args.tasks - 1],
         "mismatch": {"fraction": mm.fraction, "delays": list(mm.delays), "draws": mm.draws},
         "task_draws": args.tasks * mm.draws,
         "settings": result,

@@ -31,12 +31,17 @@ settings (64 runs in one batch), the best worst-plant reward of those that keep
 every corner velocity times :data:`FALLBACK_VT_SCALE`.  At most 80 simulations
 (:func:`robust_tune`).
 
-What no setting can fix: the lines run at the planned v_r whatever the
-setting, and a plant's ramp lag ``1 / Kp'`` differs from the nominal ``1 / Kp``
+What no setting can fix, the plan fixes: the lines run at the planned v_plan whatever
+the setting, and a plant's ramp lag ``1 / Kp'`` differs from the nominal ``1 / Kp``
 the compensator cancels by a different amount on each joint, which bends the
-path off a line by about ``v (1/Kp'_i - 1/Kp_i - 1/Kp'_j + 1/Kp_j)``.  On a task
-whose tolerance is below that, the verification fails and ``mk3s tune --robust``
-exits 3 (docs/robust.md).
+path off a line by about ``v (1/Kp'_i - 1/Kp_i - 1/Kp'_j + 1/Kp_j)``; and the lines
+plan at the task's planning limits, which the mismatched loops' transients
+exceed.  ``mk3s tune --robust`` and RobustPath-v0 therefore run these functions on
+the task planned with the robust margins
+(:func:`mk3s_gym.robust_headroom.plan_robust`: fixed margins, so its ``ripple`` is
+0 and the v_t scale 1, the ripple being in the margins already).  Where even those
+plans break a plant, the verification fails and ``mk3s tune --robust`` exits 3
+(docs/robust.md).
 """
 
 from __future__ import annotations
@@ -318,7 +323,11 @@ def verify_robust(
 def robust_tune(task: Task, fraction: float, state: TaskState | None = None) -> tuple[RobustSelection, RobustVerified]:
     """``mk3s tune --robust``: :func:`robust_settings`, then :func:`verify_robust` on
     :func:`verification_plants` with the nominal analytical settings as the alternative (computed
-    only when the proposal fails a plant)."""
+    only when the proposal fails a plant).
+
+    ``task`` is the one to run: ``mk3s tune --robust`` passes the user's task planned with the
+    robust margins (:func:`mk3s_gym.robust_headroom.plan_robust`).
+    """
     from .analytic import analytic_settings
 
     sel = robust_settings(task, fraction)

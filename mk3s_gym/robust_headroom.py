@@ -123,7 +123,7 @@ class RobustMargins:
         }
 
 
-def _t_polys(kv: float, poles: Poles) -> tuple[FloatArray, FloatArray]:
+def compensated_servo_polys(kv: float, poles: Poles) -> tuple[FloatArray, FloatArray]:
     """T = num / den (descending powers of s) of the compensated nominal servo."""
     m1, m2, g = poles.as_tuple()
     return np.array([q_coefficient(kv, poles), -m1 * m2 * g]), np.poly([m1, m2, g])
@@ -219,7 +219,7 @@ def plant_transient(kp: float, kv: float, poles: Poles, fraction: float) -> tupl
     ``k`` is the impulse response of K (module docstring); its L1 norm is the total variation
     of K's step response.
     """
-    tn, td = _t_polys(kv, poles)
+    tn, td = compensated_servo_polys(kv, poles)
     gain, area, kl1, kt1 = 1.0, 0.0, 0.0, 0.0
     for sp in _box(fraction):
         for sv in _box(fraction):

@@ -217,11 +217,11 @@ def test_box_corners_are_sixteen_fixed_plants() -> None:
 def test_step_stats_of_t_alone_is_the_nominal_transient_gain() -> None:
     from mk3s_gym.compensator import Poles
     from mk3s_gym.headroom import step_characteristics
-    from mk3s_gym.robust_headroom import _t_polys
+    from mk3s_gym.robust_headroom import compensated_servo_polys
 
     for kv in (5.0, 20.0, 40.0):
         poles = Poles()
-        tv, area, last = step_stats(*_t_polys(kv, poles))
+        tv, area, last = step_stats(*compensated_servo_polys(kv, poles))
         g, p = step_characteristics(kv, poles)
         assert tv == pytest.approx(g, rel=1e-3) and area == pytest.approx(p, rel=1e-2, abs=1e-6)
         assert last == pytest.approx(1.0, abs=1e-6)
