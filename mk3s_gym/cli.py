@@ -1084,7 +1084,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr = sub.add_parser(
         "train",
         help="train an SB3 agent (PPO, SAC, TD3) to choose the settings (needs the rl extra)",
-        description=(_train.__doc__ or "").split("\n\n")[0] + " Hyperparameters: configs/<algo>.yml (rl-baselines3-zoo's format) and configs/mk3s_train.yaml.",
+        description=(_train.__doc__ or "").split("\n\n")[0]
+        + " Hyperparameters: configs/<algo>.yml (rl-baselines3-zoo's format) and configs/mk3s_train.yaml.",
     )
     _train.add_arguments(tr)
     tr.set_defaults(func=_needs_rl(_train.run))
