@@ -1,12 +1,13 @@
-"""``mk3s_gym/RobustPath-v0``: RandomPath-v1's paths and servos planned for a gain mismatch, scored on the worst plant.
+"""``mk3s_gym/RobustPath-v0``: RandomPath-v1's tasks run on mismatched servos, scored on the worst plant.
 
 :class:`RobustPathEnv` is :class:`~mk3s_gym.envs.Mk3sEnv` with RandomPath-v1's
-arguments, and two differences.  **Tasks:** each RandomPath-v1 task (path, servo,
-tolerance, v_r) is planned with the robust margins for the id's fraction f
-(:func:`~mk3s_gym.robust_headroom.plan_robust`: fixed ``accel_margin`` and
-``velocity_margin`` derived from the gain bounds, so that a setting keeping (5)-(7)
-on every plant of the box exists); the observation keeps RandomPath-v1's layout and
-shows that plan.  With f = 0 the tasks are RandomPath-v1's exactly.  **Step:** the
+arguments and tasks.  **Tasks:** RandomPath-v1's, planned with their own margins;
+with ``robust_margins=True`` each is planned instead with the robust margins for
+the id's fraction f (:func:`~mk3s_gym.robust_headroom.plan_robust`: fixed
+``accel_margin`` and ``velocity_margin`` derived from the gain bounds, so that a
+setting keeping (5)-(7) on every plant of the box exists, at the price of much
+slower lines: cycle times of minutes, and steps as slow).  The observation keeps
+RandomPath-v1's layout.  **Step:** the
 decoded setting runs on the task's M plant draws (:func:`~mk3s_gym.mismatch.draw_plants`) in one
 :func:`~mk3s_gym.core.transition_batch` call, and the reward is the lowest of the
 M rewards.  :class:`RobustPathVectorEnv` steps N tasks times M draws in one call.
@@ -73,11 +74,15 @@ class RobustPathEnv(Mk3sEnv):
     ## Description
 
     RandomPath-v1 (:class:`~mk3s_gym.envs.Mk3sEnv`) with a mismatched servo.  The
-    tasks are RandomPath-v1's paths, servos, tolerances and rated velocities, each
-    planned with the robust margins for the id's f
-    (:func:`~mk3s_gym.robust_headroom.plan_robust`): planning acceleration limits
-    low enough that no plant of the gain box saturates, and a plan speed v_plan low
-    enough that the joints' differing lags keep the path within half the tolerance.
+    tasks are RandomPath-v1's, planned with their own (nominal) margins.  On many of
+    them no setting keeps (5)-(7) on every plant: the lines run at the task's plan
+    speed whatever the action, and the joints' differing lags bend them off the path
+    (docs/robust.md).  ``robust_margins=True`` plans each task instead with the robust
+    margins for the id's f (:func:`~mk3s_gym.robust_headroom.plan_robust`): planning
+    acceleration limits low enough that no plant of the gain box saturates, and a plan
+    speed v_plan low enough that the joints' differing lags keep the path within half
+    the tolerance; a feasible setting then exists, but cycle times (and the time of a
+    step) grow about tenfold (median), to minutes on some tasks.
     The compensator is designed for the task's nominal gains, which the observation
     shows; the taught data then runs on M = 8 *plants*, servos whose per-joint Kp
     and Kv are each the nominal value times ``(1 + delta)``, delta uniform in
@@ -140,23 +145,26 @@ class RobustPathEnv(Mk3sEnv):
 
     ## Version History
 
-    * v0: initial version: RandomPath-v1's paths and servos planned with the robust margins
-      for f = 0.2, RandomPath-v1's observation layout and action; gains within +-20 %, delays
-      0-2 samples, 8 plants per task, the worst one scored.
+    * v0: initial version: RandomPath-v1's tasks (``robust_margins=False``), observation
+      layout and action; gains within +-20 %, delays 0-2 samples, 8 plants per task, the
+      worst one scored.
     """
 
-    def __init__(self, mismatch: MismatchParams = ROBUST_V0_MISMATCH, **kwargs: Any) -> None:
+    def __init__(
+        self, mismatch: MismatchParams = ROBUST_V0_MISMATCH, robust_margins: bool = False, **kwargs: Any
+    ) -> None:
         if "task" in kwargs:
             raise ValueError("RobustPath draws its own tasks (RandomPath-v1's); task= is not taken")
         if not isinstance(mismatch, MismatchParams):
             raise ValueError(f"mismatch = {mismatch!r} must be a MismatchParams")
         self.mismatch = mismatch  # before Mk3sEnv prepares its first task with it
+        self.robust_margins = bool(robust_margins)
         super().__init__(**{**ROBUST_ENV_KWARGS, **kwargs})
         self.plants: tuple[Plant, ...] = draw_plants(self.task_seed, mismatch)
 
     def _prepare(self, task: Task) -> TaskState:
-        # Every task (the first and each reset's) is planned with the robust margins of the id's f.
-        return super()._prepare(robust_task(task, self.mismatch.fraction))
+        # With robust_margins, every task (the first and each reset's) is planned for the id's f.
+        return super()._prepare(robust_task(task, self.mismatch.fraction) if self.robust_margins else task)
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None

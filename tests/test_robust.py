@@ -252,8 +252,10 @@ def test_robust_margins_bound_the_box_corners(i: int) -> None:
     assert worst - nominal.metrics.max_contour_error_m <= bound
 
 
-def test_robust_env_plans_its_tasks_with_the_robust_margins() -> None:
-    env = gym.make(ROBUST).unwrapped
+def test_robust_env_plans_its_tasks_with_the_robust_margins_if_asked() -> None:
+    nominal = gym.make(ROBUST).unwrapped
+    nominal.reset(options={"task_seed": TEST_TASK_SEED + 4})
+    env = gym.make(ROBUST, robust_margins=True).unwrapped
     v1 = gym.make(RANDOM_V1).unwrapped
     env.reset(options={"task_seed": TEST_TASK_SEED + 4})
     v1.reset(options={"task_seed": TEST_TASK_SEED + 4})
@@ -261,6 +263,7 @@ def test_robust_env_plans_its_tasks_with_the_robust_margins() -> None:
     assert env.task.to_dict() == planned.to_dict()
     assert (env.task.accel_margin, env.task.velocity_margin) == (planned.accel_margin, planned.velocity_margin)
     assert env.task.planning_rated_velocity < v1.task.planning_rated_velocity
+    assert nominal.task.to_dict() == v1.task.to_dict()  # the default: RandomPath-v1's own plan
 
 
 # --------------------------------------------------------------------------- tune --robust
