@@ -570,7 +570,15 @@ class Mk3sVectorEnv(gym.vector.VectorEnv[NDArray[np.float32], NDArray[np.float32
         final_info: dict[str, Any] = {"reward": rewards.copy()}
         for key in VECTOR_INFO_KEYS + VECTOR_SAFETY_KEYS:
             final_info[key] = vector_info_column(key, outs, clipped)
-        for e in self.envs:  # SAME_STEP autoreset: every episode ended with this step
+        return self.finish_step(final_obs, rewards, final_info)
+
+    def finish_step(
+        self, final_obs: NDArray[np.float32], rewards: NDArray[np.float64], final_info: dict[str, Any]
+    ) -> tuple[NDArray[np.float32], NDArray[np.float64], NDArray[np.bool_], NDArray[np.bool_], dict[str, Any]]:
+        """Reset every sub-env (SAME_STEP autoreset: every episode ended with this step) and return the
+        step's tuple: the new tasks' observations, ``rewards``, all terminated, and ``info`` holding
+        ``final_obs``, ``final_info`` and the new task seeds.  Shared by the subclasses' steps."""
+        for e in self.envs:
             e.reset()
         n = self.num_envs
         every = np.ones(n, dtype=np.bool_)

@@ -794,21 +794,10 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(EXIT_USAGE)
 
 
-def _at_least(lo: int) -> Any:
-    def parse(text: str) -> int:
-        try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-        if v < lo:
-            raise argparse.ArgumentTypeError(f"{v} is below {lo}")
-        return v
-
-    return parse
-
-
 def build_parser() -> argparse.ArgumentParser:
     """The parser of ``python -m mk3s_gym.references``."""
+    from .cli import int_at_least as _at_least  # the CLI's own integer check (imported late: cli is heavy)
+
     p = _Parser(
         prog="python -m mk3s_gym.references",
         description="Make the packaged reference scores of an env id: per test task the env's reward of "

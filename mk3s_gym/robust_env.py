@@ -238,13 +238,4 @@ class RobustPathVectorEnv(Mk3sVectorEnv):
         final_info["reward_unpenalized"] = np.array(
             [min(unpenalized_reward(o.terms) for o in outs[lo:hi]) for lo, hi in spans], dtype=np.float64
         )
-        for e in envs:  # SAME_STEP autoreset: every episode ended with this step
-            e.reset()
-        n = self.num_envs
-        every = np.ones(n, dtype=np.bool_)
-        info = {
-            "task_seed": self._seeds(), "_task_seed": every.copy(),
-            "final_obs": final_obs, "_final_obs": every.copy(),
-            "final_info": final_info, "_final_info": every.copy(),
-        }  # fmt: skip
-        return self._obs(), rewards, every.copy(), np.zeros(n, dtype=np.bool_), info
+        return self.finish_step(final_obs, rewards, final_info)
