@@ -519,14 +519,16 @@ class Mk3sVectorEnv(gym.vector.VectorEnv[NDArray[np.float32], NDArray[np.float32
     """
 
     metadata = {"render_modes": [], "autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}
+    #: The class of the sub-envs (a subclass's vector env sets its own).
+    env_class: type[Mk3sEnv] = Mk3sEnv
 
     def __init__(self, num_envs: int = 1, **kwargs: Any) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs = {num_envs!r} must be a positive integer")
         if kwargs.get("render_mode") is not None:
-            raise ValueError("the vector env does not render; render a single Mk3sEnv instead")
+            raise ValueError(f"the vector env does not render; render a single {self.env_class.__name__} instead")
         self.num_envs = int(num_envs)
-        self.envs = [Mk3sEnv(**kwargs) for _ in range(self.num_envs)]
+        self.envs = [self.env_class(**kwargs) for _ in range(self.num_envs)]
         e0 = self.envs[0]
         self.single_observation_space = e0.observation_space
         self.single_action_space = e0.action_space

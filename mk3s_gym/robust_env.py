@@ -17,7 +17,6 @@ from __future__ import annotations
 
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
 
@@ -194,21 +193,7 @@ class RobustPathVectorEnv(Mk3sVectorEnv):
     Its results equal N single :class:`RobustPathEnv` steps bit for bit.
     """
 
-    def __init__(self, num_envs: int = 1, **kwargs: Any) -> None:
-        # Mk3sVectorEnv builds Mk3sEnv sub-envs; the same attributes, with RobustPathEnv ones.
-        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
-            raise ValueError(f"num_envs = {num_envs!r} must be a positive integer")
-        if kwargs.get("render_mode") is not None:
-            raise ValueError("the vector env does not render; render a single RobustPathEnv instead")
-        self.num_envs = int(num_envs)
-        self.envs = [RobustPathEnv(**kwargs) for _ in range(self.num_envs)]  # type: ignore[misc]
-        e0 = self.envs[0]
-        self.single_observation_space = e0.observation_space
-        self.single_action_space = e0.action_space
-        self.observation_space = gym.vector.utils.batch_space(e0.observation_space, self.num_envs)
-        self.action_space = gym.vector.utils.batch_space(e0.action_space, self.num_envs)
-        self.random_tasks = e0.random_tasks
-        self.reward_params = e0.reward_params
+    env_class = RobustPathEnv
 
     def step(  # type: ignore[override]
         self, actions: NDArray[np.float32]
