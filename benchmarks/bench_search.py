@@ -12,8 +12,10 @@ start:
 
 * ``batched``: ``mk3s_gym.search.search_settings``, which prepares the task
   once and scores each differential-evolution generation and each
-  compass-search sweep in one ``transition_batch`` call (parallel across the
-  cores).
+  compass-search sweep in one ``reward_batch`` call (parallel across the
+  cores), each candidate's run stopping once its reward is certain to lose;
+* ``batched_whole``: the same with ``early_stop=False`` (every run whole),
+  which must give the same settings, reward and evaluations (``same_as_whole``);
 * ``one_by_one``: :func:`one_by_one_search` below, the search as it was before
   it was batched, kept here as the reference: differential evolution with
   immediate updating and a sequential compass search (first improving move per
@@ -23,13 +25,14 @@ Per task: corners, the 1-minute load average before it, and per search the
 wall time (s; with ``--repeats R`` each search runs R times, alternating, and
 the fastest run counts, ``seconds_each`` lists them all), the reward, the
 rewards computed and whether all constraints hold; ``speedup`` is one-by-one
-seconds over batched seconds, ``reward_gain`` batched minus one-by-one reward.  The
+seconds over batched seconds, ``speedup_early_stops`` whole-run seconds over
+batched seconds, ``reward_gain`` batched minus one-by-one reward.  The
 summary holds the medians of the seconds and of the speedup, its range, and
 the median, minimum and maximum reward gain.
 
 How
 ---
-Both searches run in this process, one after the other on each task (the
+The searches run in this process, one after the other on each task (the
 order alternating from task to task, so a change of machine load falls on
 both), after a warm-up that compiles or loads the numba kernels.
 ``time.perf_counter`` around each call.  Prints one JSON object on stdout
@@ -144,15 +147,24 @@ def _batched(task: Any, budget: Any) -> tuple[Any, Any, int]:
     return res.settings, res.outcome, res.evaluations
 
 
+def _batched_whole(task: Any, budget: Any) -> tuple[Any, Any, int]:
+    """The batched search with every candidate's run whole (``early_stop=False``)."""
+    from mk3s_gym.search import search_settings
+
+    res = search_settings(task, budget, early_stop=False)
+    return res.settings, res.outcome, res.evaluations
+
+
 def _record(fn: Callable[[Any, Any], tuple[Any, Any, int]], task: Any, budget: Any) -> dict[str, Any]:
     t0 = time.perf_counter()
     try:
-        _, out, evals = fn(task, budget)
+        settings, out, evals = fn(task, budget)
     except ValueError as exc:  # e.g. a candidate the planner cannot run, in the one-by-one search
         return {"seconds": time.perf_counter() - t0, "exception": f"{type(exc).__name__}: {exc}"}
     seconds = time.perf_counter() - t0
     return {
         "seconds": seconds,
+        "settings": [*map(float, settings.corner_velocity), *map(float, settings.poles.as_tuple())],
         "reward": float(out.reward),
         "evaluations": int(evals),
         "constraints_kept": bool(out.error is None and all(out.metrics.satisfies.values())),
@@ -216,11 +228,11 @@ def main() -> None:
     rows: list[dict[str, Any]] = []
     failed: list[dict[str, Any]] = []  # a search raised: not in the summary
     for i, (tid, task) in enumerate(tasks):
-        order = [("one_by_one", one_by_one_search), ("batched", _batched)]
+        order = [("one_by_one", one_by_one_search), ("batched", _batched), ("batched_whole", _batched_whole)]
         if i % 2:
             order.reverse()
         row: dict[str, Any] = {"task_id": tid, "n_corners": len(task.corner_velocity), "loadavg_1": os.getloadavg()[0]}
-        runs: dict[str, list[dict[str, Any]]] = {"one_by_one": [], "batched": []}
+        runs: dict[str, list[dict[str, Any]]] = {name: [] for name, _ in order}
         for _ in range(args.repeats):
             for name, fn in order:
                 runs[name].append(_record(fn, task, budget))
@@ -230,17 +242,24 @@ def main() -> None:
             row[name] = {**min(rs, key=lambda r: r["seconds"]), "seconds_each": [r["seconds"] for r in rs]}
             if any(r.get("reward") != rs[0].get("reward") for r in rs):
                 row[name]["exception"] = "repeats gave different rewards"
-        if "exception" in row["one_by_one"] or "exception" in row["batched"]:
+        if any("exception" in row[name] for name, _ in order):
             failed.append(row)
             _log(f"[{i + 1}/{len(tasks)}] {tid}: {row}")
             continue
         row["speedup"] = row["one_by_one"]["seconds"] / row["batched"]["seconds"]
+        row["speedup_early_stops"] = row["batched_whole"]["seconds"] / row["batched"]["seconds"]
+        # Early stops change nothing: the same settings, reward and evaluations as whole runs.
+        row["same_as_whole"] = all(
+            row["batched"][k] == row["batched_whole"][k] for k in ("settings", "reward", "evaluations")
+        )
         row["reward_gain"] = row["batched"]["reward"] - row["one_by_one"]["reward"]
         rows.append(row)
         _log(
             f"[{i + 1}/{len(tasks)}] {tid}: one-by-one {row['one_by_one']['seconds']:.2f} s "
             f"r={row['one_by_one']['reward']:.5f}, batched {row['batched']['seconds']:.2f} s "
-            f"r={row['batched']['reward']:.5f}, x{row['speedup']:.2f}"
+            f"r={row['batched']['reward']:.5f}, x{row['speedup']:.2f}; whole runs "
+            f"{row['batched_whole']['seconds']:.2f} s (x{row['speedup_early_stops']:.2f}), "
+            f"same result: {row['same_as_whole']}"
         )
     if not rows:
         sys.exit(f"every task failed: {failed}")
@@ -251,7 +270,10 @@ def main() -> None:
         "failed": [r["task_id"] for r in failed],
         "median_seconds_one_by_one": med(r["one_by_one"]["seconds"] for r in rows),
         "median_seconds_batched": med(r["batched"]["seconds"] for r in rows),
+        "median_seconds_batched_whole": med(r["batched_whole"]["seconds"] for r in rows),
         "median_speedup": med(r["speedup"] for r in rows),
+        "median_speedup_early_stops": med(r["speedup_early_stops"] for r in rows),
+        "same_as_whole": sum(r["same_as_whole"] for r in rows),
         "min_speedup": min(r["speedup"] for r in rows),
         "max_speedup": max(r["speedup"] for r in rows),
         "median_reward_one_by_one": med(r["one_by_one"]["reward"] for r in rows),

@@ -147,18 +147,27 @@ class DiscreteCompensator:
 def iir3(b: FloatArray, a: FloatArray, x: FloatArray, offset: FloatArray, y: FloatArray) -> None:
     """Third-order IIR per column (transposed direct form II, as scipy.signal.lfilter,
     from a zero state), plus a per-column offset: y = lfilter(b, a, x) + offset."""
-    n, m = x.shape
-    for j in range(m):
+    zs = np.zeros((x.shape[1], 3))
+    iir3_block(b, a, x, offset, y, 0, x.shape[0], zs)
+
+
+@numba.njit(cache=True)
+def iir3_block(b: FloatArray, a: FloatArray, x: FloatArray, offset: FloatArray, y: FloatArray,
+               lo: int, hi: int, zs: FloatArray) -> None:  # fmt: skip
+    """Rows ``lo`` to ``hi`` of :func:`iir3` from the filter state ``zs`` (columns, 3), which it
+    leaves at the state after row ``hi - 1``: consecutive blocks give the whole filter's numbers."""
+    for j in range(x.shape[1]):
         b0, b1, b2, b3 = b[j, 0], b[j, 1], b[j, 2], b[j, 3]
         a1, a2, a3 = a[j, 1], a[j, 2], a[j, 3]
-        z0 = z1 = z2 = 0.0
-        for k in range(n):
+        z0, z1, z2 = zs[j, 0], zs[j, 1], zs[j, 2]
+        for k in range(lo, hi):
             xk = x[k, j]
             yk = b0 * xk + z0
             z0 = b1 * xk - a1 * yk + z1
             z1 = b2 * xk - a2 * yk + z2
             z2 = b3 * xk - a3 * yk
             y[k, j] = yk + offset[j]
+        zs[j, 0], zs[j, 1], zs[j, 2] = z0, z1, z2
 
 
 def design(

@@ -24,13 +24,21 @@ FloatArray = NDArray[np.float64]
 SPEED_RTOL = 1e-6
 
 
+#: Slack (m) on the pruning bound of :func:`polyline_distance`: far above the rounding of the
+#: bound (about 1e-12 m after 1e5 samples), far below the gap between a path's legs.
+PRUNE_SLACK_M = 1.0e-9
+#: Fewest legs on which :func:`polyline_distance` prunes (measured: no gain on 3 legs).
+PRUNE_MIN_LEGS = 4
+
+
 @numba.njit(cache=True)
-def polyline_distance(p: FloatArray, waypoints: FloatArray) -> FloatArray:
-    """Distance (m) of each point ``p`` (N, 3) to the polyline ``waypoints`` (n, 3)."""
+def polyline_distance_brute(p: FloatArray, waypoints: FloatArray) -> FloatArray:
+    """Distance (m) of each point ``p`` (N, 3) to the polyline ``waypoints`` (n, 3), every leg
+    of every point: the definition that :func:`polyline_distance` reproduces bit for bit."""
     n = p.shape[0]
     m = waypoints.shape[0] - 1
-    d = np.empty((m, 3))
-    inv = np.empty(m)
+    d = np.empty((max(m, 0), 3))
+    inv = np.empty(max(m, 0))
     for i in range(m):
         for c in range(3):
             d[i, c] = waypoints[i + 1, c] - waypoints[i, c]
@@ -39,29 +47,85 @@ def polyline_distance(p: FloatArray, waypoints: FloatArray) -> FloatArray:
     for k in range(n):
         best = math.inf
         for i in range(m):
-            w0 = p[k, 0] - waypoints[i, 0]
-            w1 = p[k, 1] - waypoints[i, 1]
-            w2 = p[k, 2] - waypoints[i, 2]
-            s = min(1.0, max(0.0, (w0 * d[i, 0] + w1 * d[i, 1] + w2 * d[i, 2]) * inv[i]))
-            e0, e1, e2 = w0 - s * d[i, 0], w1 - s * d[i, 1], w2 - s * d[i, 2]
-            best = min(best, e0 * e0 + e1 * e1 + e2 * e2)
+            best = min(best, _leg_e2(p, k, waypoints, d, inv, i))
         out[k] = math.sqrt(best)
     return out
 
 
+@numba.njit(cache=True, inline="always")
+def _leg_e2(p: FloatArray, k: int, waypoints: FloatArray, d: FloatArray, inv: FloatArray, i: int) -> float:
+    """Squared distance (m^2) of point k to leg i (clamped projection)."""
+    w0 = p[k, 0] - waypoints[i, 0]
+    w1 = p[k, 1] - waypoints[i, 1]
+    w2 = p[k, 2] - waypoints[i, 2]
+    s = min(1.0, max(0.0, (w0 * d[i, 0] + w1 * d[i, 1] + w2 * d[i, 2]) * inv[i]))
+    e0, e1, e2 = w0 - s * d[i, 0], w1 - s * d[i, 1], w2 - s * d[i, 2]
+    return e0 * e0 + e1 * e1 + e2 * e2
+
+
 @numba.njit(cache=True)
-def score_rows(
-    e: FloatArray, p: FloatArray, v: FloatArray, p_ref: FloatArray, waypoints: FloatArray, tol: float
-) -> tuple[float, float, float, float, int]:
-    """:func:`scores` from the contour errors ``e`` (N,) already computed (:func:`polyline_distance`)."""
+def polyline_distance(p: FloatArray, waypoints: FloatArray) -> FloatArray:
+    """Distance (m) of each point ``p`` (N, 3) to the polyline ``waypoints`` (n, 3).
+
+    Equal, bit for bit, to :func:`polyline_distance_brute`, but a leg is measured only when
+    it could be the nearest: a point that has travelled ``D`` since leg i was last measured at
+    distance ``d_i`` is at least ``d_i - D`` from it (triangle inequality), so the leg is skipped
+    while that bound exceeds the nearest distance found, plus :data:`PRUNE_SLACK_M`.  The minimum
+    over the legs measured is then the minimum over all.  Consecutive points of a trajectory
+    measure one or two legs each instead of all of them.
+    """
     n = p.shape[0]
-    end = waypoints[waypoints.shape[0] - 1]
-    max_e = 0.0
-    sum_e2 = 0.0
-    max_tr2 = 0.0
-    max_v2 = 0.0
-    last_out = -1
+    m = waypoints.shape[0] - 1
+    if m < PRUNE_MIN_LEGS:  # the bookkeeping costs what it saves on so few legs
+        return polyline_distance_brute(p, waypoints)
+    d = np.empty((m, 3))
+    inv = np.empty(m)
+    for i in range(m):
+        for c in range(3):
+            d[i, c] = waypoints[i + 1, c] - waypoints[i, c]
+        inv[i] = 1.0 / (d[i, 0] ** 2 + d[i, 1] ** 2 + d[i, 2] ** 2)
+    out = np.empty(n)
+    key = np.full(m, -math.inf)  # key[i] - travel: lower bound (m) on the distance to leg i
+    travel = 0.0  # path length of the points so far (m)
+    near = 0  # the leg nearest the previous point
     for k in range(n):
+        if k > 0:
+            dx, dy, dz = p[k, 0] - p[k - 1, 0], p[k, 1] - p[k - 1, 1], p[k, 2] - p[k - 1, 2]
+            travel += math.sqrt(dx * dx + dy * dy + dz * dz)
+        best = _leg_e2(p, k, waypoints, d, inv, near)
+        key[near] = math.sqrt(best) + travel
+        # Legs whose bound is within the nearest distance so far (of leg `near`) plus the slack.
+        thr = travel + PRUNE_SLACK_M + math.sqrt(best)
+        arg = near
+        for i in range(m):
+            if key[i] <= thr and i != near:
+                e2 = _leg_e2(p, k, waypoints, d, inv, i)
+                key[i] = math.sqrt(e2) + travel
+                if e2 < best:
+                    arg = i
+                best = min(best, e2)
+        near = arg
+        out[k] = math.sqrt(best)
+    return out
+
+
+#: Columns of the running scores of :func:`score_block`.
+ACC_MAX_E, ACC_SUM_E2, ACC_MAX_TR2, ACC_MAX_V2, ACC_LAST_OUT = 0, 1, 2, 3, 4
+ACC_WIDTH = 5
+
+
+@numba.njit(cache=True)
+def score_block(
+    e: FloatArray, p: FloatArray, v: FloatArray, p_ref: FloatArray, end: FloatArray, tol: float,
+    lo: int, hi: int, acc: FloatArray,
+) -> None:  # fmt: skip
+    """Fold samples ``lo`` to ``hi`` into the running scores ``acc`` (``ACC_*`` columns: max contour
+    error (m), sum of squared contour errors (m^2), max squared tracking error and speed, last
+    sample outside the tolerance ball around ``end``, -1 if none): consecutive blocks from
+    ``[0, 0, 0, 0, -1]`` give :func:`score_rows`'s numbers, bit for bit."""
+    max_e, sum_e2, max_tr2, max_v2 = acc[ACC_MAX_E], acc[ACC_SUM_E2], acc[ACC_MAX_TR2], acc[ACC_MAX_V2]
+    last_out = int(acc[ACC_LAST_OUT])
+    for k in range(lo, hi):
         max_e = max(max_e, e[k])
         sum_e2 += e[k] * e[k]
         tr2 = 0.0
@@ -75,7 +139,21 @@ def score_rows(
         max_v2 = max(max_v2, v2)
         if de2 > tol * tol:
             last_out = k
-    return max_e, sum_e2 / n, math.sqrt(max_tr2), math.sqrt(max_v2), last_out
+    acc[ACC_MAX_E], acc[ACC_SUM_E2], acc[ACC_MAX_TR2], acc[ACC_MAX_V2] = max_e, sum_e2, max_tr2, max_v2
+    acc[ACC_LAST_OUT] = last_out
+
+
+@numba.njit(cache=True)
+def score_rows(
+    e: FloatArray, p: FloatArray, v: FloatArray, p_ref: FloatArray, waypoints: FloatArray, tol: float
+) -> tuple[float, float, float, float, int]:
+    """:func:`scores` from the contour errors ``e`` (N,) already computed (:func:`polyline_distance`)."""
+    n = p.shape[0]
+    acc = np.zeros(ACC_WIDTH)
+    acc[ACC_LAST_OUT] = -1.0
+    score_block(e, p, v, p_ref, waypoints[waypoints.shape[0] - 1], tol, 0, n, acc)
+    return (acc[ACC_MAX_E], acc[ACC_SUM_E2] / n, math.sqrt(acc[ACC_MAX_TR2]), math.sqrt(acc[ACC_MAX_V2]),
+            int(acc[ACC_LAST_OUT]))  # fmt: skip
 
 
 @numba.njit(cache=True)

@@ -3,9 +3,14 @@
 Two stages over the env's action space (the entries of the task's corners
 and the three poles, each in [-1, 1]), with a fixed budget and seed.  The task
 is prepared once (:func:`mk3s_gym.core.functional.prepare`), and every stage
-hands its candidates to :func:`~mk3s_gym.core.functional.transition_batch` as
+hands its candidates to :func:`~mk3s_gym.core.functional.reward_batch` as
 one batch, which runs them in parallel across the cores and scores each
-exactly as a single run would.
+exactly as a single run would, except that a candidate's run stops as soon as its
+reward is certain to lose the one comparison it enters (its member's cost in
+differential evolution, the current best in the compass search).  A loser's cost is
+never looked at again, so the search takes the same steps as with every run whole;
+most of the candidates that lose are runs that saturate, overshoot v_r or leave the
+tolerance tube, whose violation costs more than any compliant run can lose.
 
 1. scipy's differential evolution (global), one batch per generation
    (``vectorized=True``, ``updating="deferred"``: the classic form, in which a
@@ -28,7 +33,7 @@ exactly as a single run would.
    pushed up to where that corner starts to saturate.
 
 A setting the planner cannot run even with its corners lowered makes
-``transition_batch`` raise for its whole batch; the batch is halved until that
+``reward_batch`` raise for its whole batch; the batch is halved until that
 setting stands alone, and it scores -inf (never chosen).
 
 Every choice is a function of the costs alone and the batches are exact, so
@@ -44,6 +49,7 @@ from __future__ import annotations
 import inspect
 import math
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -56,7 +62,7 @@ from .analytic import analytic_settings
 from .config import Task
 from .core import Settings
 from .core.codec import ActionScaling, decode_action, encode_settings
-from .core.functional import Outcome, prepare, transition_batch
+from .core.functional import Outcome, prepare, reward_batch, transition_batch
 from .core.reward import RewardParams, reward_scales
 from .planner import path_geometry
 from .tasks import K_MAX
@@ -138,6 +144,47 @@ def _seed_keyword(seed: int) -> dict[str, Any]:
     return {name: np.random.default_rng(seed)}
 
 
+class _DeferredParents:
+    """A record of differential evolution's population costs (``updating="deferred"``), kept
+    from the costs it is given, so that each trial is scored against the member it may replace.
+
+    scipy's rule: the first batch is the initial population; in each later batch trial i
+    replaces member i if its cost is lower or equal; after each batch the lowest-cost member
+    (the first of equals) is swapped to the front.  A trial whose cost exceeds its member's
+    is never used again, so its run may stop as soon as that is certain.
+    """
+
+    def __init__(self) -> None:
+        self.costs: FloatArray | None = None
+        self.broken = False
+
+    def ceilings(self, size: int) -> FloatArray | None:
+        if self.costs is None or self.broken:
+            return None
+        if size != self.costs.size:
+            self.broken = True  # not the deferred form assumed: score everything whole
+            return None
+        return self.costs.copy()
+
+    def update(self, f: FloatArray) -> None:
+        if self.broken:
+            return
+        if self.costs is None:
+            self.costs = np.array(f, dtype=float)
+        else:
+            self.costs = np.where(f <= self.costs, f, self.costs)
+        best = int(np.argmin(self.costs))
+        self.costs[[0, best]] = self.costs[[best, 0]]
+
+    def agrees(self, res: scipy.optimize.OptimizeResult) -> bool:
+        """Does the record equal the final population's costs (bit for bit)?"""
+        energies = getattr(res, "population_energies", None)
+        return (
+            not self.broken and self.costs is not None and energies is not None
+            and np.array_equal(np.asarray(energies, dtype=float), self.costs)
+        )  # fmt: skip
+
+
 def search_settings(
     task: Task,
     budget: SearchBudget = SearchBudget(),  # noqa: B008
@@ -145,6 +192,7 @@ def search_settings(
     scaling: ActionScaling = ActionScaling(),  # noqa: B008
     start: Settings | None = None,
     progress: Callable[[int, float], None] | None = None,
+    early_stop: bool = True,
 ) -> SearchResult:
     """Maximise the reward of ``task`` over the action space (module docstring).
 
@@ -161,6 +209,10 @@ def search_settings(
     progress : callable, optional
         Called after each generation with (generation, best reward so far), and
         once more, as generation ``maxiter + 1``, after the compass search.
+    early_stop : bool
+        Stop a candidate's run once its reward is certain to lose its comparison
+        (:func:`~mk3s_gym.core.functional.reward_batch`): the same result, found faster.
+        False runs every candidate whole.
 
     Returns
     -------
@@ -190,22 +242,37 @@ def search_settings(
         a[k:] = x[n:]
         return decode_action(a, task, scaling)
 
-    def rewards(settings: list[Settings]) -> list[float]:
+    def rewards(settings: list[Settings], floors: FloatArray | None) -> list[float]:
         try:
-            return [o.reward for o in transition_batch(state, settings, reward)]
+            return [float(r) for r in reward_batch(state, settings, reward, floors)]
         except ValueError:
             # A setting the planner cannot run even with its corners lowered fails the whole
             # batch: halve it until that setting stands alone, and score it -inf (never chosen).
             if len(settings) == 1:
                 return [-math.inf]
             h = len(settings) // 2
-            return rewards(settings[:h]) + rewards(settings[h:])
+            lo, hi = (None, None) if floors is None else (floors[:h], floors[h:])
+            return rewards(settings[:h], lo) + rewards(settings[h:], hi)
 
-    def costs(xs: FloatArray) -> FloatArray:
-        """Minus the reward of each row of ``xs`` (shape (S, dims)), in one batch."""
+    def costs(xs: FloatArray, ceilings: FloatArray | None = None) -> FloatArray:
+        """Minus the reward of each row of ``xs`` (shape (S, dims)), in one batch; where a row's
+        cost is certain to exceed its ``ceilings`` entry, its run stops early and the value
+        returned is only known to exceed it (a lower bound on the cost)."""
         nonlocal count
         count += xs.shape[0]
-        return -np.array(rewards([decode(x) for x in xs]))
+        floors = None
+        if ceilings is not None:
+            floors = -np.asarray(ceilings, dtype=float)
+            floors[np.isnan(floors)] = -math.inf  # a NaN cost stops nothing
+        return -np.array(rewards([decode(x) for x in xs], floors))
+
+    parents = _DeferredParents()
+
+    def population_costs(xs: FloatArray) -> FloatArray:
+        """One generation's batch: each trial against the member it may replace."""
+        f = costs(xs, parents.ceilings(xs.shape[0]) if early_stop else None)
+        parents.update(f)
+        return f
 
     gen = 0
 
@@ -217,23 +284,38 @@ def search_settings(
 
     # An infinite cost makes scipy's convergence statistics (std, mean) nan; with tol = 0 they
     # stop nothing, so their warnings are silenced.
-    with np.errstate(invalid="ignore", over="ignore"):
-        res = scipy.optimize.differential_evolution(
-            lambda xt: costs(np.asarray(xt, dtype=float).T),  # scipy passes shape (dims, S)
-            bounds=[(-1.0, 1.0)] * (n + 3),
-            maxiter=budget.maxiter,
-            popsize=budget.popsize,
-            x0=x0,
-            polish=False,
-            tol=0.0,
-            init="latinhypercube",
-            callback=callback,
-            vectorized=True,
-            updating="deferred",
-            workers=1,
-            **_seed_keyword(budget.seed),
+    def evolve(objective: Callable[[FloatArray], FloatArray]) -> scipy.optimize.OptimizeResult:
+        with np.errstate(invalid="ignore", over="ignore"):
+            return scipy.optimize.differential_evolution(
+                lambda xt: objective(np.asarray(xt, dtype=float).T),  # scipy passes shape (dims, S)
+                bounds=[(-1.0, 1.0)] * (n + 3),
+                maxiter=budget.maxiter,
+                popsize=budget.popsize,
+                x0=x0,
+                polish=False,
+                tol=0.0,
+                init="latinhypercube",
+                callback=callback,
+                vectorized=True,
+                updating="deferred",
+                workers=1,
+                **_seed_keyword(budget.seed),
+            )
+
+    res = evolve(population_costs)
+    if early_stop and not parents.agrees(res):
+        # The mirror of scipy's selection went astray (another scipy?): a trial may have stopped
+        # early against the wrong member.  Run the evolution again with every trial run whole.
+        warnings.warn(
+            "differential evolution's population differs from the search's record of it; "
+            "scoring it again without early stops",
+            RuntimeWarning,
+            stacklevel=2,
         )
-    x, fx, _ = compass_search(costs, np.asarray(res.x, dtype=float), float(res.fun), budget.polish_evals)
+        count, gen = 0, 0
+        res = evolve(costs)
+    x, fx, _ = compass_search(costs, np.asarray(res.x, dtype=float), float(res.fun), budget.polish_evals,
+                              ceilings=early_stop)  # fmt: skip
     if progress is not None:
         progress(budget.maxiter + 1, -fx)
     best = decode(x)
@@ -255,6 +337,7 @@ def compass_search(
     fx: float,
     max_evals: int,
     steps: tuple[float, float] = COMPASS_STEP,
+    ceilings: bool = False,
 ) -> tuple[FloatArray, float, int]:
     """Minimise a batched cost from ``x`` within [-1, 1]^d by compass search (module docstring).
 
@@ -271,6 +354,10 @@ def compass_search(
         Points scored at most.
     steps : (float, float)
         First step, and the smallest step tried (units of ``x``).
+    ceilings : bool
+        Call ``costs(points, ceilings)`` with, per point, the cost it must beat to be
+        chosen (the current best), so that a cost certain to exceed it may be returned as
+        any value above it: the search takes the same steps.
 
     Returns
     -------
@@ -301,7 +388,7 @@ def compass_search(
             step *= 0.5
             continue
         ys = np.array(moves)
-        f = np.asarray(costs(ys), dtype=float).reshape(len(moves))
+        f = np.asarray(costs(ys, np.full(len(moves), fx)) if ceilings else costs(ys), dtype=float).reshape(len(moves))
         evals += len(moves)
         seen.update(y.tobytes() for y in moves)
         if not np.any(f < fx):
@@ -318,7 +405,8 @@ def compass_search(
                 z[i] = ys[m, i]
                 moved += 1
         if moved >= 2 and evals < max_evals and z.tobytes() not in seen:
-            fz = float(np.asarray(costs(z[None, :]), dtype=float).reshape(1)[0])
+            zs = z[None, :]
+            fz = float(np.asarray(costs(zs, np.array([bf])) if ceilings else costs(zs), dtype=float).reshape(1)[0])
             evals += 1
             seen.add(z.tobytes())
             if fz < bf:

@@ -169,13 +169,44 @@ def simulate_kernel(
 ) -> None:
     """:func:`simulate` on arrays: writes th, thd, thdd, z, sat and z_end (shapes as
     :class:`ServoResponse`) for taught data u (N, 3) from the state (th0, thd0)."""
-    n = u.shape[0]
+    x = np.empty((3, 2))
     for j in range(3):
-        x0 = th0[j]
-        x1 = thd0[j]
+        x[j, 0] = th0[j]
+        x[j, 1] = thd0[j]
+    simulate_block(u, 0, u.shape[0], x, kp, kv, amax, Ad, Bd, Ah, Bh, h, substeps, th, thd, thdd, z, sat, z_end)
+
+
+@numba.njit(cache=True)
+def simulate_block(
+    u: FloatArray,
+    lo: int,
+    hi: int,
+    x: FloatArray,
+    kp: FloatArray,
+    kv: FloatArray,
+    amax: FloatArray,
+    Ad: FloatArray,
+    Bd: FloatArray,
+    Ah: FloatArray,
+    Bh: FloatArray,
+    h: float,
+    substeps: int,
+    th: FloatArray,
+    thd: FloatArray,
+    thdd: FloatArray,
+    z: FloatArray,
+    sat: NDArray[np.bool_],
+    z_end: FloatArray,
+) -> None:
+    """Samples ``lo`` to ``hi`` of :func:`simulate_kernel` from the state ``x`` (3, 2) (rad,
+    rad/s per joint), which it leaves at the state after sample ``hi - 1``: consecutive
+    blocks give the whole run's numbers, bit for bit."""
+    for j in range(3):
+        x0 = x[j, 0]
+        x1 = x[j, 1]
         lim = amax[j]
         tol = lim * (1.0 + SAT_RTOL)
-        for k in range(n):
+        for k in range(lo, hi):
             uk = u[k, j]
             zk = kv[j] * (kp[j] * (uk - x0) - x1)
             th[k, j] = x0
@@ -201,11 +232,11 @@ def simulate_kernel(
                 c1 = -kv[j] * (kp[j] * x1 + a)
                 c2 = -0.5 * kv[j] * kp[j] * a
                 te = (substeps - 1) * h
-                lo = min(sg * zk, sg * (zk + c1 * te + c2 * te * te))
+                zlo = min(sg * zk, sg * (zk + c1 * te + c2 * te * te))
                 tv = -c1 / (2.0 * c2)
                 if 0.0 < tv < te:
-                    lo = min(lo, sg * (zk + c1 * tv + c2 * tv * tv))
-                if lo > tol:
+                    zlo = min(zlo, sg * (zk + c1 * tv + c2 * tv * tv))
+                if zlo > tol:
                     T = substeps * h
                     x0 = x0 + x1 * T + 0.5 * a * T * T
                     x1 = x1 + a * T
@@ -231,6 +262,8 @@ def simulate_kernel(
             z_end[k, j] = kv[j] * (kp[j] * (uk - x0) - x1)
             if abs(z_end[k, j]) > tol:
                 sat[k] = True
+        x[j, 0] = x0
+        x[j, 1] = x1
 
 
 @dataclass(frozen=True)

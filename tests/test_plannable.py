@@ -5,7 +5,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 import mk3s_gym  # noqa: F401  (registers the ids)
@@ -45,6 +45,7 @@ def test_float32_rounding_can_break_a_tuned_setting_and_plannable_action_mends_i
 
 @settings(max_examples=6, deadline=None)
 @given(i=st.integers(0, 199))
+@example(i=188)  # ten nudges at one corner
 def test_plannable_action_of_analytical_settings_plans_and_keeps_them(i: int) -> None:
     env = make()
     env.reset(options={"task_seed": TEST_TASK_SEED + i})
@@ -55,7 +56,10 @@ def test_plannable_action_of_analytical_settings_plans_and_keeps_them(i: int) ->
     plan(u.task.planner_input(vt), u.state.geometry)  # raises if not
     if nudges == 0:  # nothing to mend: exactly encode_settings' action
         assert np.array_equal(a, encode_settings(s, u.task, u.max_corners, u.scaling))
-    assert np.allclose(vt, s.corner_velocity, rtol=1e-3)
+    # Nudged, not retuned: n nudges of 1e-6 relative, doubling at a corner, lower a v_t by at most
+    # 1e-6 (2^n - 1), plus float32's rounding (task 188: 10 nudges at one corner, 0.1 %).
+    ratio = np.array(vt) / np.array(s.corner_velocity)
+    assert np.all(ratio <= 1 + 1e-6) and np.all(ratio >= 1 - 1e-6 * 2.0**nudges - 1e-6)
 
 
 def test_line_too_short_names_the_line() -> None:

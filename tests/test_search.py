@@ -13,7 +13,7 @@ from mk3s_gym.compensator import Poles
 from mk3s_gym.core import Settings
 from mk3s_gym.envs import execute
 from mk3s_gym.search import SearchBudget, compass_search, search_settings
-from mk3s_gym.tasks import random_task
+from mk3s_gym.tasks import WIDE_TASK_PARAMS, random_task
 
 SMALL = SearchBudget(maxiter=3, popsize=3, seed=7, polish_evals=50)
 
@@ -46,18 +46,23 @@ def test_search_is_deterministic_for_a_seed() -> None:
 
 
 def test_each_generation_is_one_batch(monkeypatch) -> None:
-    """Differential evolution scores each population in one transition_batch call; the compass
-    search one sweep per call; the result and the start in one last call."""
+    """Differential evolution scores each population in one reward_batch call; the compass
+    search one sweep per call; the result and the start in one last transition_batch call."""
     import mk3s_gym.search as search
 
     sizes: list[int] = []
-    batch = search.transition_batch
+    batch, rewards = search.transition_batch, search.reward_batch
 
-    def counting(state, settings, params):
+    def counting(state, settings, params):  # type: ignore[no-untyped-def]
         sizes.append(len(settings))
         return batch(state, settings, params)
 
+    def counting_rewards(state, settings, params, floors):  # type: ignore[no-untyped-def]
+        sizes.append(len(settings))
+        return rewards(state, settings, params, floors)
+
     monkeypatch.setattr(search, "transition_batch", counting)
+    monkeypatch.setattr(search, "reward_batch", counting_rewards)
     task = experiment_task()
     dims = len(task.corner_velocity) + 3
     res = search_settings(task, SMALL)
@@ -69,21 +74,21 @@ def test_each_generation_is_one_batch(monkeypatch) -> None:
 
 
 def test_a_setting_the_planner_cannot_run_is_never_chosen(monkeypatch) -> None:
-    """transition_batch raises for a batch holding a setting the planner rejects even with its
+    """reward_batch raises for a batch holding a setting the planner rejects even with its
     corners lowered: the search scores that setting alone, -inf, and goes on with the others."""
     import mk3s_gym.search as search
 
-    batch = search.transition_batch
+    batch = search.reward_batch
     refused = 0
 
-    def refusing(state, settings, params):
+    def refusing(state, settings, params, floors):  # type: ignore[no-untyped-def]
         nonlocal refused
         if any(20.0 < -s.poles.mu1 < 100.0 for s in settings):  # stands in for an unplannable setting
             refused += 1
             raise ValueError("segment 1 is too short")
-        return batch(state, settings, params)
+        return batch(state, settings, params, floors)
 
-    monkeypatch.setattr(search, "transition_batch", refusing)
+    monkeypatch.setattr(search, "reward_batch", refusing)
     task = experiment_task()
     a, b = search_settings(task, SMALL), search_settings(task, SMALL)
     assert refused > 0
@@ -186,3 +191,41 @@ def test_an_analytical_start_below_the_action_range_still_searches() -> None:
     assert min(start.corner_velocity) < 0.01 * task.planning_rated_velocity  # the premise
     res = search_settings(task, SearchBudget(maxiter=1, popsize=1, seed=0, polish_evals=10))
     assert res.reward >= execute(task, start).reward
+
+
+@pytest.mark.parametrize(
+    ("task", "budget"),
+    [
+        (experiment_task(), SearchBudget(maxiter=4, popsize=4, seed=1, polish_evals=80)),
+        (random_task(5), SearchBudget(maxiter=4, popsize=3, seed=3, polish_evals=60)),
+        (random_task(2, WIDE_TASK_PARAMS), SearchBudget(maxiter=3, popsize=3, seed=0, polish_evals=40)),
+    ],
+    ids=["chapter", "random-5", "wide-2"],
+)
+def test_early_stops_change_nothing(task, budget) -> None:
+    """Stopping the runs of candidates that cannot win gives the very result of scoring every
+    candidate whole: settings, reward and number of evaluations, bit for bit."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # the record of the population must hold
+        fast = search_settings(task, budget)
+    whole = search_settings(task, budget, early_stop=False)
+    assert fast.settings == whole.settings
+    assert fast.reward == whole.reward
+    assert fast.evaluations == whole.evaluations
+
+
+def test_compass_search_with_ceilings_takes_the_same_steps() -> None:
+    """A cost function that answers every point above its ceiling with a mere lower bound
+    (ceiling + 1) leads the compass search along the same path to the same point."""
+    target = np.array([0.3, -0.55, 0.8])
+    cost = _quadratic(target)
+
+    def bounded(ys: np.ndarray, ceilings: np.ndarray) -> np.ndarray:
+        f = cost(ys)
+        return np.where(f > ceilings, ceilings + 1.0, f)
+
+    a = compass_search(cost, np.zeros(3), float(np.sum(target**2)), 400)
+    b = compass_search(bounded, np.zeros(3), float(np.sum(target**2)), 400, ceilings=True)
+    assert np.array_equal(a[0], b[0]) and a[1] == b[1] and a[2] == b[2]

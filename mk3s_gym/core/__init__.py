@@ -6,7 +6,9 @@ settings <-> actions in [-1, 1]), the observation layout
 (:mod:`~mk3s_gym.core.reward`), and the functional form
 (:mod:`~mk3s_gym.core.functional`): ``prepare(task) -> TaskState``,
 ``transition(state, settings) -> Outcome`` and ``transition_batch``, which runs
-many settings in one compiled, parallel call (:mod:`~mk3s_gym.core.kernel`).
+many settings in one compiled, parallel call (:mod:`~mk3s_gym.core.kernel`), and
+``reward_batch``, their rewards alone, each run stopping once it is certain to fall
+below a given floor (what a search needs).
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ _LAZY = {
     "ObservationLayout": "layout", "observe": "layout",
     "RewardParams": "reward", "RewardScales": "reward", "RewardTerms": "reward", "reward_terms": "reward",
     "Outcome": "functional", "TaskState": "functional", "prepare": "functional", "transition": "functional",
-    "transition_batch": "functional", "Plant": "plant", "NOMINAL_PLANT": "plant",
+    "transition_batch": "functional", "reward_batch": "functional", "Plant": "plant", "NOMINAL_PLANT": "plant",
 }  # fmt: skip
 
 __all__ = ["Settings", *_LAZY]

@@ -327,9 +327,10 @@ def _assemble(
     task_of: NDArray[np.int64],
     settings: Sequence[Settings],
     plants: Sequence[Plant] | None = None,
+    bounds: FloatArray | None = None,
 ) -> tuple[object, ...]:
     """The arguments of :func:`~mk3s_gym.core.kernel.run_batch` for these elements (``plants``: one per
-    element; None: all nominal)."""
+    element; None: all nominal; ``bounds``: the ``BD_*`` rows, None: no run stops early)."""
     pk = [s.packed for s in states]
     nt = len(pk)
     ti = np.zeros((nt + 1, K.TI_WIDTH), dtype=np.int64)
@@ -363,7 +364,15 @@ def _assemble(
         cat([p.line_dir for p in pk]), via_off, cat([p.s for p in pk]), cat([p.q for p in pk]),
         cat([p.J for p in pk]), fine_off, cat([p.q1 for p in pk]), cat([p.q2 for p in pk]),
         cat([p.waypoints for p in pk]), vt, poles, plant, delay,
+        _no_bounds(n) if bounds is None else bounds,
     )  # fmt: skip
+
+
+def _no_bounds(n: int) -> FloatArray:
+    """``BD_*`` rows with which no run stops early."""
+    rows = np.zeros((n, K.BD_WIDTH))
+    rows[:, K.BD_FLOOR] = -math.inf
+    return rows
 
 
 def _run_rows(
@@ -371,12 +380,13 @@ def _run_rows(
     task_of: NDArray[np.int64],
     settings: Sequence[Settings],
     plants: Sequence[Plant] | None = None,
+    bounds: FloatArray | None = None,
 ) -> FloatArray:
     out = np.zeros((len(settings), K.OUT_WIDTH))
     if len(settings) > 1:
-        K.run_batch(*_assemble(states, task_of, settings, plants), out)  # type: ignore[arg-type,call-arg]
+        K.run_batch(*_assemble(states, task_of, settings, plants, bounds), out)  # type: ignore[arg-type,call-arg]
     elif settings:  # one element: its samples may spread over threads instead (SINGLE_STEP_THREADS)
-        args = _assemble(states, task_of, settings, plants)
+        args = _assemble(states, task_of, settings, plants, bounds)
         _run_one(args, out, min(SINGLE_STEP_THREADS, numba.get_num_threads()))
     return out
 
@@ -443,6 +453,92 @@ def _metrics(state: TaskState, row: FloatArray) -> Metrics:
 LOWER_HALVINGS = 30
 
 
+def _elements(
+    states: TaskState | Sequence[TaskState],
+    settings: Sequence[Settings],
+    plants: Plant | Sequence[Plant] | None,
+) -> tuple[list[TaskState], NDArray[np.int64], list[Plant] | None]:
+    """The task of each element (``task_of`` into the list of states) and its plant (None: all nominal)."""
+    one = isinstance(states, TaskState)
+    sts: list[TaskState] = [states] if one else list(states)  # type: ignore[list-item,arg-type]
+    if not one and len(sts) != len(settings):
+        raise ValueError(f"{len(sts)} task states for {len(settings)} settings; give one per setting or one in all")
+    pls: list[Plant] | None
+    if plants is None or isinstance(plants, Plant):
+        pls = None if plants is None or plants.nominal else [plants] * len(settings)
+    else:
+        pls = list(plants)
+        if len(pls) != len(settings):
+            raise ValueError(f"{len(pls)} plants for {len(settings)} settings; give one per setting or one in all")
+    task_of = np.zeros(len(settings), dtype=np.int64) if one else np.arange(len(settings), dtype=np.int64)
+    for e, st in enumerate(settings):
+        _check(sts[int(task_of[e])], st)
+    return sts, task_of, pls
+
+
+def _execute(
+    sts: list[TaskState],
+    task_of: NDArray[np.int64],
+    settings: Sequence[Settings],
+    pls: list[Plant] | None,
+    bounds: FloatArray | None = None,
+    unplannable_cost: FloatArray | None = None,
+) -> tuple[FloatArray, list[Settings], list[str | None]]:
+    """Run every element; a setting the planner rejects runs with its corner speeds lowered
+    (:func:`transition`).  Returns the output rows, the settings as executed and the planner's
+    reasons (None where it accepted).  With ``bounds``, a lowered run's floor rises by its
+    ``unplannable_cost`` (the reward's charge for it), so it stops on the same reward."""
+    rows = _run_rows(sts, task_of, settings, pls, bounds)
+    executed = list(settings)
+    errors: list[str | None] = [None] * len(settings)
+    done = (0, K.STATUS_STOPPED)
+    bad = [e for e in range(len(settings)) if int(rows[e, K.OUT_STATUS]) not in done]
+    if bad:
+        # Rejected corner speeds run lowered to what the lines can reach (charged as unplannable).
+        for e in bad:
+            state = sts[int(task_of[e])]
+            errors[e] = _plan_error(state, settings[e].corner_velocity, rows[e])
+            vt = reachable_corner_velocity(state.task, settings[e].corner_velocity)
+            executed[e] = Settings(vt, settings[e].poles)
+        if bounds is not None:
+            assert unplannable_cost is not None
+            bounds = bounds.copy()
+            bounds[bad, K.BD_FLOOR] += unplannable_cost[bad]
+        todo = list(bad)
+        for halvings in range(LOWER_HALVINGS + 1):
+            again = _run_rows(sts, task_of[todo], [executed[e] for e in todo],
+                              None if pls is None else [pls[e] for e in todo],
+                              None if bounds is None else bounds[todo])  # fmt: skip
+            left = []
+            for i, e in enumerate(todo):
+                if int(again[i, K.OUT_STATUS]) in done:
+                    rows[e] = again[i]
+                    continue
+                if halvings == LOWER_HALVINGS:
+                    raise ValueError(_plan_error(sts[int(task_of[e])], executed[e].corner_velocity, again[i]))
+                # The one-pass lowering can still leave a pair of corners a line cannot join
+                # (its reach depends on both ends); halving every speed always ends in a plan.
+                executed[e] = Settings(tuple(0.5 * v for v in executed[e].corner_velocity), settings[e].poles)
+                left.append(e)
+            if not left:
+                break
+            todo = left
+    return rows, executed, errors
+
+
+def _terms(
+    state: TaskState, row: FloatArray, params: RewardParams, unplannable: bool
+) -> tuple[Metrics, RewardTerms, float]:
+    """The metrics, reward terms and horizon (s) of one finished output row."""
+    m = _metrics(state, row)
+    horizon = float((int(row[K.OUT_SAMPLES]) - 1) * state.task.servo.ts)
+    terms = reward_terms(
+        m.cycle_time_s, m.max_contour_error_m, m.saturated_fraction, m.max_speed_mps, horizon, state.task,
+        params, state.scales, unplannable=unplannable,
+    )  # fmt: skip
+    return m, terms, horizon
+
+
 def transition_batch(
     states: TaskState | Sequence[TaskState],
     settings: Sequence[Settings],
@@ -466,60 +562,79 @@ def transition_batch(
     list of Outcome
         Equal, bit for bit, to ``[transition(s, x, params, p) for s, x, p in zip(...)]``.
     """
-    one = isinstance(states, TaskState)
-    sts: list[TaskState] = [states] if one else list(states)  # type: ignore[list-item,arg-type]
-    if not one and len(sts) != len(settings):
-        raise ValueError(f"{len(sts)} task states for {len(settings)} settings; give one per setting or one in all")
-    pls: list[Plant] | None
-    if plants is None or isinstance(plants, Plant):
-        pls = None if plants is None or plants.nominal else [plants] * len(settings)
-    else:
-        pls = list(plants)
-        if len(pls) != len(settings):
-            raise ValueError(f"{len(pls)} plants for {len(settings)} settings; give one per setting or one in all")
-    task_of = np.zeros(len(settings), dtype=np.int64) if one else np.arange(len(settings), dtype=np.int64)
-    for e, st in enumerate(settings):
-        _check(sts[int(task_of[e])], st)
-    rows = _run_rows(sts, task_of, settings, pls)
-    executed = list(settings)
-    errors: list[str | None] = [None] * len(settings)
-    bad = [e for e in range(len(settings)) if int(rows[e, K.OUT_STATUS]) != 0]
-    if bad:
-        # Rejected corner speeds run lowered to what the lines can reach (charged as unplannable).
-        for e in bad:
-            state = sts[int(task_of[e])]
-            errors[e] = _plan_error(state, settings[e].corner_velocity, rows[e])
-            vt = reachable_corner_velocity(state.task, settings[e].corner_velocity)
-            executed[e] = Settings(vt, settings[e].poles)
-        todo = list(bad)
-        for halvings in range(LOWER_HALVINGS + 1):
-            again = _run_rows(sts, task_of[todo], [executed[e] for e in todo],
-                              None if pls is None else [pls[e] for e in todo])  # fmt: skip
-            left = []
-            for i, e in enumerate(todo):
-                if int(again[i, K.OUT_STATUS]) == 0:
-                    rows[e] = again[i]
-                    continue
-                if halvings == LOWER_HALVINGS:
-                    raise ValueError(_plan_error(sts[int(task_of[e])], executed[e].corner_velocity, again[i]))
-                # The one-pass lowering can still leave a pair of corners a line cannot join
-                # (its reach depends on both ends); halving every speed always ends in a plan.
-                executed[e] = Settings(tuple(0.5 * v for v in executed[e].corner_velocity), settings[e].poles)
-                left.append(e)
-            if not left:
-                break
-            todo = left
+    sts, task_of, pls = _elements(states, settings, plants)
+    rows, executed, errors = _execute(sts, task_of, settings, pls)
     out = []
     for e, st in enumerate(settings):
         state = sts[int(task_of[e])]
-        m = _metrics(state, rows[e])
-        horizon = float((int(rows[e, K.OUT_SAMPLES]) - 1) * state.task.servo.ts)
-        terms = reward_terms(
-            m.cycle_time_s, m.max_contour_error_m, m.saturated_fraction, m.max_speed_mps, horizon, state.task,
-            params, state.scales, unplannable=errors[e] is not None,
-        )  # fmt: skip
+        m, terms, horizon = _terms(state, rows[e], params, errors[e] is not None)
         out.append(Outcome(st, executed[e], m, terms, errors[e], horizon, state,
                            NOMINAL_PLANT if pls is None else pls[e]))  # fmt: skip
+    return out
+
+
+def stops_early(params: RewardParams) -> bool:
+    """Can :func:`reward_batch` stop runs early for ``params``?  Its bound needs every weight and
+    penalty non-negative (the reward then only falls as a run's scores grow)."""
+    return all(
+        math.isfinite(w) and w >= 0.0
+        for w in (
+            params.contour_weight, params.violation_penalty, params.saturation_weight, params.overspeed_weight,
+            params.tube_weight, params.unsettled_penalty,
+        )
+    )  # fmt: skip
+
+
+def reward_batch(
+    states: TaskState | Sequence[TaskState],
+    settings: Sequence[Settings],
+    params: RewardParams = RewardParams(),  # noqa: B008
+    floors: Sequence[float] | FloatArray | None = None,
+    plants: Plant | Sequence[Plant] | None = None,
+) -> FloatArray:
+    """The rewards of many settings, each run stopping as soon as its reward is certain to be
+    below its floor: what a search needs, which only asks whether a candidate beats another.
+
+    Parameters
+    ----------
+    states, settings, params, plants
+        As :func:`transition_batch`.
+    floors : array_like of float, shape (N,), optional
+        Per setting, the reward that matters: a run whose reward is certain to be below it
+        (:func:`~mk3s_gym.core.kernel.reward_bound`, checked every
+        :data:`~mk3s_gym.core.kernel.BLOCK` samples) stops there.  -inf: never stops;
+        None: none stops.  Ignored (no run stops) where :func:`stops_early` is False.
+
+    Returns
+    -------
+    ndarray, shape (N,)
+        The reward of each setting, equal bit for bit to :func:`transition_batch`'s; where a
+        run stopped early, an upper bound on it that is below its floor.
+    """
+    sts, task_of, pls = _elements(states, settings, plants)
+    n = len(settings)
+    bounds = None
+    cost = np.zeros(n)
+    if floors is not None and stops_early(params):
+        fl = np.asarray(floors, dtype=float).reshape(-1)
+        if fl.size != n:
+            raise ValueError(f"{fl.size} floors for {n} settings; give one per setting")
+        if np.isnan(fl).any():
+            raise ValueError("a reward floor is NaN; give a number or -inf (never stop)")
+        bounds = _no_bounds(n)
+        for e in range(n):
+            state = sts[int(task_of[e])]
+            cost[e] = state.scales.violation_cost(params)
+            bounds[e] = (fl[e], state.scales.t_ref_s, cost[e], params.contour_weight, params.saturation_weight,
+                         params.overspeed_weight, params.tube_weight, state.task.rated_velocity)  # fmt: skip
+    rows, _, errors = _execute(sts, task_of, settings, pls, bounds, cost)
+    out = np.empty(n)
+    for e in range(n):
+        if int(rows[e, K.OUT_STATUS]) == K.STATUS_STOPPED:
+            # The bound of the run as executed; a lowered run's reward carries the unplannable charge.
+            out[e] = rows[e, K.OUT_BOUND] - (cost[e] if errors[e] is not None else 0.0)
+        else:
+            out[e] = _terms(sts[int(task_of[e])], rows[e], params, errors[e] is not None)[1].total
     return out
 
 

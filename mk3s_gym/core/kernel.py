@@ -10,10 +10,14 @@ through the same compiled steps as the reference pipeline
 2. the samples every ``ts`` up to the duration plus the settling time
    (:func:`~mk3s_gym.planner.kernels.sample_pieces`);
 3. the compensator's Tustin design from the poles, and its filter
-   (:func:`~mk3s_gym.compensator.iir3`);
-4. the saturating servo (:func:`~mk3s_gym.servo.simulate_kernel`), the end
+   (:func:`~mk3s_gym.compensator.iir3_block`);
+4. the saturating servo (:func:`~mk3s_gym.servo.simulate_block`), the end
    effector (:func:`~mk3s_gym.kinematics.fk_velocity`) and the scores
-   (:func:`~mk3s_gym.metrics.scores`).
+   (:func:`~mk3s_gym.metrics.score_block`).
+
+Steps 2-4 go block by block (:data:`BLOCK` samples), each carrying its state to the
+next block, so the numbers are those of whole-run passes; a run given a reward floor
+stops once an upper bound on its reward (:func:`reward_bound`) falls below it.
 
 The compensator is designed for the task's gains (``TF_KP``, ``TF_KV``: the
 nominal servo), while the taught data runs on the element's *plant*: its own
@@ -36,11 +40,21 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from ..compensator import iir3
+from ..compensator import iir3_block
 from ..kinematics import fk_velocity_into
-from ..metrics import absmax_columns, polyline_distance, score_rows
+from ..metrics import (
+    ACC_LAST_OUT,
+    ACC_MAX_E,
+    ACC_MAX_TR2,
+    ACC_MAX_V2,
+    ACC_SUM_E2,
+    ACC_WIDTH,
+    SPEED_RTOL,
+    polyline_distance,
+    score_block,
+)
 from ..planner.kernels import CART_WIDTH, PLAN_OK, plan_path, sample_pieces
-from ..servo import SUBSTEPS, simulate_kernel
+from ..servo import SUBSTEPS, simulate_block
 
 # Worker processes fork (gymnasium's AsyncVectorEnv, multiprocessing pools): GNU OpenMP is not
 # fork-safe, so unless the user chose a layer, numba takes a fork-safe one.
@@ -70,9 +84,22 @@ TI_WIDTH = 8
 # OUT_SEGMENT holds the line (0 = before the first corner) that a rejected plan failed on.
 OUT_JOINT_ACCEL = 11  # 3 columns: peak |actual| joint acceleration (rad/s^2)
 OUT_COMMAND_ACCEL = 14  # 3 columns: peak |command| over whole periods (rad/s^2)
-OUT_WIDTH = 17
+OUT_BOUND = 17  # an element stopped early (STATUS_STOPPED): the upper bound on its reward it stopped at
+OUT_WIDTH = 18
 #: OUT_STATUS of an element whose plan reached an unreachable point.
 STATUS_UNREACHABLE = 9  # (PLAN_UNREACHABLE: a profile's grid point; this: a sample)
+#: OUT_STATUS of an element stopped early: its reward is certain to be below its floor.
+STATUS_STOPPED = 10
+
+#: Columns of an element's reward-bound row ``bound``: the floor (the reward below which the run
+#: may stop early; -inf: never), then what the reward needs (:func:`mk3s_gym.core.reward.reward_terms`):
+#: t_ref (s), the violation cost C, the contour, saturation, overspeed and tube weights, and v_r (m/s).
+BD_FLOOR, BD_T_REF, BD_COST, BD_W_CONTOUR, BD_W_SAT, BD_W_OVER, BD_W_TUBE, BD_V_R = range(8)
+BD_WIDTH = 8
+#: Samples per block: every stage runs a block before the next stage takes it (its arrays stay in
+#: the cache, about 20 % faster than whole-run passes), and a run that may stop early checks its
+#: reward's bound after each block.
+BLOCK = 512
 
 
 @numba.njit(cache=True)
@@ -149,8 +176,8 @@ def run_element(
     corner_wp: IntArray, corner_len: FloatArray, corner_arc: FloatArray,
     line_a: FloatArray, line_holds: NDArray[np.bool_], line_len: FloatArray, line_dir: FloatArray,
     via_off: IntArray, s: FloatArray, q: FloatArray, J: FloatArray, fine_off: IntArray, q1: FloatArray, q2: FloatArray,
-    waypoints: FloatArray, vt: FloatArray, poles: FloatArray, plant: FloatArray, delay: IntArray, out: FloatArray,
-    keep: bool, t_keep: FloatArray, q_keep: FloatArray, p_keep: FloatArray, u_keep: FloatArray,
+    waypoints: FloatArray, vt: FloatArray, poles: FloatArray, plant: FloatArray, delay: IntArray, bound: FloatArray,
+    out: FloatArray, keep: bool, t_keep: FloatArray, q_keep: FloatArray, p_keep: FloatArray, u_keep: FloatArray,
     th_keep: FloatArray, thd_keep: FloatArray, thdd_keep: FloatArray, z_keep: FloatArray, sat_keep: NDArray[np.bool_],
     ze_keep: FloatArray, ps_keep: FloatArray, vs_keep: FloatArray, chunks: int,
 ) -> None:
@@ -161,6 +188,13 @@ def run_element(
     samples on numba's threads (:func:`sample_chunks`, :func:`effector_chunks`); every
     sample is computed alone, so the result does not depend on ``chunks``.  Inside
     :func:`run_batch`, which runs elements in parallel, ``chunks`` is 1.
+
+    The run goes in blocks of :data:`BLOCK` samples, each stage carrying its state from
+    block to block (the same numbers as one pass).  With a finite floor in ``bound[e]``
+    (``BD_*`` columns), after each block an upper bound on the reward
+    (:func:`reward_bound`) is checked, and once it is below the floor the run stops with
+    ``STATUS_STOPPED`` and the bound in ``OUT_BOUND``: its reward is certain to be below
+    the floor, whatever the samples left would do.
     """
     k = task_of[e]
     tf = task_f[k]
@@ -208,46 +242,22 @@ def run_element(
     links = tf[TF_LINKS: TF_LINKS + 3].copy()
     end_q = tf[TF_END_Q: TF_END_Q + 3].copy()
     end_p = tf[TF_END_P: TF_END_P + 3].copy()
-    first_bad = np.full(max(chunks, 1), -1, dtype=np.int64)
-    if chunks > 1:
-        sample_chunks(chunks, t, kind[:m], t0[:m], cart[:m], voff[: m + 1], vs[:r], vq[:r], vqd[:r], vqdd[:r],
-                      duration, end_q, end_p, links, qr, pr, idx, first_bad)  # fmt: skip
-    else:
-        first_bad[0] = sample_pieces(t, kind[:m], t0[:m], cart[:m], voff[: m + 1], vs[:r], vq[:r], vqd[:r], vqdd[:r],
-                                     duration, end_q, end_p, links, qr, dummy, dummy, pr, dummy, idx, False)
     chunks = max(chunks, 1)
-    bad = -1
-    for c in range(chunks):
-        if first_bad[c] >= 0:
-            bad = first_bad[c]
-            break
-    if bad >= 0:
-        row[OUT_STATUS] = STATUS_UNREACHABLE
-        row[OUT_UNREACHABLE] = bad
-        return
+    first_bad = np.full(chunks, -1, dtype=np.int64)
+    bd = bound[e]
+    stops = bd[BD_FLOOR] > -math.inf
+    block = BLOCK
+    # The compensator (designed for the task's gains) and the plant (its own gains and transitions).
     num = np.empty((3, 4))
     den = np.empty((3, 4))
     kp = tf[TF_KP: TF_KP + 3].copy()
     kv = tf[TF_KV: TF_KV + 3].copy()
     for j in range(3):
         tustin_design(kp[j], kv[j], poles[e, 0], poles[e, 1], poles[e, 2], ts, num[j], den[j])
-    q0 = qr[0].copy()
-    dq = np.empty((n, 3))
-    for i in range(n):
-        for j in range(3):
-            dq[i, j] = qr[i, j] - q0[j]
-    u = np.empty((n, 3))
-    iir3(num, den, dq, q0, u)
-    th = np.empty((n, 3))
-    thd = np.empty((n, 3))
-    thdd = np.empty((n, 3))
-    z = np.empty((n, 3))
-    z_end = np.empty((n, 3))
-    sat = np.zeros(n, dtype=np.bool_)
-    # The plant: its own gains and transitions (the compensator above used the design gains).
     pl = plant[e]
     kp_pl = pl[PL_KP: PL_KP + 3].copy()
     kv_pl = pl[PL_KV: PL_KV + 3].copy()
+    amax = tf[TF_AMAX_SERVO: TF_AMAX_SERVO + 3].copy()
     Ad = np.empty((3, 2, 2))
     Ah = np.empty((3, 2, 2))
     Bd = np.empty((3, 2))
@@ -261,38 +271,82 @@ def run_element(
             Bd[j, i] = pl[o + 4 + i]
             Bh[j, i] = pl[o + 10 + i]
     d = delay[e]
-    if d > 0:  # transport delay: the servo holds u[0] (at rest at the start) for the first d samples
-        ud = np.empty((n, 3))
-        for i in range(n):
-            src = i - d if i >= d else 0
-            for j in range(3):
-                ud[i, j] = u[src, j]
-    else:
-        ud = u
-    simulate_kernel(ud, q0.copy(), np.zeros(3), kp_pl, kv_pl, tf[TF_AMAX_SERVO: TF_AMAX_SERVO + 3].copy(), Ad, Bd,
-                    Ah, Bh, ts / SUBSTEPS, SUBSTEPS, th, thd, thdd, z, sat, z_end)  # fmt: skip
+    dq = np.empty((n, 3))
+    u = np.empty((n, 3))
+    ud = np.empty((n, 3)) if d > 0 else u
+    th = np.empty((n, 3))
+    thd = np.empty((n, 3))
+    thdd = np.empty((n, 3))
+    z = np.empty((n, 3))
+    z_end = np.empty((n, 3))
+    sat = np.zeros(n, dtype=np.bool_)
     p = np.empty((n, 3))
     v = np.empty((n, 3))
     err = np.empty(n)
     wps = waypoints[w_lo:w_hi].copy()
-    if chunks > 1:
-        effector_chunks(chunks, th, thd, links, p, v, err, wps)
-    else:
-        fk_velocity_into(th, thd, links, p, v)
-        err[:] = polyline_distance(p, wps)
-    max_e, ms_e, max_tr, max_v, last_out = score_rows(err, p, v, pr, wps, tf[TF_TOL])
-    row[OUT_MAX_E] = max_e
-    row[OUT_MS_E] = ms_e
-    row[OUT_MAX_TRACK] = max_tr
-    row[OUT_MAX_SPEED] = max_v
-    row[OUT_LAST_OUT] = last_out
+    # State carried from block to block: the filter's, the plant's, and the running scores.
+    q0 = np.empty(3)
+    zs = np.zeros((3, 3))
+    x = np.empty((3, 2))
+    acc = np.zeros(ACC_WIDTH)
+    acc[ACC_LAST_OUT] = -1.0
     cnt = 0
-    for i in range(n):
-        if sat[i]:
-            cnt += 1
+    ja = np.zeros(3)
+    ca = np.zeros(3)
+    for lo in range(0, n, block):
+        hi = min(n, lo + block)
+        if chunks > 1:
+            sample_chunks(chunks, t[lo:hi], kind[:m], t0[:m], cart[:m], voff[: m + 1], vs[:r], vq[:r], vqd[:r],
+                          vqdd[:r], duration, end_q, end_p, links, qr[lo:hi], pr[lo:hi], idx[lo:hi], first_bad)  # fmt: skip
+        else:
+            first_bad[0] = sample_pieces(t[lo:hi], kind[:m], t0[:m], cart[:m], voff[: m + 1], vs[:r], vq[:r], vqd[:r],
+                                         vqdd[:r], duration, end_q, end_p, links, qr[lo:hi], dummy, dummy, pr[lo:hi],
+                                         dummy, idx[lo:hi], False)  # fmt: skip
+        for c in range(chunks):
+            if first_bad[c] >= 0:
+                row[OUT_STATUS] = STATUS_UNREACHABLE
+                row[OUT_UNREACHABLE] = lo + first_bad[c]
+                return
+        if lo == 0:
+            for j in range(3):
+                q0[j] = qr[0, j]
+                x[j, 0] = q0[j]  # the servo starts at rest where the trajectory starts
+                x[j, 1] = 0.0
+        for i in range(lo, hi):
+            for j in range(3):
+                dq[i, j] = qr[i, j] - q0[j]
+        iir3_block(num, den, dq, q0, u, lo, hi, zs)
+        if d > 0:  # transport delay: the servo holds u[0] (at rest at the start) for the first d samples
+            for i in range(lo, hi):
+                src = i - d if i >= d else 0
+                for j in range(3):
+                    ud[i, j] = u[src, j]
+        simulate_block(ud, lo, hi, x, kp_pl, kv_pl, amax, Ad, Bd, Ah, Bh, ts / SUBSTEPS, SUBSTEPS, th, thd, thdd,
+                       z, sat, z_end)  # fmt: skip
+        if chunks > 1:
+            effector_chunks(chunks, th[lo:hi], thd[lo:hi], links, p[lo:hi], v[lo:hi], err[lo:hi], wps)
+        else:
+            fk_velocity_into(th[lo:hi], thd[lo:hi], links, p[lo:hi], v[lo:hi])
+            err[lo:hi] = polyline_distance(p[lo:hi], wps)
+        score_block(err, p, v, pr, end_p, tf[TF_TOL], lo, hi, acc)
+        for i in range(lo, hi):
+            if sat[i]:
+                cnt += 1
+            for j in range(3):
+                ja[j] = max(ja[j], abs(thdd[i, j]), abs(thdd[i, j]))
+                ca[j] = max(ca[j], abs(z[i, j]), abs(z_end[i, j]))
+        if stops and hi < n:
+            ub = reward_bound(acc, cnt, n, ts, tf[TF_TOL], bd)
+            if ub < bd[BD_FLOOR] - STOP_SLACK * max(1.0, abs(bd[BD_FLOOR])):
+                row[OUT_STATUS] = STATUS_STOPPED
+                row[OUT_BOUND] = ub
+                return
+    row[OUT_MAX_E] = acc[ACC_MAX_E]
+    row[OUT_MS_E] = acc[ACC_SUM_E2] / n
+    row[OUT_MAX_TRACK] = math.sqrt(acc[ACC_MAX_TR2])
+    row[OUT_MAX_SPEED] = math.sqrt(acc[ACC_MAX_V2])
+    row[OUT_LAST_OUT] = acc[ACC_LAST_OUT]
     row[OUT_SATURATED] = cnt
-    ja = absmax_columns(thdd, thdd)
-    ca = absmax_columns(z, z_end)
     for j in range(3):
         row[OUT_JOINT_ACCEL + j] = ja[j]
         row[OUT_COMMAND_ACCEL + j] = ca[j]
@@ -311,13 +365,44 @@ def run_element(
         vs_keep[:n] = v
 
 
+#: Relative slack on the floor before a run stops early: the bound and the reward are sums of
+#: the same terms in another order, equal to about 1e-15; this is far above that.
+STOP_SLACK = 1.0e-9
+
+
+@numba.njit(cache=True)
+def reward_bound(acc: FloatArray, saturated: int, n: int, ts: float, tol: float, bd: FloatArray) -> float:
+    """An upper bound on the reward of a run from its first samples' running scores.
+
+    The reward (:func:`mk3s_gym.core.reward.reward_terms`) falls as the run's max contour
+    error, saturated samples, max speed and last sample outside the end ball grow, and the
+    samples left can only make them grow; so the reward with the scores so far, the cycle
+    time at least up to the last sample outside the ball (an unsettled run's horizon is
+    longer still), bounds it from above.  Needs non-negative weights (``bd``'s ``BD_*``).
+    """
+    last = acc[ACC_LAST_OUT]
+    cycle = (last + 1.0) * ts if last >= 0.0 else 0.0
+    e = acc[ACC_MAX_E] / tol
+    cost = bd[BD_COST]
+    ub = -cycle / bd[BD_T_REF] - bd[BD_W_CONTOUR] * e
+    if saturated > 0:
+        ub -= cost + bd[BD_W_SAT] * (saturated / n)
+    over = math.sqrt(acc[ACC_MAX_V2]) / bd[BD_V_R] - 1.0
+    if over > SPEED_RTOL:
+        ub -= cost + bd[BD_W_OVER] * over
+    if e > 1.0:
+        ub -= cost + bd[BD_W_TUBE] * (e - 1.0)
+    return ub
+
+
 @numba.njit(cache=True, parallel=True)
 def run_batch(
     task_of: IntArray, task_f: FloatArray, task_i: IntArray,
     corner_wp: IntArray, corner_len: FloatArray, corner_arc: FloatArray,
     line_a: FloatArray, line_holds: NDArray[np.bool_], line_len: FloatArray, line_dir: FloatArray,
     via_off: IntArray, s: FloatArray, q: FloatArray, J: FloatArray, fine_off: IntArray, q1: FloatArray, q2: FloatArray,
-    waypoints: FloatArray, vt: FloatArray, poles: FloatArray, plant: FloatArray, delay: IntArray, out: FloatArray,
+    waypoints: FloatArray, vt: FloatArray, poles: FloatArray, plant: FloatArray, delay: IntArray, bound: FloatArray,
+    out: FloatArray,
 ) -> None:
     """Every element of the batch, in parallel, into ``out`` (shape (N, OUT_WIDTH))."""
     e3 = np.empty((0, 3))
@@ -325,7 +410,7 @@ def run_batch(
     eb = np.empty(0, dtype=np.bool_)
     for e in numba.prange(task_of.shape[0]):
         run_element(e, task_of, task_f, task_i, corner_wp, corner_len, corner_arc, line_a, line_holds, line_len,
-                    line_dir, via_off, s, q, J, fine_off, q1, q2, waypoints, vt, poles, plant, delay, out,
+                    line_dir, via_off, s, q, J, fine_off, q1, q2, waypoints, vt, poles, plant, delay, bound, out,
                     False, e1, e3, e3, e3, e3, e3, e3, e3, eb, e3, e3, e3, 1)  # fmt: skip
 
 

@@ -425,6 +425,16 @@ def constant_speed_motion_into(
     return -1
 
 
+@numba.njit(cache=True, inline="always")
+def _interval(starts: FloatArray, lo: int, hi: int, tau: float, r: int) -> int:
+    """The interval of ``starts[lo:hi]`` holding ``tau``: the last r with ``starts[r] <= tau``,
+    or lo (as ``searchsorted(side="right") - 1`` clamped to [lo, hi - 1]), searched forward from
+    the interval ``r`` of an earlier, smaller tau: sorted times cost O(1) each, not O(log n)."""
+    while r + 1 < hi and starts[r + 1] <= tau:
+        r += 1
+    return r
+
+
 @numba.njit(cache=True)
 def sample_pieces(
     t: FloatArray, kind: NDArray[np.int64], t0: FloatArray, cart: FloatArray, voff: NDArray[np.int64],
@@ -452,6 +462,8 @@ def sample_pieces(
     pdd = np.zeros(3)
     w = np.zeros(3)  # end-effector velocity of the current sample (m/s)
     i = 0
+    r = 0  # the interval of piece rpiece that the last sample fell in (times are sorted)
+    rpiece = -1
     for k in range(n):
         tk = t[k]
         while i + 1 < m and tk >= t0[i + 1]:
@@ -468,9 +480,8 @@ def sample_pieces(
             continue
         tau = tk - t0[i]
         if kind[i] == PIECE_VIA:
-            lo, hi = voff[i], voff[i + 1]
-            r = lo + np.searchsorted(vstart[lo:hi], tau, side="right") - 1
-            r = min(max(r, lo), hi - 1)
+            r = _interval(vstart, voff[i], voff[i + 1], tau, r if rpiece == i else voff[i])
+            rpiece = i
             dt = tau - vstart[r]
             for c in range(3):
                 a = vqdd[r, c]
@@ -490,9 +501,8 @@ def sample_pieces(
             continue
         v = cart[i, CART_SPEED]
         if kind[i] == PIECE_PROFILE:
-            lo, hi = voff[i], voff[i + 1]
-            r = lo + np.searchsorted(vstart[lo:hi], tau, side="right") - 1
-            r = min(max(r, lo), hi - 1)
+            r = _interval(vstart, voff[i], voff[i + 1], tau, r if rpiece == i else voff[i])
+            rpiece = i
             dt = tau - vstart[r]
             sd = vq[r, PROF_SD] + vq[r, PROF_SDD] * dt
             sp = vq[r, PROF_S] + vq[r, PROF_SD] * dt + 0.5 * vq[r, PROF_SDD] * dt * dt
