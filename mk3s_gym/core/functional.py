@@ -322,16 +322,9 @@ def plant_row(state: TaskState, plant: Plant) -> FloatArray:
     return row
 
 
-def _assemble(
-    states: Sequence[TaskState],
-    task_of: NDArray[np.int64],
-    settings: Sequence[Settings],
-    plants: Sequence[Plant] | None = None,
-    bounds: FloatArray | None = None,
-) -> tuple[object, ...]:
-    """The arguments of :func:`~mk3s_gym.core.kernel.run_batch` for these elements (``plants``: one per
-    element; None: all nominal; ``bounds``: the ``BD_*`` rows, None: no run stops early)."""
-    pk = [s.packed for s in states]
+def _task_args(pk: Sequence[PackedTask]) -> tuple[object, ...]:
+    """The task arrays of :func:`~mk3s_gym.core.kernel.run_batch`'s arguments (``task_f`` to
+    ``waypoints``) for these packed tasks, concatenated."""
     nt = len(pk)
     ti = np.zeros((nt + 1, K.TI_WIDTH), dtype=np.int64)
     for i, p in enumerate(pk):
@@ -344,6 +337,42 @@ def _assemble(
     cat = np.concatenate
     via_off = cat(([0], np.cumsum(cat([p.line_nvia for p in pk])))).astype(np.int64)
     fine_off = cat(([0], np.cumsum(cat([p.line_nfine for p in pk])))).astype(np.int64)
+    return (
+        np.stack([p.task_f for p in pk]), ti,
+        cat([p.corner_wp for p in pk]), cat([p.corner_len for p in pk]),
+        cat([p.corner_arc for p in pk]).reshape(-1, CART_WIDTH),
+        cat([p.line_a for p in pk]), cat([p.line_holds for p in pk]), cat([p.line_len for p in pk]),
+        cat([p.line_dir for p in pk]), via_off, cat([p.s for p in pk]), cat([p.q for p in pk]),
+        cat([p.J for p in pk]), fine_off, cat([p.q1 for p in pk]), cat([p.q2 for p in pk]),
+        cat([p.waypoints for p in pk]),
+    )  # fmt: skip
+
+
+#: The task arrays of the last single task assembled (an env steps one task many times; the
+#: kernels only read them).
+_LAST_TASK_ARGS: list[tuple[weakref.ref[PackedTask], tuple[object, ...]] | None] = [None]
+
+
+def _single_task_args(packed: PackedTask) -> tuple[object, ...]:
+    last = _LAST_TASK_ARGS[0]
+    if last is not None and last[0]() is packed:
+        return last[1]
+    args = _task_args([packed])
+    _LAST_TASK_ARGS[0] = (weakref.ref(packed), args)
+    return args
+
+
+def _assemble(
+    states: Sequence[TaskState],
+    task_of: NDArray[np.int64],
+    settings: Sequence[Settings],
+    plants: Sequence[Plant] | None = None,
+    bounds: FloatArray | None = None,
+) -> tuple[object, ...]:
+    """The arguments of :func:`~mk3s_gym.core.kernel.run_batch` for these elements (``plants``: one per
+    element; None: all nominal; ``bounds``: the ``BD_*`` rows, None: no run stops early)."""
+    pk = [s.packed for s in states]
+    task = _single_task_args(pk[0]) if len(pk) == 1 else _task_args(pk)
     n = len(settings)
     width = max(1, max(p.n_vt for p in pk))
     vt = np.zeros((n, width))
@@ -356,16 +385,7 @@ def _assemble(
         pl = NOMINAL_PLANT if plants is None else plants[e]
         plant[e] = plant_row(states[int(task_of[e])], pl)
         delay[e] = pl.delay_samples
-    return (
-        task_of, np.stack([p.task_f for p in pk]), ti,
-        cat([p.corner_wp for p in pk]), cat([p.corner_len for p in pk]),
-        cat([p.corner_arc for p in pk]).reshape(-1, CART_WIDTH),
-        cat([p.line_a for p in pk]), cat([p.line_holds for p in pk]), cat([p.line_len for p in pk]),
-        cat([p.line_dir for p in pk]), via_off, cat([p.s for p in pk]), cat([p.q for p in pk]),
-        cat([p.J for p in pk]), fine_off, cat([p.q1 for p in pk]), cat([p.q2 for p in pk]),
-        cat([p.waypoints for p in pk]), vt, poles, plant, delay,
-        _no_bounds(n) if bounds is None else bounds,
-    )  # fmt: skip
+    return (task_of, *task, vt, poles, plant, delay, _no_bounds(n) if bounds is None else bounds)
 
 
 def _no_bounds(n: int) -> FloatArray:
