@@ -181,7 +181,7 @@ class _DeferredParents:
         energies = getattr(res, "population_energies", None)
         return (
             not self.broken and self.costs is not None and energies is not None
-            and np.array_equal(np.asarray(energies, dtype=float), self.costs)
+            and np.array_equal(np.asarray(energies, dtype=float), self.costs, equal_nan=True)
         )  # fmt: skip
 
 
