@@ -127,10 +127,26 @@ def step_characteristics(kv: float, poles: Poles) -> tuple[float, float]:
     """
     m1, m2, g = poles.as_tuple()
     q = q_coefficient(kv, poles)
-    den = np.poly([m1, m2, g])  # s^3 + d2 s^2 + d1 s + d0
     num0 = -m1 * m2 * g  # T = (q s + num0) / den
-    a = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [-den[3], -den[2], -den[1]]])
     c = np.array([num0, q, 0.0])
+    ad, bd, n, h = step_discretization(poles)
+    tv, area = _step_stats(ad, bd, c, n, h)
+    return float(max(1.0, tv)), float(area)
+
+
+@functools.lru_cache(maxsize=64)
+def step_discretization(poles: Poles) -> tuple[FloatArray, FloatArray, int, float]:
+    """The exact discretisation of T's denominator under a unit step held over each sample, for
+    :func:`step_characteristics`: ``(Ad, Bd, n, h)`` with ``x_{k+1} = Ad x_k + Bd``, ``n`` samples
+    of ``h`` (s) spanning ``_STEP_TAUS`` slowest time constants.
+
+    It depends on the poles alone (the gain enters T's numerator only), so one matrix exponential
+    serves every joint and task with these poles (a RandomPath-v1 draw has new gains but the
+    chapter's poles).  ``Ad`` and ``Bd`` are shared by the cache's callers: read-only.
+    """
+    m1, m2, g = poles.as_tuple()
+    den = np.poly([m1, m2, g])  # s^3 + d2 s^2 + d1 s + d0
+    a = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [-den[3], -den[2], -den[1]]])
     tau = 1.0 / min(abs(m1), abs(m2), abs(g))
     h = tau / _STEP_SAMPLES_PER_TAU
     n = int(_STEP_TAUS * _STEP_SAMPLES_PER_TAU)
@@ -139,9 +155,10 @@ def step_characteristics(kv: float, poles: Poles) -> tuple[float, float]:
     aug[:3, :3] = a
     aug[2, 3] = 1.0
     e = scipy.linalg.expm(aug * h)
-    ad, bd = e[:3, :3], e[:3, 3]
-    tv, area = _step_stats(np.ascontiguousarray(ad), np.ascontiguousarray(bd), c, n, h)
-    return float(max(1.0, tv)), float(area)
+    ad, bd = np.ascontiguousarray(e[:3, :3]), np.ascontiguousarray(e[:3, 3])
+    ad.flags.writeable = False
+    bd.flags.writeable = False
+    return ad, bd, n, h
 
 
 @numba.njit(cache=True)
