@@ -68,7 +68,7 @@ from numpy.typing import NDArray
 from .arm import ArmParams
 from .compensator import Poles
 from .config import Task, experiment_task
-from .planner import arcs_fit_at_full_tolerance
+from .planner import arcs_fit_at_full_tolerance, held_path_geometry
 from .servo import ServoParams
 
 FloatArray = NDArray[np.float64]
@@ -368,7 +368,9 @@ def plannable_as_v0(task: Task) -> bool:
     if not arcs_fit_at_full_tolerance(task.waypoints, task.tolerance, task.tolerance_margin):
         return False
     try:
-        if not all(line.holds_rated for line in task.geometry.lines):
+        # The compiled geometry stops at the first line that does not hold v_r; a kept draft's
+        # geometry is the one its task's ``geometry`` then returns (path_geometry keeps it).
+        if held_path_geometry(task.planner_input()) is None:
             return False
     except ValueError:
         return False

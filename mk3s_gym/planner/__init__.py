@@ -54,7 +54,7 @@ from .lines import (
     line_prep,
     line_reach_speed,
 )
-from .planning import PathGeometry, path_geometry, plan
+from .planning import PathGeometry, held_path_geometry, path_geometry, plan, reference_path_geometry
 from .trajectory import (
     CartesianPiece,
     Piece,
@@ -87,6 +87,7 @@ __all__ = [
     "check_polyline",
     "corner_geometry",
     "corner_speed_limit",
+    "held_path_geometry",
     "interior_angle",
     "joint_motion",
     "line_pieces",
@@ -97,4 +98,5 @@ __all__ = [
     "plan",
     "polyline_corners",
     "raise_unreachable",
+    "reference_path_geometry",
 ]

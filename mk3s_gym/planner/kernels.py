@@ -25,7 +25,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from ..kinematics import ik_trig, jac_trig, jdot_trig, solve_into, trig_q
+from ..kinematics import ik_jac_batch, ik_trig, jac_trig, jdot_trig, solve_into, trig_q
 
 FloatArray = NDArray[np.float64]
 
@@ -864,3 +864,169 @@ def corner_arc(a: FloatArray, b: FloatArray, c: FloatArray, rho: float,
     start = b + ua * tl
     e1 = (start - center) / r
     return beta, r, tl, center, e1, -ua
+
+
+# --------------------------------------------------------------------------- path geometry
+
+#: Status codes of :func:`path_geometry_kernel`.
+GEO_OK, GEO_NOT_HELD, GEO_INVALID = 0, 1, 2
+#: Columns of a corner's row in :func:`path_geometry_kernel`: interior angle (rad), radius (m),
+#: tangent length (m), the clearance it was built for (m), centre, e1, e2, start and end (3 columns each).
+GC_BETA, GC_RADIUS, GC_TANGENT, GC_RHO, GC_CENTER, GC_E1, GC_E2, GC_START, GC_END = 0, 1, 2, 3, 4, 7, 10, 13, 16
+#: Width of a corner's row.
+GC_WIDTH = 19
+
+
+@numba.njit(cache=True)
+def path_geometry_kernel(
+    wp: FloatArray, links: FloatArray, rho_c: float, k: float, via_spacing: float, vr: float, amax: FloatArray,
+    min_segment: float, collinear_turn: float, min_interior: float, fit_share: float, stop_unheld: bool,
+) -> tuple[int, FloatArray, FloatArray, NDArray[np.int64], FloatArray, FloatArray, FloatArray,
+           NDArray[np.int64], FloatArray, FloatArray, FloatArray, FloatArray, NDArray[np.bool_]]:  # fmt: skip
+    """:func:`~mk3s_gym.planner.path_geometry` of a polyline in one call, without the profile
+    coefficients (the caller adds them to the lines the joints cannot hold at ``vr``).
+
+    Every value is computed as the Python planner computes it, operation for operation (the row
+    norms as ``sqrt((x^2 + y^2) + z^2)``, a vector's norm as ``sqrt(x^2 + y^2 + z^2)``, as numpy
+    evaluates them), so the two agree bit for bit (the tests check it).
+
+    Returns
+    -------
+    status : int
+        ``GEO_OK``; ``GEO_NOT_HELD`` when ``stop_unheld`` and a line's demand at ``vr`` exceeds a
+        limit (the lines after it are not computed); ``GEO_INVALID`` for a path the planner
+        rejects (repeated or unreachable points, a reversal corner: the caller names the error).
+    seglen : ndarray, shape (n - 1,)
+        Segment lengths (m).
+    q_wp : ndarray, shape (n, 3)
+        Joint angles at the waypoints (rad).
+    corner_index : ndarray of int, shape (nc,)
+        The real corners' waypoint indices.
+    corner : ndarray, shape (nc, GC_WIDTH)
+        Their ``GC_*`` rows.
+    line_len, line_dir : ndarray, shapes (nc + 1,) and (nc + 1, 3)
+        Per line between corners: length (m) and unit direction.
+    line_n : ndarray of int, shape (nc + 1,)
+        Via intervals per line.
+    s, q, J : ndarray
+        The lines' via arc lengths (m), joint angles (rad) and Jacobians, concatenated
+        (``line_n + 1`` rows per line).
+    cl : ndarray, shape (nc + 1, 3)
+        Peak ``|J^-1 (-Jdot q' q')|`` per line and joint (rad/m^2).
+    holds : ndarray of bool, shape (nc + 1,)
+        ``vr^2 cl <= amax`` on every joint.
+    """
+    n = wp.shape[0]
+    e1d = np.empty(0)
+    e2d = np.empty((0, 3))
+    e3d = np.empty((0, 3, 3))
+    ei = np.empty(0, dtype=np.int64)
+    eb = np.empty(0, dtype=np.bool_)
+    seglen = np.empty(n - 1)
+    for i in range(n - 1):
+        dx, dy, dz = wp[i + 1, 0] - wp[i, 0], wp[i + 1, 1] - wp[i, 1], wp[i + 1, 2] - wp[i, 2]
+        seglen[i] = math.sqrt((dx * dx + dy * dy) + dz * dz)
+        if seglen[i] < min_segment:
+            return GEO_INVALID, seglen, e2d, ei, e2d, e1d, e2d, ei, e1d, e2d, e3d, e2d, eb
+    q_wp, _, bad = ik_jac_batch(wp, links)
+    if bad >= 0:
+        return GEO_INVALID, seglen, q_wp, ei, e2d, e1d, e2d, ei, e1d, e2d, e3d, e2d, eb
+    # The arcs at the full clearance (None where collinear), then shrunk where they would not fit.
+    full = np.zeros((n, GC_WIDTH))
+    real = np.zeros(n, dtype=np.bool_)
+    used = np.zeros(n - 1)
+    for i in range(1, n - 1):
+        beta = interior_angle(wp[i - 1], wp[i], wp[i + 1])
+        if math.pi - beta < collinear_turn:
+            continue
+        if beta < min_interior:
+            return GEO_INVALID, seglen, q_wp, ei, e2d, e1d, e2d, ei, e1d, e2d, e3d, e2d, eb
+        _corner_row(wp, i, rho_c, k, full[i])
+        real[i] = True
+        used[i - 1] += full[i, GC_TANGENT]
+        used[i] += full[i, GC_TANGENT]
+    scale = np.ones(n - 1)
+    for i in range(n - 1):
+        if used[i] >= seglen[i]:
+            scale[i] = fit_share * seglen[i] / max(used[i], 1e-300)
+    nc = 0
+    for i in range(1, n - 1):
+        nc += real[i]
+    corner_index = np.empty(nc, dtype=np.int64)
+    corner = np.empty((nc, GC_WIDTH))
+    c = 0
+    for i in range(1, n - 1):
+        if not real[i]:
+            continue
+        f = min(scale[i - 1], scale[i])
+        if f >= 1.0:
+            corner[c] = full[i]
+        else:
+            _corner_row(wp, i, rho_c * f, k, corner[c])
+        corner_index[c] = i
+        c += 1
+    # Lines: start to the first arc's entry, arc exits to the next entries, the last exit to the end.
+    nl = nc + 1
+    ends = np.empty((2 * nl, 3))
+    ends[0] = wp[0]
+    for c in range(nc):
+        ends[2 * c + 1] = corner[c, GC_START: GC_START + 3]
+        ends[2 * c + 2] = corner[c, GC_END: GC_END + 3]
+    ends[2 * nl - 1] = wp[n - 1]
+    line_len = np.empty(nl)
+    line_dir = np.empty((nl, 3))
+    line_n = np.empty(nl, dtype=np.int64)
+    rows = 0
+    for m in range(nl):
+        a, b = ends[2 * m], ends[2 * m + 1]
+        dx, dy, dz = b[0] - a[0], b[1] - a[1], b[2] - a[2]
+        L = math.sqrt(dx * dx + dy * dy + dz * dz)
+        line_len[m] = L
+        line_dir[m, 0], line_dir[m, 1], line_dir[m, 2] = dx / L, dy / L, dz / L
+        line_n[m] = max(1, int(math.ceil(L / via_spacing)))
+        rows += line_n[m] + 1
+    s = np.empty(rows)
+    q = np.empty((rows, 3))
+    J = np.empty((rows, 3, 3))
+    cl = np.zeros((nl, 3))
+    holds = np.zeros(nl, dtype=np.bool_)
+    vv = vr * vr
+    o = 0
+    for m in range(nl):
+        nm = line_n[m]
+        L = line_len[m]
+        sm = s[o: o + nm + 1]
+        step = L / nm
+        for j in range(nm + 1):
+            sm[j] = j * step
+        sm[nm] = L
+        qm, Jm, cm, bad = line_prep(ends[2 * m], line_dir[m], sm, links)
+        if bad >= 0:
+            return GEO_INVALID, seglen, q_wp, ei, e2d, e1d, e2d, ei, e1d, e2d, e3d, e2d, eb
+        q[o: o + nm + 1] = qm
+        J[o: o + nm + 1] = Jm
+        cl[m] = cm
+        holds[m] = vv * cm[0] <= amax[0] and vv * cm[1] <= amax[1] and vv * cm[2] <= amax[2]
+        if stop_unheld and not holds[m]:
+            return GEO_NOT_HELD, seglen, q_wp, corner_index, corner, line_len, line_dir, line_n, s, q, J, cl, holds
+        o += nm + 1
+    return GEO_OK, seglen, q_wp, corner_index, corner, line_len, line_dir, line_n, s, q, J, cl, holds
+
+
+@numba.njit(cache=True)
+def _corner_row(wp: FloatArray, i: int, rho: float, k: float, row: FloatArray) -> None:
+    """The ``GC_*`` row of the arc at waypoint i for the clearance ``rho`` (m): :func:`corner_arc`, its
+    start ``center + r e1`` and its end ``center + r (cos(angle) e1 + sin(angle) e2)``."""
+    beta, r, tl, center, e1, e2 = corner_arc(wp[i - 1], wp[i], wp[i + 1], rho, k)
+    angle = math.pi - beta
+    cs, sn = math.cos(angle), math.sin(angle)
+    row[GC_BETA] = beta
+    row[GC_RADIUS] = r
+    row[GC_TANGENT] = tl
+    row[GC_RHO] = rho
+    for j in range(3):
+        row[GC_CENTER + j] = center[j]
+        row[GC_E1 + j] = e1[j]
+        row[GC_E2 + j] = e2[j]
+        row[GC_START + j] = center[j] + r * e1[j]
+        row[GC_END + j] = center[j] + r * (cs * e1[j] + sn * e2[j])

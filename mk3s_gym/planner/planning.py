@@ -8,9 +8,19 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from .geometry import CornerGeometry, check_polyline, polyline_corners
+from . import kernels
+from .geometry import (
+    ARC_FIT_SHARE,
+    COLLINEAR_TURN_RAD,
+    MIN_INTERIOR_ANGLE_RAD,
+    MIN_SEGMENT_M,
+    CornerGeometry,
+    check_polyline,
+    clearance,
+    polyline_corners,
+)
 from .input import PlannerInput
-from .lines import LinePrep, line_pieces, line_prep
+from .lines import LinePrep, line_pieces, line_prep, with_profile
 from .trajectory import CartesianPiece, Piece, RealizableTrajectory
 
 FloatArray = NDArray[np.float64]
@@ -51,7 +61,81 @@ def geometry_key(inp: PlannerInput) -> tuple[object, ...]:
 
 
 def path_geometry(inp: PlannerInput) -> PathGeometry:
-    """The speed-independent part of :func:`plan` (same errors as :func:`plan` for the path)."""
+    """The speed-independent part of :func:`plan` (same errors as :func:`plan` for the path).
+
+    Compiled (:func:`~mk3s_gym.planner.kernels.path_geometry_kernel`); the same numbers as
+    :func:`reference_path_geometry`, bit for bit.  The last geometry built is kept: a random
+    task's acceptance (:func:`held_path_geometry`) builds the geometry its task then asks for.
+    """
+    key = geometry_key(inp)
+    last = _LAST_GEOMETRY[0]
+    if last is not None and last[0] == key:
+        return last[1]
+    geometry = _compiled_geometry(inp, key, stop_unheld=False)
+    assert geometry is not None
+    return geometry
+
+
+def held_path_geometry(inp: PlannerInput) -> PathGeometry | None:
+    """:func:`path_geometry` when the joints hold v_r on every line (``LinePrep.holds_rated``),
+    else None, found without computing the lines after the first that does not hold (nor its
+    profile): the cheap rejection of the v0 task distribution.  Raises ValueError as
+    :func:`path_geometry` does, for a path whose lines up to the first unheld one are invalid."""
+    key = geometry_key(inp)
+    last = _LAST_GEOMETRY[0]
+    if last is not None and last[0] == key:
+        geometry: PathGeometry | None = last[1]
+    else:
+        geometry = _compiled_geometry(inp, key, stop_unheld=True)
+    if geometry is None or not all(ln.holds_rated for ln in geometry.lines):
+        return None
+    return geometry
+
+
+#: The last geometry built, by its key: (key, geometry).
+_LAST_GEOMETRY: list[tuple[tuple[object, ...], PathGeometry] | None] = [None]
+
+
+def _compiled_geometry(inp: PlannerInput, key: tuple[object, ...], stop_unheld: bool) -> PathGeometry | None:
+    """The compiled geometry of ``inp``; None when ``stop_unheld`` found a line that does not hold v_r.
+    A path the planner rejects is handed to :func:`reference_path_geometry`, which names the error."""
+    wp = np.ascontiguousarray(inp.waypoints, dtype=float)
+    k = 1.0 if inp.radius_rule == "errata" else 2.0
+    rho_c = float(clearance(inp.tolerance, inp.tolerance_margin, inp.radius_rule))
+    status, seglen, q_wp, cidx, crow, line_len, line_dir, line_n, s, q, J, cl, holds = kernels.path_geometry_kernel(
+        wp, np.asarray(inp.arm.links, dtype=float), rho_c, k, float(inp.via_spacing), float(inp.rated_velocity),
+        np.asarray(inp.accel_limit, dtype=float), MIN_SEGMENT_M, COLLINEAR_TURN_RAD, MIN_INTERIOR_ANGLE_RAD,
+        ARC_FIT_SHARE, stop_unheld,
+    )  # fmt: skip
+    if status == kernels.GEO_NOT_HELD:
+        return None
+    if status != kernels.GEO_OK:
+        geometry = reference_path_geometry(inp)  # raises with the planner's message  # pragma: no cover
+        _LAST_GEOMETRY[0] = (key, geometry)  # pragma: no cover
+        return geometry  # pragma: no cover
+    G = kernels
+    corners = tuple(
+        CornerGeometry(int(i), wp[i].copy(), float(r[G.GC_BETA]), float(r[G.GC_RADIUS]), float(r[G.GC_TANGENT]),
+                       r[G.GC_CENTER: G.GC_CENTER + 3].copy(), r[G.GC_E1: G.GC_E1 + 3].copy(),
+                       r[G.GC_E2: G.GC_E2 + 3].copy(), math.pi - float(r[G.GC_BETA]), k * float(r[G.GC_RHO]))
+        for i, r in zip(cidx.tolist(), crow)
+    )  # fmt: skip
+    starts = [wp[0]] + [r[G.GC_END: G.GC_END + 3].copy() for r in crow]
+    lines = []
+    o = 0
+    for m, n in enumerate(line_n.tolist()):
+        e = o + n + 1
+        prep = LinePrep(float(line_len[m]), line_dir[m].copy(), n, s[o:e].copy(), q[o:e].copy(), J[o:e].copy(),
+                        cl[m].copy(), bool(holds[m]), None, None)  # fmt: skip
+        lines.append(prep if prep.holds_rated else with_profile(prep, starts[m], inp))
+        o = e
+    geometry = PathGeometry(key, seglen, q_wp, corners, tuple(lines))
+    _LAST_GEOMETRY[0] = (key, geometry)
+    return geometry
+
+
+def reference_path_geometry(inp: PlannerInput) -> PathGeometry:
+    """:func:`path_geometry` in Python, from the geometry and line functions (the tests' reference)."""
     wp = inp.waypoints
     seglen, q_wp = check_polyline(wp, inp.arm)
     corners = tuple(g for g in polyline_corners(wp, inp.tolerance, inp.tolerance_margin, inp.radius_rule) if g)
