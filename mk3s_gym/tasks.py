@@ -365,13 +365,15 @@ def plannable_as_v0(task: Task) -> bool:
     from the paths the first one accepted (and whose placeholder corner speeds
     it could plan).
     """
-    if not arcs_fit_at_full_tolerance(task.waypoints, task.tolerance, task.tolerance_margin):
-        return False
     try:
-        # The compiled geometry stops at the first line that does not hold v_r; a kept draft's
-        # geometry is the one its task's ``geometry`` then returns (path_geometry keeps it).
-        if held_path_geometry(task.planner_input()) is None:
+        # One compiled call checks the arcs, then the lines up to the first that does not hold v_r;
+        # a kept draft's geometry is the one its task's ``geometry`` then returns (path_geometry
+        # keeps it).
+        if held_path_geometry(task.planner_input(), full_arcs=True) is None:
             return False
     except ValueError:
+        # A path the planner rejects: the arcs' check runs first, as it always did (it raises
+        # for a reversal corner); either way the draft is not kept.
+        arcs_fit_at_full_tolerance(task.waypoints, task.tolerance, task.tolerance_margin)
         return False
     return plannable(task)

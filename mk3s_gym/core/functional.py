@@ -49,7 +49,7 @@ from ..planner.lines import too_short
 from ..servo import SUBSTEPS, ServoResponse, zoh_transitions
 from . import kernel as K
 from .codec import ActionScaling
-from .layout import ObservationLayout
+from .layout import ObservationLayout, corners_of, observe
 from .plant import NOMINAL_PLANT, Plant
 from .reward import RewardParams, RewardScales, RewardTerms, path_time_scale, reward_terms
 from .settings import Settings
@@ -238,10 +238,20 @@ def prepare(
     for a path the planner rejects, or one the layout cannot observe.
     """
     obs = None
+    if geometry is None:
+        try:
+            geometry = task.geometry
+        except ValueError:
+            if layout is not None:
+                layout.observe(task)  # its error first, as when the observation came first
+            raise
+        # The task's own geometry has the observation's corners (the errata rule at its tolerance).
+        corners = corners_of(geometry, len(task.waypoints) - 2)
+    else:
+        corners = None
     if layout is not None:
-        obs = layout.observe(task)
+        obs = observe(task, layout.max_corners, corners)
         obs.flags.writeable = False
-    geometry = geometry if geometry is not None else task.geometry
     packed = pack(task, geometry)
     scales = scales if scales is not None else compiled_reward_scales(task, packed, scaling)
     return TaskState(task, geometry, obs, scales, packed)

@@ -10,6 +10,7 @@ through it, never through bare offsets.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -18,7 +19,7 @@ from numpy.typing import NDArray
 
 from ..arm import ik
 from ..config import Task
-from ..planner import polyline_corners
+from ..planner import CornerGeometry, PathGeometry, polyline_corners
 from ..tasks import K_MAX
 
 #: Per-corner observation features, in order (each divided by its scale in CORNER_SCALES).
@@ -114,24 +115,45 @@ class ObservationLayout:
         return observe(task, self.max_corners)
 
 
-def observe(task: Task, max_corners: int = K_MAX) -> NDArray[np.float32]:
+def corners_of(geometry: PathGeometry, n_corners: int) -> list[CornerGeometry | None]:
+    """Per interior waypoint (``n_corners`` of them), the arc of a :class:`~mk3s_gym.planner.PathGeometry`
+    (None where collinear): its :func:`~mk3s_gym.planner.polyline_corners`, for :func:`observe`."""
+    out: list[CornerGeometry | None] = [None] * n_corners
+    for g in geometry.corners:
+        out[g.index - 1] = g
+    return out
+
+
+def observe(
+    task: Task, max_corners: int = K_MAX, corners: Sequence[CornerGeometry | None] | None = None
+) -> NDArray[np.float32]:
     """The observation of a task (float32): ``max_corners`` blocks of CORNER_FEATURES, then TASK_FEATURES.
 
-    A collinear interior waypoint (no arc) is a corner with beta = pi and radius 0.
+    A collinear interior waypoint (no arc) is a corner with beta = pi and radius 0.  ``corners``:
+    the task's :func:`~mk3s_gym.planner.polyline_corners` (errata rule) when at hand, e.g. from its
+    geometry (:func:`corners_of`); derived when None.
     """
     wp = task.waypoints
     n = len(wp) - 2
     if n > max_corners:
         raise ValueError(f"the task has {n} corners; this env takes at most max_corners = {max_corners}")
-    corners = polyline_corners(wp, task.tolerance, task.tolerance_margin)
+    if corners is None:
+        corners = polyline_corners(wp, task.tolerance, task.tolerance_margin)
     block = np.zeros((max_corners, len(CORNER_FEATURES)))
     q = ik(wp[1:-1], task.arm) if n else np.zeros((0, 3))
+    legs = np.diff(wp, axis=0)
+    # Each leg's norm as np.linalg.norm takes it (the dot product, then its square root).
+    length = np.array([math.sqrt(v.dot(v)) for v in legs])
+    unit = legs / length[:, None]
     for i, g in enumerate(corners):
-        d_in, d_out = wp[i + 1] - wp[i], wp[i + 2] - wp[i + 1]
-        L_in, L_out = float(np.linalg.norm(d_in)), float(np.linalg.norm(d_out))
-        beta = math.pi if g is None else g.beta
-        radius = 0.0 if g is None else min(g.radius, RADIUS_CAP_M)
-        block[i] = (beta, radius, L_in, L_out, *q[i], *(d_in / L_in), *(d_out / L_out), 1.0)
+        block[i, 0] = math.pi if g is None else g.beta
+        block[i, 1] = 0.0 if g is None else min(g.radius, RADIUS_CAP_M)
+    block[:n, 2] = length[:-1]
+    block[:n, 3] = length[1:]
+    block[:n, 4:7] = q
+    block[:n, 7:10] = unit[:-1]
+    block[:n, 10:13] = unit[1:]
+    block[:n, 13] = 1.0
     block /= np.asarray(CORNER_SCALES)
     a, kp, kv = task.servo.accel_limit, task.servo.kp, task.servo.kv
     glob = np.array([task.rated_velocity, *a, task.tolerance, *kp, *kv, task.servo.ts, n / max_corners])

@@ -869,7 +869,7 @@ def corner_arc(a: FloatArray, b: FloatArray, c: FloatArray, rho: float,
 # --------------------------------------------------------------------------- path geometry
 
 #: Status codes of :func:`path_geometry_kernel`.
-GEO_OK, GEO_NOT_HELD, GEO_INVALID = 0, 1, 2
+GEO_OK, GEO_NOT_HELD, GEO_INVALID, GEO_NOT_FIT = 0, 1, 2, 3
 #: Columns of a corner's row in :func:`path_geometry_kernel`: interior angle (rad), radius (m),
 #: tangent length (m), the clearance it was built for (m), centre, e1, e2, start and end (3 columns each).
 GC_BETA, GC_RADIUS, GC_TANGENT, GC_RHO, GC_CENTER, GC_E1, GC_E2, GC_START, GC_END = 0, 1, 2, 3, 4, 7, 10, 13, 16
@@ -881,6 +881,7 @@ GC_WIDTH = 19
 def path_geometry_kernel(
     wp: FloatArray, links: FloatArray, rho_c: float, k: float, via_spacing: float, vr: float, amax: FloatArray,
     min_segment: float, collinear_turn: float, min_interior: float, fit_share: float, stop_unheld: bool,
+    need_fit: bool,
 ) -> tuple[int, FloatArray, FloatArray, NDArray[np.int64], FloatArray, FloatArray, FloatArray,
            NDArray[np.int64], FloatArray, FloatArray, FloatArray, FloatArray, NDArray[np.bool_]]:  # fmt: skip
     """:func:`~mk3s_gym.planner.path_geometry` of a polyline in one call, without the profile
@@ -894,8 +895,11 @@ def path_geometry_kernel(
     -------
     status : int
         ``GEO_OK``; ``GEO_NOT_HELD`` when ``stop_unheld`` and a line's demand at ``vr`` exceeds a
-        limit (the lines after it are not computed); ``GEO_INVALID`` for a path the planner
-        rejects (repeated or unreachable points, a reversal corner: the caller names the error).
+        limit (the lines after it are not computed); ``GEO_NOT_FIT`` when ``need_fit`` and the arcs
+        at the full clearance would not leave part of every segment
+        (:func:`~mk3s_gym.planner.arcs_fit_at_full_tolerance` False; nothing after is computed);
+        ``GEO_INVALID`` for a path the planner rejects (repeated or unreachable points, a reversal
+        corner: the caller names the error).
     seglen : ndarray, shape (n - 1,)
         Segment lengths (m).
     q_wp : ndarray, shape (n, 3)
@@ -945,6 +949,10 @@ def path_geometry_kernel(
         real[i] = True
         used[i - 1] += full[i, GC_TANGENT]
         used[i] += full[i, GC_TANGENT]
+    if need_fit:
+        for i in range(n - 1):
+            if not used[i] < seglen[i]:
+                return GEO_NOT_FIT, seglen, q_wp, ei, e2d, e1d, e2d, ei, e1d, e2d, e3d, e2d, eb
     scale = np.ones(n - 1)
     for i in range(n - 1):
         if used[i] >= seglen[i]:

@@ -71,22 +71,24 @@ def path_geometry(inp: PlannerInput) -> PathGeometry:
     last = _LAST_GEOMETRY[0]
     if last is not None and last[0] == key:
         return last[1]
-    geometry = _compiled_geometry(inp, key, stop_unheld=False)
+    geometry = _compiled_geometry(inp, key, stop_unheld=False, need_fit=False)
     assert geometry is not None
     return geometry
 
 
-def held_path_geometry(inp: PlannerInput) -> PathGeometry | None:
+def held_path_geometry(inp: PlannerInput, full_arcs: bool = False) -> PathGeometry | None:
     """:func:`path_geometry` when the joints hold v_r on every line (``LinePrep.holds_rated``),
     else None, found without computing the lines after the first that does not hold (nor its
-    profile): the cheap rejection of the v0 task distribution.  Raises ValueError as
-    :func:`path_geometry` does, for a path whose lines up to the first unheld one are invalid."""
+    profile): the cheap rejection of the v0 task distribution.  ``full_arcs``: None also when an
+    arc would have to shrink (:func:`~mk3s_gym.planner.arcs_fit_at_full_tolerance` False), found
+    before any line is computed.  Raises ValueError as :func:`path_geometry` does, for a path
+    whose lines up to the first unheld one are invalid."""
     key = geometry_key(inp)
     last = _LAST_GEOMETRY[0]
-    if last is not None and last[0] == key:
+    if last is not None and last[0] == key and not full_arcs:
         geometry: PathGeometry | None = last[1]
     else:
-        geometry = _compiled_geometry(inp, key, stop_unheld=True)
+        geometry = _compiled_geometry(inp, key, stop_unheld=True, need_fit=full_arcs)
     if geometry is None or not all(ln.holds_rated for ln in geometry.lines):
         return None
     return geometry
@@ -96,8 +98,10 @@ def held_path_geometry(inp: PlannerInput) -> PathGeometry | None:
 _LAST_GEOMETRY: list[tuple[tuple[object, ...], PathGeometry] | None] = [None]
 
 
-def _compiled_geometry(inp: PlannerInput, key: tuple[object, ...], stop_unheld: bool) -> PathGeometry | None:
-    """The compiled geometry of ``inp``; None when ``stop_unheld`` found a line that does not hold v_r.
+def _compiled_geometry(inp: PlannerInput, key: tuple[object, ...], stop_unheld: bool,
+                       need_fit: bool) -> PathGeometry | None:  # fmt: skip
+    """The compiled geometry of ``inp``; None when ``stop_unheld`` found a line that does not hold v_r,
+    or ``need_fit`` an arc that does not fit at the full clearance.
     A path the planner rejects is handed to :func:`reference_path_geometry`, which names the error."""
     wp = np.ascontiguousarray(inp.waypoints, dtype=float)
     k = 1.0 if inp.radius_rule == "errata" else 2.0
@@ -105,9 +109,9 @@ def _compiled_geometry(inp: PlannerInput, key: tuple[object, ...], stop_unheld: 
     status, seglen, q_wp, cidx, crow, line_len, line_dir, line_n, s, q, J, cl, holds = kernels.path_geometry_kernel(
         wp, np.asarray(inp.arm.links, dtype=float), rho_c, k, float(inp.via_spacing), float(inp.rated_velocity),
         np.asarray(inp.accel_limit, dtype=float), MIN_SEGMENT_M, COLLINEAR_TURN_RAD, MIN_INTERIOR_ANGLE_RAD,
-        ARC_FIT_SHARE, stop_unheld,
+        ARC_FIT_SHARE, stop_unheld, need_fit,
     )  # fmt: skip
-    if status == kernels.GEO_NOT_HELD:
+    if status in (kernels.GEO_NOT_HELD, kernels.GEO_NOT_FIT):
         return None
     if status != kernels.GEO_OK:
         geometry = reference_path_geometry(inp)  # raises with the planner's message  # pragma: no cover
