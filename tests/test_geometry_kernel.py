@@ -5,6 +5,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -12,12 +13,15 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from mk3s_gym import experiment_task
+from mk3s_gym.arm import ik
+from mk3s_gym.core.layout import CORNER_FEATURES, CORNER_SCALES, RADIUS_CAP_M, TASK_SCALES, corners_of, observe
 from mk3s_gym.planner import (
     PathGeometry,
     PlannerInput,
     arcs_fit_at_full_tolerance,
     held_path_geometry,
     path_geometry,
+    polyline_corners,
     reference_path_geometry,
 )
 from mk3s_gym.tasks import V1_TASK_PARAMS, WIDE_TASK_PARAMS, plannable, plannable_as_v0, random_task
@@ -135,3 +139,33 @@ def test_the_v0_acceptance_decides_as_the_python_rule(inp: PlannerInput) -> None
     except (ValueError, ZeroDivisionError) as exc:
         got = (type(exc), str(exc))
     assert got == want
+
+
+def observe_per_corner(task, max_corners: int) -> np.ndarray:  # noqa: ANN001
+    """The observation as it was built before: one corner block at a time (the reference)."""
+    wp = task.waypoints
+    n = len(wp) - 2
+    corners = polyline_corners(wp, task.tolerance, task.tolerance_margin)
+    block = np.zeros((max_corners, len(CORNER_FEATURES)))
+    q = ik(wp[1:-1], task.arm) if n else np.zeros((0, 3))
+    for i, g in enumerate(corners):
+        d_in, d_out = wp[i + 1] - wp[i], wp[i + 2] - wp[i + 1]
+        L_in, L_out = float(np.linalg.norm(d_in)), float(np.linalg.norm(d_out))
+        beta = math.pi if g is None else g.beta
+        radius = 0.0 if g is None else min(g.radius, RADIUS_CAP_M)
+        block[i] = (beta, radius, L_in, L_out, *q[i], *(d_in / L_in), *(d_out / L_out), 1.0)
+    block /= np.asarray(CORNER_SCALES)
+    a, kp, kv = task.servo.accel_limit, task.servo.kp, task.servo.kv
+    glob = np.array([task.rated_velocity, *a, task.tolerance, *kp, *kv, task.servo.ts, n / max_corners])
+    glob /= np.asarray(TASK_SCALES)
+    return np.concatenate([block.ravel(), glob]).astype(np.float32)
+
+
+@pytest.mark.parametrize("params", [None, V1_TASK_PARAMS, WIDE_TASK_PARAMS], ids=["v0", "v1", "wide"])
+def test_the_observation_from_the_geometrys_corners_is_the_per_corner_one(params) -> None:  # noqa: ANN001
+    for seed in range(40):
+        task = random_task(seed, params)
+        k = 24
+        want = observe_per_corner(task, k).tobytes()
+        assert observe(task, k).tobytes() == want
+        assert observe(task, k, corners_of(task.geometry, len(task.waypoints) - 2)).tobytes() == want
