@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 
 from mk3s_gym import experiment_task
 from mk3s_gym.arm import ik
+from mk3s_gym.core.functional import pack
 from mk3s_gym.core.layout import CORNER_FEATURES, CORNER_SCALES, RADIUS_CAP_M, TASK_SCALES, corners_of, observe
 from mk3s_gym.planner import (
     PathGeometry,
@@ -169,3 +170,12 @@ def test_the_observation_from_the_geometrys_corners_is_the_per_corner_one(params
         want = observe_per_corner(task, k).tobytes()
         assert observe(task, k).tobytes() == want
         assert observe(task, k, corners_of(task.geometry, len(task.waypoints) - 2)).tobytes() == want
+
+
+@pytest.mark.parametrize("params", [None, V1_TASK_PARAMS, WIDE_TASK_PARAMS], ids=["v0", "v1", "wide"])
+def test_the_packed_line_starts_are_the_arcs_ends(params) -> None:  # noqa: ANN001
+    for seed in range(40):
+        task = random_task(seed, params)
+        packed = pack(task, task.geometry)
+        want = np.array([task.waypoints[0]] + [g.end for g in task.geometry.corners], dtype=float).reshape(-1, 3)
+        assert_same(packed.line_a, want, "line_a")

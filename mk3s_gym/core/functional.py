@@ -110,12 +110,20 @@ def _pack(task: Task, geometry: PathGeometry) -> PackedTask:
     corners = geometry.corners
     nc = len(corners)
     arc = np.zeros((nc, CART_WIDTH))
-    for i, g in enumerate(corners):
-        arc[i, CART_CENTER : CART_CENTER + 3] = g.center
-        arc[i, CART_E1 : CART_E1 + 3] = g.e1
-        arc[i, CART_E2 : CART_E2 + 3] = g.e2
-        arc[i, CART_RADIUS] = g.radius
-    starts = [np.asarray(wp[0], dtype=float)] + [g.end for g in corners]
+    starts = np.empty((nc + 1, 3))
+    starts[0] = wp[0]
+    if nc:  # column-wise: a few array operations rather than a few per corner
+        center = np.array([g.center for g in corners])
+        e1 = np.array([g.e1 for g in corners])
+        e2 = np.array([g.e2 for g in corners])
+        radius = np.array([g.radius for g in corners])
+        arc[:, CART_CENTER : CART_CENTER + 3] = center
+        arc[:, CART_E1 : CART_E1 + 3] = e1
+        arc[:, CART_E2 : CART_E2 + 3] = e2
+        arc[:, CART_RADIUS] = radius
+        # Each arc's end, CornerGeometry.end's expression on all corners at once (elementwise, the same numbers).
+        phi = np.array([g.angle for g in corners])[:, None]
+        starts[1:] = center + radius[:, None] * (np.cos(phi) * e1 + np.sin(phi) * e2)
     lines = list(geometry.lines)  # profile coefficients only where the joints cannot hold v_r (else lazily)
     none = np.zeros((0, 3))
     tf = np.zeros(K.TF_WIDTH)
@@ -138,7 +146,7 @@ def _pack(task: Task, geometry: PathGeometry) -> PackedTask:
         corner_wp=np.array([g.index for g in corners], dtype=np.int64),
         corner_len=np.array([g.length for g in corners], dtype=float),
         corner_arc=arc,
-        line_a=np.array(starts, dtype=float).reshape(-1, 3),
+        line_a=starts,
         line_holds=np.array([ln.holds_rated for ln in lines], dtype=np.bool_),
         line_len=np.array([ln.length for ln in lines], dtype=float),
         line_dir=np.array([ln.direction for ln in lines], dtype=float).reshape(-1, 3),
