@@ -276,18 +276,47 @@ def _draw_path_kernel(rng: np.random.Generator, n: int, lo: FloatArray, hi: Floa
     return True, wp
 
 
-def _draw_path(
-    rng: np.random.Generator, n: int, prm: RandomTaskParams, arm: ArmParams, b_lo: float, b_hi: float
-) -> FloatArray | None:
-    """A polyline of n corners grown segment by segment; each segment is redrawn up to
-    ``SEGMENT_TRIES`` times until it stays inside (every 5 mm: the box, the shell margin,
-    the base radius); None if one never does."""
-    ok, wp = _draw_path_kernel(
-        rng, n, np.asarray(prm.box_low_m, dtype=float), np.asarray(prm.box_high_m, dtype=float),
-        float(prm.segment_length_m[0]), float(prm.segment_length_m[1]), b_lo, b_hi,
-        np.asarray(arm.links, dtype=float), float(prm.min_workspace_margin_m), float(prm.min_radius_m), SEGMENT_TRIES,
-    )  # fmt: skip
-    return wp if ok else None
+#: Drafts drawn per compiled call: handing numpy's Generator to compiled code costs more than
+#: drawing a draft, so a few are drawn ahead (about 1.9 are needed per v0 task, 1.2 per v1).
+DRAFTS_PER_CALL = 4
+
+# Columns of a draft's raw draws (:func:`_draw_drafts_kernel`): v_r (m/s), the three acceleration
+# limits (rad/s^2; one draw repeated unless per joint), the uniform of log(tolerance), the uniforms
+# of log(Kp) and log(Kv) per joint and of log(ts); the last seven only where drawn.
+_D_VR, _D_ACC, _D_TOL, _D_KP, _D_KV, _D_TS, _D_WIDTH = 0, 1, 4, 5, 8, 11, 12
+
+
+@numba.njit(cache=True)
+def _draw_drafts_kernel(rng: np.random.Generator, k: int, n: int, vr_lo: float, vr_hi: float, per_joint: bool,
+                        acc_lo: float, acc_hi: float, log_tol_lo: float, log_tol_hi: float, lo: FloatArray,
+                        hi: FloatArray, seg_lo: float, seg_hi: float, b_lo: float, b_hi: float, links: FloatArray,
+                        min_margin: float, min_radius: float, tries: int, gains: bool, log_g_lo: float,
+                        log_g_hi: float, times: bool, log_t_lo: float, log_t_hi: float,
+                        ) -> tuple[NDArray[np.bool_], FloatArray, FloatArray]:  # fmt: skip
+    """``k`` consecutive drafts of :func:`random_task`, drawn in its order (v_r, the limits, the
+    tolerance, the path, then, for a path that stayed inside, the gains and the sample time):
+    whether each path stayed inside, the raw draws (``_D_*`` columns) and the paths."""
+    ok = np.zeros(k, dtype=np.bool_)
+    raw = np.zeros((k, _D_WIDTH))
+    paths = np.zeros((k, n + 2, 3))
+    for i in range(k):
+        raw[i, _D_VR] = rng.uniform(vr_lo, vr_hi)
+        if per_joint:
+            raw[i, _D_ACC: _D_ACC + 3] = rng.uniform(acc_lo, acc_hi, size=3)
+        else:
+            a = rng.uniform(acc_lo, acc_hi)
+            raw[i, _D_ACC], raw[i, _D_ACC + 1], raw[i, _D_ACC + 2] = a, a, a
+        raw[i, _D_TOL] = rng.uniform(log_tol_lo, log_tol_hi)
+        ok[i], paths[i] = _draw_path_kernel(rng, n, lo, hi, seg_lo, seg_hi, b_lo, b_hi, links, min_margin,
+                                            min_radius, tries)  # fmt: skip
+        if not ok[i]:
+            continue
+        if gains:
+            raw[i, _D_KP: _D_KP + 3] = rng.uniform(log_g_lo, log_g_hi, size=3)
+            raw[i, _D_KV: _D_KV + 3] = rng.uniform(log_g_lo, log_g_hi, size=3)
+        if times:
+            raw[i, _D_TS] = rng.uniform(log_t_lo, log_t_hi)
+    return ok, raw, paths
 
 
 def random_task(seed: int, params: RandomTaskParams | None = None) -> Task:
@@ -309,27 +338,40 @@ def random_task(seed: int, params: RandomTaskParams | None = None) -> Task:
     n = int(rng.integers(1, prm.max_corners + 1))
     b_lo, b_hi = (math.radians(x) for x in prm.interior_angle_deg)
     lo_t, hi_t = prm.tolerance_m
+    g_lo, g_hi = (math.log(x) for x in prm.gain_range_per_s) if prm.gain_range_per_s is not None else (0.0, 0.0)
+    t_lo, t_hi = (math.log(x) for x in prm.sample_time_s) if prm.sample_time_s is not None else (0.0, 0.0)
+    draw_args = (
+        n, float(prm.rated_velocity_mps[0]), float(prm.rated_velocity_mps[1]), prm.per_joint_limits,
+        float(prm.accel_limit_radps2[0]), float(prm.accel_limit_radps2[1]), math.log(lo_t), math.log(hi_t),
+        np.asarray(prm.box_low_m, dtype=float), np.asarray(prm.box_high_m, dtype=float),
+        float(prm.segment_length_m[0]), float(prm.segment_length_m[1]), b_lo, b_hi,
+        np.asarray(arm.links, dtype=float), float(prm.min_workspace_margin_m), float(prm.min_radius_m), SEGMENT_TRIES,
+        prm.gain_range_per_s is not None, g_lo, g_hi, prm.sample_time_s is not None, t_lo, t_hi,
+    )  # fmt: skip
+    # The drafts come DRAFTS_PER_CALL at a time from the same generator, in the order the draws were
+    # always made; those drawn past the kept one are never used (the generator is this call's own).
+    ok, raw, paths, next_draft = np.zeros(0, dtype=np.bool_), np.zeros((0, _D_WIDTH)), np.zeros((0, n + 2, 3)), 0
     for _ in range(prm.max_draws):
-        vr = float(rng.uniform(*prm.rated_velocity_mps))
-        if prm.per_joint_limits:
-            amax = tuple(float(x) for x in rng.uniform(*prm.accel_limit_radps2, size=3))
-        else:
-            a = float(rng.uniform(*prm.accel_limit_radps2))
-            amax = (a, a, a)
-        tol = float(math.exp(rng.uniform(math.log(lo_t), math.log(hi_t))))
-        w = _draw_path(rng, n, prm, arm, b_lo, b_hi)
-        if w is None:
+        if next_draft == len(ok):
+            ok, raw, paths = _draw_drafts_kernel(rng, DRAFTS_PER_CALL, *draw_args)
+            next_draft = 0
+        i = next_draft
+        next_draft += 1
+        d = raw[i]
+        vr = float(d[_D_VR])
+        amax = (float(d[_D_ACC]), float(d[_D_ACC + 1]), float(d[_D_ACC + 2]))
+        tol = float(math.exp(d[_D_TOL]))
+        if not ok[i]:
             continue
+        w = paths[i].copy()
         kp: tuple[float, ...] = base.servo.kp
         kv: tuple[float, ...] = base.servo.kv
         ts = base.servo.ts
         if prm.gain_range_per_s is not None:  # drawn after the path: the v0 draws stay as they were
-            g_lo, g_hi = (math.log(x) for x in prm.gain_range_per_s)
-            kp = tuple(float(x) for x in np.exp(rng.uniform(g_lo, g_hi, size=3)))
-            kv = tuple(float(x) for x in np.exp(rng.uniform(g_lo, g_hi, size=3)))
+            kp = tuple(float(x) for x in np.exp(d[_D_KP : _D_KP + 3].copy()))
+            kv = tuple(float(x) for x in np.exp(d[_D_KV : _D_KV + 3].copy()))
         if prm.sample_time_s is not None:
-            t_lo, t_hi = (math.log(x) for x in prm.sample_time_s)
-            ts = float(math.exp(rng.uniform(t_lo, t_hi)))
+            ts = float(math.exp(d[_D_TS]))
         servo = ServoParams(kp=kp, kv=kv, accel_limit=amax, ts=ts)  # type: ignore[arg-type]
         task = Task(
             waypoints=w,

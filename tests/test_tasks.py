@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import math
 
 import numpy as np
@@ -12,7 +13,7 @@ from hypothesis import strategies as st
 from mk3s_gym import experiment_task
 from mk3s_gym.arm import workspace_margin
 from mk3s_gym.planner import interior_angle, plan
-from mk3s_gym.tasks import K_MAX, RandomTaskParams, random_task
+from mk3s_gym.tasks import K_MAX, V1_TASK_PARAMS, WIDE_TASK_PARAMS, RandomTaskParams, random_task
 
 P = RandomTaskParams()
 
@@ -66,3 +67,25 @@ def test_corner_counts_cover_one_to_k_max() -> None:
 def test_bad_seeds_raise(seed) -> None:
     with pytest.raises(ValueError, match="task seed"):
         random_task(seed)
+
+
+def task_digest(params: RandomTaskParams | None, seeds: range) -> str:
+    """A digest of the tasks' bytes: waypoints, v_r, corner speeds, tolerance and servo."""
+    h = hashlib.sha256()
+    for s in seeds:
+        t = random_task(s, params)
+        h.update(t.waypoints.tobytes())
+        h.update(repr((t.rated_velocity, t.corner_velocity, t.tolerance, t.servo.kp, t.servo.kv,
+                       t.servo.accel_limit, t.servo.ts)).encode())  # fmt: skip
+    return h.hexdigest()[:16]
+
+
+@pytest.mark.parametrize(
+    ("params", "want"),
+    [(None, "406c4e57ddd0e509"), (V1_TASK_PARAMS, "f8d66fd464f0b676"), (WIDE_TASK_PARAMS, "ed67d6315fc26b28")],
+    ids=["v0", "v1", "wide"],
+)
+def test_the_drafts_drawn_ahead_give_the_tasks_drawn_one_at_a_time(params, want) -> None:  # noqa: ANN001
+    # Pinned at 4ec712a, where each draft was drawn by its own calls: drawing several drafts per
+    # compiled call (DRAFTS_PER_CALL) and the compiled acceptance must not change a task.
+    assert task_digest(params, range(0, 3000, 50)) == want
