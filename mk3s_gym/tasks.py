@@ -65,7 +65,6 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from .arm import ArmParams
 from .compensator import Poles
 from .config import Task, experiment_task
 from .planner import arcs_fit_at_full_tolerance, held_path_geometry
@@ -302,7 +301,7 @@ def _draw_drafts_kernel(rng: np.random.Generator, k: int, n: int, vr_lo: float, 
     for i in range(k):
         raw[i, _D_VR] = rng.uniform(vr_lo, vr_hi)
         if per_joint:
-            raw[i, _D_ACC: _D_ACC + 3] = rng.uniform(acc_lo, acc_hi, size=3)
+            raw[i, _D_ACC : _D_ACC + 3] = rng.uniform(acc_lo, acc_hi, size=3)
         else:
             a = rng.uniform(acc_lo, acc_hi)
             raw[i, _D_ACC], raw[i, _D_ACC + 1], raw[i, _D_ACC + 2] = a, a, a
@@ -312,8 +311,8 @@ def _draw_drafts_kernel(rng: np.random.Generator, k: int, n: int, vr_lo: float, 
         if not ok[i]:
             continue
         if gains:
-            raw[i, _D_KP: _D_KP + 3] = rng.uniform(log_g_lo, log_g_hi, size=3)
-            raw[i, _D_KV: _D_KV + 3] = rng.uniform(log_g_lo, log_g_hi, size=3)
+            raw[i, _D_KP : _D_KP + 3] = rng.uniform(log_g_lo, log_g_hi, size=3)
+            raw[i, _D_KV : _D_KV + 3] = rng.uniform(log_g_lo, log_g_hi, size=3)
         if times:
             raw[i, _D_TS] = rng.uniform(log_t_lo, log_t_hi)
     return ok, raw, paths

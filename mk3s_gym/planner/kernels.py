@@ -978,8 +978,8 @@ def path_geometry_kernel(
     ends = np.empty((2 * nl, 3))
     ends[0] = wp[0]
     for c in range(nc):
-        ends[2 * c + 1] = corner[c, GC_START: GC_START + 3]
-        ends[2 * c + 2] = corner[c, GC_END: GC_END + 3]
+        ends[2 * c + 1] = corner[c, GC_START : GC_START + 3]
+        ends[2 * c + 2] = corner[c, GC_END : GC_END + 3]
     ends[2 * nl - 1] = wp[n - 1]
     line_len = np.empty(nl)
     line_dir = np.empty((nl, 3))
@@ -1003,7 +1003,7 @@ def path_geometry_kernel(
     for m in range(nl):
         nm = line_n[m]
         L = line_len[m]
-        sm = s[o: o + nm + 1]
+        sm = s[o : o + nm + 1]
         step = L / nm
         for j in range(nm + 1):
             sm[j] = j * step
@@ -1011,8 +1011,8 @@ def path_geometry_kernel(
         qm, Jm, cm, bad = line_prep(ends[2 * m], line_dir[m], sm, links)
         if bad >= 0:
             return GEO_INVALID, seglen, q_wp, ei, e2d, e1d, e2d, ei, e1d, e2d, e3d, e2d, eb
-        q[o: o + nm + 1] = qm
-        J[o: o + nm + 1] = Jm
+        q[o : o + nm + 1] = qm
+        J[o : o + nm + 1] = Jm
         cl[m] = cm
         holds[m] = vv * cm[0] <= amax[0] and vv * cm[1] <= amax[1] and vv * cm[2] <= amax[2]
         if stop_unheld and not holds[m]:

@@ -124,7 +124,7 @@ def _compiled_geometry(inp: PlannerInput, key: tuple[object, ...], stop_unheld: 
                        r[G.GC_E2: G.GC_E2 + 3].copy(), math.pi - float(r[G.GC_BETA]), k * float(r[G.GC_RHO]))
         for i, r in zip(cidx.tolist(), crow)
     )  # fmt: skip
-    starts = [wp[0]] + [r[G.GC_END: G.GC_END + 3].copy() for r in crow]
+    starts = [wp[0]] + [r[G.GC_END : G.GC_END + 3].copy() for r in crow]
     lines = []
     o = 0
     for m, n in enumerate(line_n.tolist()):
