@@ -62,7 +62,9 @@ def reference_workload() -> Callable[[], object]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--steps", type=int, default=200, help="timed single-env steps per id (default 200)")
     ap.add_argument("--vector-steps", type=int, default=40, help="timed vector steps per id (default 40)")
     ap.add_argument("--num-envs", type=int, default=16, help="sub-envs of the vector env (default 16)")

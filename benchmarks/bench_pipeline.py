@@ -105,7 +105,7 @@ def main() -> None:
 
     from mk3s_gym.compensator import design
     from mk3s_gym.config import experiment_task
-    from mk3s_gym.pipeline import sample_grid, run_proposed, safe_corner_velocity
+    from mk3s_gym.pipeline import run_proposed, safe_corner_velocity, sample_grid
     from mk3s_gym.planner import plan
     from mk3s_gym.servo import simulate
 

@@ -61,7 +61,7 @@ from numpy.typing import NDArray
 from .analytic import analytic_settings
 from .config import Task
 from .core import Settings
-from .core.codec import ActionScaling, decode_action, encode_settings
+from .core.codec import ActionScaling, decode_action, decode_actions, encode_settings
 from .core.functional import Outcome, prepare, reward_batch, transition_batch
 from .core.reward import RewardParams, reward_scales
 from .planner import path_geometry
@@ -264,7 +264,10 @@ def search_settings(
         if ceilings is not None:
             floors = -np.asarray(ceilings, dtype=float)
             floors[np.isnan(floors)] = -math.inf  # a NaN cost stops nothing
-        return -np.array(rewards([decode(x) for x in xs], floors))
+        a = np.zeros((xs.shape[0], k + 3))
+        a[:, :n] = xs[:, :n]
+        a[:, k:] = xs[:, n:]
+        return -np.array(rewards(decode_actions(a, task, scaling), floors))
 
     parents = _DeferredParents()
 

@@ -127,3 +127,17 @@ def test_reward_batch_stops_saturating_runs() -> None:
     got = reward_batch(env.state, [good, fast], env.reward_params, [-np.inf, out[0].reward])
     assert got[0] == out[0].reward
     assert out[1].reward <= got[1] < out[0].reward
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 5000), extra=st.integers(0, 6), rows=st.integers(1, 40), v1=st.booleans())
+def test_batch_decode_equals_row_by_row(seed, extra, rows, v1) -> None:
+    """The search decodes its whole batch at once: each row's settings are decode_action's, bit for bit."""
+    from mk3s_gym.core.codec import V1_ACTION_SCALING, ActionScaling, decode_action, decode_actions
+
+    task = random_task(seed, WIDE_TASK_PARAMS)
+    scaling = V1_ACTION_SCALING if v1 else ActionScaling()
+    a = np.random.default_rng(seed).uniform(-1.0, 1.0, (rows, len(task.corner_velocity) + extra + 3))
+    a[0, :] = np.sign(a[0, :])  # the box's corners
+    got = decode_actions(a, task, scaling)
+    assert got == [decode_action(row, task, scaling) for row in a]

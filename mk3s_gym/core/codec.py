@@ -144,6 +144,26 @@ def decode_action(action: ArrayLike, task: Task, scaling: ActionScaling = Action
     return Settings(tuple(float(v) for v in vt), Poles(-float(m[0]), -float(m[1]), -float(m[2])))
 
 
+def decode_actions(actions: ArrayLike, task: Task, scaling: ActionScaling = ActionScaling()) -> list[Settings]:  # noqa: B008
+    """:func:`decode_action` of each row of ``actions`` (shape (S, K + 3)), in one pass: the same
+    settings, bit for bit (every step is elementwise), for a search's whole batch."""
+    a = np.asarray(actions, dtype=float)
+    n = len(task.corner_velocity)
+    if a.ndim != 2 or a.shape[1] < n + 3:
+        raise ValueError(f"actions have shape {a.shape}; expected (S, K + 3) with K >= {n} corners")
+    if not np.all(np.isfinite(a)) or np.any(np.abs(a) > 1.0 + 1e-6):
+        bad = float(a[~np.isfinite(a) | (np.abs(a) > 1.0 + 1e-6)][0])
+        raise ValueError(f"action entry {bad!r} is outside [-1, 1]")
+    a = np.clip(a, -1.0, 1.0)  # float32 rounding only (checked above)
+    k = a.shape[1] - 3
+    vt = task.planning_rated_velocity * lerp_log(a[:, :n], *scaling.vt_fraction)
+    m = lerp_log(a[:, k:], *scaling.pole_magnitude)
+    return [
+        Settings(tuple(float(v) for v in vt[i]), Poles(-float(m[i, 0]), -float(m[i, 1]), -float(m[i, 2])))
+        for i in range(a.shape[0])
+    ]
+
+
 def encode_settings(
     settings: Settings,
     task: Task,

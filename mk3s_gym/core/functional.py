@@ -397,12 +397,18 @@ def _assemble(
     poles = np.zeros((n, 3))
     plant = np.empty((n, K.PL_WIDTH))
     delay = np.zeros(n, dtype=np.int64)
+    nominal: dict[int, FloatArray] = {}  # the nominal plant's row of each task, computed once
     for e, st in enumerate(settings):
         vt[e, : len(st.corner_velocity)] = st.corner_velocity
         poles[e] = st.poles.as_tuple()
-        pl = NOMINAL_PLANT if plants is None else plants[e]
-        plant[e] = plant_row(states[int(task_of[e])], pl)
-        delay[e] = pl.delay_samples
+        k = int(task_of[e])
+        if plants is None:
+            if k not in nominal:
+                nominal[k] = plant_row(states[k], NOMINAL_PLANT)
+            plant[e] = nominal[k]
+        else:
+            plant[e] = plant_row(states[k], plants[e])
+            delay[e] = plants[e].delay_samples
     return (task_of, *task, vt, poles, plant, delay, _no_bounds(n) if bounds is None else bounds)
 
 
