@@ -61,7 +61,7 @@ from numpy.typing import NDArray
 from .analytic import analytic_settings
 from .config import Task
 from .core import Settings
-from .core.codec import ActionScaling, decode_action, decode_actions, encode_settings
+from .core.codec import ActionScaling, decode_actions, encode_settings
 from .core.functional import Outcome, prepare, reward_batch, transition_batch
 from .core.reward import RewardParams, reward_scales
 from .planner import path_geometry
@@ -236,11 +236,12 @@ def search_settings(
     x0 = np.concatenate([x0[:n], x0[k:]])
     count = 0
 
-    def decode(x: FloatArray) -> Settings:
-        a = np.zeros(k + 3)
-        a[:n] = x[:n]
-        a[k:] = x[n:]
-        return decode_action(a, task, scaling)
+    def decode(xs: FloatArray) -> list[Settings]:
+        """The settings of each row of ``xs`` (shape (S, dims)): corners first, the poles last."""
+        a = np.zeros((xs.shape[0], k + 3))
+        a[:, :n] = xs[:, :n]
+        a[:, k:] = xs[:, n:]
+        return decode_actions(a, task, scaling)
 
     def rewards(settings: list[Settings], floors: FloatArray | None) -> list[float]:
         try:
@@ -264,10 +265,7 @@ def search_settings(
         if ceilings is not None:
             floors = -np.asarray(ceilings, dtype=float)
             floors[np.isnan(floors)] = -math.inf  # a NaN cost stops nothing
-        a = np.zeros((xs.shape[0], k + 3))
-        a[:, :n] = xs[:, :n]
-        a[:, k:] = xs[:, n:]
-        return -np.array(rewards(decode_actions(a, task, scaling), floors))
+        return -np.array(rewards(decode(xs), floors))
 
     parents = _DeferredParents()
 
@@ -321,7 +319,7 @@ def search_settings(
                               ceilings=early_stop)  # fmt: skip
     if progress is not None:
         progress(budget.maxiter + 1, -fx)
-    best = decode(x)
+    best = decode(x[None, :])[0]
     out, out_start = transition_batch(state, [best, start], reward)
     # The start went in through the action encoding, which rounds it by ~1e-16; keep the
     # start itself if nothing beat it, so the result is never below it, even by rounding.

@@ -333,7 +333,7 @@ def run_element(
             if sat[i]:
                 cnt += 1
             for j in range(3):
-                ja[j] = max(ja[j], abs(thdd[i, j]), abs(thdd[i, j]))
+                ja[j] = max(ja[j], abs(thdd[i, j]))
                 ca[j] = max(ca[j], abs(z[i, j]), abs(z_end[i, j]))
         if stops and hi < n:
             ub = reward_bound(acc, cnt, n, ts, tf[TF_TOL], bd)
