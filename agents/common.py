@@ -57,13 +57,21 @@ class ArcPriorWrapper(gym.Wrapper):
     The prior (:func:`mk3s_gym.policy.prior_action`) puts each corner at the arc's
     kinematic speed limit, computed from the observation; the agent learns the
     poles and a per-corner correction.  :class:`~mk3s_gym.policy.MlpPolicy` with
-    ``prior="arc"`` does the same at inference.
+    ``prior="arc"`` does the same at inference.  ``residual_scale`` (v_t entries, pole entries)
+    multiplies the action before it is added, and ``pole_prior`` (action units) is the poles'
+    prior, as :class:`~mk3s_gym.corner_policy.CornerPolicy` has them (defaults: the action as it
+    is, poles' prior 0).
     """
 
-    def __init__(self, env: gym.Env[Any, Any], accel_fraction: float = 0.8, velocity_margin: float = 0.01) -> None:
+    def __init__(
+        self, env: gym.Env[Any, Any], accel_fraction: float = 0.8, velocity_margin: float = 0.01,
+        residual_scale: tuple[float, float] = (1.0, 1.0), pole_prior: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    ) -> None:  # fmt: skip
         super().__init__(env)
         self.k = int(env.unwrapped.max_corners)  # type: ignore[attr-defined]
         self.accel_fraction, self.velocity_margin = accel_fraction, velocity_margin
+        self.scale = residual_vector(self.k, residual_scale)
+        self.pole_prior = np.asarray(pole_prior, dtype=np.float64)
         self.scaling = env.unwrapped.scaling  # type: ignore[attr-defined]  # the prior in the env's own codec
         base = env.observation_space
         assert isinstance(base, gym.spaces.Box)
@@ -74,6 +82,7 @@ class ArcPriorWrapper(gym.Wrapper):
 
     def _augment(self, obs: NDArray[Any]) -> NDArray[np.float32]:
         self._prior = prior_action(obs, self.k, self.accel_fraction, self.velocity_margin, self.scaling)
+        self._prior[self.k :] = self.pole_prior
         return np.concatenate([obs, self._prior[: self.k]]).astype(np.float32)
 
     def reset(self, **kwargs: Any) -> tuple[NDArray[np.float32], dict[str, Any]]:
@@ -81,7 +90,7 @@ class ArcPriorWrapper(gym.Wrapper):
         return self._augment(obs), info
 
     def step(self, action: NDArray[Any]) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
-        full = np.clip(np.asarray(action, dtype=np.float64) + self._prior, -1.0, 1.0).astype(np.float32)
+        full = np.clip(np.asarray(action, dtype=np.float64) * self.scale + self._prior, -1.0, 1.0).astype(np.float32)
         obs, reward, terminated, truncated, info = self.env.step(full)
         # Mk3sEnv's step returns the same task's observation as its reset, so the prior is
         # unchanged: reuse it rather than recompute it on every step.
@@ -108,11 +117,20 @@ class VecArcPrior(VecEnvWrapper):
         Share of each joint's acceleration limit the prior's arcs use (dimensionless).
     velocity_margin : float
         The prior's v_t stays below ``v_r (1 - velocity_margin)`` (dimensionless).
+    residual_scale : (float, float)
+        Action units per unit of the agent's action: v_t entries, pole entries.
+    pole_prior : (float, float, float)
+        The poles' prior (action units).
     """
 
-    def __init__(self, venv: VecEnv, accel_fraction: float = 0.8, velocity_margin: float = 0.01) -> None:
+    def __init__(
+        self, venv: VecEnv, accel_fraction: float = 0.8, velocity_margin: float = 0.01,
+        residual_scale: tuple[float, float] = (1.0, 1.0), pole_prior: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    ) -> None:  # fmt: skip
         self.k = int(venv.get_attr("max_corners", 0)[0])
         self.accel_fraction, self.velocity_margin = accel_fraction, velocity_margin
+        self.scale = residual_vector(self.k, residual_scale)
+        self.pole_prior = np.asarray(pole_prior, dtype=np.float64)
         self.scaling = venv.get_attr("scaling", 0)[0]  # the prior in the env's own codec
         base = venv.observation_space
         assert isinstance(base, gym.spaces.Box)
@@ -122,7 +140,9 @@ class VecArcPrior(VecEnvWrapper):
         self._prior = np.zeros((venv.num_envs, self.k + 3))
 
     def _prior_of(self, obs: NDArray[Any]) -> NDArray[np.float64]:
-        return prior_action(obs, self.k, self.accel_fraction, self.velocity_margin, self.scaling)
+        prior = prior_action(obs, self.k, self.accel_fraction, self.velocity_margin, self.scaling)
+        prior[self.k :] = self.pole_prior
+        return prior
 
     def _augment(self, obs: NDArray[Any], prior: NDArray[np.float64]) -> NDArray[np.float32]:
         # float64 concatenation then float32, as ArcPriorWrapper: the observation entries stay exact.
@@ -134,7 +154,7 @@ class VecArcPrior(VecEnvWrapper):
         return self._augment(obs, self._prior)
 
     def step_async(self, actions: NDArray[Any]) -> None:
-        full = np.clip(np.asarray(actions, dtype=np.float64) + self._prior, -1.0, 1.0).astype(np.float32)
+        full = np.clip(np.asarray(actions, dtype=np.float64) * self.scale + self._prior, -1.0, 1.0).astype(np.float32)
         self.venv.step_async(full)
 
     def step_wait(self) -> VecEnvStepReturn:
@@ -147,6 +167,15 @@ class VecArcPrior(VecEnvWrapper):
             # A new task: its own prior.  A running sub-env keeps its task, so its prior stands.
             self._prior[i] = self._prior_of(obs[i])
         return self._augment(obs, self._prior), rewards, dones, infos
+
+
+def residual_vector(max_corners: int, residual_scale: tuple[float, float]) -> NDArray[np.float64]:
+    """The per-entry factor (K + 3,) of a residual scale ``(v_t entries, pole entries)``; raises
+    ValueError unless both are positive and finite."""
+    vt, pole = (float(x) for x in residual_scale)
+    if not (np.isfinite(vt) and np.isfinite(pole) and vt > 0 and pole > 0):
+        raise ValueError(f"residual_scale = {tuple(residual_scale)!r} must be two positive numbers")
+    return np.concatenate([np.full(max_corners, vt), np.full(3, pole)])
 
 
 def augment_observations(

@@ -59,7 +59,8 @@ _KINDS: dict[str, dict[str, str]] = {
         ("gamma", "float"), ("gae_lambda", "float"), ("clip_range", "float"), ("ent_coef", "float"),
         ("vf_coef", "float"), ("max_grad_norm", "float"), ("log_std_init", "real"), ("pole_log_std_init", "real"),
         ("policy", "policy"), ("corner_hidden", "pos"), ("corner_convs", "int"), ("pretrain_vt_scale", "unit"),
-        ("pretrain_pole_scale", "unit"),
+        ("pretrain_pole_scale", "unit"), ("pretrain_labels", "labels"), ("residual_log_range", "log_range"),
+        ("pole_prior", "pole_prior"), ("plannable", "bool"),
     )),
     "sac": dict(_HEAD + _OFF_POLICY + (("ent_coef", "ent_coef"), ("log_std_init", "real"))),
     "td3": dict(_HEAD + _OFF_POLICY + (("policy_delay", "pos"), ("target_policy_noise", "float"),
@@ -100,6 +101,17 @@ _PROJECT: dict[str, dict[str, Any]] = {
         # and corners keep it inside (docs/training.md).
         "pretrain_vt_scale": 1.0,
         "pretrain_pole_scale": 1.0,
+        # "analytic": clone the analytical settings; "family": the best simulated member of the
+        # family around the priors (agents/dataset.py; corner policy only).
+        "pretrain_labels": "analytic",
+        # The corner policy's output range [-1, 1] spans v_t x exp(+-a) and each pole x exp(+-b)
+        # for [a, b]; null: the action itself (the network's output is added in action units).
+        "residual_log_range": None,
+        # The poles' prior (mu1, mu2, gamma magnitudes, 1/s) that their output is relative to;
+        # null: action 0 (about 32 1/s).
+        "pole_prior": None,
+        # Lower the corner policy's v_t where a line cannot join two corner speeds (at inference).
+        "plannable": False,
     },
     "sac": dict(_PROJECT_COMMON),
     "td3": dict(_PROJECT_COMMON),
@@ -181,6 +193,21 @@ def defaults(algo: str) -> dict[str, Any]:
 def _check(key: str, value: Any, kind: str, where: str) -> Any:
     """``value`` of ``key`` validated against ``kind``, normalised (ints of float keys become floats)."""
     w = f"{where}.{key}"
+    if kind == "bool":
+        if not isinstance(value, bool):
+            raise ConfigError(f"{w} = {value!r} must be true or false")
+        return value
+    if kind in ("log_range", "pole_prior"):
+        n, lo, hi, what = (2, 0.0, 5.0, "ln ratios in (0, 5]") if kind == "log_range" else (
+            3, 1.0, 1000.0, "pole magnitudes in [1, 1000] 1/s")  # fmt: skip
+        if value is None:
+            return None
+        ok = isinstance(value, list) and len(value) == n and all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and
+            (lo < x <= hi if kind == "log_range" else lo <= x <= hi) for x in value)  # fmt: skip
+        if not ok:
+            raise ConfigError(f"{w} = {value!r} must be null or a list of {n} {what}")
+        return [float(x) for x in value]
     if isinstance(value, bool):
         raise ConfigError(f"{w} = {value!r}: booleans are not hyperparameters here")
     if kind == "ent_coef" and isinstance(value, str):
@@ -214,7 +241,8 @@ def _check(key: str, value: Any, kind: str, where: str) -> Any:
                                                          for x in value)):  # fmt: skip
             raise ConfigError(f"{w} = {value!r} must be a non-empty list of positive integers")
         return list(value)
-    choices = {"prior": ("none", "arc"), "policy": ("mlp", "corner"), "activation": ("tanh", "relu")}[kind]
+    choices = {"prior": ("none", "arc"), "policy": ("mlp", "corner"), "activation": ("tanh", "relu"),
+               "labels": ("analytic", "family")}[kind]  # fmt: skip
     if value not in choices:
         raise ConfigError(f"{w} = {value!r}; valid: {', '.join(repr(c) for c in choices)}")
     return value

@@ -153,17 +153,24 @@ class CornerActorCriticPolicy(ActorCriticPolicy):
     Extra keywords: ``pole_bias`` (3 floats, action units): the pole head's initial output;
     ``prior_accel_fraction``: the arc prior's share of the joint limits that the agent's
     observations and actions are built with, and ``vt_fraction``: the env's action codec
-    (:class:`~mk3s_gym.core.codec.ActionScaling`); both are saved with the model, so an
-    exported model needs no other file.
+    (:class:`~mk3s_gym.core.codec.ActionScaling`); ``residual_scale``, ``pole_prior`` and
+    ``plannable``: the exported policy's (:class:`~mk3s_gym.corner_policy.CornerPolicy`; the env
+    wrapper must scale and add the same).  All are saved with the model, so an exported model
+    needs no other file.
     ``features_extractor_class`` must be :class:`CornerExtractor` and ``net_arch``
     ``{"pi": [], "vf": [...]}`` (the actor's trunk is the extractor itself).
     """
 
     def __init__(
         self, *args: Any, pole_bias: Sequence[float] = (0.0, 0.0, 0.0), prior_accel_fraction: float = 0.8,
-        vt_fraction: Sequence[float] = ActionScaling().vt_fraction, **kwargs: Any,
+        vt_fraction: Sequence[float] = ActionScaling().vt_fraction,
+        residual_scale: Sequence[float] = (1.0, 1.0), pole_prior: Sequence[float] = (0.0, 0.0, 0.0),
+        plannable: bool = False, **kwargs: Any,
     ) -> None:  # fmt: skip
         self.pole_bias = tuple(float(x) for x in pole_bias)
+        self.residual_scale = (float(residual_scale[0]), float(residual_scale[1]))
+        self.pole_prior = tuple(float(x) for x in pole_prior)
+        self.plannable = bool(plannable)
         self.prior_accel_fraction = float(prior_accel_fraction)
         self.vt_fraction = (float(vt_fraction[0]), float(vt_fraction[1]))
         super().__init__(*args, **kwargs)
@@ -184,6 +191,9 @@ class CornerActorCriticPolicy(ActorCriticPolicy):
         data["pole_bias"] = self.pole_bias
         data["prior_accel_fraction"] = self.prior_accel_fraction
         data["vt_fraction"] = self.vt_fraction
+        data["residual_scale"] = self.residual_scale
+        data["pole_prior"] = self.pole_prior
+        data["plannable"] = self.plannable
         return data
 
 
@@ -268,5 +278,6 @@ def export_corner_policy(
         pole_w=_np(head.poles.weight), pole_b=_np(head.poles.bias),
         prior_accel_fraction=policy.prior_accel_fraction, vt_fraction=policy.vt_fraction,
         prior_velocity_margin=float(prior_velocity_margin),
+        residual_scale=policy.residual_scale, pole_prior=policy.pole_prior, plannable=policy.plannable,  # type: ignore[arg-type]
         meta=dict(meta or {}),
     )  # fmt: skip

@@ -179,11 +179,17 @@ class HeldOut:
 
     def score(self, actions: np.ndarray) -> dict[str, float]:
         """Mean reward, constraints-kept fraction and median regret vs analytical of ``actions`` (n, K+3)."""
-        from mk3s_gym.envs import decode_action, execute
+        from mk3s_gym.envs import decode_action
+
+        return self.score_settings([decode_action(a, t, self.scaling) for t, a in zip(self.tasks, actions)])
+
+    def score_settings(self, settings: list[Any]) -> dict[str, float]:
+        """:meth:`score` of one :class:`~mk3s_gym.core.Settings` per task."""
+        from mk3s_gym.envs import execute
 
         rewards, kept, regret = [], [], []
-        for t, g, s, a, ra in zip(self.tasks, self.geometry, self.scales, actions, self.analytic_reward):
-            out = execute(t, decode_action(a, t, self.scaling), geometry=g, scales=s)
+        for t, g, s, st, ra in zip(self.tasks, self.geometry, self.scales, settings, self.analytic_reward):
+            out = execute(t, st, geometry=g, scales=s)
             tr = out.terms
             rewards.append(out.reward)
             kept.append(tr.saturation == 0 and tr.overspeed == 0 and tr.tube == 0 and tr.unplannable == 0)
@@ -249,7 +255,11 @@ def evaluate_now(
     The actions come from the exported numpy policy, prior included: what ships is what is scored.
     """
     policy = to_policy(model, spec)
-    row = {"timesteps": int(steps), **held.score(np.asarray(policy.act(held.obs, held.max_corners)))}
+    if getattr(policy, "plannable", False):  # its settings are more than its decoded action
+        scores = held.score_settings([policy.settings(t) for t in held.tasks])
+    else:
+        scores = held.score(np.asarray(policy.act(held.obs, held.max_corners)))
+    row = {"timesteps": int(steps), **scores}
     # Keep the best evaluation's policy (validation tasks, disjoint from the test tasks):
     # PPO's mean drifts back from the constraints as it keeps exploring near them.
     best_path = run / "best.json"
@@ -345,7 +355,7 @@ def make_env(spec: RunSpec, vec: str = "native") -> Any:
         if hp["prior"] == "arc":
             from mk3s_gym.agents.common import VecArcPrior
 
-            env = VecArcPrior(env, accel_fraction=hp["prior_accel_fraction"])
+            env = VecArcPrior(env, accel_fraction=hp["prior_accel_fraction"], **residual_kwargs(spec))
         return env
     if vec != "dummy":
         raise ValueError(f"vec = {vec!r}; valid: {', '.join(VEC_BACKENDS)}")
@@ -358,8 +368,25 @@ def make_env(spec: RunSpec, vec: str = "native") -> Any:
         wrapper = ArcPriorWrapper
     return make_vec_env(
         spec.env, n_envs=hp["n_envs"], seed=spec.seed, env_kwargs=_env_kwargs(spec.env), wrapper_class=wrapper,
-        wrapper_kwargs={"accel_fraction": hp["prior_accel_fraction"]} if wrapper else None,
+        wrapper_kwargs={"accel_fraction": hp["prior_accel_fraction"], **residual_kwargs(spec)} if wrapper else None,
     )  # fmt: skip
+
+
+def residual_kwargs(spec: RunSpec) -> dict[str, tuple[float, ...]]:
+    """The prior wrappers' and the corner policy's ``residual_scale`` and ``pole_prior`` (action units)
+    from ``residual_log_range`` and ``pole_prior`` (1/s) of the run's hyperparameters, in the env's codec."""
+    from mk3s_gym.core.codec import unlerp_log
+
+    hp, scaling = spec.hyperparams, EnvTasks.of(spec.env).scaling
+    out: dict[str, tuple[float, ...]] = {}
+    if hp.get("residual_log_range") is not None:
+        a, b = hp["residual_log_range"]
+        half_vt = 0.5 * (math.log(scaling.vt_fraction[1]) - math.log(scaling.vt_fraction[0]))
+        half_pole = 0.5 * (math.log(scaling.pole_magnitude[1]) - math.log(scaling.pole_magnitude[0]))
+        out["residual_scale"] = (a / half_vt, b / half_pole)
+    if hp.get("pole_prior") is not None:
+        out["pole_prior"] = tuple(float(unlerp_log(m, *scaling.pole_magnitude)) for m in hp["pole_prior"])
+    return out
 
 
 def to_policy(model: Any, spec: RunSpec, meta: dict[str, Any] | None = None) -> Any:
@@ -408,7 +435,22 @@ def build_model(spec: RunSpec, env: Any, run: Path, log: Any) -> Any:
     data = None
     if hp["pretrain_tasks"] and hp["prior"] != "none" and not corner:
         raise ConfigError("pretrain_tasks clones absolute actions; it cannot be combined with prior 'arc'")
-    if hp["pretrain_tasks"] and info.random_tasks:
+    residual = residual_kwargs(spec)
+    family = hp.get("pretrain_labels") == "family"
+    if (family or residual or hp.get("plannable")) and not corner:
+        raise ConfigError("pretrain_labels 'family', residual_log_range, pole_prior and plannable are "
+                          "settings of policy 'corner'")  # fmt: skip
+    if hp["pretrain_tasks"] and info.random_tasks and family:
+        from mk3s_gym.agents.dataset import FamilyPrior, family_dataset
+
+        seeds = _training_seeds(spec, hp["pretrain_tasks"], 1)
+        log(f"labelling {len(seeds)} training tasks with the family's best settings ({hp['pretrain_workers']} workers)")
+        prior = FamilyPrior(hp["prior_accel_fraction"], 0.01, residual.get("pole_prior", (0.0, 0.0, 0.0)),  # type: ignore[arg-type]
+                            residual.get("residual_scale", (1.0, 1.0)))  # type: ignore[arg-type]  # fmt: skip
+        data = family_dataset(seeds, prior, params=info.task_params, max_corners=k, scaling=info.scaling,
+                              workers=hp["pretrain_workers"], progress=_bar_fn("labelled"))  # fmt: skip
+        obs = data.obs
+    elif hp["pretrain_tasks"] and info.random_tasks:
         seeds = _training_seeds(spec, hp["pretrain_tasks"], 1)
         log(f"labelling {len(seeds)} training tasks with their analytical settings ({hp['pretrain_workers']} workers)")
         data = analytic_dataset(seeds, params=info.task_params, max_corners=k, scaling=info.scaling,
@@ -432,9 +474,12 @@ def build_model(spec: RunSpec, env: Any, run: Path, log: Any) -> Any:
         policy_kwargs["features_extractor_kwargs"] = {
             "max_corners": k, "hidden": hp["corner_hidden"], "n_conv": hp["corner_convs"], **stats,
         }  # fmt: skip
-        policy_kwargs["pole_bias"] = POLE_BIAS
+        # With a pole prior the head starts at it (output 0); without, at the analytical family's fast end.
+        policy_kwargs["pole_bias"] = (0.0, 0.0, 0.0) if "pole_prior" in residual else POLE_BIAS
         policy_kwargs["prior_accel_fraction"] = hp["prior_accel_fraction"]
         policy_kwargs["vt_fraction"] = info.scaling.vt_fraction
+        policy_kwargs["plannable"] = bool(hp.get("plannable", False))
+        policy_kwargs.update(residual)
     else:
         shift, scale = observation_stats(obs)
         policy_kwargs["features_extractor_class"] = AffineExtractor
@@ -442,7 +487,8 @@ def build_model(spec: RunSpec, env: Any, run: Path, log: Any) -> Any:
     skip = {"n_envs", "total_timesteps", "net_arch", "activation", "eval_freq", "eval_tasks", "checkpoint_freq",
             "obs_stats_tasks", "pretrain_tasks", "pretrain_epochs", "pretrain_lr", "pretrain_workers",
             "log_std_init", "action_noise_sigma", "prior", "prior_accel_fraction", "pole_log_std_init",
-            "policy", "corner_hidden", "corner_convs", "pretrain_vt_scale", "pretrain_pole_scale"}  # fmt: skip
+            "policy", "corner_hidden", "corner_convs", "pretrain_vt_scale", "pretrain_pole_scale",
+            "pretrain_labels", "residual_log_range", "pole_prior", "plannable"}  # fmt: skip
     kwargs = {k: v for k, v in hp.items() if k not in skip}
     if spec.algo == "ppo":
         policy_kwargs["net_arch"] = {"pi": [] if corner else arch, "vf": arch}
@@ -470,9 +516,14 @@ def build_model(spec: RunSpec, env: Any, run: Path, log: Any) -> Any:
     if data is not None and corner:
         from mk3s_gym.agents.corner_net import clone_corner_policy
 
-        # The corner policy's output is a residual on the prior: clone the analytical v_t relative to it.
+        # The corner policy's output is a residual on the prior: clone the labels' v_t relative to it
+        # (and the poles relative to the pole prior), in units of the residual scale.
         target = np.array(data.actions, dtype=np.float64)
         target[:, :k] -= obs[:, -k:]
+        target[:, k:] -= np.asarray(residual.get("pole_prior", (0.0, 0.0, 0.0)))
+        vt_s, pole_s = residual.get("residual_scale", (1.0, 1.0))
+        target[:, :k] /= vt_s
+        target[:, k:] /= pole_s
         losses = clone_corner_policy(model.policy, obs, target, hp["pretrain_epochs"], hp["pretrain_lr"], 64, spec.seed)
         log(f"behaviour cloning: {hp['pretrain_epochs']} epochs, final loss {losses[-1]:.5f}")
     elif data is not None:

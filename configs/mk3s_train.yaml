@@ -39,10 +39,11 @@ mk3s_gym/RandomPath-v0:
 
 mk3s_gym/RandomPath-v1:
   ppo:
-    # The shipped policy: the per-corner network (any corner count) clones the analytical settings of
-    # pretrain_tasks training tasks, scaled to 0.95 v_t and 0.875 of the pole magnitudes (the analytical
-    # ones sit on a constraint's boundary; docs/training.md), as a residual on the arc prior; then PPO
-    # fine-tunes it (configs/ppo.yml) and the best held-out evaluation is kept.
+    # The shipped policy: the per-corner network (any corner count) on two priors, the arc prior's v_t and
+    # the poles (-1000, -50, -1000) 1/s, which keep the constraints on nearly every task; its output
+    # spans v_t x exp(+-0.3) and each pole x exp(+-1).  It clones the family labels of pretrain_tasks
+    # training tasks (agents/dataset.py), its v_t are lowered where a line cannot join them (plannable),
+    # then PPO fine-tunes it (configs/ppo.yml) and the best held-out evaluation is kept (docs/training.md).
     policy: corner
     corner_hidden: 64
     corner_convs: 2
@@ -51,8 +52,10 @@ mk3s_gym/RandomPath-v1:
     pretrain_epochs: 200
     pretrain_lr: 1.0e-3
     pretrain_workers: 2
-    pretrain_vt_scale: 0.95
-    pretrain_pole_scale: 0.875
+    pretrain_labels: family
+    residual_log_range: [0.3, 1.0]
+    pole_prior: [1000.0, 50.0, 1000.0]
+    plannable: true
     eval_freq: 2000
     eval_tasks: 50
     checkpoint_freq: 4000

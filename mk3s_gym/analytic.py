@@ -150,6 +150,8 @@ def reachable_corner_velocity(task: Task, corner_velocity: tuple[float, ...]) ->
     down to a whole number of samples on its arc, as the planner does (eq. 9).
     Speeds the planner accepts come back unchanged but for that rounding.
     """
+    from .core.functional import corner_speeds_plan  # lazy: the compiled core loads the planner's kernels
+
     inp = task.planner_input()
     ts = task.servo.ts
     corners = polyline_corners(task.waypoints, task.tolerance, task.tolerance_margin)
@@ -185,12 +187,20 @@ def reachable_corner_velocity(task: Task, corner_velocity: tuple[float, ...]) ->
                     g = corners[i0]
                     assert g is not None
                     v[i0] = _whole_samples(g.length, reach, ts)
-        try:
-            plan(task.planner_input(tuple(v)))
+        if corner_speeds_plan(task, v):  # the compiled planner: plan()'s answer, faster
             break
-        except ValueError:
-            continue  # a lowered start speed can make the next line short again: one more pass
+        # else a lowered start speed can make the next line short again: one more pass
     return tuple(v)
+
+
+def plannable_corner_velocity(task: Task, corner_velocity: tuple[float, ...]) -> tuple[float, ...]:
+    """``corner_velocity`` (m/s) itself when the planner runs it as requested, else
+    :func:`reachable_corner_velocity` of it: the nearest speeds below that every line can join."""
+    from .core.functional import corner_speeds_plan
+
+    if corner_speeds_plan(task, corner_velocity):
+        return tuple(corner_velocity)
+    return reachable_corner_velocity(task, corner_velocity)
 
 
 def analytic_corner_velocity(task: Task) -> tuple[float, ...]:

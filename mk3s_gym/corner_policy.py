@@ -22,12 +22,21 @@ observation of :class:`~mk3s_gym.core.layout.ObservationLayout` with any K:
    normalised task features, ``z = tanh(W [mean h, max h, g] + b)``, then three outputs.
 
 The action is the network's output clipped to [-1, 1] (as SB3 clips PPO's
-Gaussian mean), plus the prior (v_t entries; the poles have none), clipped again.  Inference needs
-neither torch nor SB3.
+Gaussian mean), times ``residual_scale`` (one factor for the v_t entries, one for the poles),
+plus the prior, clipped again.  The prior is the arc prior's v_t entries and ``pole_prior`` for the
+poles.  With ``plannable`` the decoded v_t are then lowered where a line cannot join its two
+corner speeds (:func:`mk3s_gym.analytic.plannable_corner_velocity`: the planner's own reach at
+full joint acceleration; speeds that plan come back unchanged), so that every proposal runs its
+corner speeds as requested.  Inference
+needs neither torch nor SB3.
+
+Format 1 files (no ``residual_scale``, ``pole_prior`` or ``plannable``) load with scale 1, pole
+prior 0 and no projection: the first shipped corner policy's actions, unchanged.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -38,13 +47,15 @@ from numpy.typing import NDArray
 from .config import Task
 from .core import Settings
 from .core.codec import ActionScaling, decode_action
-from .core.layout import CORNER_FEATURES, TASK_FEATURES, ObservationLayout, observe
+from .core.layout import CORNER_FEATURES, TASK_FEATURES, ObservationLayout, corners_of, observe
 from .policy import prior_action, write_policy_npz
 
 FloatArray = NDArray[np.float64]
 
 #: File format tag of :meth:`CornerPolicy.save`.
-CORNER_POLICY_FORMAT = "mk3s-corner-policy-1"
+CORNER_POLICY_FORMAT = "mk3s-corner-policy-2"
+#: Tags :func:`corner_policy_from_npz` reads (format 1: no residual scale, pole prior or projection).
+CORNER_POLICY_FORMATS = ("mk3s-corner-policy-1", CORNER_POLICY_FORMAT)
 #: The task features the network reads (``corner_fraction`` depends on K; the count replaces it).
 GLOBAL_TASK_FEATURES = tuple(f for f in TASK_FEATURES if f != "corner_fraction")
 #: The corner count enters as count / COUNT_SCALE (dimensionless).
@@ -130,6 +141,12 @@ class CornerPolicy:
     vt_fraction : tuple of float
         The action codec's v_t range as fractions of v_plan (:class:`~mk3s_gym.core.codec.ActionScaling`)
         of the env it was trained on: its actions decode with it.
+    residual_scale : tuple of float
+        Action units per unit of the clipped network output: (v_t entries, pole entries).
+    pole_prior : tuple of float
+        The poles' prior (mu1, mu2, gamma) in action units, to which their residual is added.
+    plannable : bool
+        Lower decoded v_t that a line cannot join (module docstring) in :meth:`settings`.
     meta : dict
         How it was trained (algorithm, steps, command); JSON-serialisable.
     """
@@ -152,6 +169,9 @@ class CornerPolicy:
     prior_accel_fraction: float = 0.8
     prior_velocity_margin: float = 0.01
     vt_fraction: tuple[float, float] = ActionScaling().vt_fraction
+    residual_scale: tuple[float, float] = (1.0, 1.0)
+    pole_prior: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    plannable: bool = False
     meta: dict[str, Any] = field(default_factory=dict)
 
     #: No limit on the corner count (``mk3s tune`` checks policies that have one).
@@ -175,6 +195,10 @@ class CornerPolicy:
         for name, (got, want) in shapes.items():
             if got != want:
                 raise ValueError(f"{name} has shape {got}; a hidden width of {h} needs {want}")
+        if len(self.residual_scale) != 2 or not all(math.isfinite(x) and x > 0 for x in self.residual_scale):
+            raise ValueError(f"residual_scale = {self.residual_scale!r} must be two positive numbers")
+        if len(self.pole_prior) != 3 or not all(-1.0 <= x <= 1.0 for x in self.pole_prior):
+            raise ValueError(f"pole_prior = {self.pole_prior!r} must be three actions in [-1, 1]")
 
     @property
     def scaling(self) -> ActionScaling:
@@ -213,15 +237,32 @@ class CornerPolicy:
         o2 = np.atleast_2d(o)
         prior = np.stack([prior_action(r, max_corners, self.prior_accel_fraction, self.prior_velocity_margin,
                                        self.scaling) for r in o2])  # fmt: skip
-        # SB3 clips PPO's action to the action space before the prior wrapper adds the prior.
+        prior[:, max_corners:] = self.pole_prior
+        # SB3 clips PPO's action to the action space before the prior wrapper scales it and adds the prior.
         raw = np.clip(self.network_output(o2, prior[:, :max_corners], max_corners), -1.0, 1.0)
-        out = np.clip(raw + prior, -1.0, 1.0)
+        out = np.clip(raw * self.output_scale(max_corners) + prior, -1.0, 1.0)
         return (out if o.ndim == 2 else out[0]).astype(np.float32)
+
+    def output_scale(self, max_corners: int) -> FloatArray:
+        """``residual_scale`` per action entry, shape (K + 3,)."""
+        return np.concatenate([np.full(max_corners, self.residual_scale[0]), np.full(3, self.residual_scale[1])])
 
     def settings(self, task: Task) -> Settings:
         """The policy's settings for ``task``, any corner count (v_t in m/s, poles in 1/s)."""
-        k = max(len(task.waypoints) - 2, 1)
-        return decode_action(self.act(observe(task, k), k), task, self.scaling)
+        n = len(task.waypoints) - 2
+        k = max(n, 1)
+        corners = None
+        if n >= 1:
+            try:  # the task's cached geometry has the observation's corners: no second derivation
+                corners = corners_of(task.geometry, n)
+            except ValueError:
+                corners = None  # observe derives them, and raises as the planner does
+        st = decode_action(self.act(observe(task, k, corners), k), task, self.scaling)
+        if not self.plannable:
+            return st
+        from .analytic import plannable_corner_velocity
+
+        return Settings(plannable_corner_velocity(task, st.corner_velocity), st.poles)
 
     def save(self, path: str | Path) -> Path:
         """Write the policy as ``.npz``, whole or not at all (temporary file, then rename)."""
@@ -237,7 +278,8 @@ class CornerPolicy:
         header = {
             "format": CORNER_POLICY_FORMAT, "env_id": self.env_id, "n_conv": len(self.conv_w),
             "prior_accel_fraction": self.prior_accel_fraction, "prior_velocity_margin": self.prior_velocity_margin,
-            "vt_fraction": list(self.vt_fraction), "meta": self.meta,
+            "vt_fraction": list(self.vt_fraction), "residual_scale": list(self.residual_scale),
+            "pole_prior": list(self.pole_prior), "plannable": self.plannable, "meta": self.meta,
         }  # fmt: skip
         return write_policy_npz(path, arrays, header)
 
@@ -260,6 +302,9 @@ def corner_policy_from_npz(z: Any, header: dict[str, Any]) -> CornerPolicy:
         prior_accel_fraction=float(header["prior_accel_fraction"]),
         prior_velocity_margin=float(header["prior_velocity_margin"]),
         vt_fraction=(float(header["vt_fraction"][0]), float(header["vt_fraction"][1])),
+        residual_scale=tuple(float(x) for x in header.get("residual_scale", (1.0, 1.0))),  # type: ignore[arg-type]
+        pole_prior=tuple(float(x) for x in header.get("pole_prior", (0.0, 0.0, 0.0))),  # type: ignore[arg-type]
+        plannable=bool(header.get("plannable", False)),
         meta=dict(header.get("meta", {})),
     )  # fmt: skip
 

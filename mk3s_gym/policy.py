@@ -275,9 +275,9 @@ def load_policy(path: str | Path | None = None) -> MlpPolicy | CornerPolicy:
     try:
         with np.load(p, allow_pickle=False) as z:
             header = json.loads(bytes(z["header"]).decode())
-            from .corner_policy import CORNER_POLICY_FORMAT, corner_policy_from_npz
+            from .corner_policy import CORNER_POLICY_FORMATS, corner_policy_from_npz
 
-            if header.get("format") == CORNER_POLICY_FORMAT:
+            if header.get("format") in CORNER_POLICY_FORMATS:
                 return corner_policy_from_npz(z, header)
             if header.get("format") != "mk3s-policy-1":
                 raise ValueError("not an mk3s policy")

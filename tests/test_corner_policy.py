@@ -149,3 +149,81 @@ def test_cloning_fits_a_target(model_env: tuple[PPO, VecArcPrior]) -> None:
     l1 = clone_corner_policy(m1.policy, obs, target, epochs=2, lr=1e-3, batch_size=8, seed=0)
     l2 = clone_corner_policy(m2.policy, obs, target2, epochs=2, lr=1e-3, batch_size=8, seed=0)
     assert l1 == l2
+
+
+#: A residual scale and pole prior of a format-2 policy (action units), not the defaults.
+SCALE, POLE_PRIOR = (0.1, 0.3), (1.0, 0.13, 0.9)
+
+
+def test_export_with_a_residual_scale_and_pole_prior_equals_what_the_wrapper_hands_the_env() -> None:
+    env = VecArcPrior(make_native_vec_env("mk3s_gym/RandomPath-v0", 2, 4, {}), accel_fraction=0.8,
+                      residual_scale=SCALE, pole_prior=POLE_PRIOR)  # fmt: skip
+    obs = env.reset()
+    kwargs = {
+        "features_extractor_class": CornerExtractor,
+        "features_extractor_kwargs": {"max_corners": K, "hidden": 8, "n_conv": 1, **corner_input_stats(obs, K)},
+        "net_arch": {"pi": [], "vf": [16]}, "residual_scale": SCALE, "pole_prior": POLE_PRIOR, "plannable": True,
+    }  # fmt: skip
+    model = PPO(CornerActorCriticPolicy, env, n_steps=8, batch_size=8, seed=4, device="cpu", policy_kwargs=kwargs)
+    gen = th.Generator().manual_seed(4)
+    with th.no_grad():
+        for p in model.policy.parameters():
+            p.add_(0.5 * th.randn(p.shape, generator=gen))
+    pol = export_corner_policy(model.policy, "mk3s_gym/RandomPath-v0")
+    assert pol.residual_scale == SCALE and pol.pole_prior == POLE_PRIOR and pol.plannable
+    handed: list[np.ndarray] = []
+    inner = env.venv.step_async
+    env.venv.step_async = lambda a: (handed.append(np.array(a)), inner(a))[1]  # type: ignore[method-assign]
+    size = ObservationLayout(K).size
+    for _ in range(2):
+        obs = env.reset()
+        residual, _ = model.predict(obs, deterministic=True)
+        env.step(residual)
+        np.testing.assert_allclose(pol.act(obs[:, :size], K), handed[-1], atol=2e-6)  # float32 torch vs float64
+        # the poles sit at their prior plus the scaled residual, not at the raw output
+        np.testing.assert_allclose(handed[-1][:, K:], np.clip(np.asarray(POLE_PRIOR) + SCALE[1] * residual[:, K:],
+                                                              -1, 1), atol=1e-6)  # fmt: skip
+
+
+def test_format_1_files_load_with_the_plain_action(tmp_path) -> None:
+    """A file without residual_scale, pole_prior and plannable (the first shipped corner policy's format)."""
+    import json
+
+    from mk3s_gym.corner_policy import corner_policy_from_npz
+
+    pol = random_corner_policy(5, hidden=8)
+    pol.save(tmp_path / "p.npz")
+    with np.load(tmp_path / "p.npz") as z:
+        header = json.loads(bytes(z["header"]).decode())
+        for key in ("residual_scale", "pole_prior", "plannable"):
+            del header[key]
+        header["format"] = "mk3s-corner-policy-1"
+        old = corner_policy_from_npz(z, header)
+    assert old.residual_scale == (1.0, 1.0) and old.pole_prior == (0.0, 0.0, 0.0) and not old.plannable
+    obs = np.stack([observe(random_task(s, MANY), 24) for s in range(3)])
+    prior = np.stack([prior_action(r, 24, 0.8, 0.01, pol.scaling) for r in obs])
+    raw = np.clip(pol.network_output(obs, prior[:, :24], 24), -1, 1)
+    np.testing.assert_array_equal(old.act(obs, 24), np.clip(raw + prior, -1, 1).astype(np.float32))
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.integers(0, 2**16), st.integers(0, 10_000))
+def test_a_plannable_policy_runs_its_corner_speeds_as_requested(seed: int, task_seed: int) -> None:
+    """Whatever the weights: with ``plannable`` no line is too short to join the proposed corner speeds."""
+    from mk3s_gym.core import prepare, transition
+    from mk3s_gym.tasks import V1_TASK_PARAMS
+
+    task = random_task(task_seed, V1_TASK_PARAMS)
+    pol = dataclasses.replace(random_corner_policy(seed, hidden=8, scale=3.0), plannable=True)
+    raw = dataclasses.replace(pol, plannable=False)
+    st_, st_raw = pol.settings(task), raw.settings(task)
+    assert st_.poles == st_raw.poles
+    assert all(0 < v <= r * (1 + 1e-12) for v, r in zip(st_.corner_velocity, st_raw.corner_velocity))
+    assert transition(prepare(task), st_).error is None
+
+
+@pytest.mark.parametrize(("scale", "prior"), [((0.0, 1.0), (0, 0, 0)), ((1.0, float("nan")), (0, 0, 0)),
+                                              ((1.0, 1.0), (0, 1.5, 0)), ((1.0,), (0, 0, 0))])  # fmt: skip
+def test_a_bad_residual_scale_or_pole_prior_is_refused(scale, prior) -> None:
+    with pytest.raises(ValueError, match="residual_scale|pole_prior"):
+        dataclasses.replace(random_corner_policy(0, hidden=8), residual_scale=scale, pole_prior=prior)

@@ -309,6 +309,11 @@ def test_a_zoo_file_of_an_unknown_env_id_is_rejected() -> None:
         ({CHAPTER: {"ppo": {"policy": "lstm"}}}, "policy"),
         ({CHAPTER: {"sac": {"policy": "corner"}}}, "policy"),  # the corner policy is PPO's
         ({CHAPTER: {"ppo": {"pretrain_vt_scale": 1.5}}}, "pretrain_vt_scale"),
+        ({CHAPTER: {"ppo": {"pretrain_labels": "search"}}}, "pretrain_labels"),
+        ({CHAPTER: {"ppo": {"pole_prior": [1000.0, 50.0]}}}, "pole_prior"),
+        ({CHAPTER: {"ppo": {"pole_prior": [1000.0, 0.5, 1000.0]}}}, "pole_prior"),
+        ({CHAPTER: {"ppo": {"residual_log_range": [0.0, 1.0]}}}, "residual_log_range"),
+        ({CHAPTER: {"ppo": {"plannable": 1}}}, "plannable"),
         ({CHAPTER: {"ppo": {"learning_rate": 1.0e-3}}}, "configs/ppo.yml"),  # a zoo key: the hint says so
         ({CHAPTER: {"ppo": {"net_arch": [8]}}}, "policy_kwargs"),
         ({CHAPTER: {"ppo": [1, 2]}}, "ppo"),
@@ -680,10 +685,19 @@ CORNER_V1 = {
 }
 
 
-def test_a_corner_policy_run_on_random_path_v1_is_deterministic_and_exports_a_corner_policy(tmp_path) -> None:
+#: The shipped kind of run: family labels, a residual scale, a pole prior and the plannable projection.
+FAMILY_V1 = {"mk3s_gym/RandomPath-v1": {"ppo": {
+    **{k: v for k, v in CORNER_V1["mk3s_gym/RandomPath-v1"]["ppo"].items() if not k.startswith("pretrain_")},
+    "pretrain_tasks": 3, "pretrain_epochs": 2, "pretrain_workers": 1, "pretrain_labels": "family",
+    "residual_log_range": [0.3, 1.0], "pole_prior": [1000.0, 50.0, 1000.0], "plannable": True,
+}}}  # fmt: skip
+
+
+@pytest.mark.parametrize("config", [CORNER_V1, FAMILY_V1], ids=["analytic-labels", "family-labels"])
+def test_a_corner_policy_run_on_random_path_v1_is_deterministic_and_exports_a_corner_policy(tmp_path, config) -> None:
     from mk3s_gym.corner_policy import CornerPolicy
 
-    cfg = write_configs(tmp_path / "cfg", CORNER_V1)
+    cfg = write_configs(tmp_path / "cfg", config)
     runs = []
     out = tmp_path / "run"  # the same command twice (the policy's meta holds the command)
     for name in ("a", "b"):
@@ -701,3 +715,7 @@ def test_a_corner_policy_run_on_random_path_v1_is_deterministic_and_exports_a_co
     # model.zip alone loads as the same corner policy
     z = load_policy(runs[0] / "model.zip")
     assert isinstance(z, CornerPolicy) and z.settings(task) == pol.settings(task)
+    family = config is FAMILY_V1
+    assert pol.plannable == family and (pol.pole_prior[1] > 0) == family  # 50 1/s: action 0.13
+    if family:  # the poles start at their prior: (-1000, -50, -1000) 1/s but for the cloned residual
+        np.testing.assert_allclose(pol.pole_prior, [1.0, 0.1326, 1.0], atol=1e-4)

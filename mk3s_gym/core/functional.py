@@ -188,6 +188,17 @@ def planned_duration(packed: PackedTask, corner_velocity: Sequence[float]) -> fl
     return float(duration) if status == 0 else None
 
 
+def corner_speeds_plan(task: Task, corner_velocity: Sequence[float]) -> bool:
+    """Does the planner plan ``task`` at ``corner_velocity`` (m/s per interior waypoint)?  The
+    compiled planner's answer, which is :func:`mk3s_gym.planner.plan`'s (raising or not) at a
+    fraction of its cost; False for a path the planner rejects whatever the speeds."""
+    try:
+        packed = pack(task, task.geometry)
+    except ValueError:
+        return False
+    return planned_duration(packed, corner_velocity) is not None
+
+
 def plans(task: Task) -> bool:
     """Does the planner plan ``task`` at its own corner velocities?  (The compiled planner: the same
     answer as :func:`mk3s_gym.planner.plan` raising or not, much faster.)"""
