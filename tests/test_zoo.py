@@ -38,7 +38,9 @@ RANDOM_V1 = "mk3s_gym/RandomPath-v1"
 ROBUST = "mk3s_gym/RobustPath-v0"
 
 # What `resolve(load_agents(configs/agents.yaml), env, algo)` gave before the hyperparameters moved to
-# zoo's files (computed by the old loader on the old file, for every env id and algorithm then).
+# zoo's files (computed by the old loader on the old file, for every env id and algorithm then), with
+# the corner policy's keys added since: pretrain_labels, residual_log_range, pole_prior and plannable
+# (their defaults; RandomPath-v1's PPO entry is the second corner policy's, family labels on two priors).
 # fmt: off
 FROZEN: dict[str, dict[str, dict[str, object]]] = {
     "mk3s_gym/ChapterPath-v0": {
@@ -50,6 +52,7 @@ FROZEN: dict[str, dict[str, dict[str, object]]] = {
             "gamma": 0.99, "gae_lambda": 0.95, "clip_range": 0.2, "ent_coef": 0.0, "vf_coef": 0.5,
             "max_grad_norm": 0.5, "log_std_init": -3.5, "pole_log_std_init": -3.5, "policy": "mlp",
             "corner_hidden": 64, "corner_convs": 2, "pretrain_vt_scale": 1.0, "pretrain_pole_scale": 1.0,
+            "pretrain_labels": "analytic", "residual_log_range": None, "pole_prior": None, "plannable": False,
         },
         "sac": {
             "n_envs": 1, "total_timesteps": 10000, "net_arch": [64, 64], "activation": "relu", "eval_freq": 1000,
@@ -77,6 +80,7 @@ FROZEN: dict[str, dict[str, dict[str, object]]] = {
             "n_epochs": 10, "gamma": 0.99, "gae_lambda": 0.95, "clip_range": 0.2, "ent_coef": 0.0, "vf_coef": 0.5,
             "max_grad_norm": 0.5, "log_std_init": -4.5, "pole_log_std_init": -2.0, "policy": "mlp",
             "corner_hidden": 64, "corner_convs": 2, "pretrain_vt_scale": 1.0, "pretrain_pole_scale": 1.0,
+            "pretrain_labels": "analytic", "residual_log_range": None, "pole_prior": None, "plannable": False,
         },
         "sac": {
             "n_envs": 1, "total_timesteps": 50000, "net_arch": [128, 128], "activation": "relu", "eval_freq": 5000,
@@ -104,6 +108,7 @@ FROZEN: dict[str, dict[str, dict[str, object]]] = {
             "gamma": 0.99, "gae_lambda": 0.95, "clip_range": 0.2, "ent_coef": 0.0, "vf_coef": 0.5,
             "max_grad_norm": 0.5, "log_std_init": -1.0, "pole_log_std_init": -1.0, "policy": "mlp",
             "corner_hidden": 64, "corner_convs": 2, "pretrain_vt_scale": 1.0, "pretrain_pole_scale": 1.0,
+            "pretrain_labels": "analytic", "residual_log_range": None, "pole_prior": None, "plannable": False,
         },
         "sac": {
             "n_envs": 1, "total_timesteps": 20000, "net_arch": [64, 64], "activation": "relu", "eval_freq": 2000,
@@ -130,7 +135,9 @@ FROZEN: dict[str, dict[str, dict[str, object]]] = {
             "prior_accel_fraction": 0.8, "learning_rate": 3e-05, "n_steps": 128, "batch_size": 128, "n_epochs": 5,
             "gamma": 0.99, "gae_lambda": 0.95, "clip_range": 0.2, "ent_coef": 0.0, "vf_coef": 0.5,
             "max_grad_norm": 0.5, "log_std_init": -5.0, "pole_log_std_init": -5.0, "policy": "corner",
-            "corner_hidden": 64, "corner_convs": 2, "pretrain_vt_scale": 0.95, "pretrain_pole_scale": 0.875,
+            "corner_hidden": 64, "corner_convs": 2, "pretrain_vt_scale": 1.0, "pretrain_pole_scale": 1.0,
+            "pretrain_labels": "family", "residual_log_range": [0.3, 1.0], "pole_prior": [1000.0, 50.0, 1000.0],
+            "plannable": True,
         },
         "sac": {
             "n_envs": 1, "total_timesteps": 20000, "net_arch": [64, 64], "activation": "relu", "eval_freq": 2000,
