@@ -122,6 +122,13 @@ def shipped_agent(env_id: str) -> tuple[Any, Any]:
     env = gym.make(env_id)
     k = env.unwrapped.max_corners
     policy = load_policy(SHIPPED_POLICY_V0 if env_id.endswith("Path-v0") and "Robust" not in env_id else SHIPPED_POLICY)
+    if getattr(policy, "plannable", False):
+        # Its proposal is more than its action: the v_t are lowered where a line cannot join them
+        # (what mk3s tune simulates), then sent as the env's float32 action that plans as they do.
+        from mk3s_gym.core.codec import plannable_action
+
+        u = env.unwrapped
+        return env, lambda obs: plannable_action(policy.settings(u.task), u.task, k, u.scaling)[0]
     return env, lambda obs: policy.act(obs, k)
 
 
