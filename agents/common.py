@@ -22,6 +22,7 @@ from torch import nn
 
 from mk3s_gym.core.codec import ActionScaling
 from mk3s_gym.core.layout import ObservationLayout
+from mk3s_gym.corner_policy import residual_vector
 from mk3s_gym.envs import observe
 from mk3s_gym.policy import MlpPolicy, prior_action
 from mk3s_gym.tasks import RandomTaskParams, random_task
@@ -167,15 +168,6 @@ class VecArcPrior(VecEnvWrapper):
             # A new task: its own prior.  A running sub-env keeps its task, so its prior stands.
             self._prior[i] = self._prior_of(obs[i])
         return self._augment(obs, self._prior), rewards, dones, infos
-
-
-def residual_vector(max_corners: int, residual_scale: tuple[float, float]) -> NDArray[np.float64]:
-    """The per-entry factor (K + 3,) of a residual scale ``(v_t entries, pole entries)``; raises
-    ValueError unless both are positive and finite."""
-    vt, pole = (float(x) for x in residual_scale)
-    if not (np.isfinite(vt) and np.isfinite(pole) and vt > 0 and pole > 0):
-        raise ValueError(f"residual_scale = {tuple(residual_scale)!r} must be two positive numbers")
-    return np.concatenate([np.full(max_corners, vt), np.full(3, pole)])
 
 
 def augment_observations(

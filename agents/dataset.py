@@ -30,7 +30,7 @@ from mk3s_gym.analytic import analytic_settings, plannable_corner_velocity
 from mk3s_gym.compensator import Poles
 from mk3s_gym.config import Task
 from mk3s_gym.core import Settings
-from mk3s_gym.core.codec import decode_action, unlerp_log
+from mk3s_gym.core.codec import decode_action, lerp_log, unlerp_log
 from mk3s_gym.core.functional import prepare, transition_batch
 from mk3s_gym.core.layout import ObservationLayout
 from mk3s_gym.envs import ActionScaling, encode_settings, observe
@@ -174,7 +174,8 @@ def family_label(task: Task, prior: FamilyPrior, max_corners: int, scaling: Acti
     ok = np.array([not failed_checks(o) for o in outs]).reshape(len(FAMILY_VT_FACTORS), nm)
     rew = np.array([o.reward for o in outs]).reshape(ok.shape)
     if not ok.any():  # nothing keeps them: the slowest corners at the pole prior's mu2
-        ci, mi = 0, int(np.argmin([abs(m - float(lerp_mu2(prior, scaling))) for m in FAMILY_MU2]))
+        prior_mu2 = float(lerp_log(prior.pole_prior[1], *scaling.pole_magnitude))
+        ci, mi = 0, int(np.argmin([abs(m - prior_mu2) for m in FAMILY_MU2]))
         best_c = float("nan")
     else:
         ci, mi = np.unravel_index(int(np.argmax(np.where(ok, rew, -np.inf))), ok.shape)
@@ -185,12 +186,6 @@ def family_label(task: Task, prior: FamilyPrior, max_corners: int, scaling: Acti
     label = actions[int(ci) * nm + int(mi)]
     info = {"c": FAMILY_VT_FACTORS[int(ci)], "mu2": FAMILY_MU2[int(mi)], "best_c": best_c, "kept": int(ok.sum())}
     return obs, label, info
-
-
-def lerp_mu2(prior: FamilyPrior, scaling: ActionScaling) -> float:
-    """The pole prior's mu2 magnitude (1/s)."""
-    lo, hi = scaling.pole_magnitude
-    return float(np.exp(np.log(lo) + (prior.pole_prior[1] + 1.0) * 0.5 * (np.log(hi) - np.log(lo))))
 
 
 def _family_job(args: tuple[int, RandomTaskParams, int, ActionScaling, FamilyPrior]) -> tuple[

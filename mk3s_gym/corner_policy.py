@@ -120,6 +120,14 @@ def _conv3(h: FloatArray, w: FloatArray, b: FloatArray) -> FloatArray:
     return left @ w[:, :, 0].T + h @ w[:, :, 1].T + right @ w[:, :, 2].T + b
 
 
+def residual_vector(max_corners: int, residual_scale: tuple[float, ...]) -> FloatArray:
+    """The per-entry factor (K + 3,) of a residual scale ``(v_t entries, pole entries)``; raises
+    ValueError unless it is two positive, finite numbers."""
+    if len(residual_scale) != 2 or not all(math.isfinite(x) and x > 0 for x in residual_scale):
+        raise ValueError(f"residual_scale = {tuple(residual_scale)!r} must be two positive numbers")
+    return np.concatenate([np.full(max_corners, float(residual_scale[0])), np.full(3, float(residual_scale[1]))])
+
+
 @dataclass(frozen=True)
 class CornerPolicy:
     """The per-corner network as numpy arrays (module docstring), for any corner count.
@@ -195,8 +203,7 @@ class CornerPolicy:
         for name, (got, want) in shapes.items():
             if got != want:
                 raise ValueError(f"{name} has shape {got}; a hidden width of {h} needs {want}")
-        if len(self.residual_scale) != 2 or not all(math.isfinite(x) and x > 0 for x in self.residual_scale):
-            raise ValueError(f"residual_scale = {self.residual_scale!r} must be two positive numbers")
+        residual_vector(1, self.residual_scale)  # raises for a bad scale
         if len(self.pole_prior) != 3 or not all(-1.0 <= x <= 1.0 for x in self.pole_prior):
             raise ValueError(f"pole_prior = {self.pole_prior!r} must be three actions in [-1, 1]")
 
@@ -245,7 +252,7 @@ class CornerPolicy:
 
     def output_scale(self, max_corners: int) -> FloatArray:
         """``residual_scale`` per action entry, shape (K + 3,)."""
-        return np.concatenate([np.full(max_corners, self.residual_scale[0]), np.full(3, self.residual_scale[1])])
+        return residual_vector(max_corners, self.residual_scale)
 
     def settings(self, task: Task) -> Settings:
         """The policy's settings for ``task``, any corner count (v_t in m/s, poles in 1/s)."""
