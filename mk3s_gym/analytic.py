@@ -193,14 +193,59 @@ def reachable_corner_velocity(task: Task, corner_velocity: tuple[float, ...]) ->
     return tuple(v)
 
 
+#: :func:`plannable_corner_velocity`'s rule where the reach passes are not enough: the corner at the
+#: end of a line too short to speed up (at the start of one too short to slow down) is lowered by
+#: this factor, rounded down to whole samples, at most :data:`LOWER_STEPS` times.
+LOWER_FACTOR = 0.99
+LOWER_STEPS = 500
+
+
 def plannable_corner_velocity(task: Task, corner_velocity: tuple[float, ...]) -> tuple[float, ...]:
-    """``corner_velocity`` (m/s) itself when the planner runs it as requested, else
-    :func:`reachable_corner_velocity` of it: the nearest speeds below that every line can join."""
+    """Corner speeds (m/s) the planner runs as requested, at or below ``corner_velocity``.
+
+    ``corner_velocity`` itself when it plans, else :func:`reachable_corner_velocity` of it.
+    The reach passes run a fixed number of times against each line's continuous reach,
+    and a lowered corner can leave the line before it short again; where the planner
+    still rejects a line, the corner it names is lowered by :data:`LOWER_FACTOR` until
+    every line plans.  Should that not end within :data:`LOWER_STEPS` steps, every speed
+    is halved until the path plans.  A path that plans at no speed (a point out of reach)
+    gets the reach passes' speeds, which the planner rejects with its reason.
+    """
     from .core.functional import corner_speeds_plan
 
     if corner_speeds_plan(task, corner_velocity):
         return tuple(corner_velocity)
-    return reachable_corner_velocity(task, corner_velocity)
+    return _lower_until_planned(task, reachable_corner_velocity(task, corner_velocity))
+
+
+def _lower_until_planned(task: Task, corner_velocity: tuple[float, ...]) -> tuple[float, ...]:
+    """:func:`plannable_corner_velocity`'s lowering rule, from speeds (m/s) the reach passes left."""
+    from .core.functional import pack, plan_status
+    from .planner.kernels import PLAN_OK, PLAN_TOO_SHORT_TO_SLOW, PLAN_TOO_SHORT_TO_SPEED_UP
+
+    v = list(corner_velocity)
+    try:
+        packed = pack(task, task.geometry)
+    except ValueError:  # the path itself does not plan: the planner gives the reason downstream
+        return tuple(corner_velocity)
+    corners = task.geometry.corners  # the real corners, in order: line k ends at corners[k]
+    ts = task.servo.ts
+    for _ in range(LOWER_STEPS):
+        status, line, _ = plan_status(packed, v)
+        if status == PLAN_OK:
+            return tuple(v)
+        if status == PLAN_TOO_SHORT_TO_SPEED_UP and line < len(corners):
+            g = corners[line]
+        elif status == PLAN_TOO_SHORT_TO_SLOW and line > 0:
+            g = corners[line - 1]
+        else:
+            break
+        v[g.index - 1] = _whole_samples(g.length, v[g.index - 1] * LOWER_FACTOR, ts)
+    for _ in range(60):
+        if plan_status(packed, v)[0] == PLAN_OK:
+            return tuple(v)
+        v = [0.5 * x for x in v]
+    return tuple(corner_velocity)
 
 
 def analytic_corner_velocity(task: Task) -> tuple[float, ...]:
@@ -210,9 +255,10 @@ def analytic_corner_velocity(task: Task) -> tuple[float, ...]:
     2. :func:`reachable_corner_velocity`: lowered where a line is too short to
        connect its two corner speeds at full joint acceleration, and rounded
        down to a whole number of samples on the arc, as the planner does
-       (eq. 9), so the value is the arc speed actually run.
+       (eq. 9), so the value is the arc speed actually run;
+    3. where the planner still rejects a line, :func:`plannable_corner_velocity`'s rule.
     """
-    return reachable_corner_velocity(task, kinematic_corner_velocity(task))
+    return _lower_until_planned(task, reachable_corner_velocity(task, kinematic_corner_velocity(task)))
 
 
 def reference_sample(task: Task, corner_velocity: tuple[float, ...]) -> TrajectorySample:

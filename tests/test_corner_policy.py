@@ -8,7 +8,7 @@ import dataclasses
 import numpy as np
 import pytest
 import torch as th
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from mk3s_gym.agents.common import VecArcPrior
 from mk3s_gym.agents.corner_net import (
@@ -208,6 +208,7 @@ def test_format_1_files_load_with_the_plain_action(tmp_path) -> None:
 
 @settings(max_examples=10, deadline=None)
 @given(st.integers(0, 2**16), st.integers(0, 10_000))
+@example(1, 869)  # three reach passes left six corners in a row that the planner rejected
 def test_a_plannable_policy_runs_its_corner_speeds_as_requested(seed: int, task_seed: int) -> None:
     """Whatever the weights: with ``plannable`` no line is too short to join the proposed corner speeds."""
     from mk3s_gym.core import prepare, transition

@@ -176,16 +176,34 @@ _LAST_PACKED: list[tuple[weakref.ref[Task], PathGeometry, PackedTask] | None] = 
 def planned_duration(packed: PackedTask, corner_velocity: Sequence[float]) -> float | None:
     """The planned duration (s) at ``corner_velocity`` (m/s per interior waypoint), by the compiled
     planner; None where the planner rejects those speeds."""
+    status, _, duration = plan_status(packed, corner_velocity)
+    return duration if status == 0 else None
+
+
+def plan_status(packed: PackedTask, corner_velocity: Sequence[float]) -> tuple[int, int, float]:
+    """The compiled planner's verdict on ``corner_velocity`` (m/s per interior waypoint).
+
+    Returns
+    -------
+    status : int
+        ``PLAN_OK`` (0), ``PLAN_TOO_SHORT_TO_SLOW``, ``PLAN_TOO_SHORT_TO_SPEED_UP`` or
+        ``PLAN_UNREACHABLE`` (:mod:`mk3s_gym.planner.kernels`).
+    line : int
+        The line it failed on, between real corners ``line - 1`` and ``line`` (0: before the
+        first corner); meaningless where ``status`` is ``PLAN_OK``.
+    duration : float
+        The planned duration (s) where ``status`` is ``PLAN_OK``.
+    """
     pk = packed
     via_off = np.concatenate(([0], np.cumsum(pk.line_nvia))).astype(np.int64)
     fine_off = np.concatenate(([0], np.cumsum(pk.line_nfine))).astype(np.int64)
     vt = np.zeros(max(1, pk.n_vt))
     vt[: len(corner_velocity)] = corner_velocity
-    status, _, duration = K.plan_only(
+    status, line, duration = K.plan_only(
         pk.task_f, pk.corner_wp, pk.corner_len, pk.corner_arc, pk.line_a, pk.line_holds, pk.line_len, pk.line_dir,
         via_off, pk.s, pk.q, pk.J, fine_off, pk.q1, pk.q2, vt, pk.max_pieces, pk.max_rows,
     )  # fmt: skip
-    return float(duration) if status == 0 else None
+    return int(status), int(line), float(duration)
 
 
 def corner_speeds_plan(task: Task, corner_velocity: Sequence[float]) -> bool:
