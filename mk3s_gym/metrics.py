@@ -117,12 +117,13 @@ ACC_WIDTH = 5
 @numba.njit(cache=True)
 def score_block(
     e: FloatArray, p: FloatArray, v: FloatArray, p_ref: FloatArray, end: FloatArray, tol: float,
-    lo: int, hi: int, acc: FloatArray,
+    lo: int, hi: int, acc: FloatArray, first: int,
 ) -> None:  # fmt: skip
-    """Fold samples ``lo`` to ``hi`` into the running scores ``acc`` (``ACC_*`` columns: max contour
+    """Fold rows ``lo`` to ``hi`` into the running scores ``acc`` (``ACC_*`` columns: max contour
     error (m), sum of squared contour errors (m^2), max squared tracking error and speed, last
     sample outside the tolerance ball around ``end``, -1 if none): consecutive blocks from
-    ``[0, 0, 0, 0, -1]`` give :func:`score_rows`'s numbers, bit for bit."""
+    ``[0, 0, 0, 0, -1]`` give :func:`score_rows`'s numbers, bit for bit.  Row k of the arrays
+    is sample ``first + k`` of the run (0 for whole-run arrays, a block's start for a block's)."""
     max_e, sum_e2, max_tr2, max_v2 = acc[ACC_MAX_E], acc[ACC_SUM_E2], acc[ACC_MAX_TR2], acc[ACC_MAX_V2]
     last_out = int(acc[ACC_LAST_OUT])
     for k in range(lo, hi):
@@ -138,7 +139,7 @@ def score_block(
         max_tr2 = max(max_tr2, tr2)
         max_v2 = max(max_v2, v2)
         if de2 > tol * tol:
-            last_out = k
+            last_out = first + k
     acc[ACC_MAX_E], acc[ACC_SUM_E2], acc[ACC_MAX_TR2], acc[ACC_MAX_V2] = max_e, sum_e2, max_tr2, max_v2
     acc[ACC_LAST_OUT] = last_out
 
@@ -151,7 +152,7 @@ def score_rows(
     n = p.shape[0]
     acc = np.zeros(ACC_WIDTH)
     acc[ACC_LAST_OUT] = -1.0
-    score_block(e, p, v, p_ref, waypoints[waypoints.shape[0] - 1], tol, 0, n, acc)
+    score_block(e, p, v, p_ref, waypoints[waypoints.shape[0] - 1], tol, 0, n, acc, 0)
     return (acc[ACC_MAX_E], acc[ACC_SUM_E2] / n, math.sqrt(acc[ACC_MAX_TR2]), math.sqrt(acc[ACC_MAX_V2]),
             int(acc[ACC_LAST_OUT]))  # fmt: skip
 

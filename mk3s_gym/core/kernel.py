@@ -234,11 +234,6 @@ def run_element(
     row[OUT_DURATION] = duration
     n = int(math.ceil((duration + tf[TF_SETTLE]) / ts)) + 1
     row[OUT_SAMPLES] = n
-    t = np.arange(n, dtype=np.float64) * ts
-    qr = np.empty((n, 3))
-    pr = np.empty((n, 3))
-    dummy = np.empty((0, 3))
-    idx = np.empty(n, dtype=np.int64)
     links = tf[TF_LINKS: TF_LINKS + 3].copy()
     end_q = tf[TF_END_Q: TF_END_Q + 3].copy()
     end_p = tf[TF_END_P: TF_END_P + 3].copy()
@@ -271,18 +266,27 @@ def run_element(
             Bd[j, i] = pl[o + 4 + i]
             Bh[j, i] = pl[o + 10 + i]
     d = delay[e]
-    dq = np.empty((n, 3))
-    u = np.empty((n, 3))
-    ud = np.empty((n, 3)) if d > 0 else u
-    th = np.empty((n, 3))
-    thd = np.empty((n, 3))
-    thdd = np.empty((n, 3))
-    z = np.empty((n, 3))
-    z_end = np.empty((n, 3))
-    sat = np.zeros(n, dtype=np.bool_)
-    p = np.empty((n, 3))
-    v = np.empty((n, 3))
-    err = np.empty(n)
+    # Per-sample arrays of one block only (row i: sample lo + i): a whole run's would cost more to
+    # allocate and fault in than the block's stages take.  Only a delayed servo needs the taught
+    # data of earlier blocks, so only then is u kept whole.
+    t = np.empty(block)
+    qr = np.empty((block, 3))
+    pr = np.empty((block, 3))
+    dummy = np.empty((0, 3))
+    idx = np.empty(block, dtype=np.int64)
+    dq = np.empty((block, 3))
+    u_all = np.empty((n, 3)) if d > 0 else np.empty((0, 3))
+    u = np.empty((block, 3))
+    ud = np.empty((block, 3))
+    th = np.empty((block, 3))
+    thd = np.empty((block, 3))
+    thdd = np.empty((block, 3))
+    z = np.empty((block, 3))
+    z_end = np.empty((block, 3))
+    sat = np.zeros(block, dtype=np.bool_)
+    p = np.empty((block, 3))
+    v = np.empty((block, 3))
+    err = np.empty(block)
     wps = waypoints[w_lo:w_hi].copy()
     # State carried from block to block: the filter's, the plant's, and the running scores.
     q0 = np.empty(3)
@@ -295,13 +299,17 @@ def run_element(
     ca = np.zeros(3)
     for lo in range(0, n, block):
         hi = min(n, lo + block)
+        b = hi - lo
+        for i in range(b):
+            t[i] = float(lo + i) * ts  # np.arange(n) * ts's numbers
+            sat[i] = False
         if chunks > 1:
-            sample_chunks(chunks, t[lo:hi], kind[:m], t0[:m], cart[:m], voff[: m + 1], vs[:r], vq[:r], vqd[:r],
-                          vqdd[:r], duration, end_q, end_p, links, qr[lo:hi], pr[lo:hi], idx[lo:hi], first_bad)  # fmt: skip
+            sample_chunks(chunks, t[:b], kind[:m], t0[:m], cart[:m], voff[: m + 1], vs[:r], vq[:r], vqd[:r],
+                          vqdd[:r], duration, end_q, end_p, links, qr[:b], pr[:b], idx[:b], first_bad)  # fmt: skip
         else:
-            first_bad[0] = sample_pieces(t[lo:hi], kind[:m], t0[:m], cart[:m], voff[: m + 1], vs[:r], vq[:r], vqd[:r],
-                                         vqdd[:r], duration, end_q, end_p, links, qr[lo:hi], dummy, dummy, pr[lo:hi],
-                                         dummy, idx[lo:hi], False)  # fmt: skip
+            first_bad[0] = sample_pieces(t[:b], kind[:m], t0[:m], cart[:m], voff[: m + 1], vs[:r], vq[:r], vqd[:r],
+                                         vqdd[:r], duration, end_q, end_p, links, qr[:b], dummy, dummy, pr[:b],
+                                         dummy, idx[:b], False)  # fmt: skip
         for c in range(chunks):
             if first_bad[c] >= 0:
                 row[OUT_STATUS] = STATUS_UNREACHABLE
@@ -312,29 +320,47 @@ def run_element(
                 q0[j] = qr[0, j]
                 x[j, 0] = q0[j]  # the servo starts at rest where the trajectory starts
                 x[j, 1] = 0.0
-        for i in range(lo, hi):
+        for i in range(b):
             for j in range(3):
                 dq[i, j] = qr[i, j] - q0[j]
-        iir3_block(num, den, dq, q0, u, lo, hi, zs)
         if d > 0:  # transport delay: the servo holds u[0] (at rest at the start) for the first d samples
-            for i in range(lo, hi):
-                src = i - d if i >= d else 0
+            iir3_block(num, den, dq[:b], q0, u_all[lo:hi], 0, b, zs)
+            for i in range(b):
+                src = lo + i - d if lo + i >= d else 0
                 for j in range(3):
-                    ud[i, j] = u[src, j]
-        simulate_block(ud, lo, hi, x, kp_pl, kv_pl, amax, Ad, Bd, Ah, Bh, ts / SUBSTEPS, SUBSTEPS, th, thd, thdd,
-                       z, sat, z_end)  # fmt: skip
-        if chunks > 1:
-            effector_chunks(chunks, th[lo:hi], thd[lo:hi], links, p[lo:hi], v[lo:hi], err[lo:hi], wps)
+                    u[i, j] = u_all[lo + i, j]
+                    ud[i, j] = u_all[src, j]
+            simulate_block(ud, 0, b, x, kp_pl, kv_pl, amax, Ad, Bd, Ah, Bh, ts / SUBSTEPS, SUBSTEPS, th, thd,
+                           thdd, z, sat, z_end)  # fmt: skip
         else:
-            fk_velocity_into(th[lo:hi], thd[lo:hi], links, p[lo:hi], v[lo:hi])
-            err[lo:hi] = polyline_distance(p[lo:hi], wps)
-        score_block(err, p, v, pr, end_p, tf[TF_TOL], lo, hi, acc)
-        for i in range(lo, hi):
+            iir3_block(num, den, dq, q0, u, 0, b, zs)
+            simulate_block(u, 0, b, x, kp_pl, kv_pl, amax, Ad, Bd, Ah, Bh, ts / SUBSTEPS, SUBSTEPS, th, thd,
+                           thdd, z, sat, z_end)  # fmt: skip
+        if chunks > 1:
+            effector_chunks(chunks, th[:b], thd[:b], links, p[:b], v[:b], err[:b], wps)
+        else:
+            fk_velocity_into(th[:b], thd[:b], links, p[:b], v[:b])
+            err[:b] = polyline_distance(p[:b], wps)
+        score_block(err, p, v, pr, end_p, tf[TF_TOL], 0, b, acc, lo)
+        for i in range(b):
             if sat[i]:
                 cnt += 1
             for j in range(3):
                 ja[j] = max(ja[j], abs(thdd[i, j]))
                 ca[j] = max(ca[j], abs(z[i, j]), abs(z_end[i, j]))
+        if keep:
+            t_keep[lo:hi] = t[:b]
+            q_keep[lo:hi] = qr[:b]
+            p_keep[lo:hi] = pr[:b]
+            u_keep[lo:hi] = u[:b]
+            th_keep[lo:hi] = th[:b]
+            thd_keep[lo:hi] = thd[:b]
+            thdd_keep[lo:hi] = thdd[:b]
+            z_keep[lo:hi] = z[:b]
+            sat_keep[lo:hi] = sat[:b]
+            ze_keep[lo:hi] = z_end[:b]
+            ps_keep[lo:hi] = p[:b]
+            vs_keep[lo:hi] = v[:b]
         if stops and hi < n:
             ub = reward_bound(acc, cnt, n, ts, tf[TF_TOL], bd)
             if ub < bd[BD_FLOOR] - STOP_SLACK * max(1.0, abs(bd[BD_FLOOR])):
@@ -350,19 +376,6 @@ def run_element(
     for j in range(3):
         row[OUT_JOINT_ACCEL + j] = ja[j]
         row[OUT_COMMAND_ACCEL + j] = ca[j]
-    if keep:
-        t_keep[:n] = t
-        q_keep[:n] = qr
-        p_keep[:n] = pr
-        u_keep[:n] = u
-        th_keep[:n] = th
-        thd_keep[:n] = thd
-        thdd_keep[:n] = thdd
-        z_keep[:n] = z
-        sat_keep[:n] = sat
-        ze_keep[:n] = z_end
-        ps_keep[:n] = p
-        vs_keep[:n] = v
 
 
 #: Relative slack on the floor before a run stops early: the bound and the reward are sums of
