@@ -53,7 +53,7 @@ from mk3s_gym.fleet import RAY_INSTALL_HINT, TaskError, run_map
 from mk3s_gym.planner import path_geometry
 from mk3s_gym.search import SearchBudget, search_settings
 from mk3s_gym.tasks import TEST_TASK_SEED, env_task_params, random_task
-from mk3s_gym.verify import Verified, verify_settings
+from mk3s_gym.verify import STEP_UP, Verified, verify_settings
 
 from .records import MethodResult, Reference, Report, Summary, TaskRecord, Verification, task_digest
 
@@ -254,7 +254,7 @@ def _verified_ms(policy: TuningPolicy, task: Task) -> tuple[Verified, float, int
     while len(times) < VERIFY_REPEATS:
         fresh = dataclasses.replace(task)
         t0 = time.perf_counter()
-        ver = verify_settings(fresh, policy.settings(fresh))
+        ver = verify_settings(fresh, policy.settings(fresh), step_ups=STEP_UP)
         times.append(time.perf_counter() - t0)
         first = ver if first is None else first
         if 1e3 * times[0] > VERIFY_REPEAT_BELOW_MS:

@@ -54,7 +54,8 @@ metrics.json
 settings.json (tune)
     ``method``; ``task``; ``verified`` (the written settings' simulation keeps (5)-(7) on a
     task with planning headroom: exactly exit code 0); ``simulations`` (of that check: 1, or
-    up to :data:`mk3s_gym.verify.MAX_SIMULATIONS` when a policy's settings are backed off,
+    for a policy 1 + len(:data:`mk3s_gym.verify.STEP_UP`): the proposal and its step-ups, and
+    :data:`mk3s_gym.verify.MAX_SIMULATIONS` - 1 more when its settings are backed off,
     :func:`mk3s_gym.verify.verify_settings`); policy only: ``seconds`` (observation, network
     and verification) and ``verification`` (``step``, ``weight``, ``proposal_broken``, the
     ``policy``'s own settings, ``seconds``); ``units``; ``corner_velocity`` and ``poles`` (as
@@ -472,7 +473,7 @@ def tune_task(job: TuneJob, progress: bool = False) -> TuneResult:
     from .pipeline import run_conventional
     from .search import SearchBudget, search_settings
     from .verdict import TUNE_ADVICE, judge
-    from .verify import verify_settings
+    from .verify import STEP_UP, verify_settings
 
     task, method = job.task, job.method
     t_task = t0 = time.perf_counter()
@@ -504,7 +505,7 @@ def tune_task(job: TuneJob, progress: bool = False) -> TuneResult:
         note = rob.pop("note")
     elif method == "policy":
         # Simulated, and backed off toward the analytical settings where they break a constraint.
-        ver = verify_settings(task, settings)
+        ver = verify_settings(task, settings, step_ups=STEP_UP)
         seconds = chose + ver.seconds
         note = f"{_policy_text(job)}; {_verification_text(ver)}"
     else:
@@ -634,7 +635,8 @@ def _verification_text(ver: Verified) -> str:
     sims = _plural(ver.simulations, "simulation")
     if not ver.proposal_broken:
         kept = "kept the constraints" if ver.verified else "kept (5)-(7) in the simulation"
-        return f"proposed settings {kept} ({sims})"
+        won = "" if ver.step == "proposed" else f"; its corner speeds' {ver.step}, which kept them too, scored best"
+        return f"proposed settings {kept}{won} ({sims})"
     head = f"proposed settings broke {_constraint_text(ver.proposal_broken)}; backed off"
     if ver.step == "analytical":
         tail = "to the analytical settings" + ("" if ver.verified else ", which break a constraint too")

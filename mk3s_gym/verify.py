@@ -26,8 +26,24 @@ and, when it breaks a constraint, backs off by this rule:
    result.  When none does, A is: the last resort, and the result is not
    verified.
 
-So a result costs 1 simulation, or N when the proposal breaks a constraint:
-never more than ``max_simulations``.  Log space because both the action
+With ``step_ups`` (``mk3s tune --method policy`` and ``mk3s evaluate`` pass
+:data:`STEP_UP`), step 1 simulates, in the same batched call as P, the
+step-ups ``P x f``: every corner's v_t times f (at most v_plan), the poles
+unchanged.  When P keeps the checks, the one of P and its step-ups with the
+highest reward that keeps them too is the result; when P breaks one, the
+step-ups are dropped and step 2 follows.  A step-up whose corner speeds some
+line is too short to join is not simulated: the planner would lower it and
+the reward charge it, so it could not win; nor is one that v_plan caps back
+to the proposal or to an earlier step-up.  A policy trained to stay clear of
+the constraints leaves some cycle time unused, and one batch takes part of
+it back.  On 50 validation RandomPath-v1 tasks with the shipped policy (every
+proposal kept the constraints), the one step-up x1.05 raised the median
+reward gain over the analytical settings from 1.09 % to 1.70 % (x1.07: 1.71 %;
+x1.035 and x1.07 together: 1.80 %; but on two cores, three runs took about
+6 ms more than the proposal's alone, and two runs about 2.5 ms more).
+
+So a result costs 1 simulation (up to ``1 + len(step_ups)`` with step-ups), and N - 1 more
+when the proposal breaks a constraint.  Log space because both the action
 codec and the physics are multiplicative in these settings: the joint demand
 on an arc grows with v_t^2 and a pole's effect with its magnitude, so equal
 steps of w are equal ratios.  The candidates are batched rather than
@@ -69,17 +85,19 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from .compensator import Poles
 from .config import Task
-from .core.functional import Outcome, TaskState, prepare, transition, transition_batch
+from .core.functional import Outcome, TaskState, corner_speeds_plan, prepare, transition, transition_batch
 from .core.settings import Settings
 from .verdict import CONSTRAINTS
 
 #: Simulations of :func:`verify_settings` by default: the proposal, then w = 1/3, 2/3 and 1.
 MAX_SIMULATIONS = 4
+#: The v_t factors of the step-ups that ``mk3s tune --method policy`` simulates beside the proposal.
+STEP_UP = (1.05,)
 
 
 @dataclass(frozen=True)
@@ -99,13 +117,13 @@ class Verified:
     seconds : float
         Wall time of the verification (s): preparing the task, the fallback and the simulations.
     step : str
-        Which candidate won: "proposed", "back-off w=0.33" (its w), or at w = 1 "analytical"
-        (the default fallback) or "fallback" (one given).
+        Which candidate won: "proposed", "step-up x1.035" (its factor), "back-off w=0.33"
+        (its w), or at w = 1 "analytical" (the default fallback) or "fallback" (one given).
     proposal_broken : tuple of str
         What the proposal failed (:func:`failed_checks`: keys of :data:`mk3s_gym.verdict.CONSTRAINTS`,
         and :data:`PLANNABLE`); empty when it kept them all.
     weight : float
-        w of the chosen candidate: 0 for the proposal, 1 for the fallback.
+        w of the chosen candidate: 0 for the proposal and its step-ups, 1 for the fallback.
     """
 
     settings: Settings
@@ -181,12 +199,18 @@ def _step_name(w: float, last: str) -> str:
     return "proposed" if w == 0.0 else last if w == 1.0 else f"back-off w={w:.2f}"
 
 
+def step_up(proposed: Settings, factor: float, v_plan: float) -> Settings:
+    """``proposed`` with every corner's v_t times ``factor``, at most ``v_plan`` (m/s); the poles unchanged."""
+    return Settings(tuple(min(v_plan, v * factor) for v in proposed.corner_velocity), proposed.poles)
+
+
 def verify_settings(
     task: Task,
     proposed: Settings,
     fallback: Callable[[], Settings] | None = None,
     max_simulations: int = MAX_SIMULATIONS,
     state: TaskState | None = None,
+    step_ups: Sequence[float] = (),
 ) -> Verified:
     """Simulate ``proposed`` and back off toward ``fallback()`` until constraints (5)-(7) hold.
 
@@ -206,6 +230,9 @@ def verify_settings(
         The most simulations run (>= 1; 1: the proposal is only checked, never changed).
     state : TaskState, optional
         ``prepare(task)``, when at hand; prepared here otherwise (once, for every simulation).
+    step_ups : sequence of float
+        The factors (> 1) of the step-ups simulated beside the proposal (:data:`STEP_UP`, or
+        none); each adds a simulation, but for one that the planner would have to lower.
 
     Returns
     -------
@@ -215,14 +242,37 @@ def verify_settings(
     ------
     ValueError
         For settings the planner's input rejects (a wrong corner count, v_t outside (0, v_plan]),
-        or ``max_simulations`` < 1.
+        ``max_simulations`` < 1, or a step-up factor not finite and > 1.
     """
     weights = backoff_weights(max_simulations)
+    ups = tuple(step_ups)
+    for f in ups:
+        if not (isinstance(f, (int, float)) and math.isfinite(f) and f > 1.0):
+            raise ValueError(f"step-up factor {f!r} must be a finite number > 1")
     t0 = time.perf_counter()
     st = state if state is not None else prepare(task)
-    first = transition(st, proposed)
+    if ups:
+        v_plan = task.planning_rated_velocity
+        # A step-up that a line is too short to join would run lowered and never win: not simulated.
+        # Nor is one that v_plan caps back to the proposal, or to an earlier step-up.
+        cands = [step_up(proposed, f, v_plan) for f in ups]
+        kept_ups: list[tuple[float, Settings]] = []
+        for f, c in zip(ups, cands):
+            if c != proposed and all(c != k for _, k in kept_ups) and corner_speeds_plan(task, c.corner_velocity):
+                kept_ups.append((f, c))
+        ups = tuple(f for f, _ in kept_ups)
+        runs = transition_batch(st, [proposed] + [c for _, c in kept_ups])
+        first = runs[0]
+    else:
+        first = transition(st, proposed)
     broken = failed_checks(first)
-    chosen, w_chosen, sims = first, 0.0, 1
+    chosen, w_chosen, sims, step = first, 0.0, 1 + len(ups), "proposed"
+    if ups and not broken:
+        # The highest reward among the proposal and its step-ups that keep the checks (the proposal on a tie).
+        best = max((runs[i].reward, -i) for i in range(len(runs)) if not failed_checks(runs[i]))
+        j = -best[1]
+        chosen = runs[j]
+        step = "proposed" if j == 0 else f"step-up x{ups[j - 1]:.3f}"
     if broken and weights:
         if fallback is None:
             from .analytic import analytic_settings
@@ -235,6 +285,6 @@ def verify_settings(
         kept = [(o.reward, -j) for j, o in enumerate(outcomes) if not failed_checks(o)]
         j = -max(kept)[1] if kept else len(outcomes) - 1  # the last resort when none keeps them
         chosen, w_chosen = outcomes[j], weights[j]
+        step = _step_name(w_chosen, "analytical" if fallback is None else "fallback")
     ok = not failed_checks(chosen) and task.headroom.feasible
-    step = _step_name(w_chosen, "analytical" if fallback is None else "fallback")
     return Verified(chosen.executed, chosen, ok, sims, time.perf_counter() - t0, step, broken, w_chosen)

@@ -14,6 +14,7 @@ import pytest
 
 from mk3s_gym.cli import main
 from mk3s_gym.io import CSV_COLUMNS
+from mk3s_gym.verify import MAX_SIMULATIONS, STEP_UP
 
 METRIC_KEYS = {
     "cycle_time_s", "max_contour_error_m", "rms_contour_error_m", "max_tracking_error_m", "max_speed_mps",
@@ -143,12 +144,17 @@ def test_tune_writes_settings_taught_data_and_the_simulate_outputs(tuned) -> Non
         if method == "policy":  # observation, network and verification
             assert type(doc["seconds"]) is float and doc["seconds"] > 0 and doc["units"]["seconds"] == "s"
             ver = doc["verification"]
+            ups = len(STEP_UP)  # the step-ups that plan are simulated beside the proposal
             if ver["step"] == "proposed":
-                assert doc["simulations"] == 1 and ver["proposal_broken"] == []
+                assert 1 <= doc["simulations"] <= 1 + ups and ver["proposal_broken"] == []
                 assert ver["policy"] == {k: doc[k] for k in ("corner_velocity", "poles")}
-                assert "proposed settings kept the constraints (1 simulation)" in doc["note"]
+                assert "proposed settings kept the constraints (" in doc["note"]
+            elif ver["step"].startswith("step-up"):  # kept, and a step-up of it scored higher
+                assert 2 <= doc["simulations"] <= 1 + ups and ver["proposal_broken"] == []
+                assert "scored best" in doc["note"]
             else:  # the shipped policy's own settings break one here: backed off, and the note says so
-                assert doc["simulations"] == 4 and ver["proposal_broken"] and "backed off" in doc["note"]
+                assert MAX_SIMULATIONS <= doc["simulations"] <= MAX_SIMULATIONS + ups
+                assert ver["proposal_broken"] and "backed off" in doc["note"]
         else:  # no timing: these outputs are byte-identical run to run
             assert doc["simulations"] == 1
             assert "seconds" not in doc and "verification" not in doc

@@ -118,7 +118,8 @@ def test_exit_3_policy_on_a_task_no_setting_can_run(tmp_path, capsys) -> None:
     line = _verdict_line(capsys.readouterr().err)
     assert line.startswith("mk3s: no setting can keep the constraints")
     doc = json.loads((out / "settings.json").read_text())
-    assert doc["verified"] is False and doc["simulations"] in (1, 4) and doc["verdict"]["exit_code"] == 3
+    # 1 or 4 simulations, or one more for the proposal's step-up
+    assert doc["verified"] is False and doc["simulations"] in (1, 2, 4, 5) and doc["verdict"]["exit_code"] == 3
     assert (out / "taught_data.csv").exists()
 
 

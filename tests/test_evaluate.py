@@ -26,7 +26,7 @@ from mk3s_gym.fleet import TaskError
 from mk3s_gym.policy import MlpPolicy
 from mk3s_gym.search import SearchBudget
 from mk3s_gym.tasks import TEST_TASK_SEED, V1_TASK_PARAMS, random_task
-from mk3s_gym.verify import verify_settings
+from mk3s_gym.verify import STEP_UP, verify_settings
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -124,15 +124,16 @@ def test_regret_and_vt_ratio_follow_their_formulas(report) -> None:
 def test_verified_is_what_verify_settings_chooses(report) -> None:
     """The fourth method is verify_settings of the learned proposal: the same step, simulations and run."""
     for r in report.tasks:
-        ver = verify_settings(random_task(r.seed), r.learned.settings)
+        ver = verify_settings(random_task(r.seed), r.learned.settings, step_ups=STEP_UP)
         v = r.verification
         assert (v.step, v.simulations, v.verified, v.proposal_broken) == (
             ver.step, ver.simulations, ver.verified, ver.proposal_broken
         )  # fmt: skip
         assert r.verified.reward == ver.outcome.reward
-        assert v.backed_off == (v.simulations > 1)
-        if not v.backed_off:  # the proposal kept (5)-(7): verification left it as it was
-            assert r.verified.reward == r.learned.reward
+        assert v.backed_off == bool(v.proposal_broken)
+        if not v.backed_off:  # the proposal kept (5)-(7): it, or a step-up of it that scored higher
+            assert r.verified.reward >= r.learned.reward
+            assert (r.verified.reward == r.learned.reward) == (v.step == "proposed")
         assert v.ms > 0.0 and v.repeats in (1, ev.VERIFY_REPEATS)
         assert v.repeats == 1 or v.ms <= 10 * ev.VERIFY_REPEAT_BELOW_MS
     s = report.to_dict()["summary"]

@@ -527,6 +527,7 @@ def test_resume_needs_a_run_directory(tmp_path, capsys) -> None:
 def test_new_run_into_a_finished_run_is_refused(trained, small_config, capsys) -> None:
     run, rc = trained("ppo")
     assert rc == 0
+    capsys.readouterr()  # the training's own output, where this test is the first to need the run
     before = {p.name: p.stat().st_mtime_ns for p in run.iterdir()}
     rc = tr.main([*conf_args(small_config), "--out", str(run), "--total-timesteps", "10", "--no-progress"])
     err = capsys.readouterr().err
@@ -571,8 +572,10 @@ def test_tune_with_a_trained_policy(trained, tmp_path) -> None:
     doc = json.loads((out / "settings.json").read_text())
     want = load_policy(path).settings(experiment_task()).to_dict()
     assert doc["method"] == "policy"
-    np.testing.assert_allclose(doc["corner_velocity"], want["corner_velocity"], rtol=1e-9)
-    assert doc["poles"] == pytest.approx(want["poles"], rel=1e-9)
+    assert doc["verification"]["policy"] == want  # the policy's own proposal, as verified
+    if doc["verification"]["step"] == "proposed":
+        np.testing.assert_allclose(doc["corner_velocity"], want["corner_velocity"], rtol=1e-9)
+        assert doc["poles"] == pytest.approx(want["poles"], rel=1e-9)
     assert str(path) in doc["note"]
     with open(out / "taught_data.csv", newline="") as f:
         rows = list(csv.reader(f))

@@ -18,6 +18,7 @@ from mk3s_gym.cli import SUMMARY_COLUMNS, TuneJob, main, tune_task
 from mk3s_gym.compensator import Poles
 from mk3s_gym.config import Task, experiment_task
 from mk3s_gym.core import Settings, prepare, transition
+from mk3s_gym.core.functional import corner_speeds_plan, transition_batch
 from mk3s_gym.corner_policy import CornerPolicy, random_corner_policy
 from mk3s_gym.io import taught_data_csv
 from mk3s_gym.policy import SHIPPED_POLICY_V0, MlpPolicy, load_policy
@@ -25,10 +26,12 @@ from mk3s_gym.tasks import V1_TASK_PARAMS, WIDE_TASK_PARAMS, random_task
 from mk3s_gym.verify import (
     MAX_SIMULATIONS,
     PLANNABLE,
+    STEP_UP,
     backoff,
     backoff_weights,
     broken_constraints,
     failed_checks,
+    step_up,
     verify_settings,
 )
 
@@ -179,6 +182,50 @@ def test_a_back_off_step_that_beats_the_analytical_settings_wins() -> None:
 
 
 @SLOW
+@given(task=tasks, seed=st.integers(0, 2**16), ups=st.lists(st.floats(1.001, 1.3), min_size=1, max_size=3))
+def test_step_ups_win_only_when_they_keep_the_checks_and_score_higher(task, seed, ups) -> None:
+    """Beside a proposal that keeps the checks, the step-ups that plan are simulated; the result is the
+    best-scoring run of those that keep (5)-(7) and plan as requested, and it is that run bit for bit."""
+    t = task_of(*task)
+    pol = dataclasses.replace(random_corner_policy(seed, hidden=8, scale=0.3), plannable=True)
+    p = pol.settings(t)
+    v = verify_settings(t, p, step_ups=ups)
+    base = transition(prepare(t), p)
+    plain = verify_settings(t, p)
+    if failed_checks(base):  # the step-ups are dropped: the plain rule's result
+        assert v.settings == plain.settings and v.step == plain.step
+        return
+    vp = t.planning_rated_velocity
+    planned: list[float] = []  # the step-ups that plan, that v_plan does not cap to an earlier candidate
+    for f in ups:
+        c = step_up(p, f, vp)
+        if c not in [p] + [step_up(p, g, vp) for g in planned] and corner_speeds_plan(t, c.corner_velocity):
+            planned.append(f)
+    assert v.simulations == 1 + len(planned)
+    runs = transition_batch(prepare(t), [p] + [step_up(p, f, vp) for f in planned])
+    kept = [r for r in runs if not failed_checks(r)]
+    assert v.outcome.reward == max(r.reward for r in kept) >= base.reward
+    assert not failed_checks(v.outcome) and v.weight == 0.0
+    if v.step == "proposed":
+        assert v.settings == p
+    else:
+        f = planned[[f"step-up x{f:.3f}" for f in planned].index(v.step)]
+        assert v.settings == step_up(p, f, vp)
+        assert all(0 < x <= vp for x in v.settings.corner_velocity)
+    assert v.verified == t.headroom.feasible
+
+
+def test_step_ups_default_and_bad_factors() -> None:
+    task = experiment_task()
+    a = analytic_settings(task)[0]
+    assert STEP_UP and all(f > 1 for f in STEP_UP)
+    assert verify_settings(task, a).simulations == 1  # no step-up unless asked
+    for bad in (1.0, 0.9, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="step-up factor"):
+            verify_settings(task, a, step_ups=(bad,))
+
+
+@SLOW
 @given(task=tasks, policy=policies, n=st.integers(1, 6))
 def test_simulations_never_exceed_the_bound(task, policy, n) -> None:
     t = task_of(*task)
@@ -230,7 +277,7 @@ def test_tune_writes_verified_settings_or_exits_3(task, policy) -> None:
     doc = json.loads(res.files["settings.json"])
     assert isinstance(doc["verified"], bool) and isinstance(doc["simulations"], int)
     assert isinstance(doc["seconds"], float) and doc["seconds"] >= doc["verification"]["seconds"] > 0
-    assert 1 <= doc["simulations"] <= MAX_SIMULATIONS and res.simulations == doc["simulations"]
+    assert 1 <= doc["simulations"] <= MAX_SIMULATIONS + len(STEP_UP) and res.simulations == doc["simulations"]
     assert doc["verified"] == res.verdict.ok == res.verified  # exit 0 iff verified
     assert doc["verdict"]["exit_code"] == (0 if doc["verified"] else 3)
     if doc["verified"]:
@@ -248,14 +295,15 @@ def test_tune_through_the_cli_with_a_random_policy_file(tmp_path, capsys) -> Non
     doc = json.loads((out / "settings.json").read_text())
     assert code == (0 if doc["verified"] else 3) and "Traceback" not in cap.err
     assert doc["verdict"]["exit_code"] == code
-    assert type(doc["simulations"]) is int and 1 <= doc["simulations"] <= MAX_SIMULATIONS
+    assert type(doc["simulations"]) is int and 1 <= doc["simulations"] <= MAX_SIMULATIONS + len(STEP_UP)
     assert type(doc["seconds"]) is float and doc["seconds"] > 0 and doc["units"]["seconds"] == "s"
     ver = doc["verification"]
     assert set(ver) == {"step", "weight", "proposal_broken", "policy", "seconds"}
-    if doc["simulations"] > 1:  # backed off: the note says so, and from what
+    if ver["proposal_broken"]:  # backed off: the note says so, and from what
         assert ver["proposal_broken"] and "backed off" in doc["note"] and "backed off" in cap.out
     else:
-        assert ver["step"] == "proposed" and "kept the constraints" in doc["note"]
+        assert ver["step"] == "proposed" or ver["step"].startswith("step-up")
+        assert "kept the constraints" in doc["note"]
     assert f"{doc['simulations']} simulation" in cap.out
 
 

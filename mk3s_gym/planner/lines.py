@@ -315,16 +315,20 @@ def with_profile(prep: LinePrep, a: FloatArray, inp: PlannerInput) -> LinePrep:
     return prep._replace(q1=q1, q2=q2)
 
 
-def line_reach_speed(a: FloatArray, b: FloatArray, v_start: float, inp: PlannerInput) -> float:
+def line_reach_speed(
+    a: FloatArray, b: FloatArray, v_start: float, inp: PlannerInput, prep: LinePrep | None = None
+) -> float:
     """Speed (m/s) at ``b`` of the full-acceleration via pass from ``v_start`` at ``a``.
 
     Capped at the planner's rated velocity.  It is the highest speed a line
     a -> b can end at when it starts at ``v_start`` (and, run from b to a, the
     highest speed it can start at to end at ``v_start``); the planner rejects
-    corner speeds beyond it ("too short to speed up / slow").
+    corner speeds beyond it ("too short to speed up / slow").  ``prep``:
+    ``line_prep(a, b, inp)`` when at hand (it depends on no speed).
     """
     a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
-    prep = line_prep(a, b, inp)
+    if prep is None:
+        prep = line_prep(a, b, inp)
     if not prep.holds_rated:  # the time-optimal profile with a free end speed
         x, _, status = profile(prep, v_start, 0.0, inp.rated_velocity, inp, clamp_start=True)
         return float(min(math.sqrt(x[-1]), inp.rated_velocity)) if status == kernels.OK else 0.0
