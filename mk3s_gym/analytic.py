@@ -38,7 +38,7 @@ from .config import Task
 from .core.settings import Settings
 from .metrics import polyline_distance
 from .pipeline import SETTLE_TIME_S, kinematic_corner_limits, sample_grid
-from .planner import LinePrep, TrajectorySample, line_prep, line_reach_speed, plan, polyline_corners
+from .planner import TrajectorySample, line_reach_speed, plan, polyline_corners
 from .servo import ServoParams, linear_response
 
 FloatArray = NDArray[np.float64]
@@ -172,26 +172,17 @@ def reachable_corner_velocity(task: Task, corner_velocity: tuple[float, ...]) ->
         prev_p, prev_i = g.end, i
     lines.append((prev_p, wp[-1], prev_i, None))
     slack = 1.0 - 1e-6  # the planner compares on its own via grid; stay clear of the edge
-    preps: dict[tuple[int, bool], LinePrep] = {}  # each line's via grid, either way: the passes reuse them
-
-    def reach_speed(k: int, forward: bool, v_start: float) -> float:
-        a, b = lines[k][:2] if forward else lines[k][1::-1]
-        if (k, forward) not in preps:
-            preps[k, forward] = line_prep(a, b, inp)
-        return line_reach_speed(a, b, v_start, inp, preps[k, forward])
-
     for _ in range(3):
-        for k, (_, _, i0, i1) in enumerate(lines):  # forward: can the line reach its end corner's speed?
+        for a, b, i0, i1 in lines:  # forward: can the line reach its end corner's speed?
             if i1 is not None:
-                reach = reach_speed(k, True, 0.0 if i0 is None else v[i0]) * slack
+                reach = line_reach_speed(a, b, 0.0 if i0 is None else v[i0], inp) * slack
                 if v[i1] > reach:
                     g = corners[i1]
                     assert g is not None
                     v[i1] = _whole_samples(g.length, reach, ts)
-        for k in reversed(range(len(lines))):  # backward: can it slow to the next corner's speed?
-            i0, i1 = lines[k][2:]
+        for a, b, i0, i1 in reversed(lines):  # backward: can it slow to the next corner's speed?
             if i0 is not None:
-                reach = reach_speed(k, False, 0.0 if i1 is None else v[i1]) * slack
+                reach = line_reach_speed(b, a, 0.0 if i1 is None else v[i1], inp) * slack
                 if v[i0] > reach:
                     g = corners[i0]
                     assert g is not None

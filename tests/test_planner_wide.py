@@ -109,3 +109,36 @@ def test_nearly_straight_corner_with_80_mm_legs_plans(beta_deg) -> None:
     (g,) = traj.corners
     assert g.deviation < 0.8e-3
     assert g.tangent_length == pytest.approx(0.9 * 0.08, rel=1e-9)
+
+
+def _reach_by_steps(a, b, v_start, inp) -> float:  # type: ignore[no-untyped-def]
+    """line_reach_speed as the planner's Python steps compute it: line_prep's grid, then the free-end
+    profile (a line the joints cannot hold at v_r) or the via pass."""
+    from mk3s_gym import kinematics
+    from mk3s_gym.planner import kernels
+    from mk3s_gym.planner.lines import line_prep, profile
+
+    prep = line_prep(a, b, inp)
+    if not prep.holds_rated:
+        x, _, status = profile(prep, v_start, 0.0, inp.rated_velocity, inp, clamp_start=True)
+        return float(min(math.sqrt(x[-1]), inp.rated_velocity)) if status == kernels.OK else 0.0
+    qd0 = kinematics.solve_one(prep.J[0], prep.direction * v_start)
+    k, _, _, _, v = kernels.via_pass(prep.q, prep.J, qd0, np.asarray(inp.accel_limit), inp.rated_velocity)
+    return float(min(v[k], inp.rated_velocity)) if k == prep.n else float(inp.rated_velocity)
+
+
+@SETTINGS
+@given(seed=st.integers(0, 10_000), frac=st.floats(0.0, 1.0), limits=st.tuples(*[st.floats(0.3, 2.0)] * 3))
+def test_line_reach_speed_is_the_planners_steps_bit_for_bit(seed, frac, limits) -> None:
+    """The compiled reach of every line of a wide task, both ways, from any start speed up to v_r."""
+    from mk3s_gym.planner import line_reach_speed
+
+    base = random_task(seed, WIDE_TASK_PARAMS)
+    task = dataclasses.replace(base, servo=dataclasses.replace(base.servo, accel_limit=limits))
+    inp = task.planner_input()
+    corners = [g for g in polyline_corners(task.waypoints, task.tolerance, task.tolerance_margin) if g]
+    ends = [task.waypoints[0]] + [p for g in corners for p in (g.start, g.end)] + [task.waypoints[-1]]
+    v0 = frac * inp.rated_velocity
+    for a, b in zip(ends[0::2], ends[1::2]):
+        for p, q in ((a, b), (b, a)):
+            assert line_reach_speed(p, q, v0, inp) == _reach_by_steps(np.asarray(p), np.asarray(q), v0, inp)

@@ -25,7 +25,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from ..kinematics import ik_jac_batch, ik_trig, jac_trig, jdot_trig, solve_into, trig_q
+from ..kinematics import ik_jac_batch, ik_trig, jac_trig, jdot_trig, solve_into, solve_one, trig_q
 
 FloatArray = NDArray[np.float64]
 
@@ -294,6 +294,52 @@ def via_pass(
         v[k + 1] = cartesian_speed(J[k + 1], qd[k + 1])
         k += 1
     return k, dt, qdd, qd, v
+
+
+@numba.njit(cache=True)
+def line_reach_kernel(
+    a: FloatArray, d: FloatArray, length: float, via_spacing: float, v_start: float, links: FloatArray,
+    amax: FloatArray, v_cap: float,
+) -> tuple[float, float]:  # fmt: skip
+    """:func:`mk3s_gym.planner.line_reach_speed` in one compiled call: the speed (m/s) at the end
+    of the full-acceleration pass from ``v_start`` at ``a`` along ``d`` (unit) for ``length`` (m).
+
+    The same steps, in the same order, as :func:`mk3s_gym.planner.line_prep` (the via grid,
+    :func:`line_prep`, and :func:`line_coefficients` on the fine grid where the joints cannot
+    hold ``v_cap``) and then :func:`profile_kernel` or :func:`via_pass`.  Returns
+    ``(speed, bad_s)``: ``bad_s`` is the arc length (m) of the first unreachable point, or -1.
+    """
+    n = max(1, int(math.ceil(length / via_spacing)))
+    s = np.arange(n + 1, dtype=np.float64) * (length / n)
+    s[-1] = length
+    q, J, cl, bad = line_prep(a, d, s, links)
+    if bad >= 0:
+        return 0.0, s[bad]
+    holds = True
+    for j in range(3):
+        if not (v_cap * v_cap * cl[j] <= amax[j]):
+            holds = False
+    if not holds:  # the time-optimal profile with a free end speed
+        fine = np.empty(2 * n + 1)
+        for i in range(n + 1):
+            fine[2 * i] = s[i]
+        for i in range(n):
+            fine[2 * i + 1] = 0.5 * (s[i] + s[i + 1])
+        q1, q2, badf = line_coefficients(a, d, fine, links)
+        if badf >= 0:
+            return 0.0, fine[badf]
+        ds = np.empty(n)
+        for i in range(n):
+            ds[i] = s[i + 1] - s[i]
+        x, _, status = profile_kernel(ds, q1, q2, amax, v_cap * v_cap, v_start * v_start, 0.0 * 0.0,
+                                      v_cap * v_cap, True)  # fmt: skip
+        return (min(math.sqrt(x[-1]), v_cap) if status == OK else 0.0), -1.0
+    b = np.empty(3)
+    for j in range(3):
+        b[j] = d[j] * v_start
+    qd0 = solve_one(J[0], b)
+    k, _, _, _, v = via_pass(q, J, qd0, amax, v_cap)
+    return (min(v[k], v_cap) if k == n else v_cap), -1.0
 
 
 @numba.njit(cache=True)

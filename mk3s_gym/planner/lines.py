@@ -315,24 +315,23 @@ def with_profile(prep: LinePrep, a: FloatArray, inp: PlannerInput) -> LinePrep:
     return prep._replace(q1=q1, q2=q2)
 
 
-def line_reach_speed(
-    a: FloatArray, b: FloatArray, v_start: float, inp: PlannerInput, prep: LinePrep | None = None
-) -> float:
+def line_reach_speed(a: FloatArray, b: FloatArray, v_start: float, inp: PlannerInput) -> float:
     """Speed (m/s) at ``b`` of the full-acceleration via pass from ``v_start`` at ``a``.
 
     Capped at the planner's rated velocity.  It is the highest speed a line
     a -> b can end at when it starts at ``v_start`` (and, run from b to a, the
     highest speed it can start at to end at ``v_start``); the planner rejects
-    corner speeds beyond it ("too short to speed up / slow").  ``prep``:
-    ``line_prep(a, b, inp)`` when at hand (it depends on no speed).
+    corner speeds beyond it ("too short to speed up / slow").  One compiled call
+    (:func:`~mk3s_gym.planner.kernels.line_reach_kernel`) on :func:`line_prep`'s grid:
+    the time-optimal profile with a free end speed where the joints cannot hold v_r.
     """
     a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
-    if prep is None:
-        prep = line_prep(a, b, inp)
-    if not prep.holds_rated:  # the time-optimal profile with a free end speed
-        x, _, status = profile(prep, v_start, 0.0, inp.rated_velocity, inp, clamp_start=True)
-        return float(min(math.sqrt(x[-1]), inp.rated_velocity)) if status == kernels.OK else 0.0
-    L, d, n, s, q, J = prep[:6]
-    qd0 = kinematics.solve_one(J[0], d * v_start)
-    k, _, _, _, v = kernels.via_pass(q, J, qd0, np.asarray(inp.accel_limit), inp.rated_velocity)
-    return float(min(v[k], inp.rated_velocity)) if k == n else float(inp.rated_velocity)
+    L = float(np.linalg.norm(b - a))  # as line_prep computes them
+    d = (b - a) / L
+    links = np.asarray(inp.arm.links, dtype=float)
+    speed, bad_s = kernels.line_reach_kernel(
+        a, d, L, inp.via_spacing, float(v_start), links, np.asarray(inp.accel_limit, dtype=float), inp.rated_velocity
+    )
+    if bad_s >= 0.0:
+        raise_unreachable(a + bad_s * d, 0, inp.arm)
+    return float(speed)
