@@ -18,9 +18,13 @@ import numpy as np
 from mk3s_gym.envs import execute, reward_scales
 from mk3s_gym.io import atomic_write_bytes
 from mk3s_gym.planner import path_geometry
+from mk3s_gym.verify import STEP_UP
 
 from .evaluation import task_of
 from .records import METHODS, Report, TaskRecord
+
+#: The verification's step-up factors as the report names them ("x1.05").
+STEP_UP_TEXT = " or ".join(f"x{f:g}" for f in STEP_UP)
 
 #: v_t ratio band drawn around y = x in the scatter plot (relative).
 VT_BAND = 0.10
@@ -126,8 +130,9 @@ def report_markdown(report: Report) -> str:
         f"polish_evals {b.polish_evals}, seed {b.seed}",
         "- regret vs search = (r_search - r) / |r_search|; constraints kept = no saturation, "
         "speed <= v_r, contour error <= rho, plannable",
-        "- verified = the policy's proposal simulated and, where it breaks a constraint, backed off "
-        "toward the analytical settings (as `mk3s tune --method policy` does); its time is observation, "
+        f"- verified = the policy's proposal simulated with its step-up (every v_t {STEP_UP_TEXT}), the better "
+        "one that keeps the constraints winning, and, where the proposal breaks one, backed off toward "
+        "the analytical settings (as `mk3s tune --method policy` does); its time is observation, "
         "network and verification",
         f"- verified runs that still broke a constraint: {int(report.summary.verification['not_kept_tasks'])} "
         f"of {report.summary.tasks}",
