@@ -113,11 +113,11 @@ class Verified:
     verified : bool
         The chosen run keeps (5)-(7) and the task has planning headroom.
     simulations : int
-        Simulations run, the proposal's included (1 .. ``max_simulations``).
+        Simulations run, the proposal's included (1 .. ``max_simulations + len(step_ups)``).
     seconds : float
         Wall time of the verification (s): preparing the task, the fallback and the simulations.
     step : str
-        Which candidate won: "proposed", "step-up x1.035" (its factor), "back-off w=0.33"
+        Which candidate won: "proposed", "step-up x1.050" (its factor), "back-off w=0.33"
         (its w), or at w = 1 "analytical" (the default fallback) or "fallback" (one given).
     proposal_broken : tuple of str
         What the proposal failed (:func:`failed_checks`: keys of :data:`mk3s_gym.verdict.CONSTRAINTS`,
@@ -227,7 +227,8 @@ def verify_settings(
         Returns the last resort's settings; called only when the proposal breaks a constraint.
         Default: the analytical settings (:func:`mk3s_gym.analytic.analytic_settings`).
     max_simulations : int
-        The most simulations run (>= 1; 1: the proposal is only checked, never changed).
+        The most simulations of the proposal and its back-off (>= 1; 1: the proposal is only
+        checked, never backed off); the step-ups add theirs.
     state : TaskState, optional
         ``prepare(task)``, when at hand; prepared here otherwise (once, for every simulation).
     step_ups : sequence of float
@@ -242,7 +243,7 @@ def verify_settings(
     ------
     ValueError
         For settings the planner's input rejects (a wrong corner count, v_t outside (0, v_plan]),
-        ``max_simulations`` < 1, or a step-up factor not finite and > 1.
+        ``max_simulations`` < 1, or a step-up factor that is not a finite number > 1.
     """
     weights = backoff_weights(max_simulations)
     ups = tuple(step_ups)
