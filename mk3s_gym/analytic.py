@@ -220,7 +220,7 @@ def plannable_corner_velocity(task: Task, corner_velocity: tuple[float, ...]) ->
 
 def _lower_until_planned(task: Task, corner_velocity: tuple[float, ...]) -> tuple[float, ...]:
     """:func:`plannable_corner_velocity`'s lowering rule, from speeds (m/s) the reach passes left."""
-    from .core.functional import pack, plan_status
+    from .core.functional import LOWER_HALVINGS, pack, plan_status
     from .planner.kernels import PLAN_OK, PLAN_TOO_SHORT_TO_SLOW, PLAN_TOO_SHORT_TO_SPEED_UP
 
     v = list(corner_velocity)
@@ -241,7 +241,7 @@ def _lower_until_planned(task: Task, corner_velocity: tuple[float, ...]) -> tupl
         else:
             break
         v[g.index - 1] = _whole_samples(g.length, v[g.index - 1] * LOWER_FACTOR, ts)
-    for _ in range(60):
+    for _ in range(LOWER_HALVINGS + 1):  # the transition's own last resort, as many times
         if plan_status(packed, v)[0] == PLAN_OK:
             return tuple(v)
         v = [0.5 * x for x in v]

@@ -331,8 +331,7 @@ def line_reach_kernel(
         ds = np.empty(n)
         for i in range(n):
             ds[i] = s[i + 1] - s[i]
-        x, _, status = profile_kernel(ds, q1, q2, amax, v_cap * v_cap, v_start * v_start, 0.0 * 0.0,
-                                      v_cap * v_cap, True)  # fmt: skip
+        x, _, status = profile_kernel(ds, q1, q2, amax, v_cap * v_cap, v_start * v_start, 0.0, v_cap * v_cap, True)
         return (min(math.sqrt(x[-1]), v_cap) if status == OK else 0.0), -1.0
     b = np.empty(3)
     for j in range(3):
