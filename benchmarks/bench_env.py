@@ -6,16 +6,22 @@ What it measures
   joint** (``control.nlsys``; states theta (rad), theta' (rad/s); input u (rad);
   ``theta'' = sat(Kv (Kp (u - theta) - theta'))`` with the chapter's Kp = Kv = 15 1/s
   and 0.72 rad/s^2) over **6 s at 1 kHz** (6001 points, solve_ivp's defaults) for a
-  smooth 0.5 rad move.  One reference run is timed after every timed env call,
-  interleaved, so machine load affects both alike; ratios use the medians.
+  smooth 0.5 rad move.  The env calls are timed in bursts of ``--burst`` consecutive
+  calls (default 4), as a loop of steps runs them, and one reference run is timed
+  after every burst, interleaved, so machine load affects both alike; ratios use the
+  medians over all timed calls.  The first call of a burst follows the reference's
+  quarter second, with the caches and the second core gone cold: its median is
+  reported too (``*_cold``); ``--burst 1`` times only such calls.
 * ``single``: for each id, on ``gymnasium.make(id).unwrapped``, ``env.reset(seed=s+k)``
   and ``env.step(a)`` timed separately (a seeded uniform action).  Reported:
   median step, median reset, median reset + step, and ``reference / step`` and
-  ``reference / (reset + step)``, and ``reset / step``.
+  ``reference / (reset + step)``, and ``reset / step``; ``step_ms_cold`` and
+  ``reset_plus_step_ms_cold``: the medians of the bursts' first calls.
 * ``vector``: for each id, ``gymnasium.make_vec(id, num_envs=N,
   vectorization_mode="vector_entry_point")`` (default N = 16): the median time of
   one ``step`` of all N sub-envs (it autoresets each, SAME_STEP), divided by N,
-  and ``reference / per-sub-env step``.
+  and ``reference / per-sub-env step`` (``per_sub_env_step_ms_cold``: the bursts'
+  first steps).
 
 Prints one JSON object on stdout; progress goes to stderr.
 """
@@ -68,11 +74,12 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=200, help="timed single-env steps per id (default 200)")
     ap.add_argument("--vector-steps", type=int, default=40, help="timed vector steps per id (default 40)")
     ap.add_argument("--num-envs", type=int, default=16, help="sub-envs of the vector env (default 16)")
+    ap.add_argument("--burst", type=int, default=4, help="consecutive timed env calls per reference run (default 4)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the actions and resets (default 0)")
     ap.add_argument("--ids", nargs="+", default=None, metavar="ID", help="env ids (default: all of mk3s_gym.ENV_IDS)")
     args = ap.parse_args()
-    if min(args.steps, args.vector_steps, args.num_envs) < 1 or args.seed < 0:
-        ap.error("--steps, --vector-steps and --num-envs must be >= 1, --seed >= 0")
+    if min(args.steps, args.vector_steps, args.num_envs, args.burst) < 1 or args.seed < 0:
+        ap.error("--steps, --vector-steps, --num-envs and --burst must be >= 1, --seed >= 0")
 
     import gymnasium as gym
     import numba
@@ -109,7 +116,7 @@ def main() -> None:
         resets: list[float] = []
         refs0 = len(ref_all)
         gc.collect()
-        _log(f"{env_id}: timing {args.steps} single steps (each followed by a reference run) ...")
+        _log(f"{env_id}: timing {args.steps} single steps (a reference run after every {args.burst}) ...")
         for k in range(args.steps):
             a = rng.uniform(-1, 1, shape).astype(np.float32)
             t0 = time.perf_counter()
@@ -119,7 +126,8 @@ def main() -> None:
             t2 = time.perf_counter()
             resets.append(t1 - t0)
             steps.append(t2 - t1)
-            timed_ref()
+            if (k + 1) % args.burst == 0 or k + 1 == args.steps:
+                timed_ref()
         both = [a + b for a, b in zip(resets, steps)]
         r_ms = _med_ms(ref_all[refs0:])
         single[env_id] = {
@@ -130,6 +138,8 @@ def main() -> None:
             "speedup_step": r_ms / _med_ms(steps),
             "speedup_reset_plus_step": r_ms / _med_ms(both),
             "reset_over_step": _med_ms(resets) / _med_ms(steps),
+            "step_ms_cold": _med_ms(steps[:: args.burst]),
+            "reset_plus_step_ms_cold": _med_ms(both[:: args.burst]),
         }
         _log(f"  {json.dumps(single[env_id])}")
         env.close()
@@ -143,18 +153,20 @@ def main() -> None:
         refs0 = len(ref_all)
         gc.collect()
         _log(f"{env_id}: timing {args.vector_steps} steps of {args.num_envs} sub-envs ...")
-        for _ in range(args.vector_steps):
+        for k in range(args.vector_steps):
             a = rng.uniform(-1, 1, vshape).astype(np.float32)
             t0 = time.perf_counter()
             venv.step(a)
             vsteps.append((time.perf_counter() - t0) / args.num_envs)
-            timed_ref()
+            if (k + 1) % args.burst == 0 or k + 1 == args.vector_steps:
+                timed_ref()
         r_ms = _med_ms(ref_all[refs0:])
         vector[env_id] = {
             "num_envs": args.num_envs,
             "per_sub_env_step_ms": _med_ms(vsteps),
             "reference_ms": r_ms,
             "speedup_per_sub_env_step": r_ms / _med_ms(vsteps),
+            "per_sub_env_step_ms_cold": _med_ms(vsteps[:: args.burst]),
         }
         _log(f"  {json.dumps(vector[env_id])}")
         venv.close()
@@ -166,6 +178,7 @@ def main() -> None:
         "single": single,
         "vector": vector,
         "seed": args.seed,
+        "burst": args.burst,
         "code": code_version(),
         "numba_threads": numba.get_num_threads(),
         "machine": machine_info(numpy=np.__version__, numba=numba.__version__, gymnasium=gym.__version__),
