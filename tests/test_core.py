@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from numpy.typing import NDArray
 
 import mk3s_gym
 from mk3s_gym.analytic import reachable_corner_velocity
@@ -92,6 +93,63 @@ def test_batch_equals_single_calls_bit_for_bit(ks, seed):
     more = [_settings(states[0].task, rng) for _ in range(6)]
     for b, x in zip(transition_batch(states[0], more), more):
         assert b.metrics == transition(states[0], x).metrics
+
+
+@FAST
+@given(ks=st.lists(st.integers(0, 10**6), min_size=3, max_size=9), seed=st.integers(0, 2**31 - 1))
+def test_batch_rows_do_not_depend_on_the_threads(ks, seed):
+    # The threads take elements from a shared counter, longest first: whatever the thread count,
+    # every element runs exactly once and its row is the same, with and without early stops.
+    import numba
+
+    from mk3s_gym.core import functional as F
+    from mk3s_gym.core import kernel as K
+    from mk3s_gym.core.reward import RewardParams
+
+    rng = np.random.default_rng(seed)
+    states = [prepare(_task("wide" if i % 2 else "v0", k)) for i, k in enumerate(ks)]
+    outs = transition_batch(states, [_settings(s.task, rng) for s in states])
+    sets = [o.executed for o in outs]  # as they ran: every one plans
+    task_of = np.arange(len(ks), dtype=np.int64)
+    p = RewardParams()
+    for floors in (False, True):
+        bounds = F._no_bounds(len(ks))
+        if floors:  # the median reward as every run's floor: the runs certain to lose stop early
+            bounds[:, K.BD_FLOOR] = float(np.median([o.reward for o in outs]))
+            for e, st_ in enumerate(states):
+                bounds[e, K.BD_T_REF :] = (st_.scales.t_ref_s, st_.scales.violation_cost(p), p.contour_weight,
+                                           p.saturation_weight, p.overspeed_weight, p.tube_weight,
+                                           st_.task.rated_velocity)  # fmt: skip
+        args = F._assemble(states, task_of, sets, None, bounds)
+        rows = []
+        for threads in (1, 2, numba.get_num_threads(), 7):
+            out = np.full((len(ks), K.OUT_WIDTH), np.nan)
+            K.run_batch(*args, out, threads)
+            rows.append(out)
+        assert not np.isnan(rows[0][:, K.OUT_STATUS]).any()
+        for other in rows[1:]:
+            assert other.tobytes() == rows[0].tobytes()
+
+
+def test_fetch_add_is_atomic_across_threads():
+    import numba
+
+    from mk3s_gym.core.kernel import fetch_add
+
+    @numba.njit(parallel=True)
+    def tickets(n: int) -> NDArray[np.int64]:
+        c = np.zeros(1, dtype=np.int64)
+        seen = np.zeros(n, dtype=np.int64)
+        for _ in numba.prange(4):
+            while True:
+                j = fetch_add(c, 0, 1)
+                if j >= n:
+                    break
+                seen[j] += 1
+        return seen
+
+    seen = tickets(200_000)
+    assert seen.min() == 1 and seen.max() == 1  # every ticket handed out exactly once
 
 
 def test_outcome_run_is_the_reference_run():

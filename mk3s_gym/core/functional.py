@@ -457,7 +457,8 @@ def _run_rows(
 ) -> FloatArray:
     out = np.zeros((len(settings), K.OUT_WIDTH))
     if len(settings) > 1:
-        K.run_batch(*_assemble(states, task_of, settings, plants, bounds), out)  # type: ignore[arg-type,call-arg]
+        args = _assemble(states, task_of, settings, plants, bounds)
+        K.run_batch(*args, out, numba.get_num_threads())  # type: ignore[arg-type,call-arg]
     elif settings:  # one element: its samples may spread over threads instead (SINGLE_STEP_THREADS)
         args = _assemble(states, task_of, settings, plants, bounds)
         _run_one(args, out, min(SINGLE_STEP_THREADS, numba.get_num_threads()))

@@ -26,9 +26,10 @@ gains and exact zero-order-hold transitions (a row of ``plant``, columns
 ``u[k - d]``, ``u[0]`` before the start).  For the nominal plant (the task's
 gains and transitions, no delay) the run is the nominal one, bit for bit.
 
-Elements are independent and run in parallel (numba ``prange``); each writes only
-its own row of the outputs, so a batch equals its elements run one by one, bit
-for bit.  Scalars per element go to one row of ``out`` (columns ``OUT_*``).
+Elements are independent and run in parallel (numba ``prange`` over the threads,
+each taking the next element as it finishes one, longest first); each
+writes only its own row of the outputs, so a batch equals its elements run one by
+one, bit for bit.  Scalars per element go to one row of ``out`` (columns ``OUT_*``).
 """
 
 from __future__ import annotations
@@ -38,6 +39,9 @@ import os
 
 import numba
 import numpy as np
+from numba import types
+from numba.core import cgutils
+from numba.extending import intrinsic
 from numpy.typing import NDArray
 
 from ..compensator import iir3_block
@@ -408,6 +412,40 @@ def reward_bound(acc: FloatArray, saturated: int, n: int, ts: float, tol: float,
     return ub
 
 
+@numba.njit(cache=True)
+def estimated_samples(e: int, task_of: IntArray, task_f: FloatArray, task_i: IntArray, corner_wp: IntArray,
+                      corner_len: FloatArray, line_len: FloatArray, vt: FloatArray) -> float:  # fmt: skip
+    """A rough count of element e's samples, for scheduling only: its lines at v_r, its arcs at their
+    corner speeds, and the settling time, over the sample time.  (The lines' speed-ups and slow-downs
+    are left out; a run's cost grows with its samples, and a batch's spread comes mostly from its
+    arcs, whose speeds run from 0.2 % to 100 % of v_r.)"""
+    k = task_of[e]
+    tf = task_f[k]
+    c_lo, c_hi = task_i[k, TI_CORNER], task_i[k + 1, TI_CORNER]
+    l_lo, l_hi = task_i[k, TI_LINE], task_i[k + 1, TI_LINE]
+    t = tf[TF_SETTLE]
+    for i in range(l_lo, l_hi):
+        t += line_len[i] / tf[TF_VR_PLAN]
+    for c in range(c_lo, c_hi):
+        t += corner_len[c] / max(vt[e, corner_wp[c] - 1], 1e-12)
+    return t / tf[TF_TS]
+
+
+@intrinsic
+def fetch_add(typingctx, counter, index, value):  # type: ignore[no-untyped-def]
+    """``counter[index] += value`` as one atomic read-modify-write; returns the old value.  The
+    threads of :func:`run_batch` take their elements from one shared counter with it."""
+    sig = types.int64(counter, index, value)
+
+    def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
+        aryty = signature.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]])
+        return builder.atomic_rmw("add", ptr, args[2], "seq_cst")
+
+    return sig, codegen
+
+
 @numba.njit(cache=True, parallel=True)
 def run_batch(
     task_of: IntArray, task_f: FloatArray, task_i: IntArray,
@@ -415,16 +453,36 @@ def run_batch(
     line_a: FloatArray, line_holds: NDArray[np.bool_], line_len: FloatArray, line_dir: FloatArray,
     via_off: IntArray, s: FloatArray, q: FloatArray, J: FloatArray, fine_off: IntArray, q1: FloatArray, q2: FloatArray,
     waypoints: FloatArray, vt: FloatArray, poles: FloatArray, plant: FloatArray, delay: IntArray, bound: FloatArray,
-    out: FloatArray,
+    out: FloatArray, threads: int,
 ) -> None:
-    """Every element of the batch, in parallel, into ``out`` (shape (N, OUT_WIDTH))."""
+    """Every element of the batch, on ``threads`` threads (numba's, at most as many as it has), into
+    ``out`` (shape (N, OUT_WIDTH)).
+
+    The elements' costs differ by orders of magnitude (a slow corner speed runs a minute of
+    trajectory, a losing run of the search stops early), so rather than numba's equal split
+    of the index range, each thread takes the next element from a shared counter
+    (:func:`fetch_add`) as it finishes one, the longest by :func:`estimated_samples` first.
+    Elements are independent and each writes only its own row, so the rows do not depend on
+    which thread ran them.
+    """
     e3 = np.empty((0, 3))
     e1 = np.empty(0)
     eb = np.empty(0, dtype=np.bool_)
-    for e in numba.prange(task_of.shape[0]):
-        run_element(e, task_of, task_f, task_i, corner_wp, corner_len, corner_arc, line_a, line_holds, line_len,
-                    line_dir, via_off, s, q, J, fine_off, q1, q2, waypoints, vt, poles, plant, delay, bound, out,
-                    False, e1, e3, e3, e3, e3, e3, e3, e3, eb, e3, e3, e3, 1)  # fmt: skip
+    n = task_of.shape[0]
+    threads = max(1, min(threads, n))
+    cost = np.empty(n)
+    for e in range(n):
+        cost[e] = estimated_samples(e, task_of, task_f, task_i, corner_wp, corner_len, line_len, vt)
+    order = np.argsort(-cost, kind="mergesort")
+    taken = np.zeros(1, dtype=np.int64)
+    for _ in numba.prange(threads):
+        while True:
+            j = fetch_add(taken, 0, 1)
+            if j >= n:
+                break
+            run_element(order[j], task_of, task_f, task_i, corner_wp, corner_len, corner_arc, line_a, line_holds,
+                        line_len, line_dir, via_off, s, q, J, fine_off, q1, q2, waypoints, vt, poles, plant, delay,
+                        bound, out, False, e1, e3, e3, e3, e3, e3, e3, e3, eb, e3, e3, e3, 1)  # fmt: skip
 
 
 @numba.njit(cache=True)
