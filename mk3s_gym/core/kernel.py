@@ -434,14 +434,21 @@ def estimated_samples(e: int, task_of: IntArray, task_f: FloatArray, task_i: Int
 @intrinsic
 def fetch_add(typingctx, counter, index, value):  # type: ignore[no-untyped-def]
     """``counter[index] += value`` as one atomic read-modify-write; returns the old value.  The
-    threads of :func:`run_batch` take their elements from one shared counter with it."""
+    threads of :func:`run_batch` take their elements from one shared counter with it.  ``counter``:
+    a 1-D int64 array; ``index`` and ``value``: integers."""
+    if not (isinstance(counter, types.Array) and counter.ndim == 1 and counter.dtype == types.int64):
+        return None
+    if not (isinstance(index, types.Integer) and isinstance(value, types.Integer)):
+        return None
     sig = types.int64(counter, index, value)
 
     def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
         aryty = signature.args[0]
         ary = context.make_array(aryty)(context, builder, args[0])
-        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]])
-        return builder.atomic_rmw("add", ptr, args[2], "seq_cst")
+        i = context.cast(builder, args[1], signature.args[1], types.intp)
+        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [i])
+        v = context.cast(builder, args[2], signature.args[2], types.int64)
+        return builder.atomic_rmw("add", ptr, v, "seq_cst")
 
     return sig, codegen
 
@@ -455,8 +462,8 @@ def run_batch(
     waypoints: FloatArray, vt: FloatArray, poles: FloatArray, plant: FloatArray, delay: IntArray, bound: FloatArray,
     out: FloatArray, threads: int,
 ) -> None:
-    """Every element of the batch, on ``threads`` threads (numba's, at most as many as it has), into
-    ``out`` (shape (N, OUT_WIDTH)).
+    """Every element of the batch, on ``threads`` threads (``numba.get_num_threads()``: an argument, since
+    a kernel that asks numba itself cannot be cached), into ``out`` (shape (N, OUT_WIDTH)).
 
     The elements' costs differ by orders of magnitude (a slow corner speed runs a minute of
     trajectory, a losing run of the search stops early), so rather than numba's equal split
