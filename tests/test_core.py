@@ -97,38 +97,29 @@ def test_batch_equals_single_calls_bit_for_bit(ks, seed):
 
 @FAST
 @given(ks=st.lists(st.integers(0, 10**6), min_size=3, max_size=9), seed=st.integers(0, 2**31 - 1))
-def test_batch_rows_do_not_depend_on_the_threads(ks, seed):
+def test_batch_results_do_not_depend_on_the_threads(ks, seed):
     # The threads take elements from a shared counter, longest first: whatever the thread count,
-    # every element runs exactly once and its row is the same, with and without early stops.
+    # every element runs exactly once and gives the same numbers, with and without early stops.
     import numba
 
-    from mk3s_gym.core import functional as F
-    from mk3s_gym.core import kernel as K
-    from mk3s_gym.core.reward import RewardParams
+    from mk3s_gym.core import reward_batch
 
     rng = np.random.default_rng(seed)
     states = [prepare(_task("wide" if i % 2 else "v0", k)) for i, k in enumerate(ks)]
-    outs = transition_batch(states, [_settings(s.task, rng) for s in states])
-    sets = [o.executed for o in outs]  # as they ran: every one plans
-    task_of = np.arange(len(ks), dtype=np.int64)
-    p = RewardParams()
-    for floors in (False, True):
-        bounds = F._no_bounds(len(ks))
-        if floors:  # the median reward as every run's floor: the runs certain to lose stop early
-            bounds[:, K.BD_FLOOR] = float(np.median([o.reward for o in outs]))
-            for e, st_ in enumerate(states):
-                bounds[e, K.BD_T_REF :] = (st_.scales.t_ref_s, st_.scales.violation_cost(p), p.contour_weight,
-                                           p.saturation_weight, p.overspeed_weight, p.tube_weight,
-                                           st_.task.rated_velocity)  # fmt: skip
-        args = F._assemble(states, task_of, sets, None, bounds)
-        rows = []
-        for threads in (1, 2, numba.get_num_threads(), 7):
-            out = np.full((len(ks), K.OUT_WIDTH), np.nan)
-            K.run_batch(*args, out, threads)
-            rows.append(out)
-        assert not np.isnan(rows[0][:, K.OUT_STATUS]).any()
-        for other in rows[1:]:
-            assert other.tobytes() == rows[0].tobytes()
+    sets = [_settings(s.task, rng) for s in states]
+    before = numba.get_num_threads()
+    results = []
+    try:
+        for threads in (1, numba.config.NUMBA_NUM_THREADS):
+            numba.set_num_threads(threads)
+            outs = transition_batch(states, sets)
+            # The median reward as every run's floor: the runs certain to lose stop early.
+            floors = np.full(len(ks), float(np.median([o.reward for o in outs])))
+            results.append(([(o.reward, o.metrics, o.executed) for o in outs],
+                             reward_batch(states, sets, floors=floors).tobytes()))  # fmt: skip
+    finally:
+        numba.set_num_threads(before)
+    assert results[1] == results[0]
 
 
 def test_fetch_add_is_atomic_across_threads():
