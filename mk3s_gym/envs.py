@@ -10,9 +10,9 @@ with one batched call.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import gymnasium as gym
 import numpy as np
@@ -45,6 +45,8 @@ __all__ = [
     "observe", "path_time_scale", "resolve_task", "reward_scales", "reward_terms", "step_info", "unlerp_log",
     "v0_task", "vector_info_column",
 ]  # fmt: skip
+
+_T = TypeVar("_T")
 
 
 def execute(
@@ -566,22 +568,43 @@ class Mk3sVectorEnv(gym.vector.VectorEnv[NDArray[np.float32], NDArray[np.float32
             raise ValueError(f"actions have shape {a.shape}; this vector env takes {self.action_space.shape}")
         decoded = [e.action_settings(a[i]) for i, e in enumerate(self.envs)]
         clipped = [n for _, n in decoded]
-        outs = transition_batch([e.state for e in self.envs], [s for s, _ in decoded], self.reward_params)
+        states = [e.state for e in self.envs]
         final_obs = self._obs()
+        settings = [s for s, _ in decoded]
+        outs = self.run_and_reset(lambda m: transition_batch(states, settings, self.reward_params, meanwhile=m))
         rewards = np.array([o.reward for o in outs], dtype=np.float64)
         final_info: dict[str, Any] = {"reward": rewards.copy()}
         for key in VECTOR_INFO_KEYS + VECTOR_SAFETY_KEYS:
             final_info[key] = vector_info_column(key, outs, clipped)
         return self.finish_step(final_obs, rewards, final_info)
 
+    def run_and_reset(self, batch: Callable[[Callable[[], None] | None], _T]) -> _T:
+        """``batch(meanwhile)``, this step's batched run, and the reset of every sub-env (SAME_STEP
+        autoreset: each episode ends with the step), drawing and preparing its next task.
+
+        Where the sub-envs draw random tasks, ``batch`` passes ``meanwhile`` (the resets) on
+        to :func:`~mk3s_gym.core.transition_batch`, which runs it on a second thread while its
+        compiled call releases the GIL: the resets' Python work fills the cores the batch
+        leaves idle.  ``batch`` must use the states taken before this call; the resets touch
+        only each sub-env's own generator and state, so the results are those of running one
+        after the other.  A fixed task's reset only clears the last run, and gets no thread.
+        """
+        if not self.random_tasks:
+            out = batch(None)
+            self._reset_all()
+            return out
+        return batch(self._reset_all)
+
+    def _reset_all(self) -> None:
+        for e in self.envs:
+            e.reset()
+
     def finish_step(
         self, final_obs: NDArray[np.float32], rewards: NDArray[np.float64], final_info: dict[str, Any]
     ) -> tuple[NDArray[np.float32], NDArray[np.float64], NDArray[np.bool_], NDArray[np.bool_], dict[str, Any]]:
-        """Reset every sub-env (SAME_STEP autoreset: every episode ended with this step) and return the
-        step's tuple: the new tasks' observations, ``rewards``, all terminated, and ``info`` holding
-        ``final_obs``, ``final_info`` and the new task seeds.  Shared by the subclasses' steps."""
-        for e in self.envs:
-            e.reset()
+        """The step's tuple once :meth:`run_and_reset` has run: the new tasks' observations,
+        ``rewards``, all terminated, and ``info`` holding ``final_obs``, ``final_info`` and the new
+        task seeds.  Shared by the subclasses' steps."""
         n = self.num_envs
         every = np.ones(n, dtype=np.bool_)
         info = {

@@ -211,9 +211,11 @@ class RobustPathVectorEnv(Mk3sVectorEnv):
             settings += [s] * len(e.plants)
             plants += list(e.plants)
             spans.append((lo, len(settings)))
-        outs = transition_batch(states, settings, self.reward_params, plants=plants)
-        worst = [outs[lo:hi][worst_draw(outs[lo:hi])] for lo, hi in spans]
         final_obs = self._obs()
+        outs = self.run_and_reset(
+            lambda m: transition_batch(states, settings, self.reward_params, plants=plants, meanwhile=m)
+        )
+        worst = [outs[lo:hi][worst_draw(outs[lo:hi])] for lo, hi in spans]
         rewards = np.array([o.reward for o in worst], dtype=np.float64)
         final_info: dict[str, Any] = {"reward": rewards.copy()}
         for key in (*VECTOR_INFO_KEYS, *VECTOR_SAFETY_KEYS):

@@ -122,6 +122,29 @@ def test_batch_results_do_not_depend_on_the_threads(ks, seed):
     assert results[1] == results[0]
 
 
+@pytest.mark.parametrize("n", [0, 1, 3])
+def test_meanwhile_runs_alongside_and_changes_nothing(n):
+    # The vector envs reset their sub-envs on a second thread while the compiled batch runs:
+    # it runs once, on another thread, the outcomes are those without it, and its error surfaces.
+    import threading
+
+    states = [prepare(_task("v0", k)) for k in range(n)]
+    rng = np.random.default_rng(n)
+    sets = [_settings(s.task, rng) for s in states]
+    calls: list[str] = []
+    alone = transition_batch(states, sets)
+    along = transition_batch(states, sets, meanwhile=lambda: calls.append(threading.current_thread().name))
+    assert [(o.reward, o.metrics, o.executed) for o in along] == [(o.reward, o.metrics, o.executed) for o in alone]
+    assert len(calls) == 1
+    assert n == 0 or calls[0] != threading.current_thread().name
+
+    def fails() -> None:
+        raise KeyError("from the side thread")
+
+    with pytest.raises(KeyError, match="from the side thread"):
+        transition_batch(states, sets, meanwhile=fails)
+
+
 def test_fetch_add_is_atomic_across_threads():
     import numba
 

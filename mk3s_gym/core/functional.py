@@ -23,8 +23,9 @@ from __future__ import annotations
 
 import functools
 import math
+import threading
 import weakref
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numba
@@ -454,15 +455,43 @@ def _run_rows(
     settings: Sequence[Settings],
     plants: Sequence[Plant] | None = None,
     bounds: FloatArray | None = None,
+    meanwhile: Callable[[], None] | None = None,
 ) -> FloatArray:
     out = np.zeros((len(settings), K.OUT_WIDTH))
     if len(settings) > 1:
         args = _assemble(states, task_of, settings, plants, bounds)
-        K.run_batch(*args, out, numba.get_num_threads())  # type: ignore[arg-type,call-arg]
+        _alongside(lambda: K.run_batch(*args, out, numba.get_num_threads()), meanwhile)  # type: ignore[arg-type,call-arg]
     elif settings:  # one element: its samples may spread over threads instead (SINGLE_STEP_THREADS)
         args = _assemble(states, task_of, settings, plants, bounds)
-        _run_one(args, out, min(SINGLE_STEP_THREADS, numba.get_num_threads()))
+        _alongside(lambda: _run_one(args, out, min(SINGLE_STEP_THREADS, numba.get_num_threads())), meanwhile)
+    elif meanwhile is not None:
+        meanwhile()
     return out
+
+
+def _alongside(kernel: Callable[[], None], meanwhile: Callable[[], None] | None) -> None:
+    """``kernel()`` (a compiled call that releases the GIL) with ``meanwhile()`` on a second thread,
+    started only now, so that it contends for the GIL with the compiled call alone; both have
+    finished on return, and an error of ``meanwhile`` is raised after the kernel's."""
+    if meanwhile is None:
+        kernel()
+        return
+    failed: list[BaseException] = []
+
+    def side() -> None:
+        try:
+            meanwhile()
+        except BaseException as exc:  # re-raised on the caller's thread
+            failed.append(exc)
+
+    worker = threading.Thread(target=side, name="mk3s-meanwhile", daemon=True)
+    worker.start()
+    try:
+        kernel()
+    finally:
+        worker.join()
+    if failed:
+        raise failed[0]
 
 
 def _run_one(args: tuple[object, ...], out: FloatArray, chunks: int) -> None:
@@ -557,12 +586,14 @@ def _execute(
     pls: list[Plant] | None,
     bounds: FloatArray | None = None,
     unplannable_cost: FloatArray | None = None,
+    meanwhile: Callable[[], None] | None = None,
 ) -> tuple[FloatArray, list[Settings], list[str | None]]:
     """Run every element; a setting the planner rejects runs with its corner speeds lowered
     (:func:`transition`).  Returns the output rows, the settings as executed and the planner's
     reasons (None where it accepted).  With ``bounds``, a lowered run's floor rises by its
-    ``unplannable_cost`` (the reward's charge for it), so it stops on the same reward."""
-    rows = _run_rows(sts, task_of, settings, pls, bounds)
+    ``unplannable_cost`` (the reward's charge for it), so it stops on the same reward.
+    ``meanwhile`` runs alongside the first compiled call (:func:`transition_batch`)."""
+    rows = _run_rows(sts, task_of, settings, pls, bounds, meanwhile)
     executed = list(settings)
     errors: list[str | None] = [None] * len(settings)
     done = (0, K.STATUS_STOPPED)
@@ -618,6 +649,7 @@ def transition_batch(
     settings: Sequence[Settings],
     params: RewardParams = RewardParams(),  # noqa: B008
     plants: Plant | Sequence[Plant] | None = None,
+    meanwhile: Callable[[], None] | None = None,
 ) -> list[Outcome]:
     """:func:`transition` of many settings in one compiled call, parallel across cores.
 
@@ -630,6 +662,12 @@ def transition_batch(
     plants : Plant or sequence of Plant, optional
         The servo each setting runs on: one for all, or one per setting (None: the nominal one).
         One task times M plant draws is ``transition_batch(state, [s] * M, plants=draws)``.
+    meanwhile : callable, optional
+        Called with no arguments on a second thread while the compiled call runs (it releases
+        the GIL), so that Python work of the caller's fills the cores the batch leaves idle;
+        the vector envs draw their sub-envs' next tasks so.  It must not change what the batch
+        reads (``states``, ``settings``, ``plants``); the outcomes do not depend on it.
+        Both have finished on return; its error is raised here.
 
     Returns
     -------
@@ -637,7 +675,7 @@ def transition_batch(
         Equal, bit for bit, to ``[transition(s, x, params, p) for s, x, p in zip(...)]``.
     """
     sts, task_of, pls = _elements(states, settings, plants)
-    rows, executed, errors = _execute(sts, task_of, settings, pls)
+    rows, executed, errors = _execute(sts, task_of, settings, pls, meanwhile=meanwhile)
     out = []
     for e, st in enumerate(settings):
         state = sts[int(task_of[e])]

@@ -174,7 +174,7 @@ def effector_chunks(chunks: int, th: FloatArray, thd: FloatArray, links: FloatAr
         err[lo:hi] = polyline_distance(p[lo:hi], waypoints)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)  # nogil: a vector env resets its sub-envs meanwhile
 def run_element(
     e: int, task_of: IntArray, task_f: FloatArray, task_i: IntArray,
     corner_wp: IntArray, corner_len: FloatArray, corner_arc: FloatArray,
@@ -453,7 +453,7 @@ def fetch_add(typingctx, counter, index, value):  # type: ignore[no-untyped-def]
     return sig, codegen
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True, parallel=True, nogil=True)  # nogil: a vector env resets its sub-envs meanwhile
 def run_batch(
     task_of: IntArray, task_f: FloatArray, task_i: IntArray,
     corner_wp: IntArray, corner_len: FloatArray, corner_arc: FloatArray,
