@@ -96,8 +96,9 @@ class Task:
         Speed (m/s) of the conventional baseline.
     corner_velocity_given : bool
         False when the task file gave no ``corner_velocity`` (``corner_velocity``
-        then holds the defaults' placeholder; ``mk3s simulate`` uses each
-        corner's analytical v_t instead).
+        then holds the defaults' placeholder, or half of v_plan where that is
+        faster than v_plan; ``mk3s simulate`` uses each corner's analytical v_t
+        instead).
     """
 
     waypoints: FloatArray
@@ -237,7 +238,8 @@ def parse_task(
 
     rated = _positive(merged["rated_velocity"], "rated_velocity", where, "m/s")
     vt = _per(merged["corner_velocity"], n_corners, "corner_velocity", where, "m/s", "interior waypoint")
-    for i, v in enumerate(vt):
+    given = "corner_velocity" in data
+    for i, v in enumerate(vt if given else ()):
         if v > rated:
             raise ConfigError(f"{where}: corner_velocity[{i}] = {v!r} m/s exceeds rated_velocity = {rated!r} m/s")
     amax = _per(merged["max_joint_acceleration"], 3, "max_joint_acceleration", where, "rad/s^2", "joint")
@@ -267,6 +269,8 @@ def parse_task(
         for key in ("tolerance_margin", "accel_margin", "velocity_margin")
     }
     vplan = rated * (1.0 - float(margins["velocity_margin"] or 0.0))  # 'auto': checked by the planner
+    if not given:  # the defaults' placeholder, not the user's value: where it is too fast, half of v_plan
+        vt = tuple(v if v <= vplan else 0.5 * vplan for v in vt)
     for i, v in enumerate(vt):
         if v > vplan:
             raise ConfigError(
@@ -283,7 +287,7 @@ def parse_task(
         poles=Poles(**pv),
         arm=ArmParams(links=links),  # type: ignore[arg-type]
         conventional_velocity=conv,
-        corner_velocity_given="corner_velocity" in data,
+        corner_velocity_given=given,
         **margins,  # type: ignore[arg-type]
     )
 

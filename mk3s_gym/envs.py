@@ -48,6 +48,9 @@ __all__ = [
 
 _T = TypeVar("_T")
 
+#: The largest task number (exclusive high end of ``task_seeds``): numpy draws int64.
+MAX_TASK_SEED = 2**63 - 1
+
 
 def execute(
     task: Task,
@@ -383,11 +386,24 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             raise ValueError(f"render_mode = {render_mode!r}; valid: None, 'rgb_array'")
         if random_tasks and task is not None:
             raise ValueError("RandomPath draws its own tasks; pass task= to ChapterPath instead")
+        seeds_ok = isinstance(task_seeds, (tuple, list)) and len(task_seeds) == 2
+        seeds_ok = seeds_ok and all(isinstance(x, (int, np.integer)) and not isinstance(x, bool) for x in task_seeds)
+        if not (seeds_ok and 0 <= task_seeds[0] < task_seeds[1] <= MAX_TASK_SEED):
+            raise ValueError(
+                f"task_seeds = {task_seeds!r} must be (low, high) integers with 0 <= low < high <= {MAX_TASK_SEED}"
+            )
         lo, hi = task_seeds
-        if not (isinstance(lo, (int, np.integer)) and isinstance(hi, (int, np.integer)) and 0 <= lo < hi):
-            raise ValueError(f"task_seeds = {task_seeds!r} must be (low, high) integers with 0 <= low < high")
-        if max_corners is not None and (not isinstance(max_corners, int) or max_corners < 1):
+        if max_corners is not None and (
+            isinstance(max_corners, bool) or not isinstance(max_corners, (int, np.integer)) or max_corners < 1
+        ):
             raise ValueError(f"max_corners = {max_corners!r} must be a positive integer or None")
+        max_corners = None if max_corners is None else int(max_corners)
+        for name, value, kind in (("reward", reward, RewardParams), ("scaling", scaling, ActionScaling),
+                                  ("task_params", task_params, RandomTaskParams)):  # fmt: skip
+            if not isinstance(value, kind):
+                raise ValueError(f"{name} = {value!r} must be a {kind.__name__}")
+        if not isinstance(legacy_margins, (bool, np.bool_)):
+            raise ValueError(f"legacy_margins = {legacy_margins!r} must be True or False")
         self._where = str(task) if isinstance(task, (str, Path)) else ("RandomPath task" if random_tasks else "task")
         if random_tasks:
             first = experiment_task()  # observed until the first reset draws a task
@@ -413,7 +429,7 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self.reward_params = reward
         self.scaling = scaling
         self.task_params = task_params
-        self.legacy_margins = legacy_margins
+        self.legacy_margins = bool(legacy_margins)
         self.render_mode = render_mode
         self.layout = ObservationLayout(k)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (k + 3,), np.float32)
@@ -558,7 +574,7 @@ class Mk3sVectorEnv(gym.vector.VectorEnv[NDArray[np.float32], NDArray[np.float32
                 raise ValueError(f"{len(seeds)} seeds for num_envs = {self.num_envs}; give one per sub-env")
         for e, s in zip(self.envs, seeds):
             e.reset(seed=s, options=options)
-        return self._obs(), {"task_seed": self._seeds()}
+        return self._obs(), {"task_seed": self._seeds(), "_task_seed": np.ones(self.num_envs, dtype=np.bool_)}
 
     def step(  # type: ignore[override]  # rewards float64 and flags bool, as SyncVectorEnv returns them
         self, actions: NDArray[np.float32]
@@ -566,7 +582,7 @@ class Mk3sVectorEnv(gym.vector.VectorEnv[NDArray[np.float32], NDArray[np.float32
         a = np.asarray(actions)
         if a.shape != self.action_space.shape:
             raise ValueError(f"actions have shape {a.shape}; this vector env takes {self.action_space.shape}")
-        decoded = [e.action_settings(a[i]) for i, e in enumerate(self.envs)]
+        decoded = self.decode_actions(a)
         clipped = [n for _, n in decoded]
         states = [e.state for e in self.envs]
         final_obs = self._obs()
@@ -577,6 +593,17 @@ class Mk3sVectorEnv(gym.vector.VectorEnv[NDArray[np.float32], NDArray[np.float32
         for key in VECTOR_INFO_KEYS + VECTOR_SAFETY_KEYS:
             final_info[key] = vector_info_column(key, outs, clipped)
         return self.finish_step(final_obs, rewards, final_info)
+
+    def decode_actions(self, actions: NDArray[Any]) -> list[tuple[Settings, int]]:
+        """Each sub-env's :meth:`Mk3sEnv.action_settings` of its row of ``actions``; a bad row's
+        ValueError names the sub-env."""
+        out = []
+        for i, e in enumerate(self.envs):
+            try:
+                out.append(e.action_settings(actions[i]))
+            except ValueError as exc:
+                raise ValueError(f"sub-env {i}: {exc}") from None
+        return out
 
     def run_and_reset(self, batch: Callable[[Callable[[], None] | None], _T]) -> _T:
         """``batch(meanwhile)``, this step's batched run, and the reset of every sub-env (SAME_STEP

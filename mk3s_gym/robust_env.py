@@ -156,6 +156,8 @@ class RobustPathEnv(Mk3sEnv):
             raise ValueError("RobustPath draws its own tasks (RandomPath-v1's); task= is not taken")
         if not isinstance(mismatch, MismatchParams):
             raise ValueError(f"mismatch = {mismatch!r} must be a MismatchParams")
+        if not isinstance(robust_margins, (bool, np.bool_)):
+            raise ValueError(f"robust_margins = {robust_margins!r} must be True or False")
         self.mismatch = mismatch  # before Mk3sEnv prepares its first task with it
         self.robust_margins = bool(robust_margins)
         super().__init__(**{**ROBUST_ENV_KWARGS, **kwargs})
@@ -203,8 +205,7 @@ class RobustPathVectorEnv(Mk3sVectorEnv):
             raise ValueError(f"actions have shape {a.shape}; this vector env takes {self.action_space.shape}")
         envs: list[RobustPathEnv] = self.envs  # type: ignore[assignment]
         states, settings, plants, spans, clipped = [], [], [], [], []
-        for i, e in enumerate(envs):
-            s, n_clipped = e.action_settings(a[i])
+        for e, (s, n_clipped) in zip(envs, self.decode_actions(a)):
             clipped.append(n_clipped)
             lo = len(settings)
             states += [e.state] * len(e.plants)

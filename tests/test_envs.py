@@ -9,6 +9,7 @@ arguments, argument errors).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import math
@@ -51,6 +52,7 @@ from mk3s_gym.planner import plan
 from mk3s_gym.tasks import K_MAX, K_MAX_V1, RandomTaskParams, env_task_params, random_task
 
 CHAPTER, RANDOM = mk3s_gym.ENV_IDS[:2]  # the v0 ids (tests/test_envs_v1.py: the v1 ones)
+CHAPTER_V1 = "mk3s_gym/ChapterPath-v1"
 CHAPTER_WAYPOINTS = [[0.35, 0.0, 0.1], [0.41, 0.1, 0.15], [0.28, -0.1, 0.3], [0.35, 0.0, 0.35]]
 INFO_KEYS = {
     "reward_terms", "settings", "executed", "metrics", "error", "task_seed",
@@ -933,6 +935,12 @@ BAD_TASKS = [
         ["unreachable", "(2, 0, 0.1)"],
     ),
     ("too-many-corners", {"waypoints": CHAPTER_WAYPOINTS}, 1, ["2 corners", "max_corners"]),
+    (
+        "repeated-waypoint",
+        {"waypoints": [CHAPTER_WAYPOINTS[0], CHAPTER_WAYPOINTS[0], CHAPTER_WAYPOINTS[2]]},
+        K_MAX,
+        ["waypoints 0 and 1 repeat", "remove one"],
+    ),
 ]
 
 
@@ -981,6 +989,62 @@ def test_bad_task_file_not_found(tmp_path):
     assert_one_line(exc, str(p))
 
 
+@pytest.mark.parametrize("kw", [{"vt_fraction": (0.0, 1.0)}, {"vt_fraction": (0.01, 3.0)}, {"vt_fraction": (1.0, 0.01)},
+                                {"vt_fraction": (0.01,)}, {"pole_magnitude": (-1.0, 10.0)},
+                                {"pole_magnitude": (1.0, math.inf)}, {"pole_magnitude": ("1", 10.0)}])  # fmt: skip
+def test_action_scaling_rejects_a_bad_range(kw):
+    with pytest.raises(ValueError) as exc:
+        ActionScaling(**kw)
+    assert_one_line(exc, next(iter(kw)), "0 < low < high")
+
+
+@pytest.mark.parametrize("name", [f.name for f in dataclasses.fields(RewardParams)])
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -1.0, True, "1"])
+def test_reward_params_reject_a_weight_that_is_not_finite_and_non_negative(name, bad):
+    with pytest.raises(ValueError) as exc:
+        RewardParams(**{name: bad})
+    assert_one_line(exc, name, "finite number >= 0")
+
+
+def test_robust_margins_must_be_a_bool():
+    with pytest.raises(ValueError) as exc:
+        make("mk3s_gym/RobustPath-v0", robust_margins="no")
+    assert_one_line(exc, "robust_margins", "'no'")
+
+
+def test_a_slow_task_without_corner_velocity_is_taken():
+    # The defaults' placeholder corner speed is not the user's: a task slower than it still loads.
+    env = make(CHAPTER_V1, task={"waypoints": CHAPTER_WAYPOINTS, "rated_velocity": 0.015})
+    vt = env.unwrapped.task.corner_velocity
+    assert all(0.0 < v < 0.015 for v in vt)
+    env.reset(seed=0)
+    assert np.isfinite(env.step(np.zeros(env.action_space.shape, np.float32))[1])
+    with pytest.raises(ValueError, match="exceeds rated_velocity"):  # a given one is still checked
+        make(CHAPTER_V1, task={"waypoints": CHAPTER_WAYPOINTS, "rated_velocity": 0.015, "corner_velocity": 0.02})
+
+
+@pytest.mark.parametrize(
+    "bad", [np.array([None]), np.zeros(1, complex), np.array(["0.1"])], ids=["none", "complex", "text"]
+)
+def test_env_step_rejects_an_action_that_is_not_real_numbers(bad):
+    env = make(CHAPTER_V1)
+    env.reset(seed=0)
+    a = np.resize(bad, env.action_space.shape)
+    with pytest.raises(ValueError) as exc:
+        env.step(a)
+    assert_one_line(exc, "real numbers", str(a.dtype))
+
+
+def test_vector_env_error_names_the_sub_env():
+    venv = gym.make_vec(CHAPTER_V1, num_envs=3, vectorization_mode="vector_entry_point")
+    venv.reset(seed=0)
+    a = np.zeros(venv.action_space.shape, np.float32)
+    a[1, 2] = np.nan
+    with pytest.raises(ValueError) as exc:
+        venv.step(a)
+    assert_one_line(exc, "sub-env 1", "entry 2 is nan")
+
+
 def test_random_path_rejects_a_task():
     with pytest.raises(ValueError) as exc:
         make(RANDOM, task={"waypoints": CHAPTER_WAYPOINTS})
@@ -988,7 +1052,9 @@ def test_random_path_rejects_a_task():
 
 
 @pytest.mark.parametrize("kw", [{"render_mode": "human"}, {"task_seeds": (5, 5)}, {"task_seeds": (-1, 3)},
-                                {"max_corners": 0}, {"task": 3.5}])  # fmt: skip
+                                {"task_seeds": (3,)}, {"task_seeds": (0, 2**70)}, {"max_corners": 0},
+                                {"max_corners": True}, {"task": 3.5}, {"legacy_margins": "no"},
+                                {"reward": {"contour_weight": 1.0}}, {"scaling": (0.01, 1.0)}])  # fmt: skip
 def test_bad_constructor_arguments_raise(kw):
     # Mk3sEnv itself: gym.make would wrap render_mode="human" in HumanRendering before the env sees it.
     with pytest.raises(ValueError) as exc:

@@ -29,6 +29,21 @@ class ActionScaling:
     vt_fraction: tuple[float, float] = (0.01, 1.0)
     pole_magnitude: tuple[float, float] = (1.0, 1000.0)
 
+    def __post_init__(self) -> None:
+        _check_range("vt_fraction", self.vt_fraction, "0 < low < high <= 1", 1.0)
+        _check_range("pole_magnitude", self.pole_magnitude, "0 < low < high (1/s)", math.inf)
+
+
+def _check_range(name: str, value: object, valid: str, top: float) -> None:
+    """Reject an :class:`ActionScaling` range that is not (low, high) with 0 < low < high <= top."""
+    ok = isinstance(value, (tuple, list)) and len(value) == 2
+    ok = ok and all(isinstance(x, (int, float, np.floating, np.integer)) and not isinstance(x, bool) for x in value)  # type: ignore[union-attr]
+    if ok:
+        lo, hi = float(value[0]), float(value[1])  # type: ignore[index]
+        ok = math.isfinite(lo) and math.isfinite(hi) and 0.0 < lo < hi <= top
+    if not ok:
+        raise ValueError(f"ActionScaling.{name} = {value!r} must be (low, high) with {valid}")
+
 
 #: The v1 envs' codec: v_t down to 0.2 % of v_plan.  With v1's sharp corners, low limits and
 #: fast v_r, about 3 % of RandomPath-v1 tasks need a corner below v0's 1 % (0.6-0.9 % seen).
@@ -110,8 +125,13 @@ def clip_action(action: ArrayLike) -> tuple[FloatArray, int]:
         The same shape, each entry in [-1, 1]; entries inside are unchanged.
     n_clipped : int
         Entries that lay outside [-1, 1] (0 for any action of the box).
+
+    Raises ValueError also for an action that is not real numbers (complex, objects, text).
     """
-    a = np.asarray(action, dtype=float)
+    raw = np.asarray(action)
+    if raw.dtype.kind not in "iuf":  # complex, object (None), strings, booleans: no silent cast
+        raise ValueError(f"action has dtype {raw.dtype}; actions must be real numbers (float32 as the space)")
+    a = raw.astype(float)
     finite = np.isfinite(a)
     if not finite.all():
         i = int(np.flatnonzero(~finite.ravel())[0])

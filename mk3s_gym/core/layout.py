@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 
 from ..arm import ik
 from ..config import Task
-from ..planner import CornerGeometry, PathGeometry, polyline_corners
+from ..planner import CornerGeometry, PathGeometry, check_polyline, polyline_corners
 from ..tasks import K_MAX
 
 #: Per-corner observation features, in order (each divided by its scale in CORNER_SCALES).
@@ -137,7 +137,8 @@ def observe(
     n = len(wp) - 2
     if n > max_corners:
         raise ValueError(f"the task has {n} corners; this env takes at most max_corners = {max_corners}")
-    if corners is None:
+    if corners is None:  # no geometry yet: the planner's errors for repeated or unreachable points first
+        check_polyline(wp, task.arm)
         corners = polyline_corners(wp, task.tolerance, task.tolerance_margin)
     block = np.zeros((max_corners, len(CORNER_FEATURES)))
     q = ik(wp[1:-1], task.arm) if n else np.zeros((0, 3))
@@ -162,7 +163,7 @@ def observe(
     if big.size:
         name = TASK_FEATURES[big[0]]
         raise ValueError(
-            f"task feature {name} = {glob[big[0]] * TASK_SCALES[big[0]]!r} is outside the observation range "
+            f"task feature {name} = {float(glob[big[0]] * TASK_SCALES[big[0]])!r} is outside the observation range "
             f"(|value| <= {OBS_LIMIT * TASK_SCALES[big[0]]:g})"
         )
     return np.concatenate([block.ravel(), glob]).astype(np.float32)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -24,6 +25,14 @@ class RewardParams:
     overspeed_weight: float = 10.0
     tube_weight: float = 1.0
     unsettled_penalty: float = 10.0
+
+    def __post_init__(self) -> None:
+        # A negative or non-finite weight would break the ordering the reward promises (a violating
+        # run below every compliant one) or make it NaN; zero switches a term off.
+        for f in dataclasses.fields(self):
+            w = getattr(self, f.name)
+            if isinstance(w, bool) or not isinstance(w, (int, float)) or not (math.isfinite(w) and w >= 0.0):
+                raise ValueError(f"RewardParams.{f.name} = {w!r} must be a finite number >= 0")
 
     @property
     def penalizes(self) -> bool:

@@ -232,7 +232,8 @@ def check_polyline(wp: FloatArray, arm: ArmParams) -> tuple[FloatArray, FloatArr
     seglen = np.linalg.norm(np.diff(wp, axis=0), axis=1)
     for i, L in enumerate(seglen):
         if L < MIN_SEGMENT_M:
-            raise ValueError(f"waypoints {i} and {i + 1} repeat the point {tuple(wp[i])} m; remove one")
+            point = tuple(float(x) for x in wp[i])
+            raise ValueError(f"waypoints {i} and {i + 1} repeat the point {point} m; remove one")
     q, _, bad = kinematics.ik_jac_batch(np.ascontiguousarray(wp, dtype=float), np.asarray(arm.links, dtype=float))
     raise_unreachable(wp, bad, arm)  # names the first unreachable waypoint and how far out it is
     return seglen, q
