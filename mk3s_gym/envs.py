@@ -201,7 +201,8 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     built from the polynomial ``(s - mu1)(s - mu2)(s - gamma)``; mu1 and mu2
     enter symmetrically, so swapping them gives the same filter.  The
     chapter's settings (0.02 m/s = f 0.135; -60, -60, -200) decode from
-    about (+0.13; 0.19, 0.19, 0.53).  See :class:`ActionScaling`.
+    about (+0.13; 0.19, 0.19, 0.53) with v0's codec and (+0.36; 0.19, 0.19, 0.53) with
+    v1's (``V1_ACTION_SCALING``, f from 0.002).  See :class:`ActionScaling`.
 
     Actions outside the box are clipped to it, as gymnasium's continuous envs
     clip theirs: a finite entry outside [-1, 1] acts as the nearest bound, and
