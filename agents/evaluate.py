@@ -21,27 +21,20 @@ import sys
 import time
 from collections.abc import Sequence
 from dataclasses import replace
-from typing import Any
 
 from mk3s_gym.agents.evaluation import evaluate
 from mk3s_gym.agents.records import PACKAGED_REFERENCE, load_reference
 from mk3s_gym.agents.report import summary_table, write_report
 
 from mk3s_gym import ENV_IDS
+from mk3s_gym.cli import OneLineParser
 from mk3s_gym.cli import int_at_least as _int_at_least
+from mk3s_gym.io import prepare_output_dir
 from mk3s_gym.policy import SHIPPED_POLICY, load_policy
 from mk3s_gym.search import SearchBudget
 from mk3s_gym.tasks import TEST_TASK_SEED
 
 EXIT_USAGE = 2
-
-
-class _Parser(argparse.ArgumentParser):
-    """An ArgumentParser whose usage errors are one line: ``<prog>: error: <message>``."""
-
-    def error(self, message: str) -> Any:  # type: ignore[override]
-        print(f"{self.prog}: error: {message}", file=sys.stderr)
-        raise SystemExit(EXIT_USAGE)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -123,7 +116,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     """The parser of ``mk3s evaluate`` (one-line usage errors, exit code 2)."""
-    p = _Parser(
+    p = OneLineParser(
         prog="mk3s evaluate",
         description="Score a tuning policy on held-out tasks, its proposal as it is (learned) and verified "
         "(simulated, backed off toward the analytical settings where it breaks a constraint, as mk3s tune "
@@ -138,7 +131,9 @@ def build_parser() -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     """Run ``mk3s evaluate`` with parsed ``args``; 0 on success, 2 on bad input (one line on stderr)."""
     prog = "mk3s evaluate"
+    out = None
     try:
+        out = prepare_output_dir(args.out)  # before any work: a bad --out is exit 2 at once
         policy = load_policy(args.model)
         reference = None if args.reference is None else load_reference(args.reference, args.env)
         budget = SearchBudget(
@@ -164,6 +159,8 @@ def run(args: argparse.Namespace) -> int:
         report = replace(report, policy_source=src)
         written = write_report(report, args.out)
     except (ValueError, ConnectionError) as exc:  # bad model, reference, task or --ray; Ray unreachable
+        if out is not None:
+            out.discard()
         message = str(exc)
         if args.ray is not None:  # the fleet names the address as run_map's argument: name the option
             message = message.replace(f"ray address {args.ray!r}", f"--ray {args.ray}", 1)

@@ -43,7 +43,7 @@ import yaml
 
 from mk3s_gym import ENV_IDS
 from mk3s_gym.config import ConfigError
-from mk3s_gym.io import atomic_write_bytes
+from mk3s_gym.io import OutputDirError, atomic_write_bytes, prepare_output_dir
 from mk3s_gym.tasks import TRAIN_TASK_SEEDS, VALIDATION_TASK_SEED
 
 #: The built-in configs in a source tree (else the package ``mk3s_gym.configs``).
@@ -750,6 +750,10 @@ def run(args: argparse.Namespace) -> int:
             spec = RunSpec(args.algo, args.env, args.seed, total, hp)
             short = args.env.split("/")[-1].split("-")[0].lower()
             run_dir = args.out or Path("runs") / f"{short}-{args.algo}-{args.seed}"
+            try:  # before any work: a file or an unwritable place is exit 2 at once
+                prepare_output_dir(run_dir)
+            except OutputDirError as exc:
+                raise ConfigError(str(exc)) from None
             if (run_dir / "model.zip").exists() or latest_checkpoint(run_dir) is not None:
                 raise ConfigError(f"--out {run_dir} already holds a run; use --resume {run_dir} or another --out")
             print(f"mk3s train: {spec.algo} on {spec.env}, {total} steps -> {run_dir}/", file=sys.stderr)
@@ -771,7 +775,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="mk3s train", description=(__doc__ or "").splitlines()[0])
+    from mk3s_gym.cli import OneLineParser  # the cli imports this module
+
+    p = OneLineParser(prog="mk3s train", description=(__doc__ or "").splitlines()[0])
     add_arguments(p)
     args = p.parse_args(argv)
     args.argv = list(argv) if argv is not None else sys.argv[1:]

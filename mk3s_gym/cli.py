@@ -263,8 +263,28 @@ def _check_path(task: Task) -> Task:
 
     check_polyline(task.waypoints, task.arm)  # repeated or unreachable waypoints
     polyline_corners(task.waypoints, task.tolerance, task.tolerance_margin)  # reversals
+    _check_length(task)
     task.headroom  # noqa: B018  (computed once here, used by every run)
     return task
+
+
+def _check_length(task: Task) -> None:
+    """Reject, before any simulation, a task whose runs cannot fit the written outputs: even at
+    v_r all the way its run has more than MAX_KEPT_SAMPLES samples (a tiny sample time, a crawl)."""
+    import numpy as np
+
+    from .pipeline import MAX_KEPT_SAMPLES, SETTLE_TIME_S, grid_samples
+
+    ts = task.servo.ts
+    length = float(np.sum(np.linalg.norm(np.diff(task.waypoints, axis=0), axis=1)))
+    fastest = length / task.rated_velocity
+    n = grid_samples(fastest, ts, SETTLE_TIME_S)
+    if n > MAX_KEPT_SAMPLES:
+        raise ValueError(
+            f"the path ({length:.6g} m) takes at least {fastest:.6g} s at rated_velocity = {task.rated_velocity!r} "
+            f"m/s: over {n} samples at sample_time = {ts!r} s, more than the {MAX_KEPT_SAMPLES} the outputs may "
+            "hold; raise sample_time or rated_velocity, or split the path"
+        )
 
 
 def _run_methods(task: Task, names: Sequence[str]) -> dict[str, RunResult]:
@@ -306,7 +326,11 @@ def _vt_text(vt: Sequence[float]) -> str:
 def cmd_simulate(args: argparse.Namespace) -> int:
     from .verdict import SIMULATE_ADVICE, judge
 
-    task = _check_path(load_task(args.task))
+    if args.task is None:  # no file: the chapter's experiment, as the other commands default to
+        args.task = "configs/experiment.yaml"
+        task = _check_path(experiment_task())
+    else:
+        task = _check_path(load_task(args.task))
     with _output_dir(args.out) as out:
         _progress(f"mk3s simulate: {args.task}")
         source = "task file"
@@ -668,6 +692,8 @@ def _resolve_method(args: argparse.Namespace) -> None:
         args.method = "policy" if robust is None else "analytic"
     elif robust is not None and args.method != "analytic":
         raise ConfigError(f"--robust is an analytical rule; drop --method {args.method} (or give --method analytic)")
+    if getattr(args, "model", None) is not None and args.method != "policy":
+        raise ConfigError(f"--model runs with --method policy only; drop it for --method {args.method}")
     args.robust = robust
 
 
@@ -977,7 +1003,8 @@ _FLEET_HELP = (
     "exactly what 'mk3s tune FILE --out DIR/NAME' writes. DIR/summary.csv and DIR/summary.md have one "
     "row per task: name, file, method, cycle_time_s, max_contour_error_m, saturated_fraction (of the "
     "samples), constraints_kept, verified (the written settings' simulation keeps them: exit code 0), "
-    "simulations (of that verification: 1, or up to 4 when a policy's settings are backed off), broken (the "
+    "simulations (of that verification: 1 to 5 for a policy: its settings, a step-up, and up to 3 backed-off "
+    "ones), broken (the "
     "constraints broken), exit_code (0 or 3, as the task alone would exit), seconds (choosing the settings; "
     "policy: its verification included) and task_seconds (the whole task); DIR/fleet.json has "
     "the fleet's settings. --workers and --ray apply to fleets only."
@@ -999,8 +1026,17 @@ exit codes:
   2  bad input (--out): one line on stderr (mk3s: error: ...); nothing is written"""
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """An ArgumentParser whose usage errors are one line on stderr, ``<prog>: error: <message>``,
+    with exit code 2 (``--help`` shows the usage); its subcommands' parsers are of this class too."""
+
+    def error(self, message: str) -> Any:  # type: ignore[override]
+        print(f"{self.prog}: error: {message} (see {self.prog} --help)", file=sys.stderr)
+        raise SystemExit(EXIT_USAGE)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = OneLineParser(
         prog="mk3s",
         description="Realizable trajectories, feed-forward compensation and a saturating servo "
         "for the Performer MK-3s arm (Munasinghe & Nakamura). Units: m, s, rad.",
@@ -1031,7 +1067,8 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=_EXIT_CODES + "\n\n" + _OUTPUTS,
         formatter_class=_HelpFormatter,
     )
-    s.add_argument("task", metavar="TASK.yaml", help="task file")
+    s.add_argument("task", nargs="?", default=None, metavar="TASK.yaml",
+                   help="task file (default: the chapter's experiment, configs/experiment.yaml)")  # fmt: skip
     s.add_argument("--out", default="out/simulate", metavar="DIR", help="output directory (default: %(default)s)")
     s.set_defaults(func=cmd_simulate)
     t = sub.add_parser(
@@ -1039,8 +1076,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="choose the corner velocities and compensator poles of a task, or of many (default: the chapter's path)",
         description="Tune the corner tangential velocities v_t (m/s) and the compensator poles (1/s) of a task "
         "file, or of the chapter's path when none is given. 'policy' (the default) runs the policy shipped in the "
-        "package (PPO on RandomPath-v0; well under 1 ms) and simulates its settings: where they break a "
-        "constraint they are backed off toward the analytical ones, which are the last resort (at most 4 "
+        "package (a per-corner network trained with PPO on RandomPath-v1: any corner count and servo) and "
+        "simulates its settings and one step-up: where they break a "
+        "constraint they are backed off toward the analytical ones, which are the last resort (at most 5 "
         "simulations; docs/tuning.md); 'analytic' derives them (docs/analytic.md); 'search' "
         "maximises the env's reward by differential evolution from the analytical start. Writes settings.json "
         "(with verified, simulations and, for 'policy', seconds), "
@@ -1149,9 +1187,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if argv is not None:
         args.argv = list(argv)[1:]  # the subcommand's own arguments (mk3s train records them)
-    if args.command is None:
+    if args.command is None:  # nothing asked: the overview of the commands
         parser.print_help()
-        return EXIT_USAGE
+        return 0
     try:
         with compile_notice():
             return int(args.func(args))

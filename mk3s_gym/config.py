@@ -278,6 +278,11 @@ def parse_task(
                 f"{vplan:.6g} m/s (rated_velocity * (1 - velocity_margin))"
             )
     conv = _positive(merged["conventional_velocity"], "conventional_velocity", where, "m/s")
+    if "conventional_velocity" in data and conv > rated:  # the default's 0.05 m/s is not the user's
+        raise ConfigError(
+            f"{where}: conventional_velocity = {conv!r} m/s exceeds rated_velocity = {rated!r} m/s; "
+            "the baseline runs at most at v_r"
+        )
     return Task(
         waypoints=wp,
         rated_velocity=rated,
@@ -299,6 +304,8 @@ def load_task(path: str | Path) -> Task:
         text = p.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read the task file ({exc.strerror})") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{p}: not a UTF-8 text file (byte {exc.start}); give a YAML task file") from None
     return parse_task(_load_yaml(text, str(p)), str(p))
 
 

@@ -74,10 +74,34 @@ def config_text(name: str) -> str:
     return resources.files("mk3s_gym.configs").joinpath(name).read_text(encoding="utf-8")
 
 
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """yaml's SafeLoader, but a key given twice in one mapping is an error (PyYAML keeps the last)."""
+
+
+def _unique_mapping(loader: yaml.SafeLoader, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+    seen: set[Any] = set()
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=deep)
+        if key in seen:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"the key {key!r} is given twice", key_node.start_mark
+            )
+        seen.add(key)
+    return loader.construct_mapping(node, deep=deep)
+
+
+_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _unique_mapping)
+
+
 def load_yaml(text: str, where: str) -> dict[str, Any]:
-    """Parse YAML whose top level must be a mapping (an empty document is ``{}``)."""
+    """Parse YAML whose top level must be a mapping (an empty document is ``{}``); a key given
+    twice in a mapping is an error."""
     try:
-        data = yaml.safe_load(text)
+        data = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506  (a SafeLoader)
+    except yaml.constructor.ConstructorError as exc:
+        line = getattr(exc.problem_mark, "line", None)
+        at = f" at line {line + 1}" if line is not None else ""
+        raise ConfigError(f"{where}: {exc.problem}{at}; give each key once") from None
     except yaml.YAMLError as exc:
         line = getattr(getattr(exc, "problem_mark", None), "line", None)
         at = f" at line {line + 1}" if line is not None else ""
@@ -94,7 +118,8 @@ def number(v: Any, key: str, where: str) -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         # PyYAML reads 1e-3 (no dot) as a string: say so when the string is such a number.
         looks_numeric = isinstance(v, str) and re.fullmatch(r"[-+]?\d+(\.\d*)?[eE][-+]?\d+", v.strip())
-        hint = " (write floats as 1.0e-3: YAML reads 1e-3 as a string)" if looks_numeric else ""
+        hint = (" (write exponents with a dot and a sign, as 1.0e-3 or 1.0e+6: YAML reads 1e-3 and 1.0e6 "
+                "as strings)" if looks_numeric else "")  # fmt: skip
         raise ConfigError(f"{where}: {key} = {v!r} must be a number{hint}")
     f = float(v)
     if not math.isfinite(f):

@@ -211,6 +211,7 @@ def _connect_ray(ray: Any, address: str, workers: int | None) -> None:
     kwargs: dict[str, Any] = {"logging_level": logging.WARNING}
     if address == "local":
         kwargs.update(num_cpus=workers, include_dashboard=False)
+    _probe(address)
     try:
         ray.init(address=address, **kwargs)
     except (ConnectionError, RuntimeError, ValueError, OSError) as exc:
@@ -219,6 +220,27 @@ def _connect_ray(ray: Any, address: str, workers: int | None) -> None:
             f"ray address {address!r}: cannot connect ({first}); give 'auto' (a running cluster: "
             "'ray start --head'), 'local' (start one here) or the host:port of a running cluster"
         ) from exc
+
+
+#: Seconds a HOST:PORT Ray address gets to accept a TCP connection before it counts as unreachable.
+RAY_PROBE_TIMEOUT_S = 5.0
+
+
+def _probe(address: str) -> None:
+    """For a ``[ray://]HOST:PORT`` address, check that something listens there: ``ray.init`` itself
+    retries an unreachable address for minutes, logging each try."""
+    import socket
+
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not port.isdigit():
+        return  # 'auto', 'local' or a form Ray parses itself
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=RAY_PROBE_TIMEOUT_S).close()
+    except OSError as exc:
+        raise ConnectionError(
+            f"ray address {address!r}: nothing answers at {host}:{port} ({exc.strerror or exc}); give 'auto' "
+            "(a running cluster: 'ray start --head'), 'local' (start one here) or the host:port of a running cluster"
+        ) from None
 
 
 def connect_ray(address: str, workers: int | None = None) -> None:

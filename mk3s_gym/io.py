@@ -110,6 +110,8 @@ def prepare_output_dir(path: str | Path, option: str = "--out") -> OutputDir:
     be valid) when it is an existing file, lies under a file, or cannot be
     created or written; anything it created is removed again before raising.
     """
+    if not str(path).strip():  # Path("") is the working directory: never meant
+        raise OutputDirError(f"{option} {str(path)!r}: is empty; give a directory (existing or new)")
     p = Path(path)
     if p.exists() and not p.is_dir():
         raise OutputDirError(f"{option} {p}: is an existing file; give a directory (existing or new)")

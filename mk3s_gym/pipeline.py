@@ -105,9 +105,36 @@ def _execute(
     return RunResult(name, t, q_ref, u, p_ref, resp, p, v, m, corner_velocity, trajectory)
 
 
+#: The most samples a run whose arrays are kept may have (the reference pipeline, the outputs of
+#: ``mk3s simulate`` and ``mk3s tune``): about 1.5 GB of arrays, 50 min at a 1 ms sample time.
+#: Runs that only score (the envs, the search) keep no arrays and have no such limit.
+MAX_KEPT_SAMPLES = 3_000_000
+
+
+def grid_samples(duration: float, ts: float, settle: float = SETTLE_TIME_S) -> int:
+    """The number of samples of :func:`sample_grid` (no array made)."""
+    return int(math.ceil((duration + settle) / ts)) + 1
+
+
+def check_kept_samples(n: int, ts: float) -> None:
+    """Raise ValueError (one line: how long, and what to change) when a kept run of ``n`` samples
+    at sample time ``ts`` (s) exceeds :data:`MAX_KEPT_SAMPLES`."""
+    if n > MAX_KEPT_SAMPLES:
+        raise ValueError(
+            f"the run lasts {(n - 1) * ts:.6g} s, {n} samples at sample_time = {ts!r} s: more than the "
+            f"{MAX_KEPT_SAMPLES} samples a kept run may hold; raise sample_time, rated_velocity or "
+            "max_joint_acceleration, or split the path"
+        )
+
+
 def sample_grid(duration: float, ts: float, settle: float = SETTLE_TIME_S) -> FloatArray:
-    """Sample times (s) ``k ts`` from 0 through ``duration + settle`` (s), shape (N,)."""
-    return np.arange(int(math.ceil((duration + settle) / ts)) + 1, dtype=np.float64) * ts
+    """Sample times (s) ``k ts`` from 0 through ``duration + settle`` (s), shape (N,).
+
+    Raises ValueError for more than :data:`MAX_KEPT_SAMPLES` samples (:func:`check_kept_samples`).
+    """
+    n = grid_samples(duration, ts, settle)
+    check_kept_samples(n, ts)
+    return np.arange(n, dtype=np.float64) * ts
 
 
 def run_proposed(

@@ -275,7 +275,7 @@ def test_unreachable_message_says_how_far() -> None:
     [
         (dict(rated_velocity=0.0), "rated_velocity"),
         (dict(rated_velocity=float("nan")), "rated_velocity"),
-        (dict(corner_velocity=(0.2, 0.01)), "exceeds the rated velocity"),
+        (dict(corner_velocity=(0.2, 0.01)), "exceeds the planned rated velocity"),
         (dict(corner_velocity=(0.01,)), "one per corner"),
         (dict(accel_limit=(0.7, -1.0, 0.7)), "accel_limit"),
         (dict(tolerance=-1e-3), "tolerance"),

@@ -35,7 +35,7 @@ from numpy.typing import NDArray
 from ..analytic import reachable_corner_velocity
 from ..config import Task
 from ..metrics import SPEED_RTOL, Metrics
-from ..pipeline import SETTLE_TIME_S, RunResult, run_proposed
+from ..pipeline import SETTLE_TIME_S, RunResult, check_kept_samples, run_proposed
 from ..planner import PathGeometry
 from ..planner.kernels import (
     CART_CENTER,
@@ -783,6 +783,7 @@ def run_arrays(
     if int(out[0, K.OUT_STATUS]) != 0:
         raise ValueError(_plan_error(state, settings.corner_velocity, out[0]))
     n = int(out[0, K.OUT_SAMPLES])
+    check_kept_samples(n, state.task.servo.ts)
     t = np.empty(n)
     a3 = [np.empty((n, 3)) for _ in range(11)]
     sat = np.zeros(n, dtype=np.bool_)

@@ -10,7 +10,7 @@ import numpy as np
 
 from ..config import Task
 from ..metrics import SPEED_RTOL
-from ..pipeline import sample_grid
+from ..pipeline import grid_samples
 from ..planner import PathGeometry, plan
 from .codec import ActionScaling
 
@@ -112,7 +112,8 @@ def reward_scales(
     """The task's :class:`RewardScales` (plans the slowest setting once)."""
     vmin = task.planning_rated_velocity * scaling.vt_fraction[0]
     traj = plan(task.planner_input((vmin,) * len(task.corner_velocity)), geometry)
-    horizon = float(sample_grid(traj.duration, task.servo.ts)[-1])
+    # sample_grid's last time, float(n - 1) * ts, without the array (a slow horizon can be long).
+    horizon = float(grid_samples(traj.duration, task.servo.ts) - 1) * task.servo.ts
     return RewardScales(path_time_scale(task), horizon)
 
 

@@ -78,8 +78,8 @@ class PlannerInput:
             _positive(f"corner_velocity[{k}]", v, "m/s")
             if v > self.rated_velocity:
                 raise ValueError(
-                    f"corner_velocity[{k}] = {v!r} m/s exceeds the rated velocity "
-                    f"{self.rated_velocity!r} m/s; it must lie in (0, v_r]"
+                    f"corner_velocity[{k}] = {v!r} m/s exceeds the planned rated velocity {self.rated_velocity!r} "
+                    f"m/s (a task's v_r (1 - velocity_margin)); it must lie in (0, {self.rated_velocity!r}]"
                 )
         object.__setattr__(self, "corner_velocity", vt)
         if len(self.accel_limit) != 3:

@@ -1,0 +1,136 @@
+"""Bad command lines and task files: exit 2, one stderr line naming the value and what is valid,
+before any work, nothing written; and the defaults that need no argument."""
+
+from __future__ import annotations
+
+import socket
+import time
+from pathlib import Path
+
+import pytest
+
+from mk3s_gym.cli import main
+from mk3s_gym.config import ConfigError, load_task, parse_task
+from mk3s_gym.pipeline import MAX_KEPT_SAMPLES
+
+WAYPOINTS = "waypoints: [[0.33, -0.05, 0.12], [0.38, 0.05, 0.16], [0.31, 0.06, 0.26]]\n"
+
+
+def _one_line(err: str) -> str:
+    lines = [ln for ln in err.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1, err
+    assert "Traceback" not in err
+    return lines[0]
+
+
+def _task(tmp_path: Path, text: str) -> Path:
+    p = tmp_path / "task.yaml"
+    p.write_text(WAYPOINTS + text)
+    return p
+
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["tune", "--method", "search", "--generations", "0"], "--generations"),
+        (["tune", "--method", "bogus"], "--method"),
+        (["tune", "--seed", "1.5"], "--seed"),
+        (["tune", "--method", "analytic", "--robust", "1.0"], "--robust"),
+        (["evaluate", "--episodes", "0"], "--episodes"),
+        (["train", "--total-timesteps", "0"], "--total-timesteps"),
+    ],
+)
+def test_a_usage_error_is_one_line(capsys, argv, needle) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    line = _one_line(capsys.readouterr().err)
+    assert line.startswith(f"mk3s {argv[0]}: error:") and needle in line
+
+
+def test_mk3s_alone_shows_the_commands(capsys) -> None:
+    assert main([]) == 0
+    out = capsys.readouterr().out
+    assert "tune" in out and "simulate" in out
+
+
+@pytest.mark.parametrize("text, needle", [
+    ("sample_time: 1.0e-9\n", "sample_time"),
+    ("rated_velocity: 1.0e-5\ncorner_velocity: 5.0e-6\n", "rated_velocity"),
+])  # fmt: skip
+@pytest.mark.parametrize("method", ["policy", "analytic", "search"])
+def test_a_run_too_long_to_write_is_bad_input_found_at_once(tmp_path, capsys, text, needle, method) -> None:
+    out = tmp_path / "out"
+    t0 = time.perf_counter()
+    assert main(["tune", str(_task(tmp_path, text)), "--method", method, "--out", str(out)]) == 2
+    assert time.perf_counter() - t0 < 30  # checked before any simulation
+    line = _one_line(capsys.readouterr().err)
+    assert str(MAX_KEPT_SAMPLES) in line and needle in line
+    assert not out.exists()
+
+
+def test_an_unreachable_ray_address_is_bad_input(tmp_path, capsys) -> None:
+    pytest.importorskip("ray")
+    with socket.socket() as s:  # a port nothing listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    a, b = _task(tmp_path, ""), tmp_path / "b.yaml"
+    b.write_text(a.read_text())
+    out = tmp_path / "fleet"
+    t0 = time.perf_counter()
+    rc = main(["tune", str(a), str(b), "--method", "analytic", "--ray", f"127.0.0.1:{port}", "--out", str(out)])
+    assert rc == 2 and time.perf_counter() - t0 < 60
+    assert f"127.0.0.1:{port}" in _one_line(capsys.readouterr().err)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("command", [["evaluate", "--episodes", "1"], ["train", "--total-timesteps", "8"]])
+def test_evaluate_and_train_check_out_before_any_work(tmp_path, capsys, command) -> None:
+    pytest.importorskip("stable_baselines3")
+    f = tmp_path / "afile"
+    f.write_text("taken")
+    t0 = time.perf_counter()
+    assert main([*command, "--out", str(f)]) == 2
+    assert time.perf_counter() - t0 < 30
+    assert "existing file" in _one_line(capsys.readouterr().err)
+    assert f.read_text() == "taken"
+
+
+@pytest.mark.parametrize("out", ["", "   "])
+def test_an_empty_out_is_bad_input(tmp_path, capsys, monkeypatch, out) -> None:
+    monkeypatch.chdir(tmp_path)
+    assert main(["tune", "--method", "analytic", "--out", out]) == 2
+    assert "empty" in _one_line(capsys.readouterr().err)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_model_without_the_policy_method_is_bad_input(tmp_path, capsys) -> None:
+    assert main(["tune", "--method", "analytic", "--model", "x.npz", "--out", str(tmp_path / "o")]) == 2
+    assert "--model" in _one_line(capsys.readouterr().err)
+
+
+def test_a_key_given_twice_is_an_error(tmp_path) -> None:
+    p = _task(tmp_path, "tolerance: 1.0e-3\ntolerance: 2.0e-3\n")
+    with pytest.raises(ConfigError, match="'tolerance' is given twice at line 3"):
+        load_task(p)
+
+
+def test_a_file_that_is_not_text_names_itself(tmp_path) -> None:
+    p = tmp_path / "binary.yaml"
+    p.write_bytes(b"\xff\xfe\x00waypoints")
+    with pytest.raises(ConfigError, match="binary.yaml: not a UTF-8 text file"):
+        load_task(p)
+
+
+def test_conventional_velocity_above_rated_is_rejected_only_when_given() -> None:
+    base = {"waypoints": [[0.33, -0.05, 0.12], [0.38, 0.05, 0.16], [0.31, 0.06, 0.26]]}
+    with pytest.raises(ConfigError, match="conventional_velocity = 5.0 m/s exceeds rated_velocity"):
+        parse_task({**base, "conventional_velocity": 5.0}, "task")
+    slow = parse_task({**base, "rated_velocity": 0.01}, "task")  # the defaults' 0.02 and 0.05 m/s are not the user's
+    assert slow.rated_velocity == 0.01 and all(v <= 0.01 for v in slow.corner_velocity)
+
+
+def test_simulate_runs_with_no_task(tmp_path, capsys) -> None:
+    out = tmp_path / "sim"
+    assert main(["simulate", "--out", str(out)]) in (0, 3)  # the chapter's hand-picked settings saturate
+    assert (out / "metrics.json").is_file()
