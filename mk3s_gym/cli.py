@@ -1082,7 +1082,7 @@ def build_parser() -> argparse.ArgumentParser:
         "simulations; docs/tuning.md); 'analytic' derives them (docs/analytic.md); 'search' "
         "maximises the env's reward by differential evolution from the analytical start. Writes settings.json "
         "(with verified, simulations and, for 'policy', seconds), "
-        "taught_data.csv (t, u1, u2, u3: s, rad) and the outputs of 'mk3s simulate', and prints the tuned "
+        "taught_data.csv (t_s, u1_rad, u2_rad, u3_rad) and the outputs of 'mk3s simulate', and prints the tuned "
         "settings against the task's hand-picked ones (the chapter's 0.02 m/s and -60, -60, -200 by default). "
         "The exit code judges the tuned run (what taught_data.csv holds).\n\n" + _FLEET_HELP,
         epilog=_FLEET_EXIT_CODES + "\n\n" + _OUTPUTS,

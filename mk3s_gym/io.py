@@ -20,10 +20,13 @@ import numpy as np
 
 from .pipeline import RunResult
 
+#: The columns of a run's CSV, each name ending in its SI unit (``saturated``: 0 or 1).
 CSV_COLUMNS = (
-    "t", "q_ref1", "q_ref2", "q_ref3", "u1", "u2", "u3", "theta1", "theta2", "theta3",
-    "x", "y", "z", "x_ref", "y_ref", "z_ref", "saturated",
+    "t_s", "q_ref1_rad", "q_ref2_rad", "q_ref3_rad", "u1_rad", "u2_rad", "u3_rad",
+    "theta1_rad", "theta2_rad", "theta3_rad", "x_m", "y_m", "z_m", "x_ref_m", "y_ref_m", "z_ref_m", "saturated",
 )  # fmt: skip
+#: The columns of ``taught_data.csv``: time (s) and the joint commands sent to the servo (rad).
+TAUGHT_DATA_COLUMNS = ("t_s", "u1_rad", "u2_rad", "u3_rad")
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -64,8 +67,8 @@ def _csv(header: tuple[str, ...], cols: np.ndarray, fmt: list[str]) -> str:
 
 
 def taught_data_csv(run: RunResult) -> str:
-    """Columns t (s), u1, u2, u3 (rad): what is sent to the servo."""
-    return _csv(("t", "u1", "u2", "u3"), np.column_stack((run.t, run.u)), ["%.6f"] + ["%.10e"] * 3)
+    """Columns :data:`TAUGHT_DATA_COLUMNS`, t (s), u1, u2, u3 (rad): what is sent to the servo."""
+    return _csv(TAUGHT_DATA_COLUMNS, np.column_stack((run.t, run.u)), ["%.6f"] + ["%.10e"] * 3)
 
 
 # --------------------------------------------------------------------------- output directories

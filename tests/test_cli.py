@@ -160,12 +160,12 @@ def test_tune_writes_settings_taught_data_and_the_simulate_outputs(tuned) -> Non
             assert "seconds" not in doc and "verification" not in doc
         with open(d / "taught_data.csv", newline="") as fh:
             rows = list(csv.reader(fh))
-        assert rows[0] == ["t", "u1", "u2", "u3"]
+        assert rows[0] == ["t_s", "u1_rad", "u2_rad", "u3_rad"]
         with open(d / "tuned.csv", newline="") as fh:
             full = list(csv.DictReader(fh))
         assert len(full) == len(rows) - 1
         k = len(full) // 2  # the taught data is the tuned run's u columns
-        assert [float(x) for x in rows[1 + k][1:]] == pytest.approx([float(full[k][f"u{j}"]) for j in (1, 2, 3)])
+        assert [float(x) for x in rows[1 + k][1:]] == pytest.approx([float(full[k][f"u{j}_rad"]) for j in (1, 2, 3)])
         for name in ("metrics.json", "config.yaml", "conventional.csv", "proposed.csv", "fig7_paths.png"):
             assert (d / name).exists()
         m = json.loads((d / "metrics.json").read_text())["methods"]
