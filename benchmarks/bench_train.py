@@ -25,8 +25,9 @@ Where the time goes: each run times its VecEnv's ``step`` (everything below
 SB3); for mk3s also the vector env's own ``step`` and the sub-envs' resets
 inside it.  Per env step (ms): ``sb3`` (rollout collection outside the env, and
 the PPO updates), ``wrappers`` (VecArcPrior's prior, VecMonitor, the adapter),
-``transition`` (decoding and the batched compiled run) and ``reset`` (drawing
-and preparing the next task); with ``--vec dummy`` (``mk3s train``'s
+``vector_step`` (decoding, the batched compiled run and the resets) and
+``resets_alongside`` (drawing and preparing the next tasks on a second thread
+while the batch runs: that thread's wall time, not a share of ``vector_step``); with ``--vec dummy`` (``mk3s train``'s
 DummyVecEnv path) and for CartPole, ``env`` is all of the VecEnv's step.  The parts are timed in the same runs as the
 rates (two ``perf_counter`` calls per timed call).
 
@@ -109,10 +110,12 @@ def mk3s_run(env_id: str, hp: dict[str, Any], steps: int, seed: int, vec: str = 
     per_step = 1e3 / out["env_steps_per_s"]
     out["ms_per_step"] = {"total": per_step, "sb3": per_step - c["vec_env_step"]}
     if vec == "native":
+        # The sub-envs' resets run on a second thread alongside the batch (Mk3sVectorEnv.run_and_reset),
+        # so they are part of the vector step's wall time only where they outlast it.
         out["ms_per_step"].update(
             wrappers=c["vec_env_step"] - c["vector_env_step"],
-            transition=c["vector_env_step"] - c["reset"],
-            reset=c["reset"],
+            vector_step=c["vector_env_step"],
+            resets_alongside=c["reset"],
         )
     else:
         out["ms_per_step"]["env"] = c["vec_env_step"]
