@@ -14,6 +14,7 @@ from __future__ import annotations
 import functools
 import io
 import json
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -264,6 +265,8 @@ def load_policy(path: str | Path | None = None) -> MlpPolicy | CornerPolicy:
     Raises ValueError (naming the file) for a file that is neither.
     """
     p = SHIPPED_POLICY if path is None else Path(path)
+    if p.is_dir():
+        raise ValueError(f"policy file {str(p)!r} is a directory; give a policy.npz or an SB3 model.zip")
     if not p.is_file():
         raise ValueError(f"policy file {str(p)!r} does not exist")
     if p.suffix == ".zip":
@@ -272,6 +275,8 @@ def load_policy(path: str | Path | None = None) -> MlpPolicy | CornerPolicy:
         except ImportError as exc:  # torch / SB3 missing
             raise ValueError(f"{p}: loading an SB3 model needs the rl extra (pip install -e '.[rl]'): {exc}") from None
         return load_sb3_policy(p)
+    if not zipfile.is_zipfile(p):  # an .npz is a zip archive; np.load would talk of pickles
+        raise ValueError(f"{p}: not a policy file (.npz from mk3s train, or an SB3 .zip)")
     try:
         with np.load(p, allow_pickle=False) as z:
             header = json.loads(bytes(z["header"]).decode())

@@ -134,3 +134,17 @@ def test_simulate_runs_with_no_task(tmp_path, capsys) -> None:
     out = tmp_path / "sim"
     assert main(["simulate", "--out", str(out)]) in (0, 3)  # the chapter's hand-picked settings saturate
     assert (out / "metrics.json").is_file()
+
+
+@pytest.mark.parametrize("kind", ["directory", "yaml"])
+def test_a_model_that_is_not_a_policy_file_says_so(tmp_path, capsys, kind) -> None:
+    model = tmp_path / "m"
+    if kind == "directory":
+        model.mkdir()
+    else:
+        model = tmp_path / "m.yaml"
+        model.write_text(WAYPOINTS)
+    assert main(["tune", "--model", str(model), "--out", str(tmp_path / "o")]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert str(model) in line and ("is a directory" if kind == "directory" else "not a policy file") in line
+    assert "pickle" not in line
