@@ -694,6 +694,14 @@ def _resolve_method(args: argparse.Namespace) -> None:
         raise ConfigError(f"--robust is an analytical rule; drop --method {args.method} (or give --method analytic)")
     if getattr(args, "model", None) is not None and args.method != "policy":
         raise ConfigError(f"--model runs with --method policy only; drop it for --method {args.method}")
+    given = [k for k in SEARCH_DEFAULTS if getattr(args, k, None) is not None]
+    if given and args.method != "search":
+        raise ConfigError(
+            f"--{given[0]} is a search option; drop it for --method {args.method} (or give --method search)"
+        )
+    for k, v in SEARCH_DEFAULTS.items():
+        if getattr(args, k, None) is None:
+            setattr(args, k, v)
     args.robust = robust
 
 
@@ -1026,6 +1034,10 @@ exit codes:
   2  bad input (--out): one line on stderr (mk3s: error: ...); nothing is written"""
 
 
+#: ``mk3s tune``'s search options and their defaults (given with another method, they are an error).
+SEARCH_DEFAULTS = {"generations": 20, "popsize": 10, "seed": 0}
+
+
 class OneLineParser(argparse.ArgumentParser):
     """An ArgumentParser whose usage errors are one line on stderr, ``<prog>: error: <message>``,
     with exit code 2 (``--help`` shows the usage); its subcommands' parsers are of this class too."""
@@ -1102,12 +1114,14 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--model", default=None, metavar="PATH",
                    help="policy: a policy.npz or model.zip of 'mk3s train' (default: the shipped policy)")  # fmt: skip
     t.add_argument("--out", default="out/tune", metavar="DIR", help="output directory (default: %(default)s)")
-    t.add_argument("--generations", type=_positive_int, default=20, metavar="N",
-                   help="search: differential-evolution generations (default: %(default)s)")  # fmt: skip
-    t.add_argument("--popsize", type=_positive_int, default=10, metavar="N",
-                   help="search: population per dimension (default: %(default)s)")  # fmt: skip
-    t.add_argument("--seed", type=_seed, default=0,
-                   help="search: random seed, the same for every task of a fleet (default: %(default)s)")  # fmt: skip
+    t.add_argument("--generations", type=_positive_int, default=None, metavar="N",
+                   help="search: differential-evolution generations "
+                        f"(default: {SEARCH_DEFAULTS['generations']})")  # fmt: skip
+    t.add_argument("--popsize", type=_positive_int, default=None, metavar="N",
+                   help=f"search: population per dimension (default: {SEARCH_DEFAULTS['popsize']})")  # fmt: skip
+    t.add_argument("--seed", type=_seed, default=None,
+                   help="search: random seed, the same for every task of a fleet "
+                        f"(default: {SEARCH_DEFAULTS['seed']})")  # fmt: skip
     t.add_argument("--workers", type=_positive_int, default=None, metavar="N",
                    help="a fleet: tasks tuned at once, each in a worker process (default: every core); "
                         "1 tunes them one by one in this process; with --ray: at most N tasks at once "

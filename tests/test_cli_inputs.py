@@ -148,3 +148,11 @@ def test_a_model_that_is_not_a_policy_file_says_so(tmp_path, capsys, kind) -> No
     line = _one_line(capsys.readouterr().err)
     assert str(model) in line and ("is a directory" if kind == "directory" else "not a policy file") in line
     assert "pickle" not in line
+
+
+@pytest.mark.parametrize("option", ["--generations", "--popsize", "--seed"])
+def test_a_search_option_with_another_method_is_bad_input(tmp_path, capsys, option) -> None:
+    assert main(["tune", "--method", "analytic", option, "3", "--out", str(tmp_path / "o")]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert option in line and "--method search" in line
+    assert not (tmp_path / "o").exists()
