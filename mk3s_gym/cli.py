@@ -710,6 +710,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
     files: list[str] = list(args.task or [])
     if len(files) > 1:
         return _tune_fleet(args, files)
+    if args.ray is not None:
+        raise ConfigError("--ray runs a fleet (two or more task files); drop it to tune one task here")
     policy = _load_policy(args)
     job = _prepare_tune(args, files[0] if files else None, policy)
     with _output_dir(args.out) as out:

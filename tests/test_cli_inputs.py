@@ -156,3 +156,8 @@ def test_a_search_option_with_another_method_is_bad_input(tmp_path, capsys, opti
     line = _one_line(capsys.readouterr().err)
     assert option in line and "--method search" in line
     assert not (tmp_path / "o").exists()
+
+
+def test_ray_with_one_task_is_bad_input(tmp_path, capsys) -> None:
+    assert main(["tune", str(_task(tmp_path, "")), "--ray", "auto", "--out", str(tmp_path / "o")]) == 2
+    assert "--ray runs a fleet" in _one_line(capsys.readouterr().err)

@@ -233,7 +233,11 @@ def compiled_reward_scales(task: Task, packed: PackedTask, scaling: ActionScalin
     vmin = packed.task_f[K.TF_VR_PLAN] * scaling.vt_fraction[0]
     duration = planned_duration(packed, (vmin,) * packed.n_vt)
     if duration is None:  # as the reference raises for it
-        raise ValueError("the slowest corner velocities of the action range do not plan on this path")
+        raise ValueError(
+            f"the slowest corner velocities of the action range (v_t = {vmin:.6g} m/s at every corner) do not "
+            "plan on this path: lines too short to reach or leave them; raise max_joint_acceleration, or "
+            "lower rated_velocity (the range is a fraction of it)"
+        )
     ts = task.servo.ts
     n = int(math.ceil((duration + SETTLE_TIME_S) / ts)) + 1
     return RewardScales(path_time_scale(task), float(n - 1) * ts)
