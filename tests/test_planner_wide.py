@@ -35,10 +35,12 @@ def _check_plan(traj, wp, accel_limit, v_r, tolerance, corners) -> None:  # type
     # The realizable path stays within rho of the objective polyline ...
     assert np.max(polyline_distance(np.ascontiguousarray(s.p), np.ascontiguousarray(wp))) <= tolerance
     for g in corners:
-        # ... and each arc's deviation is a bound that its points keep, within rho.
+        # ... and each arc's deviation is a bound that its points keep, within rho: measured to the
+        # arc's own two legs, since another part of the polyline may pass nearer (random task 1245).
         assert 0.0 < g.deviation <= tolerance
         pts = g.point(np.linspace(0.0, g.angle, 65))
-        d = polyline_distance(np.ascontiguousarray(pts), np.ascontiguousarray(wp))
+        legs = np.ascontiguousarray(wp[g.index - 1 : g.index + 2])
+        d = polyline_distance(np.ascontiguousarray(pts), legs)
         assert np.max(d) == pytest.approx(g.deviation, rel=1e-6, abs=1e-12)
 
 
@@ -53,6 +55,7 @@ def _check_plan(traj, wp, accel_limit, v_r, tolerance, corners) -> None:  # type
          tolerance=0.0008145012535145439)  # a reverse via piece 7.7e-7 above v_r between via points
 @example(seed=206, v_r=0.05, limits=(0.5324143540602175, 0.3, 1.9828124641770457),
          tolerance=0.0005)  # one 1.09e-6 above
+@example(seed=1245, v_r=0.25, limits=(1.0, 1.0, 1.0), tolerance=0.001953125)  # another leg nears an arc
 def test_wide_tasks_plan_within_their_limits(seed, v_r, limits, tolerance) -> None:
     base = random_task(seed, WIDE_TASK_PARAMS)
     task = dataclasses.replace(
