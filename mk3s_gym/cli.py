@@ -271,19 +271,17 @@ def _check_path(task: Task) -> Task:
 def _check_length(task: Task) -> None:
     """Reject, before any simulation, a task whose runs cannot fit the written outputs: even at
     v_r all the way its run has more than MAX_KEPT_SAMPLES samples (a tiny sample time, a crawl)."""
-    import numpy as np
-
+    from .core.reward import path_time_scale
     from .pipeline import MAX_KEPT_SAMPLES, SETTLE_TIME_S, grid_samples
 
     ts = task.servo.ts
-    length = float(np.sum(np.linalg.norm(np.diff(task.waypoints, axis=0), axis=1)))
-    fastest = length / task.rated_velocity
+    fastest = path_time_scale(task)  # the polyline's length over v_r
     n = grid_samples(fastest, ts, SETTLE_TIME_S)
     if n > MAX_KEPT_SAMPLES:
         raise ValueError(
-            f"the path ({length:.6g} m) takes at least {fastest:.6g} s at rated_velocity = {task.rated_velocity!r} "
-            f"m/s: over {n} samples at sample_time = {ts!r} s, more than the {MAX_KEPT_SAMPLES} the outputs may "
-            "hold; raise sample_time or rated_velocity, or split the path"
+            f"the path takes at least {fastest:.6g} s at rated_velocity = {task.rated_velocity!r} m/s: over "
+            f"{n} samples at sample_time = {ts!r} s, more than the {MAX_KEPT_SAMPLES} the outputs may hold; "
+            "raise sample_time or rated_velocity, or split the path"
         )
 
 

@@ -77,12 +77,17 @@ def test_transition_matches_the_reference_pipeline(kind, k, seed):
     assert out.reward == pytest.approx(terms.total, rel=1e-12, abs=1e-12)
 
 
+def _mixed_batch(ks: list[int], rng: np.random.Generator) -> tuple[list, list[Settings]]:
+    """Task states alternating v0 and wide random tasks ``ks``, and a random setting for each."""
+    states = [prepare(_task("wide" if i % 2 else "v0", k)) for i, k in enumerate(ks)]
+    return states, [_settings(s.task, rng) for s in states]
+
+
 @FAST
 @given(ks=st.lists(st.integers(0, 10**6), min_size=2, max_size=5), seed=st.integers(0, 2**31 - 1))
 def test_batch_equals_single_calls_bit_for_bit(ks, seed):
     rng = np.random.default_rng(seed)
-    states = [prepare(_task("wide" if i % 2 else "v0", k)) for i, k in enumerate(ks)]
-    sets = [_settings(s.task, rng) for s in states]
+    states, sets = _mixed_batch(ks, rng)
     batch = transition_batch(states, sets)
     for b, s, x in zip(batch, states, sets):
         one = transition(s, x)
@@ -105,8 +110,7 @@ def test_batch_results_do_not_depend_on_the_threads(ks, seed):
     from mk3s_gym.core import reward_batch
 
     rng = np.random.default_rng(seed)
-    states = [prepare(_task("wide" if i % 2 else "v0", k)) for i, k in enumerate(ks)]
-    sets = [_settings(s.task, rng) for s in states]
+    states, sets = _mixed_batch(ks, rng)
     before = numba.get_num_threads()
     results = []
     try:

@@ -245,9 +245,7 @@ def run_element(
     first_bad = np.full(chunks, -1, dtype=np.int64)
     bd = bound[e]
     stops = bd[BD_FLOOR] > -math.inf
-    # Spread over threads (chunks > 1, a single run), the run is one block: two parallel regions in all,
-    # not two per block; the run stops early only block by block, so that keeps BLOCK.
-    block = n if chunks > 1 and not stops else BLOCK
+    block = BLOCK
     # The compensator (designed for the task's gains) and the plant (its own gains and transitions).
     num = np.empty((3, 4))
     den = np.empty((3, 4))
