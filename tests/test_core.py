@@ -21,6 +21,7 @@ import mk3s_gym
 from mk3s_gym.analytic import reachable_corner_velocity
 from mk3s_gym.core import Settings, prepare, transition, transition_batch
 from mk3s_gym.core.codec import decode_action
+from mk3s_gym.core.plant import Plant
 from mk3s_gym.core.reward import reward_scales, reward_terms
 from mk3s_gym.envs import chapter_task_v0, v0_task
 from mk3s_gym.pipeline import run_proposed
@@ -262,22 +263,105 @@ def test_vector_env_info_holds_the_runs_scalars():
 
 
 @FAST
-@given(k=st.integers(0, 10**6), seed=st.integers(0, 2**31 - 1))
-def test_one_transition_spread_over_threads_gives_the_same_numbers(k, seed):
+@given(kind=st.sampled_from(["chapter", "v0", "wide"]), k=st.integers(0, 10**6), seed=st.integers(0, 2**31 - 1),
+       delay=st.integers(0, 3), gain=st.floats(0.5, 2.0))  # fmt: skip
+def test_one_transition_shared_by_two_threads_gives_the_same_numbers(kind, k, seed, delay, gain):
     import mk3s_gym.core.functional as functional
 
-    task = _task("wide", k)
+    task = _task(kind, k)
     state = prepare(task)
     s = _settings(task, np.random.default_rng(seed))
-    before = functional.SINGLE_STEP_THREADS
+    plant = Plant(kp_scale=(gain, 1.0, 1.0), kv_scale=(1.0, gain, 1.0), delay_samples=delay)
+    before = functional.PAIR_THREADS
     try:
-        functional.SINGLE_STEP_THREADS = 1
-        one = transition(state, s)
-        functional.SINGLE_STEP_THREADS = 2
-        two = transition(state, s)
+        functional.PAIR_THREADS = False
+        one = [transition(state, s), transition(state, s, plant=plant)]
+        functional.PAIR_THREADS = True
+        two = [transition(state, s), transition(state, s, plant=plant)]
     finally:
-        functional.SINGLE_STEP_THREADS = before
-    assert one.metrics == two.metrics and one.reward == two.reward
+        functional.PAIR_THREADS = before
+    for a, b in zip(one, two):
+        assert a.metrics == b.metrics and a.reward == b.reward and a.error == b.error
+
+
+def _pair_workspace(n: int) -> tuple[list[NDArray[np.generic]], NDArray[np.int64], NDArray[np.int64]]:
+    from mk3s_gym.core import kernel as K
+
+    arrays = [np.full((n, 3), np.nan) for _ in range(8)] + [np.ones(n, dtype=np.bool_)]
+    arrays += [np.full((n, 3), np.nan), np.full((n, 3), np.nan), np.full(n, np.nan)]
+    return arrays, np.zeros(K.SY_WIDTH, dtype=np.int64), np.zeros(-(-n // K.BLOCK), dtype=np.int64)
+
+
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(kind=st.sampled_from(["chapter", "wide"]), k=st.integers(0, 10**6), seed=st.integers(0, 2**31 - 1),
+       order=st.sampled_from(["alone", "together", "second_late", "second_first"]))  # fmt: skip
+def test_the_shared_kernel_equals_the_one_thread_kernel_whoever_arrives_first(kind, k, seed, order):
+    import threading
+    import time
+
+    from mk3s_gym.core import kernel as K
+    from mk3s_gym.core.functional import kernel_arguments
+
+    task = _task(kind, k)
+    state = prepare(task)
+    rng = np.random.default_rng(seed)
+    s = _settings(task, rng)
+    args = kernel_arguments([state], np.zeros(1, dtype=np.int64), [s])
+    e3, e1, eb = np.empty((0, 3)), np.empty(0), np.empty(0, dtype=np.bool_)
+    one = np.zeros((1, K.OUT_WIDTH))
+    K.run_element(0, *args, one, False, e1, e3, e3, e3, e3, e3, e3, e3, eb, e3, e3, e3)
+    n = int(one[0, K.OUT_SAMPLES])
+    if n == 0 or n > 200_000:
+        return  # nothing sampled (the plan was rejected) or too long for a test's workspace
+    arrays, sync, done = _pair_workspace(n)
+    two = np.full((1, K.OUT_WIDTH), 0.0)
+
+    def run(wait_s: float) -> None:
+        time.sleep(wait_s)
+        K.run_element_pair(0, *args, two, *arrays, sync, done)
+
+    waits = {"alone": None, "together": (0.0, 0.0), "second_late": (0.0, 0.003), "second_first": (0.003, 0.0)}[order]
+    if waits is None:
+        run(0.0)
+    else:
+        threads = [threading.Thread(target=run, args=(w,)) for w in waits]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    np.testing.assert_array_equal(two, one)
+    assert int(sync[K.SY_ARRIVED]) == (1 if waits is None else 2) and int(sync[K.SY_NEED]) == 0
+    assert done.all() and not np.isnan(arrays[-1]).any()  # every block's effector ran, every contour error is set
+
+
+def test_the_shared_kernel_asks_for_a_larger_workspace_and_reports_the_first_unreachable_sample():
+    from mk3s_gym.core import kernel as K
+    from mk3s_gym.core.functional import kernel_arguments
+
+    task = chapter_task_v0()
+    state = prepare(task)
+    args = list(kernel_arguments([state], np.zeros(1, dtype=np.int64), [Settings(task.corner_velocity, task.poles)]))
+    e3, e1, eb = np.empty((0, 3)), np.empty(0), np.empty(0, dtype=np.bool_)
+    one = np.zeros((1, K.OUT_WIDTH))
+    K.run_element(0, *args, one, False, e1, e3, e3, e3, e3, e3, e3, e3, eb, e3, e3, e3)
+    n = int(one[0, K.OUT_SAMPLES])
+    arrays, sync, done = _pair_workspace(n - 1)
+    small = np.zeros((1, K.OUT_WIDTH))
+    K.run_element_pair(0, *args, small, *arrays, sync, done)
+    assert int(sync[K.SY_NEED]) == n and int(small[0, K.OUT_SAMPLES]) == n
+    assert small[0, K.OUT_MAX_E] == 0.0 and int(sync[K.SY_STATE]) == K.PAIR_DONE
+    # Shorter links in the sampler's row than the plan's: the Cartesian pieces cannot be reached.
+    task_f = np.array(args[1], copy=True)
+    task_f[:, K.TF_LINKS: K.TF_LINKS + 3] *= 0.5
+    args[1] = task_f
+    one[:] = 0.0
+    K.run_element(0, *args, one, False, e1, e3, e3, e3, e3, e3, e3, e3, eb, e3, e3, e3)
+    assert int(one[0, K.OUT_STATUS]) == K.STATUS_UNREACHABLE
+    arrays, sync, done = _pair_workspace(int(one[0, K.OUT_SAMPLES]))
+    two = np.zeros((1, K.OUT_WIDTH))
+    K.run_element_pair(0, *args, two, *arrays, sync, done)
+    np.testing.assert_array_equal(two, one)
+    assert int(sync[K.SY_ABORT]) == 1
 
 
 @FAST

@@ -23,10 +23,11 @@ from __future__ import annotations
 
 import functools
 import math
+import os
 import threading
 import weakref
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numba
 import numpy as np
@@ -166,10 +167,14 @@ def _pack(task: Task, geometry: PathGeometry) -> PackedTask:
     )
 
 
-#: Threads over which one single transition spreads its per-sample stages (a batch always runs
-#: its elements in parallel).  1: on the 2-vCPU machines measured, a second thread for one
-#: trajectory cost more than it saved (docs/benchmarks.md); the numbers do not depend on it.
-SINGLE_STEP_THREADS = 1
+#: False: a single transition runs on the calling thread alone.  True (the default): it may share
+#: its run with a second thread (:func:`mk3s_gym.core.kernel.run_element_pair`) when numba has at
+#: least two, no early-stop floor is set and its run has at most :data:`PAIR_MAX_SAMPLES` samples.
+#: The numbers are the same either way, bit for bit.
+PAIR_THREADS = True
+#: The longest run (samples) that two threads share: they need whole-run buffers, about 250 bytes
+#: per sample, kept per calling thread for the next run.  Longer runs run on one thread.
+PAIR_MAX_SAMPLES = 100_000
 
 _LAST_PACKED: list[tuple[weakref.ref[Task], PathGeometry, PackedTask] | None] = [None]
 
@@ -414,7 +419,7 @@ def _single_task_args(packed: PackedTask) -> tuple[object, ...]:
     return args
 
 
-def _assemble(
+def kernel_arguments(
     states: Sequence[TaskState],
     task_of: NDArray[np.int64],
     settings: Sequence[Settings],
@@ -463,11 +468,15 @@ def _run_rows(
 ) -> FloatArray:
     out = np.zeros((len(settings), K.OUT_WIDTH))
     if len(settings) > 1:
-        args = _assemble(states, task_of, settings, plants, bounds)
+        args = kernel_arguments(states, task_of, settings, plants, bounds)
         _alongside(lambda: K.run_batch(*args, out, numba.get_num_threads()), meanwhile)  # type: ignore[arg-type,call-arg]
-    elif settings:  # one element: its samples may spread over threads instead (SINGLE_STEP_THREADS)
-        args = _assemble(states, task_of, settings, plants, bounds)
-        _alongside(lambda: _run_one(args, out, min(SINGLE_STEP_THREADS, numba.get_num_threads())), meanwhile)
+    elif settings:
+        args = kernel_arguments(states, task_of, settings, plants, bounds)
+        shared = meanwhile is None and bounds is None and PAIR_THREADS and numba.get_num_threads() > 1
+        if shared and _run_pair(args, out):
+            return out
+        out[:] = 0.0
+        _alongside(lambda: _run_one(args, out), meanwhile)
     elif meanwhile is not None:
         meanwhile()
     return out
@@ -498,13 +507,125 @@ def _alongside(kernel: Callable[[], None], meanwhile: Callable[[], None] | None)
         raise failed[0]
 
 
-def _run_one(args: tuple[object, ...], out: FloatArray, chunks: int) -> None:
-    """Element 0 of ``args`` (:func:`_assemble`) into ``out[0]``, keeping no arrays."""
-    # run_element calls parallel kernels (chunks > 1): numba's threading layer must be up before
-    # the first such call, or a process whose first run is this one crashes; this launches it.
-    numba.get_num_threads()
+def _run_one(args: tuple[object, ...], out: FloatArray) -> None:
+    """Element 0 of ``args`` (:func:`kernel_arguments`) into ``out[0]``, keeping no arrays."""
     e3, e1, eb = np.empty((0, 3)), np.empty(0), np.empty(0, dtype=np.bool_)
-    K.run_element(0, *args, out, False, e1, e3, e3, e3, e3, e3, e3, e3, eb, e3, e3, e3, chunks)  # type: ignore[arg-type,call-arg]
+    K.run_element(0, *args, out, False, e1, e3, e3, e3, e3, e3, e3, e3, eb, e3, e3, e3)  # type: ignore[arg-type,call-arg]
+
+
+class _PairWorkspace(threading.local):
+    """Whole-run buffers of :func:`mk3s_gym.core.kernel.run_element_pair`, one set per calling
+    thread, kept from run to run (a fresh set would cost page faults on every run)."""
+
+    def __init__(self) -> None:
+        self.capacity = 0
+        self.arrays: tuple[NDArray[np.generic], ...] = ()
+        self.sync = np.zeros(K.SY_WIDTH, dtype=np.int64)
+        self.done = np.zeros(0, dtype=np.int64)
+
+    def reserve(self, samples: int) -> None:
+        if samples <= self.capacity:
+            return
+        n = min(max(samples, 2 * self.capacity, 8192), PAIR_MAX_SAMPLES)
+        f3 = [np.empty((n, 3)) for _ in range(8)]  # qr, pr, u, th, thd, thdd, z, z_end
+        sat = np.zeros(n, dtype=np.bool_)
+        p, v, err = np.empty((n, 3)), np.empty((n, 3)), np.empty(n)
+        self.arrays = (*f3, sat, p, v, err)
+        self.done = np.zeros(-(-n // K.BLOCK), dtype=np.int64)
+        self.capacity = n
+
+
+@dataclass
+class _PairJob:
+    run: Callable[[], None]
+    started: bool = False
+    cancelled: bool = False
+    error: BaseException | None = None
+    finished: threading.Event = field(default_factory=threading.Event)
+
+
+class _PairHelper:
+    """One daemon thread that joins a caller's :func:`~mk3s_gym.core.kernel.run_element_pair`.
+
+    A caller offers its run, runs it itself, then finishes: if the helper has not taken the run
+    by then it is withdrawn (the caller has done all of it), otherwise the caller waits for the
+    helper to leave it.  While the helper serves one caller, others run alone."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self._job: _PairJob | None = None
+        self._thread: threading.Thread | None = None
+
+    def after_fork(self) -> None:  # the thread does not survive a fork
+        self.__init__()  # type: ignore[misc]
+
+    def offer(self, run: Callable[[], None]) -> _PairJob | None:
+        with self._lock:
+            if self._job is not None:
+                return None
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._serve, name="mk3s-pair", daemon=True)
+                self._thread.start()
+            job = self._job = _PairJob(run)
+        self._wake.set()
+        return job
+
+    def _serve(self) -> None:
+        while True:
+            self._wake.wait()
+            self._wake.clear()
+            with self._lock:
+                job = self._job
+                if job is None or job.cancelled:
+                    continue
+                job.started = True
+            try:
+                job.run()
+            except BaseException as exc:  # re-raised on the caller's thread
+                job.error = exc
+            with self._lock:
+                self._job = None
+            job.finished.set()
+
+    def finish(self, job: _PairJob | None) -> None:
+        if job is None:
+            return
+        with self._lock:
+            if not job.started:
+                job.cancelled = True
+                self._job = None
+                return
+        job.finished.wait()
+        if job.error is not None:
+            raise job.error
+
+
+_PAIR_HELPER = _PairHelper()
+_PAIR_WORKSPACE = _PairWorkspace()
+os.register_at_fork(after_in_child=_PAIR_HELPER.after_fork)
+
+
+def _run_pair(args: tuple[object, ...], out: FloatArray) -> bool:
+    """Element 0 of ``args`` into ``out[0]`` on this thread and the helper's; False (``out[0]``
+    holding only its plan) if its run is longer than :data:`PAIR_MAX_SAMPLES`."""
+    ws = _PAIR_WORKSPACE
+    ws.reserve(1)
+    while True:
+        ws.sync[:] = 0
+        ws.done[:] = 0
+        run = functools.partial(K.run_element_pair, 0, *args, out, *ws.arrays, ws.sync, ws.done)
+        job = _PAIR_HELPER.offer(run)
+        try:
+            run()
+        finally:
+            _PAIR_HELPER.finish(job)
+        need = int(ws.sync[K.SY_NEED])
+        if need == 0:
+            return True
+        if need > PAIR_MAX_SAMPLES:
+            return False
+        ws.reserve(need)
 
 
 def _arc_speeds(state: TaskState, vt: Sequence[float]) -> list[float]:
@@ -781,9 +902,9 @@ def run_arrays(
     """The arrays of one compiled run (the :class:`~mk3s_gym.pipeline.RunResult` of the reference pipeline),
     on ``plant`` (default: the nominal servo; ``u`` is the taught data before any delay)."""
     _check(state, settings)
-    args = _assemble([state], np.zeros(1, dtype=np.int64), [settings], None if plant is None else [plant])
+    args = kernel_arguments([state], np.zeros(1, dtype=np.int64), [settings], None if plant is None else [plant])
     out = np.zeros((1, K.OUT_WIDTH))
-    _run_one(args, out, 1)
+    _run_one(args, out)
     if int(out[0, K.OUT_STATUS]) != 0:
         raise ValueError(_plan_error(state, settings.corner_velocity, out[0]))
     n = int(out[0, K.OUT_SAMPLES])
@@ -792,7 +913,7 @@ def run_arrays(
     a3 = [np.empty((n, 3)) for _ in range(11)]
     sat = np.zeros(n, dtype=np.bool_)
     q, p_ref, u, th, thd, thdd, z, z_end, p, v = a3[:10]
-    K.run_element(0, *args, out, True, t, q, p_ref, u, th, thd, thdd, z, sat, z_end, p, v, 1)  # type: ignore[arg-type,call-arg]
+    K.run_element(0, *args, out, True, t, q, p_ref, u, th, thd, thdd, z, sat, z_end, p, v)  # type: ignore[arg-type,call-arg]
     resp = ServoResponse(th=th, thd=thd, thdd=thdd, z=z, saturated=sat, z_end=z_end)
     m = metrics if metrics is not None else _metrics(state, out[0])
     return RunResult("proposed", t, q, u, p_ref, resp, p, v, m, tuple(settings.corner_velocity), None)

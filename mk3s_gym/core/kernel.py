@@ -30,6 +30,11 @@ Elements are independent and run in parallel (numba ``prange`` over the threads,
 each taking the next element as it finishes one, longest first); each
 writes only its own row of the outputs, so a batch equals its elements run one by
 one, bit for bit.  Scalars per element go to one row of ``out`` (columns ``OUT_*``).
+
+One element alone can share its run between two threads (:func:`run_element_pair`): one
+samples the trajectory while the other runs the servo a block behind, and both then
+compute effector blocks.  Each sample is still computed once, by the same steps in the same
+order, so its row is :func:`run_element`'s, bit for bit.
 """
 
 from __future__ import annotations
@@ -146,69 +151,24 @@ def tustin_design(kp: float, kv: float, m1: float, m2: float, g: float, ts: floa
         den[j] = dd[j] / dd[0]
 
 
-@numba.njit(cache=True, parallel=True)
-def sample_chunks(
-    chunks: int, t: FloatArray, kind: IntArray, t0: FloatArray, cart: FloatArray, voff: IntArray, vs: FloatArray,
-    vq: FloatArray, vqd: FloatArray, vqdd: FloatArray, duration: float, end_q: FloatArray, end_p: FloatArray,
-    links: FloatArray, qr: FloatArray, pr: FloatArray, idx: IntArray, first_bad: IntArray,
-) -> None:
-    """:func:`~mk3s_gym.planner.kernels.sample_pieces` (q and p) over ``chunks`` blocks of samples
-    in parallel; ``first_bad[c]``: block c's first unreachable sample, or -1."""
-    n = t.shape[0]
-    for c in numba.prange(chunks):
-        lo, hi = (n * c) // chunks, (n * (c + 1)) // chunks
-        dummy = np.empty((0, 3))
-        b = sample_pieces(t[lo:hi], kind, t0, cart, voff, vs, vq, vqd, vqdd, duration, end_q, end_p, links,
-                          qr[lo:hi], dummy, dummy, pr[lo:hi], dummy, idx[lo:hi], False)  # fmt: skip
-        first_bad[c] = lo + b if b >= 0 else -1
-
-
-@numba.njit(cache=True, parallel=True)
-def effector_chunks(chunks: int, th: FloatArray, thd: FloatArray, links: FloatArray, p: FloatArray, v: FloatArray,
-                    err: FloatArray, waypoints: FloatArray) -> None:  # fmt: skip
-    """End-effector position, velocity and contour error over ``chunks`` blocks of samples in parallel."""
-    n = th.shape[0]
-    for c in numba.prange(chunks):
-        lo, hi = (n * c) // chunks, (n * (c + 1)) // chunks
-        fk_velocity_into(th[lo:hi], thd[lo:hi], links, p[lo:hi], v[lo:hi])
-        err[lo:hi] = polyline_distance(p[lo:hi], waypoints)
-
-
-@numba.njit(cache=True, nogil=True)  # nogil: a vector env resets its sub-envs meanwhile
-def run_element(
+@numba.njit(cache=True)
+def plan_element(
     e: int, task_of: IntArray, task_f: FloatArray, task_i: IntArray,
     corner_wp: IntArray, corner_len: FloatArray, corner_arc: FloatArray,
     line_a: FloatArray, line_holds: NDArray[np.bool_], line_len: FloatArray, line_dir: FloatArray,
     via_off: IntArray, s: FloatArray, q: FloatArray, J: FloatArray, fine_off: IntArray, q1: FloatArray, q2: FloatArray,
-    waypoints: FloatArray, vt: FloatArray, poles: FloatArray, plant: FloatArray, delay: IntArray, bound: FloatArray,
-    out: FloatArray, keep: bool, t_keep: FloatArray, q_keep: FloatArray, p_keep: FloatArray, u_keep: FloatArray,
-    th_keep: FloatArray, thd_keep: FloatArray, thdd_keep: FloatArray, z_keep: FloatArray, sat_keep: NDArray[np.bool_],
-    ze_keep: FloatArray, ps_keep: FloatArray, vs_keep: FloatArray, chunks: int,
-) -> None:
-    """Run element e into ``out[e]``; with ``keep`` also copy its arrays into the ``*_keep`` buffers.
-
-    With ``chunks`` > 1 the per-sample stages (sampling the trajectory, the end
-    effector's position and velocity, the contour error) run over that many blocks of
-    samples on numba's threads (:func:`sample_chunks`, :func:`effector_chunks`); every
-    sample is computed alone, so the result does not depend on ``chunks``.  Inside
-    :func:`run_batch`, which runs elements in parallel, ``chunks`` is 1.
-
-    The run goes in blocks of :data:`BLOCK` samples, each stage carrying its state from
-    block to block (the same numbers as one pass).  With a finite floor in ``bound[e]``
-    (``BD_*`` columns), after each block an upper bound on the reward
-    (:func:`reward_bound`) is checked, and once it is below the floor the run stops with
-    ``STATUS_STOPPED`` and the bound in ``OUT_BOUND``: its reward is certain to be below
-    the floor, whatever the samples left would do.
-    """
+    vt: FloatArray,
+):  # type: ignore[no-untyped-def]
+    """Element e's plan: ``(status, line, pieces, rows, duration, kind, t0, cart, voff, vs, vq, vqd,
+    vqdd)``, the last eight the pieces as :func:`~mk3s_gym.planner.kernels.sample_pieces` reads them
+    (duration in s; see :func:`~mk3s_gym.planner.kernels.plan_path`)."""
     k = task_of[e]
     tf = task_f[k]
     ti = task_i[k]
     c_lo, c_hi = ti[TI_CORNER], task_i[k + 1, TI_CORNER]
     l_lo, l_hi = ti[TI_LINE], task_i[k + 1, TI_LINE]
-    w_lo, w_hi = ti[TI_WP], task_i[k + 1, TI_WP]
     v_lo, v_hi = ti[TI_VT], task_i[k + 1, TI_VT]
     mmax, rmax = ti[TI_MAXPIECES], ti[TI_MAXROWS]
-    ts = tf[TF_TS]
     kind = np.zeros(mmax, dtype=np.int64)
     t0 = np.zeros(mmax)
     pdur = np.zeros(mmax)
@@ -228,32 +188,22 @@ def run_element(
         line_a[l_lo:l_hi], line_holds[l_lo:l_hi], line_len[l_lo:l_hi], line_dir[l_lo:l_hi], loff,
         s[vlo:vhi], q[vlo:vhi], J[vlo:vhi], foff, q1[flo:fhi], q2[flo:fhi], tf[TF_LINKS: TF_LINKS + 3].copy(),
         vt[e, : v_hi - v_lo],
-        tf[TF_AMAX_PLAN: TF_AMAX_PLAN + 3], tf[TF_VR_PLAN], ts, kind, t0, pdur, cart, voff, vs, vq, vqd, vqdd,
+        tf[TF_AMAX_PLAN: TF_AMAX_PLAN + 3], tf[TF_VR_PLAN], tf[TF_TS], kind, t0, pdur, cart, voff, vs, vq, vqd, vqdd,
     )  # fmt: skip
-    row = out[e]
-    row[OUT_STATUS] = status
-    row[OUT_SEGMENT] = seg
-    if status != PLAN_OK:
-        return
-    row[OUT_DURATION] = duration
-    n = int(math.ceil((duration + tf[TF_SETTLE]) / ts)) + 1
-    row[OUT_SAMPLES] = n
-    links = tf[TF_LINKS: TF_LINKS + 3].copy()
-    end_q = tf[TF_END_Q: TF_END_Q + 3].copy()
-    end_p = tf[TF_END_P: TF_END_P + 3].copy()
-    chunks = max(chunks, 1)
-    first_bad = np.full(chunks, -1, dtype=np.int64)
-    bd = bound[e]
-    stops = bd[BD_FLOOR] > -math.inf
-    block = BLOCK
-    # The compensator (designed for the task's gains) and the plant (its own gains and transitions).
+    return status, seg, m, r, duration, kind, t0, cart, voff, vs, vq, vqd, vqdd
+
+
+@numba.njit(cache=True)
+def servo_setup(tf: FloatArray, pole: FloatArray, pl: FloatArray):  # type: ignore[no-untyped-def]
+    """The compensator designed for the task's gains (row ``tf``) at the poles ``pole`` (3,), and
+    the plant of row ``pl`` (``PL_*``): ``(num, den, kp, kv, amax, Ad, Bd, Ah, Bh)``."""
+    ts = tf[TF_TS]
     num = np.empty((3, 4))
     den = np.empty((3, 4))
     kp = tf[TF_KP: TF_KP + 3].copy()
     kv = tf[TF_KV: TF_KV + 3].copy()
     for j in range(3):
-        tustin_design(kp[j], kv[j], poles[e, 0], poles[e, 1], poles[e, 2], ts, num[j], den[j])
-    pl = plant[e]
+        tustin_design(kp[j], kv[j], pole[0], pole[1], pole[2], ts, num[j], den[j])
     kp_pl = pl[PL_KP: PL_KP + 3].copy()
     kv_pl = pl[PL_KV: PL_KV + 3].copy()
     amax = tf[TF_AMAX_SERVO: TF_AMAX_SERVO + 3].copy()
@@ -269,6 +219,114 @@ def run_element(
                 Ah[j, i, c] = pl[o + 6 + 2 * i + c]
             Bd[j, i] = pl[o + 4 + i]
             Bh[j, i] = pl[o + 10 + i]
+    return num, den, kp_pl, kv_pl, amax, Ad, Bd, Ah, Bh
+
+
+@numba.njit(cache=True)
+def servo_block(
+    qr: FloatArray, qo: int, q0: FloatArray, dq: FloatArray, num: FloatArray, den: FloatArray, zs: FloatArray,
+    u: FloatArray, uo: int, ud: FloatArray, d: int, x: FloatArray, kp: FloatArray, kv: FloatArray,
+    amax: FloatArray, Ad: FloatArray, Bd: FloatArray, Ah: FloatArray, Bh: FloatArray, ts: float,
+    th: FloatArray, thd: FloatArray, thdd: FloatArray, z: FloatArray, sat: NDArray[np.bool_], z_end: FloatArray,
+    so: int, b: int, lo: int,
+) -> None:
+    """The compensator and the servo over one block of ``b`` samples, from sample ``lo``: the
+    trajectory's joint angles are rows ``qo:qo+b`` of ``qr``, the taught data goes to rows
+    ``uo:uo+b`` of ``u`` and the servo's arrays to rows ``so:so+b``.  ``zs`` (filter) and ``x``
+    (plant) carry the state from block to block; with a delay of ``d`` > 0 samples ``u`` holds
+    the whole run's taught data (rows = samples) and the servo sees ``u[lo + i - d]``."""
+    for i in range(b):
+        sat[so + i] = False
+        for j in range(3):
+            dq[i, j] = qr[qo + i, j] - q0[j]
+    iir3_block(num, den, dq[:b], q0, u[uo: uo + b], 0, b, zs)
+    if d > 0:  # transport delay: the servo holds u[0] (at rest at the start) for the first d samples
+        for i in range(b):
+            src = lo + i - d if lo + i >= d else 0
+            for j in range(3):
+                ud[i, j] = u[src, j]
+        src_u = ud[:b]
+    else:
+        src_u = u[uo: uo + b]
+    simulate_block(src_u, 0, b, x, kp, kv, amax, Ad, Bd, Ah, Bh, ts / SUBSTEPS, SUBSTEPS, th[so: so + b],
+                   thd[so: so + b], thdd[so: so + b], z[so: so + b], sat[so: so + b], z_end[so: so + b])  # fmt: skip
+
+
+@numba.njit(cache=True)
+def score_count(
+    err: FloatArray, p: FloatArray, v: FloatArray, pr: FloatArray, thdd: FloatArray, z: FloatArray,
+    z_end: FloatArray, sat: NDArray[np.bool_], end_p: FloatArray, tol: float, so: int, b: int, lo: int,
+    acc: FloatArray, ja: FloatArray, ca: FloatArray,
+) -> int:
+    """Fold one block (rows ``so:so+b``, samples from ``lo``) into the running scores ``acc``
+    and the peak joint (``ja``) and command (``ca``) accelerations; returns its saturated samples."""
+    score_block(err, p, v, pr, end_p, tol, so, so + b, acc, lo - so)
+    cnt = 0
+    for i in range(so, so + b):
+        if sat[i]:
+            cnt += 1
+        for j in range(3):
+            ja[j] = max(ja[j], abs(thdd[i, j]))
+            ca[j] = max(ca[j], abs(z[i, j]), abs(z_end[i, j]))
+    return cnt
+
+
+@numba.njit(cache=True)
+def finish_row(row: FloatArray, acc: FloatArray, n: int, cnt: int, ja: FloatArray, ca: FloatArray) -> None:
+    """An element's scores into its output row (``OUT_*`` columns)."""
+    row[OUT_MAX_E] = acc[ACC_MAX_E]
+    row[OUT_MS_E] = acc[ACC_SUM_E2] / n
+    row[OUT_MAX_TRACK] = math.sqrt(acc[ACC_MAX_TR2])
+    row[OUT_MAX_SPEED] = math.sqrt(acc[ACC_MAX_V2])
+    row[OUT_LAST_OUT] = acc[ACC_LAST_OUT]
+    row[OUT_SATURATED] = cnt
+    for j in range(3):
+        row[OUT_JOINT_ACCEL + j] = ja[j]
+        row[OUT_COMMAND_ACCEL + j] = ca[j]
+
+
+@numba.njit(cache=True, nogil=True)  # nogil: a vector env resets its sub-envs meanwhile
+def run_element(
+    e: int, task_of: IntArray, task_f: FloatArray, task_i: IntArray,
+    corner_wp: IntArray, corner_len: FloatArray, corner_arc: FloatArray,
+    line_a: FloatArray, line_holds: NDArray[np.bool_], line_len: FloatArray, line_dir: FloatArray,
+    via_off: IntArray, s: FloatArray, q: FloatArray, J: FloatArray, fine_off: IntArray, q1: FloatArray, q2: FloatArray,
+    waypoints: FloatArray, vt: FloatArray, poles: FloatArray, plant: FloatArray, delay: IntArray, bound: FloatArray,
+    out: FloatArray, keep: bool, t_keep: FloatArray, q_keep: FloatArray, p_keep: FloatArray, u_keep: FloatArray,
+    th_keep: FloatArray, thd_keep: FloatArray, thdd_keep: FloatArray, z_keep: FloatArray, sat_keep: NDArray[np.bool_],
+    ze_keep: FloatArray, ps_keep: FloatArray, vs_keep: FloatArray,
+) -> None:
+    """Run element e into ``out[e]``; with ``keep`` also copy its arrays into the ``*_keep`` buffers.
+
+    The run goes in blocks of :data:`BLOCK` samples, each stage carrying its state from
+    block to block (the same numbers as one pass).  With a finite floor in ``bound[e]``
+    (``BD_*`` columns), after each block an upper bound on the reward
+    (:func:`reward_bound`) is checked, and once it is below the floor the run stops with
+    ``STATUS_STOPPED`` and the bound in ``OUT_BOUND``: its reward is certain to be below
+    the floor, whatever the samples left would do.
+    """
+    status, seg, m, r, duration, kind, t0, cart, voff, vs, vq, vqd, vqdd = plan_element(
+        e, task_of, task_f, task_i, corner_wp, corner_len, corner_arc, line_a, line_holds, line_len, line_dir,
+        via_off, s, q, J, fine_off, q1, q2, vt,
+    )  # fmt: skip
+    k = task_of[e]
+    tf = task_f[k]
+    ts = tf[TF_TS]
+    row = out[e]
+    row[OUT_STATUS] = status
+    row[OUT_SEGMENT] = seg
+    if status != PLAN_OK:
+        return
+    row[OUT_DURATION] = duration
+    n = int(math.ceil((duration + tf[TF_SETTLE]) / ts)) + 1
+    row[OUT_SAMPLES] = n
+    links = tf[TF_LINKS: TF_LINKS + 3].copy()
+    end_q = tf[TF_END_Q: TF_END_Q + 3].copy()
+    end_p = tf[TF_END_P: TF_END_P + 3].copy()
+    bd = bound[e]
+    stops = bd[BD_FLOOR] > -math.inf
+    block = BLOCK
+    num, den, kp_pl, kv_pl, amax, Ad, Bd, Ah, Bh = servo_setup(tf, poles[e], plant[e])
     d = delay[e]
     # Per-sample arrays of one block only (row i: sample lo + i): a whole run's would cost more to
     # allocate and fault in than the block's stages take.  Only a delayed servo needs the taught
@@ -279,8 +337,7 @@ def run_element(
     dummy = np.empty((0, 3))
     idx = np.empty(block, dtype=np.int64)
     dq = np.empty((block, 3))
-    u_all = np.empty((n, 3)) if d > 0 else np.empty((0, 3))
-    u = np.empty((block, 3))
+    u = np.empty((n, 3)) if d > 0 else np.empty((block, 3))
     ud = np.empty((block, 3))
     th = np.empty((block, 3))
     thd = np.empty((block, 3))
@@ -291,7 +348,7 @@ def run_element(
     p = np.empty((block, 3))
     v = np.empty((block, 3))
     err = np.empty(block)
-    wps = waypoints[w_lo:w_hi].copy()
+    wps = waypoints[task_i[k, TI_WP]: task_i[k + 1, TI_WP]].copy()
     # State carried from block to block: the filter's, the plant's, and the running scores.
     q0 = np.empty(3)
     zs = np.zeros((3, 3))
@@ -306,57 +363,28 @@ def run_element(
         b = hi - lo
         for i in range(b):
             t[i] = float(lo + i) * ts  # np.arange(n) * ts's numbers
-            sat[i] = False
-        if chunks > 1:
-            sample_chunks(chunks, t[:b], kind[:m], t0[:m], cart[:m], voff[: m + 1], vs[:r], vq[:r], vqd[:r],
-                          vqdd[:r], duration, end_q, end_p, links, qr[:b], pr[:b], idx[:b], first_bad)  # fmt: skip
-        else:
-            first_bad[0] = sample_pieces(t[:b], kind[:m], t0[:m], cart[:m], voff[: m + 1], vs[:r], vq[:r], vqd[:r],
-                                         vqdd[:r], duration, end_q, end_p, links, qr[:b], dummy, dummy, pr[:b],
-                                         dummy, idx[:b], False)  # fmt: skip
-        for c in range(chunks):
-            if first_bad[c] >= 0:
-                row[OUT_STATUS] = STATUS_UNREACHABLE
-                row[OUT_UNREACHABLE] = lo + first_bad[c]
-                return
+        bad = sample_pieces(t[:b], kind[:m], t0[:m], cart[:m], voff[: m + 1], vs[:r], vq[:r], vqd[:r], vqdd[:r],
+                            duration, end_q, end_p, links, qr[:b], dummy, dummy, pr[:b], dummy, idx[:b], False)  # fmt: skip
+        if bad >= 0:
+            row[OUT_STATUS] = STATUS_UNREACHABLE
+            row[OUT_UNREACHABLE] = lo + bad
+            return
         if lo == 0:
             for j in range(3):
                 q0[j] = qr[0, j]
                 x[j, 0] = q0[j]  # the servo starts at rest where the trajectory starts
                 x[j, 1] = 0.0
-        for i in range(b):
-            for j in range(3):
-                dq[i, j] = qr[i, j] - q0[j]
-        if d > 0:  # transport delay: the servo holds u[0] (at rest at the start) for the first d samples
-            iir3_block(num, den, dq[:b], q0, u_all[lo:hi], 0, b, zs)
-            for i in range(b):
-                src = lo + i - d if lo + i >= d else 0
-                for j in range(3):
-                    u[i, j] = u_all[lo + i, j]
-                    ud[i, j] = u_all[src, j]
-            simulate_block(ud, 0, b, x, kp_pl, kv_pl, amax, Ad, Bd, Ah, Bh, ts / SUBSTEPS, SUBSTEPS, th, thd,
-                           thdd, z, sat, z_end)  # fmt: skip
-        else:
-            iir3_block(num, den, dq, q0, u, 0, b, zs)
-            simulate_block(u, 0, b, x, kp_pl, kv_pl, amax, Ad, Bd, Ah, Bh, ts / SUBSTEPS, SUBSTEPS, th, thd,
-                           thdd, z, sat, z_end)  # fmt: skip
-        if chunks > 1:
-            effector_chunks(chunks, th[:b], thd[:b], links, p[:b], v[:b], err[:b], wps)
-        else:
-            fk_velocity_into(th[:b], thd[:b], links, p[:b], v[:b])
-            err[:b] = polyline_distance(p[:b], wps)
-        score_block(err, p, v, pr, end_p, tf[TF_TOL], 0, b, acc, lo)
-        for i in range(b):
-            if sat[i]:
-                cnt += 1
-            for j in range(3):
-                ja[j] = max(ja[j], abs(thdd[i, j]))
-                ca[j] = max(ca[j], abs(z[i, j]), abs(z_end[i, j]))
+        uo = lo if d > 0 else 0
+        servo_block(qr, 0, q0, dq, num, den, zs, u, uo, ud, d, x, kp_pl, kv_pl, amax, Ad, Bd, Ah, Bh, ts,
+                    th, thd, thdd, z, sat, z_end, 0, b, lo)  # fmt: skip
+        fk_velocity_into(th[:b], thd[:b], links, p[:b], v[:b])
+        err[:b] = polyline_distance(p[:b], wps)
+        cnt += score_count(err, p, v, pr, thdd, z, z_end, sat, end_p, tf[TF_TOL], 0, b, lo, acc, ja, ca)
         if keep:
             t_keep[lo:hi] = t[:b]
             q_keep[lo:hi] = qr[:b]
             p_keep[lo:hi] = pr[:b]
-            u_keep[lo:hi] = u[:b]
+            u_keep[lo:hi] = u[uo: uo + b]
             th_keep[lo:hi] = th[:b]
             thd_keep[lo:hi] = thd[:b]
             thdd_keep[lo:hi] = thdd[:b]
@@ -371,15 +399,248 @@ def run_element(
                 row[OUT_STATUS] = STATUS_STOPPED
                 row[OUT_BOUND] = ub
                 return
-    row[OUT_MAX_E] = acc[ACC_MAX_E]
-    row[OUT_MS_E] = acc[ACC_SUM_E2] / n
-    row[OUT_MAX_TRACK] = math.sqrt(acc[ACC_MAX_TR2])
-    row[OUT_MAX_SPEED] = math.sqrt(acc[ACC_MAX_V2])
-    row[OUT_LAST_OUT] = acc[ACC_LAST_OUT]
-    row[OUT_SATURATED] = cnt
-    for j in range(3):
-        row[OUT_JOINT_ACCEL + j] = ja[j]
-        row[OUT_COMMAND_ACCEL + j] = ca[j]
+    finish_row(row, acc, n, cnt, ja, ca)
+
+
+# --------------------------------------------------------------------------- one element, two threads
+
+#: Slots of the row ``sync`` (int64) that the two threads of :func:`run_element_pair` share, each
+#: read and written atomically: how many have arrived; the plan's state (``PAIR_*``); the run's
+#: samples; blocks sampled; claims on the servo; blocks through the servo; claims on the effector
+#: blocks; an unreachable sample was found; the samples a too-small workspace would need.
+SY_ARRIVED, SY_STATE, SY_SAMPLES, SY_SAMPLED, SY_SERVO, SY_SERVOED, SY_EFFECT, SY_ABORT, SY_NEED = range(9)
+SY_WIDTH = 9
+#: ``sync[SY_STATE]``: the plan is being made; it is made (the other thread may start); nothing to do.
+PAIR_PLANNING, PAIR_GO, PAIR_DONE = 0, 1, 2
+
+
+@intrinsic
+def atomic_load(typingctx, arr, index):  # type: ignore[no-untyped-def]
+    """``arr[index]`` read atomically (acquire): the writes another thread made before it stored
+    that value (:func:`atomic_store`) are visible after it.  ``arr``: a 1-D int64 array."""
+    if not (isinstance(arr, types.Array) and arr.ndim == 1 and arr.dtype == types.int64):
+        return None
+    if not isinstance(index, types.Integer):
+        return None
+    sig = types.int64(arr, index)
+
+    def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
+        aryty = signature.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        i = context.cast(builder, args[1], signature.args[1], types.intp)
+        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [i])
+        return builder.load_atomic(ptr, "acquire", 8)
+
+    return sig, codegen
+
+
+@intrinsic
+def atomic_store(typingctx, arr, index, value):  # type: ignore[no-untyped-def]
+    """``arr[index] = value`` written atomically (release): see :func:`atomic_load`."""
+    if not (isinstance(arr, types.Array) and arr.ndim == 1 and arr.dtype == types.int64):
+        return None
+    if not (isinstance(index, types.Integer) and isinstance(value, types.Integer)):
+        return None
+    sig = types.void(arr, index, value)
+
+    def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
+        aryty = signature.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        i = context.cast(builder, args[1], signature.args[1], types.intp)
+        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [i])
+        v = context.cast(builder, args[2], signature.args[2], types.int64)
+        builder.store_atomic(v, ptr, "release", 8)
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+@numba.njit(cache=True, inline="always")
+def _reached(sync: IntArray, slot: int, value: int) -> bool:
+    """Spin until ``sync[slot]`` >= value (True) or an unreachable sample ended the run (False)."""
+    while atomic_load(sync, slot) < value:
+        if atomic_load(sync, SY_ABORT) != 0:
+            return False
+    return True
+
+
+@numba.njit(cache=True)
+def pair_servo(
+    e: int, tf: FloatArray, poles: FloatArray, plant: FloatArray, delay: IntArray, n: int, qr: FloatArray,
+    u: FloatArray, th: FloatArray, thd: FloatArray, thdd: FloatArray, z: FloatArray, z_end: FloatArray,
+    sat: NDArray[np.bool_], sync: IntArray,
+) -> None:
+    """The compensator and servo of :func:`run_element_pair`, block by block as they are sampled."""
+    num, den, kp_pl, kv_pl, amax, Ad, Bd, Ah, Bh = servo_setup(tf, poles[e], plant[e])
+    d = delay[e]
+    dq = np.empty((BLOCK, 3))
+    ud = np.empty((BLOCK, 3))
+    q0 = np.empty(3)
+    zs = np.zeros((3, 3))
+    x = np.empty((3, 2))
+    for bi in range((n + BLOCK - 1) // BLOCK):
+        if not _reached(sync, SY_SAMPLED, bi + 1):
+            return
+        lo = bi * BLOCK
+        b = min(n, lo + BLOCK) - lo
+        if bi == 0:
+            for j in range(3):
+                q0[j] = qr[0, j]
+                x[j, 0] = q0[j]  # the servo starts at rest where the trajectory starts
+                x[j, 1] = 0.0
+        servo_block(qr, lo, q0, dq, num, den, zs, u, lo, ud, d, x, kp_pl, kv_pl, amax, Ad, Bd, Ah, Bh, tf[TF_TS],
+                    th, thd, thdd, z, sat, z_end, lo, b, lo)  # fmt: skip
+        atomic_store(sync, SY_SERVOED, bi + 1)
+
+
+@numba.njit(cache=True, nogil=True)
+def run_element_pair(
+    e: int, task_of: IntArray, task_f: FloatArray, task_i: IntArray,
+    corner_wp: IntArray, corner_len: FloatArray, corner_arc: FloatArray,
+    line_a: FloatArray, line_holds: NDArray[np.bool_], line_len: FloatArray, line_dir: FloatArray,
+    via_off: IntArray, s: FloatArray, q: FloatArray, J: FloatArray, fine_off: IntArray, q1: FloatArray, q2: FloatArray,
+    waypoints: FloatArray, vt: FloatArray, poles: FloatArray, plant: FloatArray, delay: IntArray, bound: FloatArray,
+    out: FloatArray, qr: FloatArray, pr: FloatArray, u: FloatArray, th: FloatArray, thd: FloatArray,
+    thdd: FloatArray, z: FloatArray, z_end: FloatArray, sat: NDArray[np.bool_], p: FloatArray, v: FloatArray,
+    err: FloatArray, sync: IntArray, done: IntArray,
+) -> None:
+    """:func:`run_element` (no early stop: ``bound`` is not read) shared by the threads that call it
+    with the same arguments, ``sync`` (``SY_WIDTH``) and ``done`` zeroed; the same ``out[e]``, bit for bit.
+
+    Each sample's numbers are computed once, by the same steps in the same order as in
+    :func:`run_element`, whichever thread computes them.  The first caller plans, samples the
+    trajectory block by block, then takes the servo if no one has, then effector blocks,
+    and scores the blocks in order; a second caller takes the servo (a block as soon as it is
+    sampled) if it is still free, then effector blocks.  A thread waits (spinning) only on
+    work another thread has taken, so one caller alone runs the whole element, and a second
+    that arrives late finds nothing left.  The per-sample arrays are whole-run workspaces of at
+    least the run's samples (``done``: its blocks); if they are smaller, ``out[e]`` holds the
+    plan only and ``sync[SY_NEED]`` the samples needed.
+    """
+    if _fetch(sync, SY_ARRIVED) > 0:
+        _pair_help(e, task_of, task_f, waypoints, task_i, poles, plant, delay, qr, u, th, thd, thdd, z, z_end, sat,
+                   p, v, err, sync, done)  # fmt: skip
+        return
+    status, seg, m, r, duration, kind, t0, cart, voff, vs, vq, vqd, vqdd = plan_element(
+        e, task_of, task_f, task_i, corner_wp, corner_len, corner_arc, line_a, line_holds, line_len, line_dir,
+        via_off, s, q, J, fine_off, q1, q2, vt,
+    )  # fmt: skip
+    k = task_of[e]
+    tf = task_f[k]
+    ts = tf[TF_TS]
+    row = out[e]
+    row[OUT_STATUS] = status
+    row[OUT_SEGMENT] = seg
+    if status != PLAN_OK:
+        atomic_store(sync, SY_STATE, PAIR_DONE)
+        return
+    row[OUT_DURATION] = duration
+    n = int(math.ceil((duration + tf[TF_SETTLE]) / ts)) + 1
+    row[OUT_SAMPLES] = n
+    nb = (n + BLOCK - 1) // BLOCK
+    if n > qr.shape[0] or nb > done.shape[0]:
+        sync[SY_NEED] = n
+        atomic_store(sync, SY_STATE, PAIR_DONE)
+        return
+    sync[SY_SAMPLES] = n
+    atomic_store(sync, SY_STATE, PAIR_GO)
+    links = tf[TF_LINKS: TF_LINKS + 3].copy()
+    end_q = tf[TF_END_Q: TF_END_Q + 3].copy()
+    end_p = tf[TF_END_P: TF_END_P + 3].copy()
+    t = np.empty(BLOCK)
+    idx = np.empty(BLOCK, dtype=np.int64)
+    dummy = np.empty((0, 3))
+    for bi in range(nb):
+        lo = bi * BLOCK
+        hi = min(n, lo + BLOCK)
+        b = hi - lo
+        for i in range(b):
+            t[i] = float(lo + i) * ts  # np.arange(n) * ts's numbers
+        bad = sample_pieces(t[:b], kind[:m], t0[:m], cart[:m], voff[: m + 1], vs[:r], vq[:r], vqd[:r], vqdd[:r],
+                            duration, end_q, end_p, links, qr[lo:hi], dummy, dummy, pr[lo:hi], dummy, idx[:b],
+                            False)  # fmt: skip
+        if bad >= 0:
+            row[OUT_STATUS] = STATUS_UNREACHABLE
+            row[OUT_UNREACHABLE] = lo + bad
+            atomic_store(sync, SY_ABORT, 1)
+            return
+        atomic_store(sync, SY_SAMPLED, bi + 1)
+    if _fetch(sync, SY_SERVO) == 0:
+        pair_servo(e, tf, poles, plant, delay, n, qr, u, th, thd, thdd, z, z_end, sat, sync)
+    wps = waypoints[task_i[k, TI_WP]: task_i[k + 1, TI_WP]].copy()
+    acc = np.zeros(ACC_WIDTH)
+    acc[ACC_LAST_OUT] = -1.0
+    cnt = 0
+    ja = np.zeros(3)
+    ca = np.zeros(3)
+    scored = 0
+    while scored < nb:
+        j = _fetch(sync, SY_EFFECT)
+        if j < nb:
+            pair_effector(j, n, links, wps, th, thd, p, v, err, sync, done)
+        # Score, in order, the blocks done so far (by either thread); with none left to take,
+        # wait for the other thread's.
+        while scored < nb:
+            if atomic_load(done, scored) == 0:
+                if j < nb:
+                    break
+                continue
+            lo = scored * BLOCK
+            cnt += score_count(err, p, v, pr, thdd, z, z_end, sat, end_p, tf[TF_TOL], lo, min(n, lo + BLOCK) - lo,
+                               lo, acc, ja, ca)  # fmt: skip
+            scored += 1
+    finish_row(row, acc, n, cnt, ja, ca)
+
+
+@numba.njit(cache=True, inline="always")
+def _fetch(sync: IntArray, slot: int) -> int:
+    """Claim the next unit of ``sync[slot]``: its value before the claim."""
+    return fetch_add(sync, slot, 1)
+
+
+@numba.njit(cache=True)
+def pair_effector(
+    j: int, n: int, links: FloatArray, wps: FloatArray, th: FloatArray, thd: FloatArray, p: FloatArray,
+    v: FloatArray, err: FloatArray, sync: IntArray, done: IntArray,
+) -> None:
+    """Block j's end effector and contour error, once the servo has run it; then marks it done."""
+    _reached(sync, SY_SERVOED, j + 1)  # no abort is possible once every block is sampled
+    lo = j * BLOCK
+    hi = min(n, lo + BLOCK)
+    fk_velocity_into(th[lo:hi], thd[lo:hi], links, p[lo:hi], v[lo:hi])
+    err[lo:hi] = polyline_distance(p[lo:hi], wps)
+    atomic_store(done, j, 1)
+
+
+@numba.njit(cache=True)
+def _pair_help(
+    e: int, task_of: IntArray, task_f: FloatArray, waypoints: FloatArray, task_i: IntArray, poles: FloatArray,
+    plant: FloatArray, delay: IntArray, qr: FloatArray, u: FloatArray, th: FloatArray, thd: FloatArray,
+    thdd: FloatArray, z: FloatArray, z_end: FloatArray, sat: NDArray[np.bool_], p: FloatArray, v: FloatArray,
+    err: FloatArray, sync: IntArray, done: IntArray,
+) -> None:
+    """The second caller of :func:`run_element_pair`: the servo if still free, then effector blocks."""
+    while atomic_load(sync, SY_STATE) == PAIR_PLANNING:
+        pass
+    if atomic_load(sync, SY_STATE) != PAIR_GO:
+        return
+    k = task_of[e]
+    tf = task_f[k]
+    n = sync[SY_SAMPLES]
+    if _fetch(sync, SY_SERVO) == 0:
+        pair_servo(e, tf, poles, plant, delay, n, qr, u, th, thd, thdd, z, z_end, sat, sync)
+        if atomic_load(sync, SY_ABORT) != 0:
+            return
+    links = tf[TF_LINKS: TF_LINKS + 3].copy()
+    wps = waypoints[task_i[k, TI_WP]: task_i[k + 1, TI_WP]].copy()
+    nb = (n + BLOCK - 1) // BLOCK
+    while atomic_load(sync, SY_ABORT) == 0:
+        j = _fetch(sync, SY_EFFECT)
+        if j >= nb:
+            return
+        if not _reached(sync, SY_SERVOED, j + 1):
+            return
+        pair_effector(j, n, links, wps, th, thd, p, v, err, sync, done)
 
 
 #: Relative slack on the floor before a run stops early: the bound and the reward are sums of
@@ -489,7 +750,7 @@ def run_batch(
                 break
             run_element(order[j], task_of, task_f, task_i, corner_wp, corner_len, corner_arc, line_a, line_holds,
                         line_len, line_dir, via_off, s, q, J, fine_off, q1, q2, waypoints, vt, poles, plant, delay,
-                        bound, out, False, e1, e3, e3, e3, e3, e3, e3, e3, eb, e3, e3, e3, 1)  # fmt: skip
+                        bound, out, False, e1, e3, e3, e3, e3, e3, e3, e3, eb, e3, e3, e3)  # fmt: skip
 
 
 @numba.njit(cache=True)
