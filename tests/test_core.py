@@ -284,12 +284,19 @@ def test_one_transition_shared_by_two_threads_gives_the_same_numbers(kind, k, se
         assert a.metrics == b.metrics and a.reward == b.reward and a.error == b.error
 
 
-def _pair_workspace(n: int) -> tuple[list[NDArray[np.generic]], NDArray[np.int64], NDArray[np.int64]]:
+def _pair_workspace(n: int, args) -> tuple[list[NDArray[np.generic]], list[NDArray[np.int64]]]:  # type: ignore[no-untyped-def]
+    """Buffers of ``run_element_pair`` for ``n`` samples (the per-sample ones filled with junk), and its
+    zeroed ``sync``, ``sampled``, ``bad`` and ``done`` rows."""
     from mk3s_gym.core import kernel as K
 
     arrays = [np.full((n, 3), np.nan) for _ in range(8)] + [np.ones(n, dtype=np.bool_)]
     arrays += [np.full((n, 3), np.nan), np.full((n, 3), np.nan), np.full(n, np.nan)]
-    return arrays, np.zeros(K.SY_WIDTH, dtype=np.int64), np.zeros(-(-n // K.BLOCK), dtype=np.int64)
+    mp, mr = int(args[2][0, K.TI_MAXPIECES]), int(args[2][0, K.TI_MAXROWS])
+    arrays += [np.full(mp, 7, dtype=np.int64), np.full(mp, np.nan), np.full(mp, np.nan),
+               np.full((mp, K.CART_WIDTH), np.nan), np.full(mp + 1, 7, dtype=np.int64), np.full(mr, np.nan),
+               np.full((mr, 3), np.nan), np.full((mr, 3), np.nan), np.full((mr, 3), np.nan)]  # fmt: skip
+    nb = -(-n // K.BLOCK)
+    return arrays, [np.zeros(K.SY_WIDTH, dtype=np.int64)] + [np.zeros(nb, dtype=np.int64) for _ in range(3)]
 
 
 @settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -313,12 +320,12 @@ def test_the_shared_kernel_equals_the_one_thread_kernel_whoever_arrives_first(ki
     n = int(one[0, K.OUT_SAMPLES])
     if n == 0 or n > 200_000:
         return  # nothing sampled (the plan was rejected) or too long for a test's workspace
-    arrays, sync, done = _pair_workspace(n)
+    arrays, rows = _pair_workspace(n, args)
     two = np.full((1, K.OUT_WIDTH), 0.0)
 
     def run(wait_s: float) -> None:
         time.sleep(wait_s)
-        K.run_element_pair(0, *args, two, *arrays, sync, done)
+        K.run_element_pair(0, *args, two, *arrays, *rows)
 
     waits = {"alone": None, "together": (0.0, 0.0), "second_late": (0.0, 0.003), "second_first": (0.003, 0.0)}[order]
     if waits is None:
@@ -330,11 +337,15 @@ def test_the_shared_kernel_equals_the_one_thread_kernel_whoever_arrives_first(ki
         for t in threads:
             t.join()
     np.testing.assert_array_equal(two, one)
+    sync, sampled, _, done = rows
     assert int(sync[K.SY_ARRIVED]) == (1 if waits is None else 2) and int(sync[K.SY_NEED]) == 0
-    assert done.all() and not np.isnan(arrays[-1]).any()  # every block's effector ran, every contour error is set
+    assert (sampled == K.BLOCK_SAMPLED).all() and done.all() and int(sync[K.SY_SERVOED]) == done.size
+    assert not np.isnan(arrays[11]).any()  # every contour error is set
 
 
 def test_the_shared_kernel_asks_for_a_larger_workspace_and_reports_the_first_unreachable_sample():
+    import threading
+
     from mk3s_gym.core import kernel as K
     from mk3s_gym.core.functional import kernel_arguments
 
@@ -345,9 +356,10 @@ def test_the_shared_kernel_asks_for_a_larger_workspace_and_reports_the_first_unr
     one = np.zeros((1, K.OUT_WIDTH))
     K.run_element(0, *args, one, False, e1, e3, e3, e3, e3, e3, e3, e3, eb, e3, e3, e3)
     n = int(one[0, K.OUT_SAMPLES])
-    arrays, sync, done = _pair_workspace(n - 1)
+    arrays, rows = _pair_workspace(n - 1, args)
     small = np.zeros((1, K.OUT_WIDTH))
-    K.run_element_pair(0, *args, small, *arrays, sync, done)
+    K.run_element_pair(0, *args, small, *arrays, *rows)
+    sync = rows[0]
     assert int(sync[K.SY_NEED]) == n and int(small[0, K.OUT_SAMPLES]) == n
     assert small[0, K.OUT_MAX_E] == 0.0 and int(sync[K.SY_STATE]) == K.PAIR_DONE
     # Shorter links in the sampler's row than the plan's: the Cartesian pieces cannot be reached.
@@ -357,11 +369,17 @@ def test_the_shared_kernel_asks_for_a_larger_workspace_and_reports_the_first_unr
     one[:] = 0.0
     K.run_element(0, *args, one, False, e1, e3, e3, e3, e3, e3, e3, e3, eb, e3, e3, e3)
     assert int(one[0, K.OUT_STATUS]) == K.STATUS_UNREACHABLE
-    arrays, sync, done = _pair_workspace(int(one[0, K.OUT_SAMPLES]))
-    two = np.zeros((1, K.OUT_WIDTH))
-    K.run_element_pair(0, *args, two, *arrays, sync, done)
-    np.testing.assert_array_equal(two, one)
-    assert int(sync[K.SY_ABORT]) == 1
+    for helper in (False, True):
+        arrays, rows = _pair_workspace(int(one[0, K.OUT_SAMPLES]), args)
+        two = np.zeros((1, K.OUT_WIDTH))
+        second = threading.Thread(target=K.run_element_pair, args=(0, *args, two, *arrays, *rows))
+        if helper:
+            second.start()
+        K.run_element_pair(0, *args, two, *arrays, *rows)
+        if helper:
+            second.join()
+        np.testing.assert_array_equal(two, one)
+        assert int(rows[0][K.SY_ABORT]) == 1 and K.BLOCK_UNREACHABLE in rows[1]
 
 
 @FAST

@@ -519,20 +519,28 @@ class _PairWorkspace(threading.local):
 
     def __init__(self) -> None:
         self.capacity = 0
-        self.arrays: tuple[NDArray[np.generic], ...] = ()
+        self.samples: tuple[NDArray[np.generic], ...] = ()
+        self.pieces: tuple[NDArray[np.generic], ...] = ()
+        self.piece_capacity = (0, 0)
         self.sync = np.zeros(K.SY_WIDTH, dtype=np.int64)
-        self.done = np.zeros(0, dtype=np.int64)
+        self.sampled = self.bad = self.done = np.zeros(0, dtype=np.int64)
 
-    def reserve(self, samples: int) -> None:
-        if samples <= self.capacity:
-            return
-        n = min(max(samples, 2 * self.capacity, 8192), PAIR_MAX_SAMPLES)
-        f3 = [np.empty((n, 3)) for _ in range(8)]  # qr, pr, u, th, thd, thdd, z, z_end
-        sat = np.zeros(n, dtype=np.bool_)
-        p, v, err = np.empty((n, 3)), np.empty((n, 3)), np.empty(n)
-        self.arrays = (*f3, sat, p, v, err)
-        self.done = np.zeros(-(-n // K.BLOCK), dtype=np.int64)
-        self.capacity = n
+    def reserve(self, samples: int, pieces: int, rows: int) -> None:
+        """Room for a run of ``samples`` samples and a plan of ``pieces`` pieces and ``rows`` rows."""
+        if samples > self.capacity:
+            n = min(max(samples, 2 * self.capacity, 8192), PAIR_MAX_SAMPLES)
+            f3 = [np.empty((n, 3)) for _ in range(8)]  # qr, pr, u, th, thd, thdd, z, z_end
+            self.samples = (*f3, np.zeros(n, dtype=np.bool_), np.empty((n, 3)), np.empty((n, 3)), np.empty(n))
+            nb = -(-n // K.BLOCK)
+            self.sampled, self.bad, self.done = (np.zeros(nb, dtype=np.int64) for _ in range(3))
+            self.capacity = n
+        mp, mr = self.piece_capacity
+        if pieces > mp or rows > mr:
+            mp, mr = max(pieces, 2 * mp, 64), max(rows, 2 * mr, 256)
+            self.pieces = (np.zeros(mp, dtype=np.int64), np.zeros(mp), np.zeros(mp), np.zeros((mp, CART_WIDTH)),
+                           np.zeros(mp + 1, dtype=np.int64), np.zeros(mr), np.zeros((mr, 3)), np.zeros((mr, 3)),
+                           np.zeros((mr, 3)))  # fmt: skip
+            self.piece_capacity = (mp, mr)
 
 
 @dataclass
@@ -610,11 +618,15 @@ def _run_pair(args: tuple[object, ...], out: FloatArray) -> bool:
     """Element 0 of ``args`` into ``out[0]`` on this thread and the helper's; False (``out[0]``
     holding only its plan) if its run is longer than :data:`PAIR_MAX_SAMPLES`."""
     ws = _PAIR_WORKSPACE
-    ws.reserve(1)
+    ti = args[2]
+    assert isinstance(ti, np.ndarray)
+    ws.reserve(1, int(ti[0, K.TI_MAXPIECES]), int(ti[0, K.TI_MAXROWS]))
     while True:
         ws.sync[:] = 0
+        ws.sampled[:] = 0
         ws.done[:] = 0
-        run = functools.partial(K.run_element_pair, 0, *args, out, *ws.arrays, ws.sync, ws.done)
+        run = functools.partial(K.run_element_pair, 0, *args, out, *ws.samples, *ws.pieces, ws.sync, ws.sampled,
+                                ws.bad, ws.done)  # fmt: skip
         job = _PAIR_HELPER.offer(run)
         try:
             run()
@@ -625,7 +637,7 @@ def _run_pair(args: tuple[object, ...], out: FloatArray) -> bool:
             return True
         if need > PAIR_MAX_SAMPLES:
             return False
-        ws.reserve(need)
+        ws.reserve(need, 0, 0)
 
 
 def _arc_speeds(state: TaskState, vt: Sequence[float]) -> list[float]:

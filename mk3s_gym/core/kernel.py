@@ -152,6 +152,47 @@ def tustin_design(kp: float, kv: float, m1: float, m2: float, g: float, ts: floa
 
 
 @numba.njit(cache=True)
+def plan_into(
+    e: int, task_of: IntArray, task_f: FloatArray, task_i: IntArray,
+    corner_wp: IntArray, corner_len: FloatArray, corner_arc: FloatArray,
+    line_a: FloatArray, line_holds: NDArray[np.bool_], line_len: FloatArray, line_dir: FloatArray,
+    via_off: IntArray, s: FloatArray, q: FloatArray, J: FloatArray, fine_off: IntArray, q1: FloatArray, q2: FloatArray,
+    vt: FloatArray, kind: IntArray, t0: FloatArray, pdur: FloatArray, cart: FloatArray, voff: IntArray,
+    vs: FloatArray, vq: FloatArray, vqd: FloatArray, vqdd: FloatArray,
+) -> tuple[int, int, int, int, float]:
+    """Element e's plan into the piece buffers ``kind`` to ``vqdd`` (the task's ``TI_MAXPIECES`` and
+    ``TI_MAXROWS`` long; zeroed first): ``(status, line, pieces, rows, duration s)``, as
+    :func:`~mk3s_gym.planner.kernels.plan_path` returns them."""
+    k = task_of[e]
+    tf = task_f[k]
+    ti = task_i[k]
+    c_lo, c_hi = ti[TI_CORNER], task_i[k + 1, TI_CORNER]
+    l_lo, l_hi = ti[TI_LINE], task_i[k + 1, TI_LINE]
+    v_lo, v_hi = ti[TI_VT], task_i[k + 1, TI_VT]
+    kind[:] = 0
+    t0[:] = 0.0
+    pdur[:] = 0.0
+    cart[:] = 0.0
+    voff[:] = 0
+    vs[:] = 0.0
+    vq[:] = 0.0
+    vqd[:] = 0.0
+    vqdd[:] = 0.0
+    # Line offsets relative to this task's slice of the via and fine arrays.
+    loff = via_off[l_lo: l_hi + 1] - via_off[l_lo]
+    foff = fine_off[l_lo: l_hi + 1] - fine_off[l_lo]
+    vlo, vhi = via_off[l_lo], via_off[l_hi]
+    flo, fhi = fine_off[l_lo], fine_off[l_hi]
+    return plan_path(
+        tf[TF_WP0: TF_WP0 + 3], corner_wp[c_lo:c_hi], corner_len[c_lo:c_hi], corner_arc[c_lo:c_hi],
+        line_a[l_lo:l_hi], line_holds[l_lo:l_hi], line_len[l_lo:l_hi], line_dir[l_lo:l_hi], loff,
+        s[vlo:vhi], q[vlo:vhi], J[vlo:vhi], foff, q1[flo:fhi], q2[flo:fhi], tf[TF_LINKS: TF_LINKS + 3].copy(),
+        vt[e, : v_hi - v_lo],
+        tf[TF_AMAX_PLAN: TF_AMAX_PLAN + 3], tf[TF_VR_PLAN], tf[TF_TS], kind, t0, pdur, cart, voff, vs, vq, vqd, vqdd,
+    )  # fmt: skip
+
+
+@numba.njit(cache=True)
 def plan_element(
     e: int, task_of: IntArray, task_f: FloatArray, task_i: IntArray,
     corner_wp: IntArray, corner_len: FloatArray, corner_arc: FloatArray,
@@ -159,15 +200,9 @@ def plan_element(
     via_off: IntArray, s: FloatArray, q: FloatArray, J: FloatArray, fine_off: IntArray, q1: FloatArray, q2: FloatArray,
     vt: FloatArray,
 ):  # type: ignore[no-untyped-def]
-    """Element e's plan: ``(status, line, pieces, rows, duration, kind, t0, cart, voff, vs, vq, vqd,
-    vqdd)``, the last eight the pieces as :func:`~mk3s_gym.planner.kernels.sample_pieces` reads them
-    (duration in s; see :func:`~mk3s_gym.planner.kernels.plan_path`)."""
-    k = task_of[e]
-    tf = task_f[k]
-    ti = task_i[k]
-    c_lo, c_hi = ti[TI_CORNER], task_i[k + 1, TI_CORNER]
-    l_lo, l_hi = ti[TI_LINE], task_i[k + 1, TI_LINE]
-    v_lo, v_hi = ti[TI_VT], task_i[k + 1, TI_VT]
+    """Element e's plan (:func:`plan_into`) in new buffers: ``(status, line, pieces, rows, duration,
+    kind, t0, cart, voff, vs, vq, vqd, vqdd)``."""
+    ti = task_i[task_of[e]]
     mmax, rmax = ti[TI_MAXPIECES], ti[TI_MAXROWS]
     kind = np.zeros(mmax, dtype=np.int64)
     t0 = np.zeros(mmax)
@@ -178,17 +213,9 @@ def plan_element(
     vq = np.zeros((rmax, 3))
     vqd = np.zeros((rmax, 3))
     vqdd = np.zeros((rmax, 3))
-    # Line offsets relative to this task's slice of the via and fine arrays.
-    loff = via_off[l_lo: l_hi + 1] - via_off[l_lo]
-    foff = fine_off[l_lo: l_hi + 1] - fine_off[l_lo]
-    vlo, vhi = via_off[l_lo], via_off[l_hi]
-    flo, fhi = fine_off[l_lo], fine_off[l_hi]
-    status, seg, m, r, duration = plan_path(
-        tf[TF_WP0: TF_WP0 + 3], corner_wp[c_lo:c_hi], corner_len[c_lo:c_hi], corner_arc[c_lo:c_hi],
-        line_a[l_lo:l_hi], line_holds[l_lo:l_hi], line_len[l_lo:l_hi], line_dir[l_lo:l_hi], loff,
-        s[vlo:vhi], q[vlo:vhi], J[vlo:vhi], foff, q1[flo:fhi], q2[flo:fhi], tf[TF_LINKS: TF_LINKS + 3].copy(),
-        vt[e, : v_hi - v_lo],
-        tf[TF_AMAX_PLAN: TF_AMAX_PLAN + 3], tf[TF_VR_PLAN], tf[TF_TS], kind, t0, pdur, cart, voff, vs, vq, vqd, vqdd,
+    status, seg, m, r, duration = plan_into(
+        e, task_of, task_f, task_i, corner_wp, corner_len, corner_arc, line_a, line_holds, line_len, line_dir,
+        via_off, s, q, J, fine_off, q1, q2, vt, kind, t0, pdur, cart, voff, vs, vq, vqd, vqdd,
     )  # fmt: skip
     return status, seg, m, r, duration, kind, t0, cart, voff, vs, vq, vqd, vqdd
 
@@ -404,14 +431,17 @@ def run_element(
 
 # --------------------------------------------------------------------------- one element, two threads
 
-#: Slots of the row ``sync`` (int64) that the two threads of :func:`run_element_pair` share, each
-#: read and written atomically: how many have arrived; the plan's state (``PAIR_*``); the run's
-#: samples; blocks sampled; claims on the servo; blocks through the servo; claims on the effector
-#: blocks; an unreachable sample was found; the samples a too-small workspace would need.
-SY_ARRIVED, SY_STATE, SY_SAMPLES, SY_SAMPLED, SY_SERVO, SY_SERVOED, SY_EFFECT, SY_ABORT, SY_NEED = range(9)
-SY_WIDTH = 9
+#: Slots of the row ``sync`` (int64) that the threads of :func:`run_element_pair` share, each read
+#: and written atomically: how many have arrived; the plan's state (``PAIR_*``); its pieces and
+#: interval rows; claims on sample blocks; claims on the servo; blocks through the servo; claims
+#: on effector blocks; an unreachable sample was found; the samples a too-small workspace needs.
+(SY_ARRIVED, SY_STATE, SY_PIECES, SY_ROWS, SY_SAMPLE, SY_SERVO, SY_SERVOED, SY_EFFECT, SY_ABORT,
+ SY_NEED) = range(10)  # fmt: skip
+SY_WIDTH = 10
 #: ``sync[SY_STATE]``: the plan is being made; it is made (the other thread may start); nothing to do.
 PAIR_PLANNING, PAIR_GO, PAIR_DONE = 0, 1, 2
+#: ``sampled[j]`` of block j: not yet; sampled; it holds an unreachable sample (its index in ``bad[j]``).
+BLOCK_PENDING, BLOCK_SAMPLED, BLOCK_UNREACHABLE = 0, 1, 2
 
 
 @intrinsic
@@ -455,42 +485,195 @@ def atomic_store(typingctx, arr, index, value):  # type: ignore[no-untyped-def]
     return sig, codegen
 
 
+@intrinsic
+def compare_exchange(typingctx, arr, index, expected, value):  # type: ignore[no-untyped-def]
+    """``arr[index] = value`` if it holds ``expected``, atomically (seq_cst); True if it did."""
+    if not (isinstance(arr, types.Array) and arr.ndim == 1 and arr.dtype == types.int64):
+        return None
+    if not all(isinstance(x, types.Integer) for x in (index, expected, value)):
+        return None
+    sig = types.boolean(arr, index, expected, value)
+
+    def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
+        aryty = signature.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        i = context.cast(builder, args[1], signature.args[1], types.intp)
+        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [i])
+        old = context.cast(builder, args[2], signature.args[2], types.int64)
+        new = context.cast(builder, args[3], signature.args[3], types.int64)
+        res = builder.cmpxchg(ptr, old, new, "seq_cst", "seq_cst")
+        return builder.extract_value(res, 1)
+
+    return sig, codegen
+
+
+@numba.njit(cache=True)
+def claim_below(sync: IntArray, slot: int, limit_slot: int) -> int:
+    """Claim the next unit of ``sync[slot]`` if it is below ``sync[limit_slot]`` (work that is ready):
+    the unit, or -1 if none is ready."""
+    while True:
+        j = atomic_load(sync, slot)
+        if j >= atomic_load(sync, limit_slot):
+            return -1
+        if compare_exchange(sync, slot, j, j + 1):
+            return j
+
+
 @numba.njit(cache=True, inline="always")
-def _reached(sync: IntArray, slot: int, value: int) -> bool:
-    """Spin until ``sync[slot]`` >= value (True) or an unreachable sample ended the run (False)."""
-    while atomic_load(sync, slot) < value:
-        if atomic_load(sync, SY_ABORT) != 0:
-            return False
+def _claim(sync: IntArray, slot: int) -> int:
+    """Claim the next unit of ``sync[slot]``: its value before the claim."""
+    return fetch_add(sync, slot, 1)
+
+
+@numba.njit(cache=True)
+def pair_sample(
+    sync: IntArray, sampled: IntArray, bad: IntArray, tf: FloatArray, n: int, duration: float, kind: IntArray,
+    t0: FloatArray, cart: FloatArray, voff: IntArray, vs: FloatArray, vq: FloatArray, vqd: FloatArray,
+    vqdd: FloatArray, qr: FloatArray, pr: FloatArray, t: FloatArray, idx: IntArray,
+) -> bool:
+    """Claim and sample the next block of the plan (its pieces, trimmed); False if none is left or
+    an unreachable sample has ended the run."""
+    if atomic_load(sync, SY_ABORT) != 0:
+        return False
+    lo = _claim(sync, SY_SAMPLE) * BLOCK
+    if lo >= n:
+        return False
+    j = lo // BLOCK
+    hi = min(n, lo + BLOCK)
+    b = hi - lo
+    ts = tf[TF_TS]
+    for i in range(b):
+        t[i] = float(lo + i) * ts  # np.arange(n) * ts's numbers
+    dummy = np.empty((0, 3))
+    first = sample_pieces(t[:b], kind, t0, cart, voff, vs, vq, vqd, vqdd, duration, tf[TF_END_Q: TF_END_Q + 3].copy(),
+                          tf[TF_END_P: TF_END_P + 3].copy(), tf[TF_LINKS: TF_LINKS + 3].copy(), qr[lo:hi], dummy,
+                          dummy, pr[lo:hi], dummy, idx[:b], False)  # fmt: skip
+    if first >= 0:
+        bad[j] = lo + first
+        atomic_store(sampled, j, BLOCK_UNREACHABLE)
+        atomic_store(sync, SY_ABORT, 1)
+        return False
+    atomic_store(sampled, j, BLOCK_SAMPLED)
     return True
 
 
 @numba.njit(cache=True)
-def pair_servo(
-    e: int, tf: FloatArray, poles: FloatArray, plant: FloatArray, delay: IntArray, n: int, qr: FloatArray,
-    u: FloatArray, th: FloatArray, thd: FloatArray, thdd: FloatArray, z: FloatArray, z_end: FloatArray,
-    sat: NDArray[np.bool_], sync: IntArray,
+def pair_servo_block(
+    bi: int, n: int, d: int, setup, qr: FloatArray, u: FloatArray,  # type: ignore[no-untyped-def]
+    th: FloatArray, thd: FloatArray, thdd: FloatArray, z: FloatArray, z_end: FloatArray, sat: NDArray[np.bool_],
+    q0: FloatArray, zs: FloatArray, x: FloatArray, dq: FloatArray, ud: FloatArray, ts: float,
 ) -> None:
-    """The compensator and servo of :func:`run_element_pair`, block by block as they are sampled."""
-    num, den, kp_pl, kv_pl, amax, Ad, Bd, Ah, Bh = servo_setup(tf, poles[e], plant[e])
-    d = delay[e]
+    """Block bi through the compensator and the servo (``setup``: :func:`servo_setup`'s), from the
+    state ``q0``, ``zs``, ``x`` that the blocks before left."""
+    num, den, kp_pl, kv_pl, amax, Ad, Bd, Ah, Bh = setup
+    lo = bi * BLOCK
+    b = min(n, lo + BLOCK) - lo
+    if bi == 0:
+        for j in range(3):
+            q0[j] = qr[0, j]
+            x[j, 0] = q0[j]  # the servo starts at rest where the trajectory starts
+            x[j, 1] = 0.0
+    servo_block(qr, lo, q0, dq, num, den, zs, u, lo, ud, d, x, kp_pl, kv_pl, amax, Ad, Bd, Ah, Bh, ts,
+                th, thd, thdd, z, sat, z_end, lo, b, lo)  # fmt: skip
+
+
+@numba.njit(cache=True)
+def pair_effector(
+    j: int, n: int, tf: FloatArray, wps: FloatArray, th: FloatArray, thd: FloatArray, p: FloatArray, v: FloatArray,
+    err: FloatArray, done: IntArray,
+) -> None:
+    """Block j's end effector and contour error (the servo has run it), then marks it done."""
+    lo = j * BLOCK
+    hi = min(n, lo + BLOCK)
+    fk_velocity_into(th[lo:hi], thd[lo:hi], tf[TF_LINKS: TF_LINKS + 3].copy(), p[lo:hi], v[lo:hi])
+    err[lo:hi] = polyline_distance(p[lo:hi], wps)
+    atomic_store(done, j, 1)
+
+
+@numba.njit(cache=True)
+def pair_work(
+    first: bool, e: int, n: int, duration: float, tf: FloatArray, wps: FloatArray, poles: FloatArray,
+    plant: FloatArray, delay: IntArray, qr: FloatArray, pr: FloatArray, u: FloatArray, th: FloatArray,
+    thd: FloatArray, thdd: FloatArray, z: FloatArray, z_end: FloatArray, sat: NDArray[np.bool_], p: FloatArray,
+    v: FloatArray, err: FloatArray, kind: IntArray, t0: FloatArray, cart: FloatArray, voff: IntArray,
+    vs: FloatArray, vq: FloatArray, vqd: FloatArray, vqdd: FloatArray, sync: IntArray, sampled: IntArray,
+    bad: IntArray, done: IntArray, row: FloatArray,
+) -> None:
+    """A thread's share of :func:`run_element_pair` once the plan is made (``first``: the caller that
+    made it); the plan's pieces are trimmed to their used length.
+
+    The thread that owns the servo runs each block through it as soon as the block is sampled,
+    computes effector blocks the other has not taken, and scores the blocks in order: the
+    servo's arrays stay in its cache.  The second caller takes the servo on arrival; the first
+    samples while blocks are left, then takes the servo if no one has, or else effector blocks."""
+    nb = (n + BLOCK - 1) // BLOCK
+    ts = tf[TF_TS]
+    t = np.empty(BLOCK)
+    idx = np.empty(BLOCK, dtype=np.int64)
     dq = np.empty((BLOCK, 3))
     ud = np.empty((BLOCK, 3))
     q0 = np.empty(3)
     zs = np.zeros((3, 3))
     x = np.empty((3, 2))
-    for bi in range((n + BLOCK - 1) // BLOCK):
-        if not _reached(sync, SY_SAMPLED, bi + 1):
+    d = delay[e]
+    servo = (not first) and _claim(sync, SY_SERVO) == 0
+    setup = servo_setup(tf, poles[e], plant[e])
+    end_p = tf[TF_END_P: TF_END_P + 3].copy()
+    acc = np.zeros(ACC_WIDTH)
+    acc[ACC_LAST_OUT] = -1.0
+    cnt = 0
+    ja = np.zeros(3)
+    ca = np.zeros(3)
+    nxt = 0  # the next block through the servo (its owner's)
+    scored = 0
+    sampling = first
+    while True:
+        if sampling:
+            sampling = pair_sample(sync, sampled, bad, tf, n, duration, kind, t0, cart, voff, vs, vq, vqd, vqdd, qr,
+                                   pr, t, idx)  # fmt: skip
+            if sampling:
+                continue
+        if first and not servo and _claim(sync, SY_SERVO) == 0:
+            servo = True  # no second caller has taken it: this thread scores (or reports) too
+        if atomic_load(sync, SY_ABORT) != 0:
+            if servo:
+                _report_unreachable(row, sampled, bad)
             return
-        lo = bi * BLOCK
-        b = min(n, lo + BLOCK) - lo
-        if bi == 0:
-            for j in range(3):
-                q0[j] = qr[0, j]
-                x[j, 0] = q0[j]  # the servo starts at rest where the trajectory starts
-                x[j, 1] = 0.0
-        servo_block(qr, lo, q0, dq, num, den, zs, u, lo, ud, d, x, kp_pl, kv_pl, amax, Ad, Bd, Ah, Bh, tf[TF_TS],
-                    th, thd, thdd, z, sat, z_end, lo, b, lo)  # fmt: skip
-        atomic_store(sync, SY_SERVOED, bi + 1)
+        if servo and nxt < nb and atomic_load(sampled, nxt) == BLOCK_SAMPLED:
+            pair_servo_block(nxt, n, d, setup, qr, u, th, thd, thdd, z, z_end, sat, q0, zs, x, dq, ud, ts)
+            nxt += 1
+            atomic_store(sync, SY_SERVOED, nxt)
+            continue
+        j = claim_below(sync, SY_EFFECT, SY_SERVOED)
+        if j >= 0:
+            pair_effector(j, n, tf, wps, th, thd, p, v, err, done)
+        if not servo:
+            if j < 0 and atomic_load(sync, SY_EFFECT) >= nb:
+                return  # every effector block is taken: the servo's owner finishes
+            continue
+        while scored < nb and atomic_load(done, scored) != 0:  # score, in order, every block done so far
+            lo = scored * BLOCK
+            cnt += score_count(err, p, v, pr, thdd, z, z_end, sat, end_p, tf[TF_TOL], lo, min(n, lo + BLOCK) - lo,
+                               lo, acc, ja, ca)  # fmt: skip
+            scored += 1
+        if scored == nb:
+            finish_row(row, acc, n, cnt, ja, ca)
+            return
+
+
+@numba.njit(cache=True)
+def _report_unreachable(row: FloatArray, sampled: IntArray, bad: IntArray) -> None:
+    """The first unreachable sample into ``row``: every block before the first that holds one was
+    claimed before it, so each is (or soon will be) marked sampled."""
+    j = 0
+    while True:
+        st = atomic_load(sampled, j)
+        if st == BLOCK_UNREACHABLE:
+            break
+        if st == BLOCK_SAMPLED:
+            j += 1
+    row[OUT_STATUS] = STATUS_UNREACHABLE
+    row[OUT_UNREACHABLE] = bad[j]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -502,145 +685,65 @@ def run_element_pair(
     waypoints: FloatArray, vt: FloatArray, poles: FloatArray, plant: FloatArray, delay: IntArray, bound: FloatArray,
     out: FloatArray, qr: FloatArray, pr: FloatArray, u: FloatArray, th: FloatArray, thd: FloatArray,
     thdd: FloatArray, z: FloatArray, z_end: FloatArray, sat: NDArray[np.bool_], p: FloatArray, v: FloatArray,
-    err: FloatArray, sync: IntArray, done: IntArray,
+    err: FloatArray, kind: IntArray, t0: FloatArray, pdur: FloatArray, cart: FloatArray, voff: IntArray,
+    vs: FloatArray, vq: FloatArray, vqd: FloatArray, vqdd: FloatArray,
+    sync: IntArray, sampled: IntArray, bad: IntArray, done: IntArray,
 ) -> None:
     """:func:`run_element` (no early stop: ``bound`` is not read) shared by the threads that call it
-    with the same arguments, ``sync`` (``SY_WIDTH``) and ``done`` zeroed; the same ``out[e]``, bit for bit.
+    with the same arguments, ``sync`` (``SY_WIDTH``) and ``sampled`` and ``done`` zeroed; the same
+    ``out[e]``, bit for bit.
 
     Each sample's numbers are computed once, by the same steps in the same order as in
-    :func:`run_element`, whichever thread computes them.  The first caller plans, samples the
-    trajectory block by block, then takes the servo if no one has, then effector blocks,
-    and scores the blocks in order; a second caller takes the servo (a block as soon as it is
-    sampled) if it is still free, then effector blocks.  A thread waits (spinning) only on
-    work another thread has taken, so one caller alone runs the whole element, and a second
-    that arrives late finds nothing left.  The per-sample arrays are whole-run workspaces of at
-    least the run's samples (``done``: its blocks); if they are smaller, ``out[e]`` holds the
-    plan only and ``sync[SY_NEED]`` the samples needed.
+    :func:`run_element`, whichever thread computes them.  The first caller plans, into the plan
+    buffers ``kind`` to ``vqdd`` (at least the task's ``TI_MAXPIECES`` and ``TI_MAXROWS`` long);
+    then both take sample blocks in turn.  The second caller takes the servo and runs each block
+    through it as soon as that block is sampled; if no second caller has come by the time every
+    block is claimed, the first takes it.  Both then take effector blocks, and the first scores
+    them in order.  A thread waits (spinning) only on work another thread has taken, so one
+    caller alone runs the whole element, and a second that arrives late finds less to do.
+
+    The per-sample arrays are whole-run workspaces of at least the run's samples (``sampled``,
+    ``bad`` and ``done``: its blocks); if they are smaller, ``out[e]`` holds the plan only and
+    ``sync[SY_NEED]`` the samples needed.  An unreachable sample ends the run as in
+    :func:`run_element`: the first one, in sample order, is reported.
     """
-    if _fetch(sync, SY_ARRIVED) > 0:
-        _pair_help(e, task_of, task_f, waypoints, task_i, poles, plant, delay, qr, u, th, thd, thdd, z, z_end, sat,
-                   p, v, err, sync, done)  # fmt: skip
-        return
-    status, seg, m, r, duration, kind, t0, cart, voff, vs, vq, vqd, vqdd = plan_element(
-        e, task_of, task_f, task_i, corner_wp, corner_len, corner_arc, line_a, line_holds, line_len, line_dir,
-        via_off, s, q, J, fine_off, q1, q2, vt,
-    )  # fmt: skip
     k = task_of[e]
     tf = task_f[k]
-    ts = tf[TF_TS]
     row = out[e]
+    wps = waypoints[task_i[k, TI_WP]: task_i[k + 1, TI_WP]]
+    if _claim(sync, SY_ARRIVED) > 0:
+        while atomic_load(sync, SY_STATE) == PAIR_PLANNING:
+            pass
+        if atomic_load(sync, SY_STATE) == PAIR_GO:
+            m, r = sync[SY_PIECES], sync[SY_ROWS]
+            pair_work(False, e, int(row[OUT_SAMPLES]), row[OUT_DURATION], tf, wps, poles, plant, delay, qr, pr, u,
+                      th, thd, thdd, z, z_end, sat, p, v, err, kind[:m], t0[:m], cart[:m], voff[: m + 1], vs[:r],
+                      vq[:r], vqd[:r], vqdd[:r], sync, sampled, bad, done, row)  # fmt: skip
+        return
+    mmax, rmax = task_i[k, TI_MAXPIECES], task_i[k, TI_MAXROWS]
+    status, seg, m, r, duration = plan_into(
+        e, task_of, task_f, task_i, corner_wp, corner_len, corner_arc, line_a, line_holds, line_len, line_dir,
+        via_off, s, q, J, fine_off, q1, q2, vt, kind[:mmax], t0[:mmax], pdur[:mmax], cart[:mmax],
+        voff[: mmax + 1], vs[:rmax], vq[:rmax], vqd[:rmax], vqdd[:rmax],
+    )  # fmt: skip
     row[OUT_STATUS] = status
     row[OUT_SEGMENT] = seg
     if status != PLAN_OK:
         atomic_store(sync, SY_STATE, PAIR_DONE)
         return
     row[OUT_DURATION] = duration
-    n = int(math.ceil((duration + tf[TF_SETTLE]) / ts)) + 1
+    n = int(math.ceil((duration + tf[TF_SETTLE]) / tf[TF_TS])) + 1
     row[OUT_SAMPLES] = n
-    nb = (n + BLOCK - 1) // BLOCK
-    if n > qr.shape[0] or nb > done.shape[0]:
+    if n > qr.shape[0] or (n + BLOCK - 1) // BLOCK > done.shape[0]:
         sync[SY_NEED] = n
         atomic_store(sync, SY_STATE, PAIR_DONE)
         return
-    sync[SY_SAMPLES] = n
+    sync[SY_PIECES] = m
+    sync[SY_ROWS] = r
     atomic_store(sync, SY_STATE, PAIR_GO)
-    links = tf[TF_LINKS: TF_LINKS + 3].copy()
-    end_q = tf[TF_END_Q: TF_END_Q + 3].copy()
-    end_p = tf[TF_END_P: TF_END_P + 3].copy()
-    t = np.empty(BLOCK)
-    idx = np.empty(BLOCK, dtype=np.int64)
-    dummy = np.empty((0, 3))
-    for bi in range(nb):
-        lo = bi * BLOCK
-        hi = min(n, lo + BLOCK)
-        b = hi - lo
-        for i in range(b):
-            t[i] = float(lo + i) * ts  # np.arange(n) * ts's numbers
-        bad = sample_pieces(t[:b], kind[:m], t0[:m], cart[:m], voff[: m + 1], vs[:r], vq[:r], vqd[:r], vqdd[:r],
-                            duration, end_q, end_p, links, qr[lo:hi], dummy, dummy, pr[lo:hi], dummy, idx[:b],
-                            False)  # fmt: skip
-        if bad >= 0:
-            row[OUT_STATUS] = STATUS_UNREACHABLE
-            row[OUT_UNREACHABLE] = lo + bad
-            atomic_store(sync, SY_ABORT, 1)
-            return
-        atomic_store(sync, SY_SAMPLED, bi + 1)
-    if _fetch(sync, SY_SERVO) == 0:
-        pair_servo(e, tf, poles, plant, delay, n, qr, u, th, thd, thdd, z, z_end, sat, sync)
-    wps = waypoints[task_i[k, TI_WP]: task_i[k + 1, TI_WP]].copy()
-    acc = np.zeros(ACC_WIDTH)
-    acc[ACC_LAST_OUT] = -1.0
-    cnt = 0
-    ja = np.zeros(3)
-    ca = np.zeros(3)
-    scored = 0
-    while scored < nb:
-        j = _fetch(sync, SY_EFFECT)
-        if j < nb:
-            pair_effector(j, n, links, wps, th, thd, p, v, err, sync, done)
-        # Score, in order, the blocks done so far (by either thread); with none left to take,
-        # wait for the other thread's.
-        while scored < nb:
-            if atomic_load(done, scored) == 0:
-                if j < nb:
-                    break
-                continue
-            lo = scored * BLOCK
-            cnt += score_count(err, p, v, pr, thdd, z, z_end, sat, end_p, tf[TF_TOL], lo, min(n, lo + BLOCK) - lo,
-                               lo, acc, ja, ca)  # fmt: skip
-            scored += 1
-    finish_row(row, acc, n, cnt, ja, ca)
-
-
-@numba.njit(cache=True, inline="always")
-def _fetch(sync: IntArray, slot: int) -> int:
-    """Claim the next unit of ``sync[slot]``: its value before the claim."""
-    return fetch_add(sync, slot, 1)
-
-
-@numba.njit(cache=True)
-def pair_effector(
-    j: int, n: int, links: FloatArray, wps: FloatArray, th: FloatArray, thd: FloatArray, p: FloatArray,
-    v: FloatArray, err: FloatArray, sync: IntArray, done: IntArray,
-) -> None:
-    """Block j's end effector and contour error, once the servo has run it; then marks it done."""
-    _reached(sync, SY_SERVOED, j + 1)  # no abort is possible once every block is sampled
-    lo = j * BLOCK
-    hi = min(n, lo + BLOCK)
-    fk_velocity_into(th[lo:hi], thd[lo:hi], links, p[lo:hi], v[lo:hi])
-    err[lo:hi] = polyline_distance(p[lo:hi], wps)
-    atomic_store(done, j, 1)
-
-
-@numba.njit(cache=True)
-def _pair_help(
-    e: int, task_of: IntArray, task_f: FloatArray, waypoints: FloatArray, task_i: IntArray, poles: FloatArray,
-    plant: FloatArray, delay: IntArray, qr: FloatArray, u: FloatArray, th: FloatArray, thd: FloatArray,
-    thdd: FloatArray, z: FloatArray, z_end: FloatArray, sat: NDArray[np.bool_], p: FloatArray, v: FloatArray,
-    err: FloatArray, sync: IntArray, done: IntArray,
-) -> None:
-    """The second caller of :func:`run_element_pair`: the servo if still free, then effector blocks."""
-    while atomic_load(sync, SY_STATE) == PAIR_PLANNING:
-        pass
-    if atomic_load(sync, SY_STATE) != PAIR_GO:
-        return
-    k = task_of[e]
-    tf = task_f[k]
-    n = sync[SY_SAMPLES]
-    if _fetch(sync, SY_SERVO) == 0:
-        pair_servo(e, tf, poles, plant, delay, n, qr, u, th, thd, thdd, z, z_end, sat, sync)
-        if atomic_load(sync, SY_ABORT) != 0:
-            return
-    links = tf[TF_LINKS: TF_LINKS + 3].copy()
-    wps = waypoints[task_i[k, TI_WP]: task_i[k + 1, TI_WP]].copy()
-    nb = (n + BLOCK - 1) // BLOCK
-    while atomic_load(sync, SY_ABORT) == 0:
-        j = _fetch(sync, SY_EFFECT)
-        if j >= nb:
-            return
-        if not _reached(sync, SY_SERVOED, j + 1):
-            return
-        pair_effector(j, n, links, wps, th, thd, p, v, err, sync, done)
+    pair_work(True, e, n, duration, tf, wps, poles, plant, delay, qr, pr, u, th, thd, thdd, z, z_end, sat, p, v,
+              err, kind[:m], t0[:m], cart[:m], voff[: m + 1], vs[:r], vq[:r], vqd[:r], vqdd[:r], sync, sampled,
+              bad, done, row)  # fmt: skip
 
 
 #: Relative slack on the floor before a run stops early: the bound and the reward are sums of
