@@ -32,7 +32,7 @@ writes only its own row of the outputs, so a batch equals its elements run one b
 one, bit for bit.  Scalars per element go to one row of ``out`` (columns ``OUT_*``).
 
 One element alone can share its run between two threads (:func:`run_element_pair`): one
-samples the trajectory while the other runs the servo a block behind, and both then
+samples the trajectory while the other runs the servo a block behind and scores, and both
 compute effector blocks.  Each sample is still computed once, by the same steps in the same
 order, so its row is :func:`run_element`'s, bit for bit.
 """
@@ -695,12 +695,13 @@ def run_element_pair(
 
     Each sample's numbers are computed once, by the same steps in the same order as in
     :func:`run_element`, whichever thread computes them.  The first caller plans, into the plan
-    buffers ``kind`` to ``vqdd`` (at least the task's ``TI_MAXPIECES`` and ``TI_MAXROWS`` long);
-    then both take sample blocks in turn.  The second caller takes the servo and runs each block
-    through it as soon as that block is sampled; if no second caller has come by the time every
-    block is claimed, the first takes it.  Both then take effector blocks, and the first scores
-    them in order.  A thread waits (spinning) only on work another thread has taken, so one
-    caller alone runs the whole element, and a second that arrives late finds less to do.
+    buffers ``kind`` to ``vqdd`` (at least the task's ``TI_MAXPIECES`` and ``TI_MAXROWS`` long),
+    and samples the trajectory block by block (:func:`pair_work`).  The second caller takes the
+    servo, runs each block through it as soon as that block is sampled and scores the blocks in
+    order; if no second caller has come by the time every block is sampled, the first takes the
+    servo.  Both take effector blocks that the servo has run.  A thread waits (spinning) only on
+    work another thread has taken, so one caller alone runs the whole element, and a second that
+    arrives late finds less to do.
 
     The per-sample arrays are whole-run workspaces of at least the run's samples (``sampled``,
     ``bad`` and ``done``: its blocks); if they are smaller, ``out[e]`` holds the plan only and
