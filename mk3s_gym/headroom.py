@@ -200,7 +200,11 @@ def joint_speed_bound(
     if n == 0:
         return np.zeros(3), 0.0
     qd = np.linalg.solve(J[:n], np.asarray(tangents, dtype=float)[:n, :, None])[..., 0]
-    return speed * np.max(np.abs(qd), axis=0), float(np.max(np.linalg.svd(J[:n], compute_uv=False)))
+    # LAPACK's value, but only at the points where a closed-form estimate (1e-8 relative at worst) comes
+    # within 1e-6 of the largest: the same maximum as over every point, at a fraction of the cost.
+    est = kinematics.largest_singular_value_estimates(J[:n])
+    near = est >= est.max() * (1.0 - 1e-6) if np.all(np.isfinite(est)) else np.ones(n, dtype=bool)
+    return speed * np.max(np.abs(qd), axis=0), float(np.max(np.linalg.svd(J[:n][near], compute_uv=False)))
 
 
 def physics_headroom(

@@ -162,6 +162,35 @@ def fk_velocity_into(q: FloatArray, qd: FloatArray, links: FloatArray, p: FloatA
 
 
 @numba.njit(cache=True)
+def largest_singular_value_estimates(J: FloatArray) -> FloatArray:
+    """The largest singular value of each J (N, 3, 3), m/rad, in closed form: the square root of the
+    largest eigenvalue of J^T J (the trigonometric solution of its cubic).  Within about 1e-10
+    relative of LAPACK's (1e-8 where singular values repeat), not equal to it: use it to find
+    where the largest one is, not as its value."""
+    n = J.shape[0]
+    out = np.empty(n)
+    A = np.empty((3, 3))
+    for k in range(n):
+        for i in range(3):
+            for j in range(3):
+                A[i, j] = J[k, 0, i] * J[k, 0, j] + J[k, 1, i] * J[k, 1, j] + J[k, 2, i] * J[k, 2, j]
+        q = (A[0, 0] + A[1, 1] + A[2, 2]) / 3.0
+        p1 = A[0, 1] ** 2 + A[0, 2] ** 2 + A[1, 2] ** 2
+        p2 = (A[0, 0] - q) ** 2 + (A[1, 1] - q) ** 2 + (A[2, 2] - q) ** 2 + 2.0 * p1
+        p = math.sqrt(p2 / 6.0)
+        if p == 0.0:
+            lam = q
+        else:
+            b00, b11, b22 = (A[0, 0] - q) / p, (A[1, 1] - q) / p, (A[2, 2] - q) / p
+            b01, b02, b12 = A[0, 1] / p, A[0, 2] / p, A[1, 2] / p
+            r = 0.5 * (b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02))
+            r = min(1.0, max(-1.0, r))
+            lam = q + 2.0 * p * math.cos(math.acos(r) / 3.0)
+        out[k] = math.sqrt(max(lam, 0.0))
+    return out
+
+
+@numba.njit(cache=True)
 def solve_one(J: FloatArray, b: FloatArray) -> FloatArray:
     """x with J x = b for one 3x3 system."""
     x = np.empty(3)

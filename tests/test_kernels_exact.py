@@ -141,3 +141,88 @@ def test_batch_decode_equals_row_by_row(seed, extra, rows, v1) -> None:
     a[0, :] = np.sign(a[0, :])  # the box's corners
     got = decode_actions(a, task, scaling)
     assert got == [decode_action(row, task, scaling) for row in a]
+
+
+def _path_points_piece_by_piece(wp, corners, step):  # type: ignore[no-untyped-def]
+    """``path_points`` as first written: each line and arc by its own ``np.linspace``."""
+    import math
+
+    pts, tans = [], []
+    p_from = np.asarray(wp[0], dtype=float)
+
+    def line(a, b):  # type: ignore[no-untyped-def]
+        L = float(np.linalg.norm(b - a))
+        if L <= 0.0:
+            return
+        n = max(1, int(math.ceil(L / step)))
+        pts.append(a + np.linspace(0.0, 1.0, n + 1)[:, None] * (b - a))
+        tans.append(np.broadcast_to((b - a) / L, (n + 1, 3)))
+
+    for g in (g for g in corners if g is not None):
+        line(p_from, g.start)
+        phi = np.linspace(0.0, g.angle, max(2, int(math.ceil(g.length / step)) + 1))
+        pts.append(g.point(phi))
+        tans.append(g.tangent(phi))
+        p_from = g.end
+    line(p_from, np.asarray(wp[-1], dtype=float))
+    return np.concatenate(pts), np.concatenate(tans)
+
+
+def _wide_or_v0(kind: str, k: int):  # type: ignore[no-untyped-def]
+    if kind == "chapter":
+        from mk3s_gym.envs import chapter_task_v0
+
+        return chapter_task_v0()
+    return random_task(k, WIDE_TASK_PARAMS) if kind == "wide" else random_task(k)
+
+
+@SETTINGS
+@given(kind=st.sampled_from(["chapter", "v0", "wide"]), k=st.integers(0, 10**6),
+       tol=st.sampled_from([0.3, 1.0, 3.0]), step=st.sampled_from([7e-4, 2e-3, 0.05]))  # fmt: skip
+def test_path_points_equal_a_piece_by_piece_construction(kind, k, tol, step) -> None:
+    """All pieces at once give each piece's own np.linspace numbers, bit for bit."""
+    from mk3s_gym.planner import path_points, polyline_corners
+
+    task = _wide_or_v0(kind, k)
+    corners = polyline_corners(task.waypoints, tol * task.tolerance, task.tolerance_margin)
+    pts, tan = path_points(task.waypoints, corners, step)
+    ref_pts, ref_tan = _path_points_piece_by_piece(task.waypoints, corners, step)
+    np.testing.assert_array_equal(pts, ref_pts)
+    np.testing.assert_array_equal(tan, ref_tan)
+    assert tan.flags.c_contiguous
+
+
+@SETTINGS
+@given(kind=st.sampled_from(["chapter", "v0", "wide"]), k=st.integers(0, 10**6))
+def test_speed_bounds_largest_singular_value_is_lapacks_over_every_point(kind, k) -> None:
+    """LAPACK only where the estimate is near the largest: the maximum over every point, bit for bit."""
+    from mk3s_gym import kinematics
+    from mk3s_gym.headroom import joint_speed_bound
+    from mk3s_gym.planner import path_points, polyline_corners
+
+    task = _wide_or_v0(kind, k)
+    pts, tan = path_points(task.waypoints, polyline_corners(task.waypoints, task.tolerance, task.tolerance_margin))
+    _, J, bad = kinematics.ik_jac_batch(np.ascontiguousarray(pts), np.asarray(task.arm.links, dtype=float))
+    n = pts.shape[0] if bad < 0 else bad
+    _, sigma = joint_speed_bound(pts, tan, task.arm, task.rated_velocity)
+    assert sigma == float(np.max(np.linalg.svd(J[:n], compute_uv=False)))
+
+
+@SETTINGS
+@given(seed=st.integers(0, 2**32 - 1), scale=st.sampled_from([1e-3, 1.0, 1e3]),
+       rank=st.sampled_from([0, 1, 2, 3]), repeated=st.booleans())  # fmt: skip
+def test_closed_form_largest_singular_values_are_near_lapacks(seed, scale, rank, repeated) -> None:
+    from mk3s_gym import kinematics
+
+    rng = np.random.default_rng(seed)
+    u, _ = np.linalg.qr(rng.normal(size=(64, 3, 3)))
+    v, _ = np.linalg.qr(rng.normal(size=(64, 3, 3)))
+    s = rng.uniform(0.1, 1.0, size=(64, 3)) * scale
+    s[:, rank:] = 0.0
+    if repeated:  # equal singular values: the cubic's repeated-root corner
+        s[:, 1:rank] = s[:, :1]
+    J = u @ (s[:, :, None] * v)
+    est = kinematics.largest_singular_value_estimates(J)
+    ref = np.linalg.svd(J, compute_uv=False)[:, 0]
+    # Repeated roots cost the cubic's solution accuracy (about sqrt(eps)); the speed bound looks within 1e-6.
+    np.testing.assert_allclose(est, ref, rtol=1e-7, atol=1e-12 * scale)

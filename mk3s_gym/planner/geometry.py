@@ -200,28 +200,82 @@ def path_points(
     """Points (m) every ``step`` (m) or closer along the rounded path, and its unit tangents there.
 
     Lines between the arcs of ``corners`` (:func:`polyline_corners`), then each arc;
-    both ends of every piece are included.  Shapes (N, 3).
+    both ends of every piece are included.  Shapes (N, 3).  Each piece's points are
+    ``np.linspace``'s over it (a line's fraction, an arc's angle), computed for all pieces
+    at once: the numbers of a piece-by-piece construction, in a few array operations.
     """
-    pts, tans = [], []
-    p_from = np.asarray(wp[0], dtype=float)
-    ends = [g for g in corners if g is not None]
-
-    def line(a: FloatArray, b: FloatArray) -> None:
-        L = float(np.linalg.norm(b - a))
+    arcs = [g for g in corners if g is not None]
+    # Each line runs from the end of the previous arc (the first waypoint) to the next arc's start.
+    starts = [np.asarray(wp[0], dtype=float)]
+    stops = []
+    if arcs:
+        center = np.array([g.center for g in arcs])
+        e1 = np.array([g.e1 for g in arcs])
+        e2 = np.array([g.e2 for g in arcs])
+        radius = np.array([g.radius for g in arcs])
+        angle = np.array([g.angle for g in arcs])
+        end = center + radius[:, None] * (np.cos(angle)[:, None] * e1 + np.sin(angle)[:, None] * e2)
+        for i, g in enumerate(arcs):
+            stops.append(g.start)
+            starts.append(end[i])
+    stops.append(np.asarray(wp[-1], dtype=float))
+    # Lines: fractions t of each, a + t (b - a), tangent (b - a) / |b - a| (a zero-length line has none).
+    line_rows: list[int] = []
+    line_t: list[FloatArray] = []
+    line_pieces = []
+    for a, b in zip(starts, stops):
+        d = b - a
+        L = float(np.linalg.norm(d))
         if L <= 0.0:
-            return
+            line_pieces.append(None)
+            continue
         n = max(1, int(math.ceil(L / step)))
-        pts.append(a + np.linspace(0.0, 1.0, n + 1)[:, None] * (b - a))
-        tans.append(np.broadcast_to((b - a) / L, (n + 1, 3)))
-
-    for g in ends:
-        line(p_from, g.start)
-        phi = np.linspace(0.0, g.angle, max(2, int(math.ceil(g.length / step)) + 1))
-        pts.append(g.point(phi))
-        tans.append(g.tangent(phi))
-        p_from = g.end
-    line(p_from, np.asarray(wp[-1], dtype=float))
+        line_t.append(_linspace(0.0, 1.0, n + 1))
+        line_rows.append(n + 1)
+        line_pieces.append((a, d, d / L))
+    # Arcs: angles phi of each, the arc's point and tangent there.
+    arc_t = [_linspace(0.0, g.angle, max(2, int(math.ceil(g.length / step)) + 1)) for g in arcs]
+    phi = np.concatenate(arc_t) if arcs else np.zeros(0)
+    cs, sn = np.cos(phi)[:, None], np.sin(phi)[:, None]
+    if arcs:
+        rows = [t.size for t in arc_t]
+        ac, ar = np.repeat(center, rows, axis=0), np.repeat(radius, rows)[:, None]
+        a1, a2 = np.repeat(e1, rows, axis=0), np.repeat(e2, rows, axis=0)
+        arc_pts = ac + ar * (cs * a1 + sn * a2)
+        arc_tan = -sn * a1 + cs * a2
+    kept = [x for x in line_pieces if x is not None]
+    if kept:
+        t = np.concatenate(line_t)[:, None]
+        la = np.repeat(np.array([x[0] for x in kept]), line_rows, axis=0)
+        ld = np.repeat(np.array([x[1] for x in kept]), line_rows, axis=0)
+        line_pts = la + t * ld
+        line_tan = np.repeat(np.array([x[2] for x in kept]), line_rows, axis=0)
+    # Interleave in path order: line 0, arc 0, line 1, arc 1, ..., the last line.
+    pts, tans = [], []
+    lo_l = lo_a = j = 0
+    for i, piece in enumerate(line_pieces):
+        if piece is not None:
+            rows_l = line_rows[j]
+            j += 1
+            pts.append(line_pts[lo_l: lo_l + rows_l])
+            tans.append(line_tan[lo_l: lo_l + rows_l])
+            lo_l += rows_l
+        if i < len(arcs):
+            m = arc_t[i].size
+            pts.append(arc_pts[lo_a: lo_a + m])
+            tans.append(arc_tan[lo_a: lo_a + m])
+            lo_a += m
     return np.concatenate(pts), np.ascontiguousarray(np.concatenate(tans))
+
+
+def _linspace(start: float, stop: float, num: int) -> FloatArray:
+    """``np.linspace(start, stop, num)`` (num >= 2, a non-zero step), the same numbers without its overhead."""
+    step = (stop - start) / (num - 1)
+    if step == 0.0:
+        return np.linspace(start, stop, num)
+    y = np.arange(num, dtype=float) * step + start
+    y[-1] = stop
+    return y
 
 
 def check_polyline(wp: FloatArray, arm: ArmParams) -> tuple[FloatArray, FloatArray]:
