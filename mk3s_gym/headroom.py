@@ -129,8 +129,7 @@ def step_characteristics(kv: float, poles: Poles) -> tuple[float, float]:
     q = q_coefficient(kv, poles)
     num0 = -m1 * m2 * g  # T = (q s + num0) / den
     c = np.array([num0, q, 0.0])
-    ad, bd, n, h = step_discretization(poles)
-    tv, area = _step_stats(ad, bd, c, n, h)
+    tv, area = _output_stats(step_states(poles), c, step_discretization(poles)[3])
     return float(max(1.0, tv)), float(area)
 
 
@@ -161,19 +160,40 @@ def step_discretization(poles: Poles) -> tuple[FloatArray, FloatArray, int, floa
     return ad, bd, n, h
 
 
+@functools.lru_cache(maxsize=32)
+def step_states(poles: Poles) -> FloatArray:
+    """The states x_1 ... x_n (shape (n, 3)) of T's denominator under a unit step
+    (:func:`step_discretization`), from x_0 = 0.  They depend on the poles alone, so each gain's
+    output (:func:`step_characteristics`) reads them instead of running the recurrence again
+    (a RandomPath-v1 task draws new gains, but its poles are the chapter's).  Read-only."""
+    ad, bd, n, _ = step_discretization(poles)
+    x = _step_states(ad, bd, n)
+    x.flags.writeable = False
+    return x
+
+
 @numba.njit(cache=True)
-def _step_stats(ad: FloatArray, bd: FloatArray, c: FloatArray, n: int, h: float) -> tuple[float, float]:
-    """Total variation and overshoot area (s) of ``y_k = c x_k``, ``x_{k+1} = ad x_k + bd``, x_0 = 0."""
+def _step_states(ad: FloatArray, bd: FloatArray, n: int) -> FloatArray:
+    """x_1 ... x_n of ``x_{k+1} = ad x_k + bd``, x_0 = 0."""
+    out = np.empty((n, 3))
     x = np.zeros(3)
     xn = np.empty(3)
-    y_prev = 0.0
-    tv = 0.0
-    area = 0.0
-    for _ in range(n):
+    for k in range(n):
         for i in range(3):
             xn[i] = ad[i, 0] * x[0] + ad[i, 1] * x[1] + ad[i, 2] * x[2] + bd[i]
         x[:] = xn
-        y = c[0] * x[0] + c[1] * x[1] + c[2] * x[2]
+        out[k] = x
+    return out
+
+
+@numba.njit(cache=True)
+def _output_stats(x: FloatArray, c: FloatArray, h: float) -> tuple[float, float]:
+    """Total variation and overshoot area (s) of ``y_k = c x_k`` over the states ``x`` (n, 3), y_0 = 0."""
+    y_prev = 0.0
+    tv = 0.0
+    area = 0.0
+    for k in range(x.shape[0]):
+        y = c[0] * x[k, 0] + c[1] * x[k, 1] + c[2] * x[k, 2]
         tv += abs(y - y_prev)
         area += max(y - 1.0, 0.0) * h
         y_prev = y

@@ -103,3 +103,30 @@ def test_fallback_pole_shape_keeps_the_constraints_where_the_chapters_shape_cann
     assert sel.feasible and sel.shape != (1.0, POLE_RATIO)
     r = run_proposed(task, s.corner_velocity, poles=s.poles)
     assert all(r.metrics.satisfies.values())
+
+
+def _step_stats_recurrence(ad, bd, c, n, h):  # type: ignore[no-untyped-def]
+    """The step response's total variation and overshoot area, state and output in one recurrence."""
+    x = np.zeros(3)
+    y_prev = tv = area = 0.0
+    for _ in range(n):
+        x = np.array([ad[i, 0] * x[0] + ad[i, 1] * x[1] + ad[i, 2] * x[2] + bd[i] for i in range(3)])
+        y = c[0] * x[0] + c[1] * x[1] + c[2] * x[2]
+        tv += abs(y - y_prev)
+        area += max(y - 1.0, 0.0) * h
+        y_prev = y
+    return tv, area
+
+
+@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(kv=st.floats(5.0, 40.0), m1=POLE, m2=POLE, g=POLE)
+def test_step_characteristics_from_cached_states_equal_the_plain_recurrence(kv, m1, m2, g) -> None:
+    """The states shared by every gain give each gain's numbers, bit for bit."""
+    from mk3s_gym.headroom import q_coefficient, step_discretization
+
+    poles = Poles(-m1, -m2, -g)
+    ad, bd, n, h = step_discretization(poles)
+    p1, p2, p3 = poles.as_tuple()
+    c = np.array([-p1 * p2 * p3, q_coefficient(kv, poles), 0.0])
+    tv, area = _step_stats_recurrence(ad, bd, c, n, h)
+    assert step_characteristics(kv, poles) == (float(max(1.0, tv)), float(area))
