@@ -284,6 +284,24 @@ def test_one_transition_shared_by_two_threads_gives_the_same_numbers(kind, k, se
         assert a.metrics == b.metrics and a.reward == b.reward and a.error == b.error
 
 
+def test_the_pair_chooser_runs_the_faster_way_and_probes_the_other():
+    from mk3s_gym.core.functional import PairChooser
+
+    c = PairChooser(probe_every=4, smoothing=0.5)
+    assert c.pick() is True
+    c.record(True, 2e-3, 1000)  # 2 us per sample shared
+    assert c.pick() is False
+    c.record(False, 1e-3, 1000)  # 1 us alone: alone is faster
+    picks = [c.pick() for _ in range(8)]
+    assert picks == [False, True, False, False, False, True, False, False]  # runs 3..10: a probe every 4th
+    for _ in range(3):
+        c.record(True, 0.2e-3, 1000)  # sharing became faster (the other cores freed up)
+    assert c.seconds_per_sample[0] < c.seconds_per_sample[1]
+    assert [c.pick() for _ in range(4)] == [True, False, True, True]
+    c.record(False, 1e-3, 0)  # a run of no samples counts as one
+    assert c.seconds_per_sample[1] == pytest.approx(0.5 * (1e-6 + 1e-3))
+
+
 def _pair_workspace(n: int, args) -> tuple[list[NDArray[np.generic]], list[NDArray[np.int64]]]:  # type: ignore[no-untyped-def]
     """Buffers of ``run_element_pair`` for ``n`` samples (the per-sample ones filled with junk), and its
     zeroed ``sync``, ``sampled``, ``bad`` and ``done`` rows."""

@@ -25,6 +25,7 @@ import functools
 import math
 import os
 import threading
+import time
 import weakref
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -167,14 +168,20 @@ def _pack(task: Task, geometry: PathGeometry) -> PackedTask:
     )
 
 
-#: False: a single transition runs on the calling thread alone.  True (the default): it may share
-#: its run with a second thread (:func:`mk3s_gym.core.kernel.run_element_pair`) when numba has at
-#: least two, no early-stop floor is set and its run has at most :data:`PAIR_MAX_SAMPLES` samples.
-#: The numbers are the same either way, bit for bit.
-PAIR_THREADS = True
+#: Whether a single transition shares its run with a second thread
+#: (:func:`mk3s_gym.core.kernel.run_element_pair`), where numba has at least two threads, no
+#: early-stop floor is set and the run has at most :data:`PAIR_MAX_SAMPLES` samples: None (the
+#: default) when sharing has been the faster way lately (:data:`PAIR_PROBE_EVERY`), True always,
+#: False never.  The numbers are the same either way, bit for bit.
+PAIR_THREADS: bool | None = None
 #: The longest run (samples) that two threads share: they need whole-run buffers, about 250 bytes
 #: per sample, kept per calling thread for the next run.  Longer runs run on one thread.
 PAIR_MAX_SAMPLES = 100_000
+#: A busy machine (other processes on the cores) makes a shared run slower than one alone, so each
+#: calling thread times both ways per sample and runs the faster, trying the other one every
+#: PAIR_PROBE_EVERY runs; PAIR_SMOOTHING is the weight of the newest time in the running means.
+PAIR_PROBE_EVERY = 16
+PAIR_SMOOTHING = 0.25
 
 _LAST_PACKED: list[tuple[weakref.ref[Task], PathGeometry, PackedTask] | None] = [None]
 
@@ -472,10 +479,19 @@ def _run_rows(
         _alongside(lambda: K.run_batch(*args, out, numba.get_num_threads()), meanwhile)  # type: ignore[arg-type,call-arg]
     elif settings:
         args = kernel_arguments(states, task_of, settings, plants, bounds)
-        shared = meanwhile is None and bounds is None and PAIR_THREADS and numba.get_num_threads() > 1
-        if shared and _run_pair(args, out):
+        if meanwhile is None and bounds is None and PAIR_THREADS is not False and numba.get_num_threads() > 1:
+            ws = _PAIR_WORKSPACE
+            pair = ws.chooser.pick() if PAIR_THREADS is None else True
+            t0 = time.perf_counter()
+            if pair and _run_pair(args, out):
+                ws.chooser.record(True, time.perf_counter() - t0, int(out[0, K.OUT_SAMPLES]))
+                return out
+            out[:] = 0.0
+            t0 = time.perf_counter()
+            _run_one(args, out)
+            if not pair:
+                ws.chooser.record(False, time.perf_counter() - t0, int(out[0, K.OUT_SAMPLES]))
             return out
-        out[:] = 0.0
         _alongside(lambda: _run_one(args, out), meanwhile)
     elif meanwhile is not None:
         meanwhile()
@@ -513,6 +529,37 @@ def _run_one(args: tuple[object, ...], out: FloatArray) -> None:
     K.run_element(0, *args, out, False, e1, e3, e3, e3, e3, e3, e3, e3, eb, e3, e3, e3)  # type: ignore[arg-type,call-arg]
 
 
+class PairChooser:
+    """Shares a run or not, by the wall time per sample of either way lately.
+
+    :meth:`pick` answers whichever way has the lower running mean (:meth:`record`), and the
+    other one every ``probe_every`` runs, so that a change of machine load is seen; each way
+    is tried once before either is chosen.  ``smoothing``: the weight of the newest time.
+    """
+
+    def __init__(self, probe_every: int = PAIR_PROBE_EVERY, smoothing: float = PAIR_SMOOTHING) -> None:
+        self.probe_every = probe_every
+        self.smoothing = smoothing
+        self.seconds_per_sample: list[float | None] = [None, None]  # shared, alone (None: not yet timed)
+        self.runs = 0
+
+    def pick(self) -> bool:
+        """True: share the next run."""
+        self.runs += 1
+        shared, alone = self.seconds_per_sample
+        if shared is None or alone is None:
+            return shared is None
+        faster = shared <= alone
+        return (not faster) if self.runs % self.probe_every == 0 else faster
+
+    def record(self, shared: bool, seconds: float, samples: int) -> None:
+        """A run's wall time (s) and its samples."""
+        x = seconds / max(samples, 1)
+        i = 0 if shared else 1
+        old = self.seconds_per_sample[i]
+        self.seconds_per_sample[i] = x if old is None else old + self.smoothing * (x - old)
+
+
 class _PairWorkspace(threading.local):
     """Whole-run buffers of :func:`mk3s_gym.core.kernel.run_element_pair`, one set per calling
     thread, kept from run to run (a fresh set would cost page faults on every run)."""
@@ -524,6 +571,7 @@ class _PairWorkspace(threading.local):
         self.piece_capacity = (0, 0)
         self.sync = np.zeros(K.SY_WIDTH, dtype=np.int64)
         self.sampled = self.bad = self.done = np.zeros(0, dtype=np.int64)
+        self.chooser = PairChooser()
 
     def reserve(self, samples: int, pieces: int, rows: int) -> None:
         """Room for a run of ``samples`` samples and a plan of ``pieces`` pieces and ``rows`` rows."""

@@ -44,6 +44,7 @@ import os
 
 import numba
 import numpy as np
+from llvmlite import ir
 from numba import types
 from numba.core import cgutils
 from numba.extending import intrinsic
@@ -519,6 +520,26 @@ def claim_below(sync: IntArray, slot: int, limit_slot: int) -> int:
             return j
 
 
+#: The C library's call that gives the processor to another runnable thread (None: none is called).
+#: A waiting thread of :func:`run_element_pair` calls it, so that where more threads run than
+#: there are cores (other processes' envs), its wait costs them little.
+YIELD_SYMBOL = "sched_yield" if os.name == "posix" else None
+
+
+@intrinsic
+def relax(typingctx):  # type: ignore[no-untyped-def]
+    """Yield the processor once (:data:`YIELD_SYMBOL`), from a spinning wait."""
+    sig = types.void()
+
+    def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
+        if YIELD_SYMBOL is not None:
+            fnty = ir.FunctionType(ir.IntType(32), [])
+            builder.call(cgutils.get_or_insert_function(builder.module, fnty, YIELD_SYMBOL), [])
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
 @numba.njit(cache=True, inline="always")
 def _claim(sync: IntArray, slot: int) -> int:
     """Claim the next unit of ``sync[slot]``: its value before the claim."""
@@ -648,9 +669,12 @@ def pair_work(
         if j >= 0:
             pair_effector(j, n, tf, wps, th, thd, p, v, err, done)
         if not servo:
-            if j < 0 and atomic_load(sync, SY_EFFECT) >= nb:
-                return  # every effector block is taken: the servo's owner finishes
+            if j < 0:
+                if atomic_load(sync, SY_EFFECT) >= nb:
+                    return  # every effector block is taken: the servo's owner finishes
+                relax()
             continue
+        before = scored
         while scored < nb and atomic_load(done, scored) != 0:  # score, in order, every block done so far
             lo = scored * BLOCK
             cnt += score_count(err, p, v, pr, thdd, z, z_end, sat, end_p, tf[TF_TOL], lo, min(n, lo + BLOCK) - lo,
@@ -659,6 +683,8 @@ def pair_work(
         if scored == nb:
             finish_row(row, acc, n, cnt, ja, ca)
             return
+        if j < 0 and scored == before:
+            relax()
 
 
 @numba.njit(cache=True)
@@ -672,6 +698,8 @@ def _report_unreachable(row: FloatArray, sampled: IntArray, bad: IntArray) -> No
             break
         if st == BLOCK_SAMPLED:
             j += 1
+        else:
+            relax()
     row[OUT_STATUS] = STATUS_UNREACHABLE
     row[OUT_UNREACHABLE] = bad[j]
 
@@ -714,7 +742,7 @@ def run_element_pair(
     wps = waypoints[task_i[k, TI_WP]: task_i[k + 1, TI_WP]]
     if _claim(sync, SY_ARRIVED) > 0:
         while atomic_load(sync, SY_STATE) == PAIR_PLANNING:
-            pass
+            relax()
         if atomic_load(sync, SY_STATE) == PAIR_GO:
             m, r = sync[SY_PIECES], sync[SY_ROWS]
             pair_work(False, e, int(row[OUT_SAMPLES]), row[OUT_DURATION], tf, wps, poles, plant, delay, qr, pr, u,
