@@ -298,8 +298,9 @@ def test_the_pair_chooser_runs_the_faster_way_and_probes_the_other():
         c.record(True, 0.2e-3, 1000)  # sharing became faster (the other cores freed up)
     assert c.seconds_per_sample[0] < c.seconds_per_sample[1]
     assert [c.pick() for _ in range(4)] == [True, False, True, True]
-    c.record(False, 1e-3, 0)  # a run of no samples counts as one
-    assert c.seconds_per_sample[1] == pytest.approx(0.5 * (1e-6 + 1e-3))
+    before = list(c.seconds_per_sample)
+    c.record(False, 1.0, 0)  # a rejected plan simulates no samples: not counted
+    assert c.seconds_per_sample == before
 
 
 def _pair_workspace(n: int, args) -> tuple[list[NDArray[np.generic]], list[NDArray[np.int64]]]:  # type: ignore[no-untyped-def]

@@ -553,8 +553,10 @@ class PairChooser:
         return (not faster) if self.runs % self.probe_every == 0 else faster
 
     def record(self, shared: bool, seconds: float, samples: int) -> None:
-        """A run's wall time (s) and its samples."""
-        x = seconds / max(samples, 1)
+        """A run's wall time (s) and its samples; a run of none (a rejected plan) is not counted."""
+        if samples < 1:
+            return
+        x = seconds / samples
         i = 0 if shared else 1
         old = self.seconds_per_sample[i]
         self.seconds_per_sample[i] = x if old is None else old + self.smoothing * (x - old)
