@@ -705,7 +705,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     # Renamed: the old file (env id -> algorithm) is split into zoo's files and mk3s_train.yaml.
     p.add_argument("--config", type=Path, default=None, help=argparse.SUPPRESS)
     p.add_argument(
-        "--out", type=Path, default=None, metavar="DIR", help="run directory (default: runs/<env>-<algo>-<seed>)"
+        "--out", type=str, default=None, metavar="DIR", help="run directory (default: runs/<env>-<algo>-<seed>)"
     )  # noqa: E501
     p.add_argument(
         "--resume", type=Path, default=None, metavar="DIR", help="continue the run in DIR to its total step count"
@@ -749,9 +749,9 @@ def run(args: argparse.Namespace) -> int:
             total = args.total_timesteps or hp["total_timesteps"]
             spec = RunSpec(args.algo, args.env, args.seed, total, hp)
             short = args.env.split("/")[-1].split("-")[0].lower()
-            run_dir = args.out or Path("runs") / f"{short}-{args.algo}-{args.seed}"
-            try:  # before any work: a file or an unwritable place is exit 2 at once
-                prepare_output_dir(run_dir)
+            run_dir = Path("runs") / f"{short}-{args.algo}-{args.seed}" if args.out is None else Path(args.out)
+            try:  # before any work: a file, an empty path or an unwritable place is exit 2 at once
+                prepare_output_dir(args.out if args.out is not None else run_dir)
             except OutputDirError as exc:
                 raise ConfigError(str(exc)) from None
             if (run_dir / "model.zip").exists() or latest_checkpoint(run_dir) is not None:

@@ -256,19 +256,20 @@ def _finish(v: Verdict) -> int:
     return EXIT_CONSTRAINT
 
 
-def _check_path(task: Task) -> Task:
+def _check_path(task: Task, own_speeds: bool = True) -> Task:
     """Reject a path the planner cannot run (repeated, unreachable or reversal waypoints) before any
-    output directory is made: these are bad input, found in milliseconds."""
+    output directory is made: these are bad input, found in milliseconds.  ``own_speeds``: the
+    task's corner velocities will run (not only a tuner's), so they must plan and fit too."""
     from .planner import check_polyline, polyline_corners
 
     check_polyline(task.waypoints, task.arm)  # repeated or unreachable waypoints
     polyline_corners(task.waypoints, task.tolerance, task.tolerance_margin)  # reversals
-    _check_length(task)
+    _check_length(task, own_speeds)
     task.headroom  # noqa: B018  (computed once here, used by every run)
     return task
 
 
-def _check_length(task: Task) -> None:
+def _check_length(task: Task, own_speeds: bool = True) -> None:
     """Reject, before any simulation, a task whose runs cannot fit the written outputs: even at
     v_r all the way its run has more than MAX_KEPT_SAMPLES samples (a tiny sample time, a crawl)."""
     from .core.reward import path_time_scale
@@ -282,6 +283,32 @@ def _check_length(task: Task) -> None:
             f"the path takes at least {fastest:.6g} s at rated_velocity = {task.rated_velocity!r} m/s: over "
             f"{n} samples at sample_time = {ts!r} s, more than the {MAX_KEPT_SAMPLES} the outputs may hold; "
             "raise sample_time or rated_velocity, or split the path"
+        )
+    # The baseline's run at conventional_velocity, and the plan at the file's corner velocities,
+    # checked now too: found only after the first simulation, they would leave its output behind.
+    slowest = fastest * task.rated_velocity / task.conventional_velocity
+    n = grid_samples(slowest, ts, SETTLE_TIME_S)
+    if n > MAX_KEPT_SAMPLES:
+        raise ValueError(
+            f"the baseline takes at least {slowest:.6g} s at conventional_velocity = {task.conventional_velocity!r} "
+            f"m/s: over {n} samples at sample_time = {ts!r} s, more than the {MAX_KEPT_SAMPLES} the outputs may "
+            "hold; raise conventional_velocity or sample_time"
+        )
+    if not own_speeds:
+        return
+    from .core.functional import pack, plan_status
+    from .planner import plan
+
+    status, _, duration = plan_status(pack(task, task.geometry), task.corner_velocity)
+    if status != 0:
+        plan(task.planner_input(), task.geometry)  # raises the planner's own message (a line too short ...)
+        return
+    n = grid_samples(duration, ts, SETTLE_TIME_S)
+    if n > MAX_KEPT_SAMPLES:
+        raise ValueError(
+            f"at corner_velocity = {min(task.corner_velocity):.6g} m/s (the slowest given) the run lasts "
+            f"{duration:.6g} s: {n} samples at sample_time = {ts!r} s, more than the {MAX_KEPT_SAMPLES} the "
+            "outputs may hold; raise corner_velocity or max_joint_acceleration, or split the path"
         )
 
 
@@ -469,7 +496,8 @@ class TuneResult:
 
 def _prepare_tune(args: argparse.Namespace, file: str | None, policy: Any) -> TuneJob:
     """Load and check one task of ``mk3s tune`` (bad input raises ConfigError / ValueError)."""
-    task = _check_path(experiment_task() if file is None else load_task(file))
+    task = experiment_task() if file is None else load_task(file)
+    _check_path(task, own_speeds=task.corner_velocity_given)  # a tuner replaces the placeholder speeds
     where = "the chapter's path" if file is None else file
     if args.method == "policy":
         n = len(task.corner_velocity)
@@ -710,6 +738,11 @@ def cmd_tune(args: argparse.Namespace) -> int:
         return _tune_fleet(args, files)
     if args.ray is not None:
         raise ConfigError("--ray runs a fleet (two or more task files); drop it to tune one task here")
+    if args.workers is not None:
+        raise ConfigError(
+            f"--workers {args.workers} runs a fleet (two or more task files) on worker processes; "
+            "drop it to tune one task here"
+        )
     policy = _load_policy(args)
     job = _prepare_tune(args, files[0] if files else None, policy)
     with _output_dir(args.out) as out:

@@ -187,6 +187,32 @@ class Task:
         }
 
 
+#: Upper bounds (SI units) on a task file's physical values: far beyond any arm of this size, and
+#: far below the magnitudes at which the derived limits overflow, so a wild value is named rather
+#: than turning into an overflow or a NaN deep in the planning.
+TASK_MAXIMA: dict[str, tuple[float, str]] = {
+    "rated_velocity": (1.0e3, "m/s"),
+    "max_joint_acceleration": (1.0e6, "rad/s^2"),
+    "tolerance": (0.1, "m"),
+    "sample_time": (1.0, "s"),
+    "servo.kp": (1.0e6, "1/s"),
+    "servo.kv": (1.0e6, "1/s"),
+    "robot.links": (100.0, "m"),
+    "conventional_velocity": (1.0e3, "m/s"),
+}
+#: The magnitudes (1/s) a compensator pole may have.
+POLE_MAGNITUDE_RANGE = (1.0e-6, 1.0e9)
+
+
+def _check_maxima(values: Mapping[str, float | tuple[float, ...]], where: str) -> None:
+    for key, v in values.items():
+        top, unit = TASK_MAXIMA[key]
+        for i, x in enumerate(v if isinstance(v, tuple) else (v,)):
+            if x > top:
+                name = f"{key}[{i}]" if isinstance(v, tuple) else key
+                raise ConfigError(f"{where}: {name} = {x!r} {unit} is out of range; give at most {top:g} {unit}")
+
+
 def parse_task(
     data: Mapping[str, Any],
     where: str,
@@ -255,13 +281,18 @@ def parse_task(
     poles_raw = _mapping(merged["poles"], "poles", where)
     _check_keys(poles_raw, {"mu1", "mu2", "gamma"}, f"{where}: poles")
     pv = {k: _number(poles_raw.get(k, base["poles"][k]), f"poles.{k}", where) for k in ("mu1", "mu2", "gamma")}
+    lo, hi = POLE_MAGNITUDE_RANGE
     for k, v in pv.items():
         if v >= 0.0:
             raise ConfigError(f"{where}: poles.{k} = {v!r} 1/s must be negative (a stable real pole)")
+        if not lo <= -v <= hi:
+            raise ConfigError(f"{where}: poles.{k} = {v!r} 1/s is out of range; give a value in [{-hi:g}, {-lo:g}] 1/s")
 
     robot_raw = _mapping(merged["robot"], "robot", where)
     _check_keys(robot_raw, {"links"}, f"{where}: robot")
     links = _per(robot_raw.get("links", base["robot"]["links"]), 3, "robot.links", where, "m", "link")
+    _check_maxima({"rated_velocity": rated, "max_joint_acceleration": amax, "tolerance": tol, "sample_time": ts,
+                   "servo.kp": kp, "servo.kv": kv, "robot.links": links}, where)  # fmt: skip
 
     # 'auto' (None): from the servo's physics (mk3s_gym.headroom).
     margins: dict[str, float | None] = {
@@ -278,6 +309,7 @@ def parse_task(
                 f"{vplan:.6g} m/s (rated_velocity * (1 - velocity_margin))"
             )
     conv = _positive(merged["conventional_velocity"], "conventional_velocity", where, "m/s")
+    _check_maxima({"conventional_velocity": conv}, where)
     if "conventional_velocity" in data and conv > rated:  # the default's 0.05 m/s is not the user's
         raise ConfigError(
             f"{where}: conventional_velocity = {conv!r} m/s exceeds rated_velocity = {rated!r} m/s; "

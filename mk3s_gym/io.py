@@ -141,9 +141,13 @@ def prepare_output_dir(path: str | Path, option: str = "--out") -> OutputDir:
         created.append(d)
     out = OutputDir(p, tuple(created))
     try:
+        before = p.stat()
         fd, tmp = tempfile.mkstemp(dir=p, prefix=".mk3s-write-test.", suffix=".tmp")
         os.close(fd)
         os.unlink(tmp)
+        # The test file came and went: leave the directory's times as they were, so that a run
+        # that then fails on bad input has changed nothing.
+        os.utime(p, ns=(before.st_atime_ns, before.st_mtime_ns))
     except OSError as exc:
         out.discard()
         raise OutputDirError(f"{option} {p}: cannot write in it ({exc.strerror}); give a writable directory") from None

@@ -161,3 +161,59 @@ def test_a_search_option_with_another_method_is_bad_input(tmp_path, capsys, opti
 def test_ray_with_one_task_is_bad_input(tmp_path, capsys) -> None:
     assert main(["tune", str(_task(tmp_path, "")), "--ray", "auto", "--out", str(tmp_path / "o")]) == 2
     assert "--ray runs a fleet" in _one_line(capsys.readouterr().err)
+
+
+@pytest.mark.parametrize("text, needle", [
+    ("max_joint_acceleration: 1.0e+300\n", "max_joint_acceleration"),
+    ("sample_time: 1.0e+300\n", "sample_time"),
+    ("poles: {gamma: -1.0e+300}\n", "poles.gamma"),
+    ("poles: {mu1: -1.0e-300}\n", "poles.mu1"),
+    ("robot: {links: [1.0e+300, 0.25, 0.25]}\n", "robot.links"),
+    ("tolerance: 1.0e+6\n", "tolerance"),
+    ("servo: {kp: 15.0, kv: 1.0e+300}\n", "servo.kv"),
+    ("rated_velocity: 1.0e+300\n", "rated_velocity"),
+])  # fmt: skip
+def test_a_wild_magnitude_is_named_not_an_overflow(tmp_path, capsys, text, needle) -> None:
+    out = tmp_path / "out"
+    assert main(["simulate", str(_task(tmp_path, text)), "--out", str(out)]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert needle in line and "out of range" in line
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("text, needle", [
+    ("corner_velocity: [1.0e-12]\n", "corner_velocity"),
+    ("conventional_velocity: 1.0e-9\n", "conventional_velocity"),
+    ("rated_velocity: 1.0e+3\ncorner_velocity: [1.0e+2]\n", "too short"),
+])  # fmt: skip
+@pytest.mark.parametrize("command", ["simulate", "tune"])
+def test_speeds_that_cannot_run_are_found_before_anything_runs_and_the_directory_is_untouched(
+    tmp_path, capsys, text, needle, command
+) -> None:
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "keep.txt").write_text("an earlier file")
+    stamp = 1_577_836_800_000_000_000  # 2020-01-01
+    import os
+
+    os.utime(out, ns=(stamp, stamp))
+    argv = [command, str(_task(tmp_path, text)), "--out", str(out)]
+    argv += ["--method", "analytic"] if command == "tune" else []
+    assert main(argv) == 2
+    assert needle in _one_line(capsys.readouterr().err)
+    assert os.stat(out).st_mtime_ns == stamp and sorted(p.name for p in out.iterdir()) == ["keep.txt"]
+
+
+def test_workers_without_a_fleet_is_bad_input(tmp_path, capsys) -> None:
+    out = tmp_path / "out"
+    assert main(["tune", str(_task(tmp_path, "")), "--method", "analytic", "--workers", "2", "--out", str(out)]) == 2
+    assert "--workers" in _one_line(capsys.readouterr().err)
+    assert not out.exists()
+
+
+def test_train_rejects_an_empty_out(tmp_path, capsys, monkeypatch) -> None:
+    pytest.importorskip("stable_baselines3")
+    monkeypatch.chdir(tmp_path)
+    assert main(["train", "--out", ""]) == 2
+    assert "--out" in _one_line(capsys.readouterr().err)
+    assert list(tmp_path.iterdir()) == []
