@@ -975,13 +975,15 @@ def _tune_fleet(args: argparse.Namespace, files: list[str]) -> int:
     return code
 
 
-def int_at_least(lo: int) -> Callable[[str], int]:
-    """An argparse ``type``: parse an integer that is at least ``lo``.
+def int_at_least(lo: int, hi: int | None = None) -> Callable[[str], int]:
+    """An argparse ``type``: parse an integer that is at least ``lo`` (and at most ``hi``).
 
     Parameters
     ----------
     lo : int
         The smallest value accepted.
+    hi : int, optional
+        The largest value accepted (None: no bound).
 
     Returns
     -------
@@ -1002,6 +1004,8 @@ def int_at_least(lo: int) -> Callable[[str], int]:
             raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
         if v < lo:
             raise argparse.ArgumentTypeError(f"{v} must be an integer >= {lo}")
+        if hi is not None and v > hi:
+            raise argparse.ArgumentTypeError(f"{v} must be an integer in [{lo}, {hi}]")
         return v
 
     return parse
@@ -1020,6 +1024,8 @@ def fraction_below_one(text: str) -> float:
 
 _positive_int = int_at_least(1)
 _seed = int_at_least(0)
+#: Budgets far past any useful search, whose candidate arrays would exhaust the memory.
+MAX_GENERATIONS, MAX_POPSIZE = 100_000, 1_000
 
 
 class _HelpFormatter(argparse.HelpFormatter):
@@ -1147,10 +1153,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--model", default=None, metavar="PATH",
                    help="policy: a policy.npz or model.zip of 'mk3s train' (default: the shipped policy)")  # fmt: skip
     t.add_argument("--out", default="out/tune", metavar="DIR", help="output directory (default: %(default)s)")
-    t.add_argument("--generations", type=_positive_int, default=None, metavar="N",
+    t.add_argument("--generations", type=int_at_least(1, MAX_GENERATIONS), default=None, metavar="N",
                    help="search: differential-evolution generations "
                         f"(default: {SEARCH_DEFAULTS['generations']})")  # fmt: skip
-    t.add_argument("--popsize", type=_positive_int, default=None, metavar="N",
+    t.add_argument("--popsize", type=int_at_least(1, MAX_POPSIZE), default=None, metavar="N",
                    help=f"search: population per dimension (default: {SEARCH_DEFAULTS['popsize']})")  # fmt: skip
     t.add_argument("--seed", type=_seed, default=None,
                    help="search: random seed, the same for every task of a fleet "

@@ -33,6 +33,7 @@ def _task(tmp_path: Path, text: str) -> Path:
     "argv, needle",
     [
         (["tune", "--method", "search", "--generations", "0"], "--generations"),
+        (["tune", "--method", "search", "--popsize", "100000000"], "--popsize"),
         (["tune", "--method", "bogus"], "--method"),
         (["tune", "--seed", "1.5"], "--seed"),
         (["tune", "--method", "analytic", "--robust", "1.0"], "--robust"),
