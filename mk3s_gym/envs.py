@@ -19,7 +19,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .config import ConfigError, Task, experiment_task, load_task, parse_task
-from .core.codec import ActionScaling, clip_action, decode_action, encode_settings, lerp_log, unlerp_log
+from .core.codec import (
+    ActionScaling,
+    clip_action,
+    decode_action,
+    decode_clipped,
+    encode_settings,
+    lerp_log,
+    unlerp_log,
+)
 from .core.functional import Outcome, TaskState, prepare, transition, transition_batch
 from .core.layout import (
     CORNER_FEATURES,
@@ -471,7 +479,7 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         if a.shape != self.action_space.shape:
             raise ValueError(f"action has shape {a.shape}; this env takes {self.action_space.shape}")
         clipped, n = clip_action(a)
-        return decode_action(clipped, self.task, self.scaling), n
+        return decode_clipped(clipped, self.task, self.scaling), n
 
     def step(self, action: NDArray[np.float32]) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
         settings, clipped = self.action_settings(action)

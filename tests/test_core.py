@@ -417,3 +417,25 @@ def test_run_arrays_equal_the_reference_runs_arrays(kind, k):
     for name in ("q_ref", "u", "p_ref", "p", "v"):
         np.testing.assert_allclose(getattr(got, name), getattr(ref, name), rtol=1e-12, atol=1e-15, err_msg=name)
     np.testing.assert_array_equal(got.response.saturated, ref.response.saturated)
+
+
+@FAST
+@given(k=st.integers(0, 10**6), seed=st.integers(0, 2**31 - 1), extra=st.integers(0, 6),
+       v1=st.booleans())  # fmt: skip
+def test_decoding_in_one_pass_gives_lerp_logs_settings(k, seed, extra, v1):
+    """Both parts of an action in one array pass: the settings of the two lerp_log maps, bit for bit."""
+    from mk3s_gym.compensator import Poles
+    from mk3s_gym.core.codec import V1_ACTION_SCALING, ActionScaling, clip_action, decode_clipped, lerp_log
+
+    task = _task("wide", k)
+    scaling = V1_ACTION_SCALING if v1 else ActionScaling()
+    n = len(task.corner_velocity)
+    rng = np.random.default_rng(seed)
+    a = rng.uniform(-1.2, 1.2, n + extra + 3).astype(np.float32)  # some entries clipped to the box
+    c, _ = clip_action(a)
+    vt = task.planning_rated_velocity * lerp_log(c[:n], *scaling.vt_fraction)
+    m = lerp_log(c[n + extra:], *scaling.pole_magnitude)
+    want = Settings(tuple(float(v) for v in vt), Poles(-float(m[0]), -float(m[1]), -float(m[2])))
+    got = decode_clipped(c, task, scaling)
+    assert got == want and got == decode_action(c, task, scaling)
+    assert all(type(v) is float for v in got.corner_velocity)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -157,11 +158,35 @@ def decode_action(action: ArrayLike, task: Task, scaling: ActionScaling = Action
     if not np.all(np.isfinite(a)) or np.any(np.abs(a) > 1.0 + 1e-6):
         bad = float(a[~np.isfinite(a) | (np.abs(a) > 1.0 + 1e-6)][0])
         raise ValueError(f"action entry {bad!r} is outside [-1, 1]")
-    a = np.clip(a, -1.0, 1.0)  # float32 rounding only (checked above)
-    k = a.size - 3
-    vt = task.planning_rated_velocity * lerp_log(a[:n], *scaling.vt_fraction)
-    m = lerp_log(a[k:], *scaling.pole_magnitude)
-    return Settings(tuple(float(v) for v in vt), Poles(-float(m[0]), -float(m[1]), -float(m[2])))
+    return decode_clipped(np.clip(a, -1.0, 1.0), task, scaling)  # the clip: float32 rounding only (checked above)
+
+
+def decode_clipped(action: FloatArray, task: Task, scaling: ActionScaling = ActionScaling()) -> Settings:  # noqa: B008
+    """:func:`decode_action` of an action already checked and clipped (float64, finite, in [-1, 1],
+    shape (K + 3,) with K at least the task's corners; :func:`clip_action`'s output), the same
+    settings bit for bit: both maps in one array pass, for an env's step."""
+    n = len(task.corner_velocity)
+    k = action.size - 3
+    if action.ndim != 1 or k < n:
+        raise ValueError(f"action has shape {action.shape}; expected (K + 3,) with K >= {n} corners")
+    lo, span = _log_ranges(n, tuple(scaling.vt_fraction), tuple(scaling.pole_magnitude))
+    x = np.concatenate((action[:n], action[k:]))
+    # lerp_log's expression, elementwise with each entry's own range: the same numbers.
+    e = np.exp(lo + (x + 1.0) * 0.5 * span)
+    vt = (task.planning_rated_velocity * e[:n]).tolist()
+    m = e[n:].tolist()
+    return Settings(tuple(vt), Poles(-m[0], -m[1], -m[2]))
+
+
+@functools.lru_cache(maxsize=64)
+def _log_ranges(n: int, vt_fraction: tuple[float, float], poles: tuple[float, float]) -> tuple[FloatArray, FloatArray]:
+    """Per entry of an n-corner action's corner and pole parts: ln(low) and ln(high) - ln(low)."""
+    lo = np.array([math.log(vt_fraction[0])] * n + [math.log(poles[0])] * 3)
+    span = np.array([math.log(vt_fraction[1]) - math.log(vt_fraction[0])] * n
+                    + [math.log(poles[1]) - math.log(poles[0])] * 3)  # fmt: skip
+    lo.flags.writeable = False
+    span.flags.writeable = False
+    return lo, span
 
 
 def decode_actions(actions: ArrayLike, task: Task, scaling: ActionScaling = ActionScaling()) -> list[Settings]:  # noqa: B008
