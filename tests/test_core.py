@@ -153,7 +153,7 @@ def test_meanwhile_runs_alongside_and_changes_nothing(n):
 def test_fetch_add_is_atomic_across_threads():
     import numba
 
-    from mk3s_gym.core.kernel import fetch_add
+    from mk3s_gym.core.atomics import fetch_add
 
     @numba.njit(parallel=True)
     def tickets(n: int) -> NDArray[np.int64]:
@@ -169,6 +169,46 @@ def test_fetch_add_is_atomic_across_threads():
 
     seen = tickets(200_000)
     assert seen.min() == 1 and seen.max() == 1  # every ticket handed out exactly once
+
+
+def test_claim_below_hands_out_each_ready_unit_once_across_threads():
+    """Two threads claim units while a third makes them ready: each unit goes to exactly one."""
+    import threading
+
+    import numba
+
+    from mk3s_gym.core.atomics import atomic_load, atomic_store, claim_below, relax
+
+    @numba.njit(nogil=True)
+    def claimer(c: NDArray[np.int64], seen: NDArray[np.int64], n: int) -> None:
+        while True:
+            j = claim_below(c, 0, 1)
+            if j >= 0:
+                seen[j] += 1
+            elif atomic_load(c, 1) >= n:
+                if atomic_load(c, 0) >= n:
+                    return
+            else:
+                relax()
+
+    @numba.njit(nogil=True)
+    def producer(c: NDArray[np.int64], n: int) -> None:
+        for k in range(1, n + 1):
+            atomic_store(c, 1, k)  # unit k - 1 is ready
+
+    n = 100_000
+    c = np.zeros(2, dtype=np.int64)
+    seen = [np.zeros(n, dtype=np.int64) for _ in range(2)]
+    claimer(np.array([5, 5], dtype=np.int64), np.zeros(5, dtype=np.int64), 5)  # compile first
+    producer(np.zeros(2, dtype=np.int64), 1)
+    threads = [threading.Thread(target=claimer, args=(c, s, n)) for s in seen]
+    for t in threads:
+        t.start()
+    producer(c, n)
+    for t in threads:
+        t.join()
+    total = seen[0] + seen[1]
+    assert (total == 1).all() and int(c[0]) == n
 
 
 def test_outcome_run_is_the_reference_run():

@@ -44,10 +44,6 @@ import os
 
 import numba
 import numpy as np
-from llvmlite import ir
-from numba import types
-from numba.core import cgutils
-from numba.extending import intrinsic
 from numpy.typing import NDArray
 
 from ..compensator import iir3_block
@@ -65,6 +61,7 @@ from ..metrics import (
 )
 from ..planner.kernels import CART_WIDTH, PLAN_OK, plan_path, sample_pieces
 from ..servo import SUBSTEPS, simulate_block
+from .atomics import atomic_load, atomic_store, claim_below, fetch_add, relax
 
 # Worker processes fork (gymnasium's AsyncVectorEnv, multiprocessing pools): GNU OpenMP is not
 # fork-safe, so unless the user chose a layer, numba takes a fork-safe one.
@@ -445,101 +442,6 @@ PAIR_PLANNING, PAIR_GO, PAIR_DONE = 0, 1, 2
 BLOCK_PENDING, BLOCK_SAMPLED, BLOCK_UNREACHABLE = 0, 1, 2
 
 
-@intrinsic
-def atomic_load(typingctx, arr, index):  # type: ignore[no-untyped-def]
-    """``arr[index]`` read atomically (acquire): the writes another thread made before it stored
-    that value (:func:`atomic_store`) are visible after it.  ``arr``: a 1-D int64 array."""
-    if not (isinstance(arr, types.Array) and arr.ndim == 1 and arr.dtype == types.int64):
-        return None
-    if not isinstance(index, types.Integer):
-        return None
-    sig = types.int64(arr, index)
-
-    def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
-        aryty = signature.args[0]
-        ary = context.make_array(aryty)(context, builder, args[0])
-        i = context.cast(builder, args[1], signature.args[1], types.intp)
-        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [i])
-        return builder.load_atomic(ptr, "acquire", 8)
-
-    return sig, codegen
-
-
-@intrinsic
-def atomic_store(typingctx, arr, index, value):  # type: ignore[no-untyped-def]
-    """``arr[index] = value`` written atomically (release): see :func:`atomic_load`."""
-    if not (isinstance(arr, types.Array) and arr.ndim == 1 and arr.dtype == types.int64):
-        return None
-    if not (isinstance(index, types.Integer) and isinstance(value, types.Integer)):
-        return None
-    sig = types.void(arr, index, value)
-
-    def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
-        aryty = signature.args[0]
-        ary = context.make_array(aryty)(context, builder, args[0])
-        i = context.cast(builder, args[1], signature.args[1], types.intp)
-        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [i])
-        v = context.cast(builder, args[2], signature.args[2], types.int64)
-        builder.store_atomic(v, ptr, "release", 8)
-        return context.get_dummy_value()
-
-    return sig, codegen
-
-
-@intrinsic
-def compare_exchange(typingctx, arr, index, expected, value):  # type: ignore[no-untyped-def]
-    """``arr[index] = value`` if it holds ``expected``, atomically (seq_cst); True if it did."""
-    if not (isinstance(arr, types.Array) and arr.ndim == 1 and arr.dtype == types.int64):
-        return None
-    if not all(isinstance(x, types.Integer) for x in (index, expected, value)):
-        return None
-    sig = types.boolean(arr, index, expected, value)
-
-    def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
-        aryty = signature.args[0]
-        ary = context.make_array(aryty)(context, builder, args[0])
-        i = context.cast(builder, args[1], signature.args[1], types.intp)
-        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [i])
-        old = context.cast(builder, args[2], signature.args[2], types.int64)
-        new = context.cast(builder, args[3], signature.args[3], types.int64)
-        res = builder.cmpxchg(ptr, old, new, "seq_cst", "seq_cst")
-        return builder.extract_value(res, 1)
-
-    return sig, codegen
-
-
-@numba.njit(cache=True)
-def claim_below(sync: IntArray, slot: int, limit_slot: int) -> int:
-    """Claim the next unit of ``sync[slot]`` if it is below ``sync[limit_slot]`` (work that is ready):
-    the unit, or -1 if none is ready."""
-    while True:
-        j = atomic_load(sync, slot)
-        if j >= atomic_load(sync, limit_slot):
-            return -1
-        if compare_exchange(sync, slot, j, j + 1):
-            return j
-
-
-#: The C library's call that gives the processor to another runnable thread (None: none is called).
-#: A waiting thread of :func:`run_element_pair` calls it, so that where more threads run than
-#: there are cores (other processes' envs), its wait costs them little.
-YIELD_SYMBOL = "sched_yield" if os.name == "posix" else None
-
-
-@intrinsic
-def relax(typingctx):  # type: ignore[no-untyped-def]
-    """Yield the processor once (:data:`YIELD_SYMBOL`), from a spinning wait."""
-    sig = types.void()
-
-    def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
-        if YIELD_SYMBOL is not None:
-            fnty = ir.FunctionType(ir.IntType(32), [])
-            builder.call(cgutils.get_or_insert_function(builder.module, fnty, YIELD_SYMBOL), [])
-        return context.get_dummy_value()
-
-    return sig, codegen
-
-
 @numba.njit(cache=True, inline="always")
 def _claim(sync: IntArray, slot: int) -> int:
     """Claim the next unit of ``sync[slot]``: its value before the claim."""
@@ -824,28 +726,6 @@ def estimated_samples(e: int, task_of: IntArray, task_f: FloatArray, task_i: Int
     return t / tf[TF_TS]
 
 
-@intrinsic
-def fetch_add(typingctx, counter, index, value):  # type: ignore[no-untyped-def]
-    """``counter[index] += value`` as one atomic read-modify-write; returns the old value.  The
-    threads of :func:`run_batch` take their elements from one shared counter with it.  ``counter``:
-    a 1-D int64 array; ``index`` and ``value``: integers."""
-    if not (isinstance(counter, types.Array) and counter.ndim == 1 and counter.dtype == types.int64):
-        return None
-    if not (isinstance(index, types.Integer) and isinstance(value, types.Integer)):
-        return None
-    sig = types.int64(counter, index, value)
-
-    def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
-        aryty = signature.args[0]
-        ary = context.make_array(aryty)(context, builder, args[0])
-        i = context.cast(builder, args[1], signature.args[1], types.intp)
-        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [i])
-        v = context.cast(builder, args[2], signature.args[2], types.int64)
-        return builder.atomic_rmw("add", ptr, v, "seq_cst")
-
-    return sig, codegen
-
-
 @numba.njit(cache=True, parallel=True, nogil=True)  # nogil: a vector env resets its sub-envs meanwhile
 def run_batch(
     task_of: IntArray, task_f: FloatArray, task_i: IntArray,
@@ -861,7 +741,7 @@ def run_batch(
     The elements' costs differ by orders of magnitude (a slow corner speed runs a minute of
     trajectory, a losing run of the search stops early), so rather than numba's equal split
     of the index range, each thread takes the next element from a shared counter
-    (:func:`fetch_add`) as it finishes one, the longest by :func:`estimated_samples` first.
+    (:func:`~mk3s_gym.core.atomics.fetch_add`) as it finishes one, the longest by :func:`estimated_samples` first.
     Elements are independent and each writes only its own row, so the rows do not depend on
     which thread ran them.
     """
