@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from mk3s_gym.cli import main
+from mk3s_gym.cli import COMPILE_NOTICE, main
 from mk3s_gym.config import ConfigError, load_task, parse_task
 from mk3s_gym.pipeline import MAX_KEPT_SAMPLES
 
@@ -17,7 +17,8 @@ WAYPOINTS = "waypoints: [[0.33, -0.05, 0.12], [0.38, 0.05, 0.16], [0.31, 0.06, 0
 
 
 def _one_line(err: str) -> str:
-    lines = [ln for ln in err.strip().splitlines() if ln.strip()]
+    # The one-time notice that numba is compiling (a fresh cache) is not the error.
+    lines = [ln for ln in err.strip().splitlines() if ln.strip() and ln != COMPILE_NOTICE]
     assert len(lines) == 1, err
     assert "Traceback" not in err
     return lines[0]

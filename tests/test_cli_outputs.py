@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from mk3s_gym.cli import main
+from mk3s_gym.cli import COMPILE_NOTICE, main
 from mk3s_gym.io import MANIFEST, prepare_output_dir, read_manifest, write_outputs
 
 TASK = (
@@ -25,7 +25,7 @@ def task(tmp_path: Path) -> Path:
 
 
 def _one_error_line(err: str) -> str:
-    lines = [ln for ln in err.strip().splitlines() if ln.startswith("mk3s: ")]
+    lines = [ln for ln in err.strip().splitlines() if ln.startswith("mk3s: ") and ln != COMPILE_NOTICE]
     assert len(lines) == 1, err
     assert "Traceback" not in err
     return lines[0]
@@ -139,7 +139,8 @@ def test_a_path_the_planner_rejects_is_bad_input_found_before_any_work(tmp_path,
     task.write_text("waypoints: [[0.35, 0.0, 0.1], [0.40, 0.05, 0.2], [0.35, 0.0, 0.1]]\n")
     assert main(["simulate", str(task), "--out", str(tmp_path / "new")]) == 2
     err = capsys.readouterr().err
-    assert err.strip().splitlines() == [_one_error_line(err)] and "reversal" in err  # nothing but the error
+    lines = [ln for ln in err.strip().splitlines() if ln != COMPILE_NOTICE]
+    assert lines == [_one_error_line(err)] and "reversal" in err  # nothing but the error
     assert not (tmp_path / "new").exists()
 
 

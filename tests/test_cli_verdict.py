@@ -34,7 +34,7 @@ def _write(tmp_path: Path, name: str, body: str) -> Path:
 
 def _verdict_line(err: str) -> str:
     """The one stderr line of an exit 3 (progress lines are 'mk3s <command>: ...')."""
-    lines = [ln for ln in err.strip().splitlines() if ln.startswith("mk3s: ")]
+    lines = [ln for ln in err.strip().splitlines() if ln.startswith("mk3s: ") and ln != COMPILE_NOTICE]
     assert len(lines) == 1, err
     assert lines[0] == err.strip().splitlines()[-1] and "Traceback" not in err
     return lines[0]
@@ -129,7 +129,7 @@ def test_exit_2_policy_on_more_corners_than_it_takes(tmp_path, capsys) -> None:
     task = _write(tmp_path, "zigzag.yaml", ZIGZAG)
     out = tmp_path / "out"
     assert main(["tune", str(task), "--method", "policy", "--model", str(SHIPPED_POLICY_V0), "--out", str(out)]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
+    err = [ln for ln in capsys.readouterr().err.strip().splitlines() if ln != COMPILE_NOTICE]
     assert len(err) == 1 and err[0].startswith("mk3s: error:")
     assert "7 corners" in err[0] and "at most 6" in err[0] and "--method analytic" in err[0]
     assert not out.exists()

@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from mk3s_gym.cli import fleet_names, main
+from mk3s_gym.cli import COMPILE_NOTICE, fleet_names, main
 from mk3s_gym.fleet import TaskError, run_map
 
 ray = pytest.importorskip("ray", reason="Ray is in the dev extra; pip install 'mk3s-gym[cluster]'")
@@ -120,7 +120,7 @@ def test_without_ray_the_error_says_what_to_install(monkeypatch, task_files, tmp
         run_map(_square, ITEMS, ray_address="auto")
     out = tmp_path / "out"
     assert _fleet(task_files, out, "--ray", "auto") == 2
-    err = capsys.readouterr().err.strip().splitlines()
+    err = [ln for ln in capsys.readouterr().err.strip().splitlines() if ln != COMPILE_NOTICE]
     assert err == ["mk3s: error: --ray auto: Ray is not installed; pip install 'mk3s-gym[cluster]'"]
     assert not out.exists()
 
@@ -192,7 +192,7 @@ def test_fleet_with_a_bad_second_file_writes_nothing(task_files, tmp_path, capsy
     bad_file.write_text(bad)
     out = tmp_path / "out"
     assert _fleet([task_files[0], str(bad_file), task_files[1]], out, "--workers", "2") == 2
-    err = capsys.readouterr().err.strip().splitlines()
+    err = [ln for ln in capsys.readouterr().err.strip().splitlines() if ln != COMPILE_NOTICE]
     assert len(err) == 1 and err[0].startswith(f"mk3s: error: {bad_file}") and expect in err[0], err
     assert not out.exists()
 
@@ -202,7 +202,7 @@ def test_fleet_with_a_task_directory_that_is_a_file_writes_nothing(task_files, t
     out.mkdir()
     (out / "a-2").write_text("mine")
     assert _fleet(task_files, out) == 2
-    err = capsys.readouterr().err.strip().splitlines()
+    err = [ln for ln in capsys.readouterr().err.strip().splitlines() if ln != COMPILE_NOTICE]
     assert len(err) == 1 and "a-2: is an existing file" in err[0]
     assert sorted(p.name for p in out.iterdir()) == ["a-2"]
 
