@@ -202,15 +202,16 @@ def plan_element(
     kind, t0, cart, voff, vs, vq, vqd, vqdd)``."""
     ti = task_i[task_of[e]]
     mmax, rmax = ti[TI_MAXPIECES], ti[TI_MAXROWS]
-    kind = np.zeros(mmax, dtype=np.int64)
-    t0 = np.zeros(mmax)
-    pdur = np.zeros(mmax)
-    cart = np.zeros((mmax, CART_WIDTH))
-    voff = np.zeros(mmax + 1, dtype=np.int64)
-    vs = np.zeros(rmax)
-    vq = np.zeros((rmax, 3))
-    vqd = np.zeros((rmax, 3))
-    vqdd = np.zeros((rmax, 3))
+    # plan_into zeroes them
+    kind = np.empty(mmax, dtype=np.int64)
+    t0 = np.empty(mmax)
+    pdur = np.empty(mmax)
+    cart = np.empty((mmax, CART_WIDTH))
+    voff = np.empty(mmax + 1, dtype=np.int64)
+    vs = np.empty(rmax)
+    vq = np.empty((rmax, 3))
+    vqd = np.empty((rmax, 3))
+    vqdd = np.empty((rmax, 3))
     status, seg, m, r, duration = plan_into(
         e, task_of, task_f, task_i, corner_wp, corner_len, corner_arc, line_a, line_holds, line_len, line_dir,
         via_off, s, q, J, fine_off, q1, q2, vt, kind, t0, pdur, cart, voff, vs, vq, vqd, vqdd,
