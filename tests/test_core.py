@@ -324,6 +324,38 @@ def test_one_transition_shared_by_two_threads_gives_the_same_numbers(kind, k, se
         assert a.metrics == b.metrics and a.reward == b.reward and a.error == b.error
 
 
+def test_a_batch_element_rerun_alone_gets_buffers_for_its_own_task():
+    # A batch's rejected element reruns alone with the batch's arrays, its task not task 0: the shared
+    # run must size its plan buffers for its own task (a 13-corner path after a 1-corner one), on a
+    # thread whose buffers are new.
+    import threading
+
+    import mk3s_gym.core.functional as functional
+
+    small = prepare(v0_task(random_task(11)))
+    big = prepare(random_task(0, WIDE_TASK_PARAMS))
+    assert big.packed.max_rows > 4 * small.packed.max_rows
+    sets = [Settings(small.task.corner_velocity, small.task.poles),
+            decode_action(np.ones(len(big.task.waypoints) + 1), big.task)]  # fmt: skip
+    results: dict[bool, list] = {}
+
+    def run(pair: bool) -> None:
+        results[pair] = transition_batch([small, big], sets)
+
+    before = functional.PAIR_THREADS
+    try:
+        for pair in (False, True):
+            functional.PAIR_THREADS = pair
+            t = threading.Thread(target=run, args=(pair,))
+            t.start()
+            t.join()
+    finally:
+        functional.PAIR_THREADS = before
+    assert results[True][1].error is not None  # the big task's fastest setting is rejected, and rerun
+    for a, b in zip(results[False], results[True]):
+        assert a.metrics == b.metrics and a.reward == b.reward and a.executed == b.executed
+
+
 def test_the_pair_chooser_runs_the_faster_way_and_probes_the_other():
     from mk3s_gym.core.functional import PairChooser
 

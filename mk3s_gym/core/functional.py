@@ -668,9 +668,10 @@ def _run_pair(args: tuple[object, ...], out: FloatArray) -> bool:
     """Element 0 of ``args`` into ``out[0]`` on this thread and the helper's; False (``out[0]``
     holding only its plan) if its run is longer than :data:`PAIR_MAX_SAMPLES`."""
     ws = _PAIR_WORKSPACE
-    ti = args[2]
-    assert isinstance(ti, np.ndarray)
-    ws.reserve(1, int(ti[0, K.TI_MAXPIECES]), int(ti[0, K.TI_MAXROWS]))
+    task_of, ti = args[0], args[2]
+    assert isinstance(task_of, np.ndarray) and isinstance(ti, np.ndarray)
+    k = int(task_of[0])  # the element's task: not task 0 where a batch's lowered element runs alone
+    ws.reserve(1, int(ti[k, K.TI_MAXPIECES]), int(ti[k, K.TI_MAXROWS]))
     while True:
         ws.sync[:] = 0
         ws.sampled[:] = 0
