@@ -17,6 +17,7 @@ code).  Unknown keys, wrong types, NaN and non-positive limits raise
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -114,6 +115,18 @@ class Task:
     velocity_margin: float | None = field(default_factory=lambda: packaged().velocity_margin)
     conventional_velocity: float = field(default_factory=lambda: packaged().conventional_velocity)
     corner_velocity_given: bool = True
+
+    def __eq__(self, other: object) -> bool:
+        # The generated __eq__ compares the waypoint arrays with ==, whose truth is ambiguous.
+        if not isinstance(other, Task):
+            return NotImplemented
+        if self is other:
+            return True
+        mine, theirs = self.__dict__, other.__dict__
+        names = [f.name for f in dataclasses.fields(self)]
+        return bool(np.array_equal(self.waypoints, other.waypoints)) and all(
+            mine[n] == theirs[n] for n in names if n != "waypoints"
+        )
 
     @functools.cached_property
     def geometry(self) -> PathGeometry:

@@ -116,8 +116,22 @@ def resolve_task(task: str | Path | Mapping[str, Any] | Task | None) -> Task:
     if isinstance(task, (str, Path)):
         return load_task(task)
     if isinstance(task, Mapping):
-        return parse_task(task, "task")
+        return parse_task(_as_parsed_yaml(task), "task")  # type: ignore[arg-type]
     raise ConfigError(f"task = {task!r} must be a task file path, a mapping or None")
+
+
+def _as_parsed_yaml(value: Any) -> Any:
+    """A task mapping built in Python as YAML would have parsed it: tuples and arrays as lists,
+    numpy scalars as Python numbers (the task file's schema holds only those)."""
+    if isinstance(value, Mapping):
+        return {k: _as_parsed_yaml(v) for k, v in value.items()}
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (list, tuple)):
+        return [_as_parsed_yaml(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
 
 
 def draw_task_seed(
@@ -125,19 +139,30 @@ def draw_task_seed(
 ) -> int | None:
     """The RandomPath task number of a reset: ``options["task_seed"]`` or drawn from ``np_random``
     in ``task_seeds``; None for ChapterPath.  Raises ValueError for bad options."""
+    k = check_reset_options(options, random_tasks)
+    if k is None and random_tasks:
+        return int(np_random.integers(*task_seeds))
+    return k
+
+
+def check_reset_options(options: dict[str, Any] | None, random_tasks: bool) -> int | None:
+    """The ``task_seed`` that reset ``options`` ask for (None: none), checked before a reset
+    changes anything.  Raises ValueError for an unknown option or a bad task seed."""
+    if options is not None and not isinstance(options, Mapping):
+        raise ValueError(f"options = {options!r} must be a dict (valid key: 'task_seed')")
     opts = options or {}
     unknown = set(opts) - {"task_seed"}
     if unknown:
-        raise ValueError(f"unknown reset option {sorted(unknown)[0]!r}; valid: 'task_seed'")
+        raise ValueError(f"unknown reset option {sorted(unknown, key=repr)[0]!r}; valid: 'task_seed'")
     if not random_tasks:
         if "task_seed" in opts:
             raise ValueError("task_seed applies to RandomPath only")
         return None
     k = opts.get("task_seed")
     if k is None:
-        return int(np_random.integers(*task_seeds))
-    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
-        raise ValueError(f"task_seed = {k!r} must be a non-negative integer")
+        return None
+    if isinstance(k, (bool, np.bool_)) or not isinstance(k, (int, np.integer)) or not 0 <= k <= MAX_TASK_SEED:
+        raise ValueError(f"task_seed = {k!r} must be an integer in [0, {MAX_TASK_SEED}]")
     return int(k)
 
 
@@ -393,6 +418,10 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     ) -> None:
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode = {render_mode!r}; valid: None, 'rgb_array'")
+        for name, flag in (("random_tasks", random_tasks), ("legacy_margins", legacy_margins)):
+            if not isinstance(flag, (bool, np.bool_)):  # "no" would be true
+                raise ValueError(f"{name} = {flag!r} must be True or False")
+        random_tasks = bool(random_tasks)
         if random_tasks and task is not None:
             raise ValueError("RandomPath draws its own tasks; pass task= to ChapterPath instead")
         seeds_ok = isinstance(task_seeds, (tuple, list)) and len(task_seeds) == 2
@@ -411,8 +440,6 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
                                   ("task_params", task_params, RandomTaskParams)):  # fmt: skip
             if not isinstance(value, kind):
                 raise ValueError(f"{name} = {value!r} must be a {kind.__name__}")
-        if not isinstance(legacy_margins, (bool, np.bool_)):
-            raise ValueError(f"legacy_margins = {legacy_margins!r} must be True or False")
         self._where = str(task) if isinstance(task, (str, Path)) else ("RandomPath task" if random_tasks else "task")
         if random_tasks:
             first = experiment_task()  # observed until the first reset draws a task
@@ -461,6 +488,7 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[NDArray[np.float32], dict[str, Any]]:
+        check_reset_options(options, self.random_tasks)  # before the generator is reseeded
         super().reset(seed=seed)
         k = draw_task_seed(self.np_random, options, self.random_tasks, self.task_seeds)
         if k is not None:
@@ -542,16 +570,29 @@ class Mk3sVectorEnv(gym.vector.VectorEnv[NDArray[np.float32], NDArray[np.float32
     and ``reward``), with
     ``info["task_seed"]`` the new tasks' numbers (-1 for ChapterPath).
 
-    Arguments: ``num_envs`` and those of :class:`Mk3sEnv`.
+    Gymnasium's vector wrappers that need ``NEXT_STEP`` (``NormalizeObservation``, say) take
+    ``make_vec(..., vectorization_mode="sync")`` instead: the same sub-envs, one at a time.
+    A step before the first :meth:`reset` raises ``gymnasium.error.ResetNeeded``.
+
+    Arguments: ``num_envs``, ``autoreset_mode`` (None or ``SAME_STEP``; anything else is refused)
+    and those of :class:`Mk3sEnv`.
     """
 
     metadata = {"render_modes": [], "autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}
     #: The class of the sub-envs (a subclass's vector env sets its own).
     env_class: type[Mk3sEnv] = Mk3sEnv
 
-    def __init__(self, num_envs: int = 1, **kwargs: Any) -> None:
+    def __init__(self, num_envs: int = 1, autoreset_mode: gym.vector.AutoresetMode | str | None = None,
+                 **kwargs: Any) -> None:  # fmt: skip
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs = {num_envs!r} must be a positive integer")
+        same = gym.vector.AutoresetMode.SAME_STEP
+        if autoreset_mode is not None and autoreset_mode not in (same, same.value):
+            raise ValueError(
+                f"autoreset_mode = {autoreset_mode!r}: this vector env autoresets in the same step (SAME_STEP), "
+                "as its episodes are one step long; for NEXT_STEP or DISABLED use "
+                "gymnasium.make_vec(..., vectorization_mode='sync') or 'async'"
+            )
         if kwargs.get("render_mode") is not None:
             raise ValueError(f"the vector env does not render; render a single {self.env_class.__name__} instead")
         self.num_envs = int(num_envs)
@@ -563,6 +604,13 @@ class Mk3sVectorEnv(gym.vector.VectorEnv[NDArray[np.float32], NDArray[np.float32
         self.action_space = gym.vector.utils.batch_space(e0.action_space, self.num_envs)
         self.random_tasks = e0.random_tasks
         self.reward_params = e0.reward_params
+        self.was_reset = False  # a step before the first reset would run the placeholder task
+
+    def check_reset(self) -> None:
+        """Raise gymnasium's ResetNeeded until :meth:`reset` has been called (as the single env's
+        OrderEnforcing wrapper does)."""
+        if not self.was_reset:
+            raise gym.error.ResetNeeded("call reset() before step(): the sub-envs have no tasks yet")
 
     def _obs(self) -> NDArray[np.float32]:
         return np.stack([e.state.observation for e in self.envs]).astype(np.float32, copy=False)  # type: ignore[misc]
@@ -578,16 +626,25 @@ class Mk3sVectorEnv(gym.vector.VectorEnv[NDArray[np.float32], NDArray[np.float32
         elif isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
             seeds = [int(seed) + i for i in range(self.num_envs)]
         else:
-            seeds = list(seed)  # type: ignore[arg-type]
+            if not isinstance(seed, (list, tuple)):
+                raise ValueError(f"seed = {seed!r} must be an integer, None or a list of one per sub-env")
+            seeds = list(seed)
             if len(seeds) != self.num_envs:
                 raise ValueError(f"{len(seeds)} seeds for num_envs = {self.num_envs}; give one per sub-env")
+        # Every argument is checked before any sub-env resets, so a bad one changes nothing.
+        for i, s in enumerate(seeds):
+            if s is not None and (isinstance(s, (bool, np.bool_)) or not isinstance(s, (int, np.integer)) or s < 0):
+                raise ValueError(f"seed {s!r} of sub-env {i} must be a non-negative integer or None")
+        check_reset_options(options, self.random_tasks)
         for e, s in zip(self.envs, seeds):
             e.reset(seed=s, options=options)
+        self.was_reset = True
         return self._obs(), {"task_seed": self._seeds(), "_task_seed": np.ones(self.num_envs, dtype=np.bool_)}
 
     def step(  # type: ignore[override]  # rewards float64 and flags bool, as SyncVectorEnv returns them
         self, actions: NDArray[np.float32]
     ) -> tuple[NDArray[np.float32], NDArray[np.float64], NDArray[np.bool_], NDArray[np.bool_], dict[str, Any]]:
+        self.check_reset()
         a = np.asarray(actions)
         if a.shape != self.action_space.shape:
             raise ValueError(f"actions have shape {a.shape}; this vector env takes {self.action_space.shape}")

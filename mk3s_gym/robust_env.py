@@ -200,6 +200,7 @@ class RobustPathVectorEnv(Mk3sVectorEnv):
     def step(  # type: ignore[override]
         self, actions: NDArray[np.float32]
     ) -> tuple[NDArray[np.float32], NDArray[np.float64], NDArray[np.bool_], NDArray[np.bool_], dict[str, Any]]:
+        self.check_reset()
         a = np.asarray(actions)
         if a.shape != self.action_space.shape:
             raise ValueError(f"actions have shape {a.shape}; this vector env takes {self.action_space.shape}")

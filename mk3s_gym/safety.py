@@ -28,6 +28,7 @@ from dataclasses import dataclass
 from typing import Any, SupportsFloat
 
 import gymnasium as gym
+import numpy as np
 
 from .core.functional import Outcome
 from .core.reward import RewardTerms
@@ -191,6 +192,8 @@ class SafetyStepWrapper(gym.Wrapper):  # type: ignore[type-arg]
     """
 
     def __init__(self, env: gym.Env, penalized: bool = False) -> None:  # type: ignore[type-arg]
+        if not isinstance(penalized, (bool, np.bool_)):  # "no" would be true
+            raise ValueError(f"penalized = {penalized!r} must be True or False")
         super().__init__(env)
         self.penalized = bool(penalized)
 

@@ -290,6 +290,41 @@ def test_vector_env_rejects_bad_arguments():
         venv.reset(seed=[1, 2, 3])
 
 
+@pytest.mark.parametrize("env_id", mk3s_gym.ENV_IDS)
+def test_vector_env_needs_a_reset_and_checks_every_argument_before_resetting(env_id):
+    venv = gym.make_vec(env_id, num_envs=2, vectorization_mode="vector_entry_point")
+    action = np.zeros(venv.action_space.shape, np.float32)
+    with pytest.raises(gym.error.ResetNeeded):  # the sub-envs hold only a placeholder task
+        venv.step(action)
+    obs, info = venv.reset(seed=3)
+    random = venv.unwrapped.random_tasks
+    bad = [dict(seed=[1, -1]), dict(seed=[1, "2"]), dict(seed="7"), dict(options={"bogus": 1}),
+           dict(options={"task_seed": 2**63 if random else 1})]  # fmt: skip
+    for kw in bad:
+        with pytest.raises(ValueError):
+            venv.reset(**kw)
+        # Nothing changed: the same tasks, and below, the same next step as a vector env never asked.
+        assert [e.task_seed for e in venv.unwrapped.envs] == list(np.where(info["task_seed"] < 0, None,
+                                                                           info["task_seed"]))  # fmt: skip
+    again = gym.make_vec(env_id, num_envs=2, vectorization_mode="vector_entry_point")
+    again.reset(seed=3)
+    a, b = venv.step(action), again.step(action)
+    assert a[0].tobytes() == b[0].tobytes() and a[1].tobytes() == b[1].tobytes()
+    assert a[4]["task_seed"].tobytes() == b[4]["task_seed"].tobytes()  # the generators were not reseeded
+
+
+def test_vector_env_takes_same_step_autoreset_only():
+    same = gym.vector.AutoresetMode.SAME_STEP
+    for mode in (None, same, "SameStep"):
+        venv = gym.make_vec(mk3s_gym.ENV_IDS[0], num_envs=1, vectorization_mode="vector_entry_point",
+                            **({} if mode is None else {"autoreset_mode": mode}))  # fmt: skip
+        assert venv.metadata["autoreset_mode"] == same
+    for mode in (gym.vector.AutoresetMode.NEXT_STEP, gym.vector.AutoresetMode.DISABLED, "next"):
+        with pytest.raises(ValueError, match="SAME_STEP.*sync"):
+            gym.make_vec(mk3s_gym.ENV_IDS[0], num_envs=1, vectorization_mode="vector_entry_point",
+                         autoreset_mode=mode)  # fmt: skip
+
+
 def test_vector_env_info_holds_the_runs_scalars():
     venv = gym.make_vec(mk3s_gym.ENV_IDS[1], num_envs=2, vectorization_mode="vector_entry_point")
     venv.reset(seed=5)

@@ -1062,6 +1062,45 @@ def test_bad_constructor_arguments_raise(kw):
     assert_one_line(exc, str(next(iter(kw.values()))))
 
 
+@pytest.mark.parametrize("flag", ["no", "", 1, None, [True]], ids=repr)
+def test_boolean_arguments_take_booleans_only(flag):
+    # A truthy string must not turn ChapterPath into a random-task env, nor a wrapper penalise.
+    from mk3s_gym.safety import SafetyStepWrapper
+
+    with pytest.raises(ValueError) as exc:
+        Mk3sEnv(random_tasks=flag)
+    assert_one_line(exc, "random_tasks", repr(flag), "True or False")
+    with pytest.raises(ValueError) as exc:
+        SafetyStepWrapper(make(CHAPTER_V1), penalized=flag)
+    assert_one_line(exc, "penalized", repr(flag), "True or False")
+    assert Mk3sEnv(random_tasks=np.bool_(True)).random_tasks is True
+
+
+def test_python_built_task_mappings_and_numpy_numbers_are_taken():
+    as_yaml = {"waypoints": CHAPTER_WAYPOINTS, "tolerance": 0.002, "servo": {"kp": [15.0, 14.0, 13.0]}}
+    built = {"waypoints": np.array(CHAPTER_WAYPOINTS), "tolerance": np.float32(0.002),
+             "servo": {"kp": (np.float64(15.0), 14, np.int64(13))}}  # fmt: skip
+    tuples = {**as_yaml, "waypoints": tuple(tuple(w) for w in CHAPTER_WAYPOINTS)}
+    want = make(CHAPTER_V1, task=as_yaml).unwrapped.task
+    for task in (built, tuples):
+        got = make(CHAPTER_V1, task=task).unwrapped.task
+        assert got.waypoints.tobytes() == want.waypoints.tobytes() and got.servo.kp == want.servo.kp
+        assert got.tolerance == float(np.float32(0.002)) if task is built else got == want
+    w = RewardParams(contour_weight=np.float32(0.25), tube_weight=np.int64(2))
+    assert w.contour_weight == 0.25 and type(w.contour_weight) is float and type(w.tube_weight) is float
+    with pytest.raises(ValueError, match="finite number"):
+        RewardParams(contour_weight=np.float32("nan"))
+
+
+def test_tasks_compare_by_value():
+    V1 = env_task_params("mk3s_gym/RandomPath-v1")[1]
+    a, b = random_task(5, V1), random_task(5, V1)
+    assert a is not b and a == b and not (a != b)
+    assert a != random_task(6, V1)
+    assert a != dataclasses.replace(a, waypoints=a.waypoints + 1e-9)
+    assert a != dataclasses.replace(a, tolerance=2 * a.tolerance) and a != "a task"
+
+
 @pytest.mark.parametrize("env_id", mk3s_gym.ENV_IDS)
 def test_unknown_reset_option_raises(env_id):
     env = make(env_id)
@@ -1077,14 +1116,14 @@ def test_task_seed_option_is_random_path_only():
 
 
 @pytest.mark.parametrize(
-    "k", [True, False, np.bool_(True), 3.0, np.float64(3.0), 1e3, "3", -1, np.int64(-2), [3]], ids=repr
+    "k", [True, False, np.bool_(True), 3.0, np.float64(3.0), 1e3, "3", -1, np.int64(-2), [3], 2**63], ids=repr
 )
 def test_bad_task_seed_option_raises(k):
     env = make(RANDOM).unwrapped
     obs, info = env.reset(seed=0, options={"task_seed": 5})
     with pytest.raises(ValueError) as exc:
         env.reset(options={"task_seed": k})
-    assert_one_line(exc, "task_seed", repr(k), "non-negative integer")
+    assert_one_line(exc, "task_seed", repr(k), "an integer in [0, 9223372036854775807]")
     # The env keeps its task.
     assert env.task_seed == info["task_seed"] == 5
     assert observe(env.task).tobytes() == obs.tobytes()

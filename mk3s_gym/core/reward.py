@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,8 +32,11 @@ class RewardParams:
         # run below every compliant one) or make it NaN; zero switches a term off.
         for f in dataclasses.fields(self):
             w = getattr(self, f.name)
-            if isinstance(w, bool) or not isinstance(w, (int, float)) or not (math.isfinite(w) and w >= 0.0):
+            real = isinstance(w, numbers.Real) and not isinstance(w, (bool, np.bool_))
+            if not (real and math.isfinite(w) and w >= 0.0):
                 raise ValueError(f"RewardParams.{f.name} = {w!r} must be a finite number >= 0")
+            if not isinstance(w, (int, float)):
+                object.__setattr__(self, f.name, float(w))  # a numpy scalar (np.float32, ...) as the float it is
 
     @property
     def penalizes(self) -> bool:
