@@ -528,8 +528,9 @@ def pair_work(
 
     The thread that owns the servo runs each block through it as soon as the block is sampled,
     computes effector blocks the other has not taken, and scores the blocks in order: the
-    servo's arrays stay in its cache.  The second caller takes the servo on arrival; the first
-    samples while blocks are left, then takes the servo if no one has, or else effector blocks."""
+    servo's arrays stay in its cache.  The second caller takes the servo on arrival, and samples
+    blocks while the next one for the servo is not yet sampled; the first samples while blocks
+    are left, then takes the servo if no one has, or else effector blocks."""
     nb = (n + BLOCK - 1) // BLOCK
     ts = tf[TF_TS]
     t = np.empty(BLOCK)
@@ -551,6 +552,7 @@ def pair_work(
     nxt = 0  # the next block through the servo (its owner's)
     scored = 0
     sampling = first
+    helping = not first  # the second caller: also samples while its servo waits
     while True:
         if sampling:
             sampling = pair_sample(sync, sampled, bad, tf, n, duration, kind, t0, cart, voff, vs, vq, vqd, vqdd, qr,
@@ -568,6 +570,13 @@ def pair_work(
             nxt += 1
             atomic_store(sync, SY_SERVOED, nxt)
             continue
+        if helping:
+            # The servo waits for a block the sampler has not finished: sample one meanwhile (the
+            # sampling is most of a run's work, the servo a sequential part of the rest).
+            helping = pair_sample(sync, sampled, bad, tf, n, duration, kind, t0, cart, voff, vs, vq, vqd, vqdd, qr,
+                                  pr, t, idx)  # fmt: skip
+            if helping:
+                continue
         j = claim_below(sync, SY_EFFECT, SY_SERVOED)
         if j >= 0:
             pair_effector(j, n, tf, wps, th, thd, p, v, err, done)
