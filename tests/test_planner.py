@@ -322,3 +322,39 @@ def test_arcs_that_do_not_fit_their_legs_are_shrunk_to_fit() -> None:
     traj = plan(PlannerInput(wp, 0.1, (1e-3, 1e-3), (0.7,) * 3, 1e-3))
     s = traj.sample(np.linspace(0.0, traj.duration, 20001))
     assert np.max(polyline_distance(np.ascontiguousarray(s.p), wp)) <= 1e-3
+
+
+# --------------------------------------------------------------------------- joint 1's +-180 deg limit
+
+behind = st.tuples(st.floats(-0.45, 0.45), st.floats(-0.45, 0.45), st.floats(0.0, 0.3)).map(np.array)
+
+
+@SETTINGS
+@given(wp=st.lists(behind, min_size=2, max_size=5).map(np.array))
+def test_a_segment_is_rejected_exactly_where_theta1_wraps_along_it(wp: np.ndarray) -> None:
+    # Independent check: numpy's arctan2 on points every 0.1 mm; joint 1 wraps where it jumps by
+    # more than pi between neighbours (a continuous theta1 moves far less than that in 0.1 mm,
+    # unless the segment passes within a hair of the base axis, which is left out).
+    from mk3s_gym.planner.kernels import joint1_limit_crossing
+
+    seg = np.diff(wp, axis=0)
+    assume(np.all(np.linalg.norm(seg, axis=1) > 1e-3))
+    first = -1
+    for i, (a, d) in enumerate(zip(wp[:-1], seg)):
+        f = np.linspace(0.0, 1.0, int(np.linalg.norm(d) / 1e-4) + 2)[:, None]
+        p = a + f * d
+        p[0], p[-1] = a, wp[i + 1]  # the ends exactly (a + 0 d turns y = -0.0 into +0.0)
+        assume(np.hypot(p[:, 0], p[:, 1]).min() > 1e-3)
+        if first < 0 and np.abs(np.diff(np.arctan2(p[:, 1], p[:, 0]))).max() > math.pi:
+            first = i
+    assert joint1_limit_crossing(np.ascontiguousarray(wp)) == first
+
+
+def test_a_path_behind_the_base_is_refused_as_its_mirror_is_planned() -> None:
+    behind_base = np.array([[-0.33, -0.05, 0.12], [-0.38, 0.05, 0.16], [-0.31, 0.06, 0.26]])
+    with pytest.raises(ValueError, match=r"segment 0 \(waypoints 0-1\) passes behind the base through joint 1's"):
+        plan(PlannerInput(behind_base, 0.05, (0.01,), (0.648,) * 3, 1e-3))
+    with pytest.raises(ValueError, match="joint 1's limit"):
+        path_geometry(PlannerInput(behind_base, 0.05, (0.01,), (0.648,) * 3, 1e-3))
+    turned = behind_base[:, [1, 0, 2]] * np.array([-1.0, 1.0, 1.0])  # the same shape across -y instead
+    assert plan(PlannerInput(turned, 0.05, (0.01,), (0.648,) * 3, 1e-3)).duration > 0

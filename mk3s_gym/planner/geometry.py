@@ -279,7 +279,7 @@ def _linspace(start: float, stop: float, num: int) -> FloatArray:
 
 
 def check_polyline(wp: FloatArray, arm: ArmParams) -> tuple[FloatArray, FloatArray]:
-    """Reject repeated and unreachable waypoints.
+    """Reject repeated and unreachable waypoints, and segments through joint 1's +-180 deg limit.
 
     Returns the segment lengths (m), shape (n-1,), and the waypoints' joint angles (rad), shape (n, 3).
     """
@@ -288,6 +288,23 @@ def check_polyline(wp: FloatArray, arm: ArmParams) -> tuple[FloatArray, FloatArr
         if L < MIN_SEGMENT_M:
             point = tuple(float(x) for x in wp[i])
             raise ValueError(f"waypoints {i} and {i + 1} repeat the point {point} m; remove one")
-    q, _, bad = kinematics.ik_jac_batch(np.ascontiguousarray(wp, dtype=float), np.asarray(arm.links, dtype=float))
+    w = np.ascontiguousarray(wp, dtype=float)
+    q, _, bad = kinematics.ik_jac_batch(w, np.asarray(arm.links, dtype=float))
     raise_unreachable(wp, bad, arm)  # names the first unreachable waypoint and how far out it is
+    i = kernels.joint1_limit_crossing(w)
+    if i >= 0:
+        raise ValueError(joint1_limit_message(w, i))
     return seglen, q
+
+
+def joint1_limit_message(wp: FloatArray, i: int) -> str:
+    """Why segment ``i`` of ``wp`` (m) is rejected (:func:`~mk3s_gym.planner.kernels.joint1_limit_crossing`)."""
+    a, b = wp[i], wp[i + 1]
+    x = kernels.joint1_crossing_x(a, b)
+    t = 0.0 if b[0] == a[0] else (x - a[0]) / (b[0] - a[0])
+    z = a[2] + t * (b[2] - a[2])
+    return (
+        f"segment {i} (waypoints {i}-{i + 1}) passes behind the base through joint 1's limit of +-180 deg "
+        f"(the half-plane y = 0, x < 0) at ({x:.4g}, 0, {z:.4g}) m; joint 1 turns within (-180, 180] deg: "
+        "rotate the path about the z axis, or move it, so that it does not cross behind the base"
+    )

@@ -933,6 +933,30 @@ GC_WIDTH = 19
 
 
 @numba.njit(cache=True)
+def joint1_limit_crossing(wp: FloatArray) -> int:
+    """The first segment of the polyline ``wp`` (m) that passes behind the base through joint 1's
+    limit theta1 = +-pi (the half-plane y = 0, x < 0, where atan2 wraps by 2 pi), or -1.  A
+    waypoint on that half-plane counts as atan2 takes it: theta1 = pi at y = +0, -pi at y = -0."""
+    for i in range(wp.shape[0] - 1):
+        ya, yb = wp[i, 1], wp[i + 1, 1]
+        if (math.copysign(1.0, ya) > 0.0) == (math.copysign(1.0, yb) > 0.0):
+            continue
+        if joint1_crossing_x(wp[i], wp[i + 1]) < 0.0:
+            return i
+    return -1
+
+
+@numba.njit(cache=True)
+def joint1_crossing_x(a: FloatArray, b: FloatArray) -> float:
+    """Where segment a -> b (m) meets the plane y = 0: its x (m); the smaller x where both ends
+    lie on that plane."""
+    d = a[1] - b[1]
+    if d == 0.0:
+        return min(a[0], b[0])
+    return a[0] + (a[1] / d) * (b[0] - a[0])
+
+
+@numba.njit(cache=True)
 def path_geometry_kernel(
     wp: FloatArray, links: FloatArray, rho_c: float, k: float, via_spacing: float, vr: float, amax: FloatArray,
     min_segment: float, collinear_turn: float, min_interior: float, fit_share: float, stop_unheld: bool,
@@ -953,8 +977,8 @@ def path_geometry_kernel(
         limit (the lines after it are not computed); ``GEO_NOT_FIT`` when ``need_fit`` and the arcs
         at the full clearance would not leave part of every segment
         (:func:`~mk3s_gym.planner.arcs_fit_at_full_tolerance` False; nothing after is computed);
-        ``GEO_INVALID`` for a path the planner rejects (repeated or unreachable points, a reversal
-        corner: the caller names the error).
+        ``GEO_INVALID`` for a path the planner rejects (repeated or unreachable points, a segment
+        through joint 1's limit, a reversal corner: the caller names the error).
     seglen : ndarray, shape (n - 1,)
         Segment lengths (m).
     q_wp : ndarray, shape (n, 3)
@@ -988,7 +1012,7 @@ def path_geometry_kernel(
         if seglen[i] < min_segment:
             return GEO_INVALID, seglen, e2d, ei, e2d, e1d, e2d, ei, e1d, e2d, e3d, e2d, eb
     q_wp, _, bad = ik_jac_batch(wp, links)
-    if bad >= 0:
+    if bad >= 0 or joint1_limit_crossing(wp) >= 0:
         return GEO_INVALID, seglen, q_wp, ei, e2d, e1d, e2d, ei, e1d, e2d, e3d, e2d, eb
     # The arcs at the full clearance (None where collinear), then shrunk where they would not fit.
     full = np.zeros((n, GC_WIDTH))
