@@ -358,3 +358,17 @@ def test_a_path_behind_the_base_is_refused_as_its_mirror_is_planned() -> None:
         path_geometry(PlannerInput(behind_base, 0.05, (0.01,), (0.648,) * 3, 1e-3))
     turned = behind_base[:, [1, 0, 2]] * np.array([-1.0, 1.0, 1.0])  # the same shape across -y instead
     assert plan(PlannerInput(turned, 0.05, (0.01,), (0.648,) * 3, 1e-3)).duration > 0
+
+
+def test_a_segment_through_the_base_axis_is_refused_and_one_beside_it_is_not() -> None:
+    from mk3s_gym.planner.kernels import base_axis_crossing
+
+    through = np.array([[0.2, 0.0, 0.1], [-0.2, 0.0, 0.12], [-0.2, 0.1, 0.1]])
+    with pytest.raises(ValueError, match=r"segment 0 \(waypoints 0-1\) passes through the base axis .* z = 0.11 m"):
+        plan(PlannerInput(through, 0.05, (0.01,), (0.648,) * 3, 1e-3))
+    for shift in (1e-3, -1e-3):  # beside the axis: theta1 swings fast there, and the lines slow down for it
+        beside = through + np.array([0.0, shift, 0.0])
+        assert base_axis_crossing(beside) == -1
+    # A segment that ends on its way to the axis, or points away from it, does not pass through it.
+    assert base_axis_crossing(np.array([[0.2, 0.0, 0.1], [0.3, 0.0, 0.1]])) == -1
+    assert base_axis_crossing(np.array([[0.3, 0.1, 0.1], [0.3, 0.1, 0.3], [-0.3, -0.1, 0.2]])) == 1

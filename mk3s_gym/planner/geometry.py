@@ -291,6 +291,15 @@ def check_polyline(wp: FloatArray, arm: ArmParams) -> tuple[FloatArray, FloatArr
     w = np.ascontiguousarray(wp, dtype=float)
     q, _, bad = kinematics.ik_jac_batch(w, np.asarray(arm.links, dtype=float))
     raise_unreachable(wp, bad, arm)  # names the first unreachable waypoint and how far out it is
+    i = kernels.base_axis_crossing(w)
+    if i >= 0:
+        a, b = w[i], w[i + 1]
+        t = (a[0] * a[0] + a[1] * a[1]) / ((a[0] - b[0]) * a[0] + (a[1] - b[1]) * a[1])
+        raise ValueError(
+            f"segment {i} (waypoints {i}-{i + 1}) passes through the base axis x = y = 0 at z = "
+            f"{a[2] + t * (b[2] - a[2]):.4g} m, where joint 1 is undefined (it would turn 180 deg at once); "
+            "move the path off the axis"
+        )
     i = kernels.joint1_limit_crossing(w)
     if i >= 0:
         raise ValueError(joint1_limit_message(w, i))

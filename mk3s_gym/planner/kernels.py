@@ -947,6 +947,17 @@ def joint1_limit_crossing(wp: FloatArray) -> int:
 
 
 @numba.njit(cache=True)
+def base_axis_crossing(wp: FloatArray) -> int:
+    """The first segment of ``wp`` (m) whose interior passes through the base axis x = y = 0, where
+    theta1 is undefined (it turns by pi at once), or -1.  Its ends are checked as waypoints."""
+    for i in range(wp.shape[0] - 1):
+        ax, ay, bx, by = wp[i, 0], wp[i, 1], wp[i + 1, 0], wp[i + 1, 1]
+        if ax * by - ay * bx == 0.0 and ax * bx + ay * by < 0.0:
+            return i
+    return -1
+
+
+@numba.njit(cache=True)
 def joint1_crossing_x(a: FloatArray, b: FloatArray) -> float:
     """Where segment a -> b (m) meets the plane y = 0: its x (m); the smaller x where both ends
     lie on that plane."""
@@ -1012,7 +1023,7 @@ def path_geometry_kernel(
         if seglen[i] < min_segment:
             return GEO_INVALID, seglen, e2d, ei, e2d, e1d, e2d, ei, e1d, e2d, e3d, e2d, eb
     q_wp, _, bad = ik_jac_batch(wp, links)
-    if bad >= 0 or joint1_limit_crossing(wp) >= 0:
+    if bad >= 0 or base_axis_crossing(wp) >= 0 or joint1_limit_crossing(wp) >= 0:
         return GEO_INVALID, seglen, q_wp, ei, e2d, e1d, e2d, ei, e1d, e2d, e3d, e2d, eb
     # The arcs at the full clearance (None where collinear), then shrunk where they would not fit.
     full = np.zeros((n, GC_WIDTH))

@@ -129,7 +129,11 @@ def line_prep(a: FloatArray, b: FloatArray, inp: PlannerInput) -> LinePrep:
     links = np.asarray(inp.arm.links, dtype=float)
     q, J, cl, bad = kernels.line_prep(a, d, s, links)
     if bad >= 0:
-        raise_unreachable(a + s[bad] * d, 0, inp.arm)
+        try:
+            raise_unreachable(a + s[bad] * d, 0, inp.arm)
+        except ValueError as exc:  # the point lies between waypoints: say which stretch of the path
+            ends = " to ".join("(" + ", ".join(f"{float(x):.4g}" for x in p) + ")" for p in (a, b))
+            raise ValueError(f"the path's line from {ends} m: {exc}") from None
     vr = inp.rated_velocity
     holds = bool(np.all(vr * vr * cl <= np.asarray(inp.accel_limit)))
     prep = LinePrep(L, d, n, s, q, J, cl, holds, None, None)
