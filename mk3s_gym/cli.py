@@ -25,8 +25,9 @@ purpose and exits 0.  A fleet exits 0 when every task keeps the constraints,
 3 when any breaks one (one stderr line per such task), and 2, with nothing
 written, when any task file is bad (all are checked before any is tuned).
 
-``--out`` is checked before any work (an existing file, a path under a file,
-or a directory that cannot be created or written is bad input).  Outputs are
+``--out`` is checked before any work (an existing file, a path under a file, a
+directory holding a directory named as one of the outputs or the manifest, or a
+directory that cannot be created or written is bad input).  Outputs are
 written only after every run succeeded, each file whole (temporary file, then
 rename); the directory's manifest (``.mk3s-manifest.json``) lists what each
 run wrote, and outputs of an earlier run that this one did not rewrite are
@@ -144,13 +145,25 @@ def metrics_table(runs: Mapping[str, RunResult]) -> str:
     return "\n".join(lines)
 
 
+def _output_names(runs: Sequence[str], extra: Sequence[str] = ()) -> tuple[str, ...]:
+    """The files :func:`_render_outputs` makes for ``runs`` (and ``extra``), so that ``--out`` is checked
+    for them before any work."""
+    return ("metrics.json", "config.yaml", *(f"{r}.csv" for r in runs), "fig6_velocity_acceleration.png",
+            "fig7_paths.png", *extra)  # fmt: skip
+
+
+#: What a single ``mk3s tune`` writes (a fleet's task directory too).
+_TUNE_OUTPUTS = _output_names(("conventional", "proposed", "tuned"), ("settings.json", "taught_data.csv"))
+
+
 @contextlib.contextmanager
-def _output_dir(path: str) -> Iterator[OutputDir]:
-    """Check ``--out`` before any work (a bad one raises OutputDirError: exit 2); if the run then
-    fails, remove the directories the check created (only while they are still empty)."""
+def _output_dir(path: str, outputs: Sequence[str] = ()) -> Iterator[OutputDir]:
+    """Check ``--out`` before any work (a bad one raises OutputDirError: exit 2; ``outputs``: the
+    files the run writes there); if the run then fails, remove the directories the check created
+    (only while they are still empty)."""
     from .io import prepare_output_dir
 
-    out = prepare_output_dir(path)
+    out = prepare_output_dir(path, outputs=outputs)
     try:
         yield out
     except BaseException:
@@ -296,6 +309,16 @@ def _check_length(task: Task, own_speeds: bool = True) -> None:
         )
     if not own_speeds:
         return
+    # The planner's own check of this prints v_plan unrounded; said here with 6 digits, rounded down so
+    # that the bound given is one that passes.
+    vplan = task.planning_rated_velocity
+    for i, v in enumerate(task.corner_velocity):
+        if v > vplan:
+            top = _round_down(vplan)
+            raise ValueError(
+                f"corner_velocity[{i}] = {v!r} m/s exceeds the planned rated velocity {top:.6g} m/s "
+                f"(rated_velocity (1 - velocity_margin)); give a value in (0, {top:.6g}] m/s"
+            )
     from .core.functional import pack, plan_status
     from .planner import plan
 
@@ -310,6 +333,16 @@ def _check_length(task: Task, own_speeds: bool = True) -> None:
             f"{duration:.6g} s: {n} samples at sample_time = {ts!r} s, more than the {MAX_KEPT_SAMPLES} the "
             "outputs may hold; raise corner_velocity or max_joint_acceleration, or split the path"
         )
+
+
+def _round_down(x: float, digits: int = 6) -> float:
+    """``x`` > 0 rounded down to ``digits`` significant digits (a bound printed with ``%.6g`` that holds)."""
+    from decimal import ROUND_FLOOR, Decimal
+
+    if float(f"{x:.{digits}g}") <= x:  # as read back from the message: 0.15 passes where v_plan is 0.15
+        return x
+    d = Decimal(x)  # exact: float arithmetic would floor 1.0 to 0.99999
+    return float(d.quantize(Decimal(1).scaleb(d.adjusted() - digits + 1), rounding=ROUND_FLOOR))
 
 
 def _run_methods(task: Task, names: Sequence[str]) -> dict[str, RunResult]:
@@ -332,11 +365,11 @@ def _run_methods(task: Task, names: Sequence[str]) -> dict[str, RunResult]:
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
-    task = experiment_task()
-    with _output_dir(args.out) as out:
-        _progress("mk3s reproduce: the chapter's experiment")
-        from .pipeline import METHODS
+    from .pipeline import METHODS
 
+    task = experiment_task()
+    with _output_dir(args.out, _output_names(METHODS)) as out:
+        _progress("mk3s reproduce: the chapter's experiment")
         runs = _run_methods(task, METHODS)
         summary = _write_outputs(out, task, runs, "reproduce")
     print(metrics_table(runs))
@@ -356,7 +389,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         task = _check_path(experiment_task())
     else:
         task = _check_path(load_task(args.task))
-    with _output_dir(args.out) as out:
+    with _output_dir(args.out, _output_names(("conventional", "proposed"))) as out:
         _progress(f"mk3s simulate: {args.task}")
         source = "task file"
         if not task.corner_velocity_given:
@@ -366,10 +399,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             # each corner's own analytical v_t is a setting the arc can actually run.
             task = dataclasses.replace(task, corner_velocity=analytic_corner_velocity(task))
             source = "analytic"
-            _progress(
-                f"mk3s simulate: {args.task} gives no corner_velocity; using each corner's analytical v_t "
-                f"({_vt_text(task.corner_velocity)})"
-            )
+            if task.corner_velocity:  # a straight line has no corner to speak of
+                _progress(
+                    f"mk3s simulate: {args.task} gives no corner_velocity; using each corner's analytical v_t "
+                    f"({_vt_text(task.corner_velocity)})"
+                )
         runs = _run_methods(task, ("conventional", "proposed"))
         verdict = judge(task, runs["proposed"].metrics, SIMULATE_ADVICE.format(task=args.task))
         summary = _write_outputs(
@@ -745,7 +779,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
         )
     policy = _load_policy(args)
     job = _prepare_tune(args, files[0] if files else None, policy)
-    with _output_dir(args.out) as out:
+    with _output_dir(args.out, _TUNE_OUTPUTS) as out:
         _progress(f"mk3s tune: {job.where}, method {args.method}")
         res = tune_task(job, progress=True)
         summary = _write_files(out.path, res.files, res.command)
@@ -921,8 +955,8 @@ def _tune_fleet(args: argparse.Namespace, files: list[str]) -> int:
     else:
         ran_on = f"{n_local} local worker processes" if n_local > 1 else "this process"
     with contextlib.ExitStack() as stack:
-        out = stack.enter_context(_output_dir(args.out))
-        task_dirs = [stack.enter_context(_output_dir(str(out.path / n))) for n in names]
+        out = stack.enter_context(_output_dir(args.out, FLEET_FILES))
+        task_dirs = [stack.enter_context(_output_dir(str(out.path / n), _TUNE_OUTPUTS)) for n in names]
         _progress(f"mk3s tune: {len(jobs)} tasks, method {args.method}, on {ran_on}")
         t0 = time.perf_counter()
         results: list[TuneResult] = []

@@ -213,17 +213,29 @@ TASK_MAXIMA: dict[str, tuple[float, str]] = {
     "robot.links": (100.0, "m"),
     "conventional_velocity": (1.0e3, "m/s"),
 }
+#: Lower bounds (SI units) where positive is not enough: a servo gain of 1e-9 1/s is no servo (its
+#: loop would take years to settle, and the compensator's taught data grows to ~1e17 rad).
+TASK_MINIMA: dict[str, tuple[float, str]] = {
+    "servo.kp": (1.0e-2, "1/s"),
+    "servo.kv": (1.0e-2, "1/s"),
+}
 #: The magnitudes (1/s) a compensator pole may have.
 POLE_MAGNITUDE_RANGE = (1.0e-6, 1.0e9)
 
 
 def _check_maxima(values: Mapping[str, float | tuple[float, ...]], where: str) -> None:
+    """Each value within :data:`TASK_MAXIMA` (and :data:`TASK_MINIMA` where it has a bound)."""
     for key, v in values.items():
         top, unit = TASK_MAXIMA[key]
+        low = TASK_MINIMA.get(key)
         for i, x in enumerate(v if isinstance(v, tuple) else (v,)):
+            name = f"{key}[{i}]" if isinstance(v, tuple) else key
             if x > top:
-                name = f"{key}[{i}]" if isinstance(v, tuple) else key
                 raise ConfigError(f"{where}: {name} = {x!r} {unit} is out of range; give at most {top:g} {unit}")
+            if low is not None and x < low[0]:
+                raise ConfigError(
+                    f"{where}: {name} = {x!r} {unit} is out of range; give a value in [{low[0]:g}, {top:g}] {unit}"
+                )
 
 
 def parse_task(

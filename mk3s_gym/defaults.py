@@ -78,10 +78,29 @@ class _UniqueKeyLoader(yaml.SafeLoader):
     """yaml's SafeLoader, but a key given twice in one mapping is an error (PyYAML keeps the last)."""
 
 
+class _KeyProblem(yaml.YAMLError):
+    """A key a task file cannot have (a list or a mapping); ``str()`` is the message, line included."""
+
+
+def _short(v: Any, limit: int = 60) -> str:
+    text = repr(v)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 def _unique_mapping(loader: yaml.SafeLoader, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
     seen: set[Any] = set()
     for key_node, _ in node.value:
-        key = loader.construct_object(key_node, deep=deep)
+        key = loader.construct_object(key_node, deep=True)  # as construct_mapping builds keys: whole
+        if isinstance(key, (list, dict)):  # unhashable: `{[x, y, z], ...}` (braces for a list) makes these
+            kind, hint = (
+                ("list", "did you write {...} for a list? use [...]")
+                if isinstance(key, list)
+                else ("mapping", "a key is a plain name and a colon, as waypoints: [...]")
+            )
+            raise _KeyProblem(
+                f"a key is a {kind} ({_short(key)}) at line {key_node.start_mark.line + 1}; "
+                f"keys are names such as waypoints ({hint})"
+            )
         if key in seen:
             raise yaml.constructor.ConstructorError(
                 None, None, f"the key {key!r} is given twice", key_node.start_mark
@@ -92,20 +111,43 @@ def _unique_mapping(loader: yaml.SafeLoader, node: yaml.MappingNode, deep: bool 
 
 _UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _unique_mapping)
 
+_PLAIN_YAML = "write plain YAML (mappings, lists, numbers, strings), no tags"
+
 
 def load_yaml(text: str, where: str) -> dict[str, Any]:
     """Parse YAML whose top level must be a mapping (an empty document is ``{}``); a key given
-    twice in a mapping is an error."""
+    twice in a mapping, a key that is a list or a mapping, a tag SafeLoader does not know and
+    nesting too deep to parse are errors (:class:`ConfigError`, one line)."""
     try:
         data = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506  (a SafeLoader)
+    except _KeyProblem as exc:
+        raise ConfigError(f"{where}: {exc}") from None
     except yaml.constructor.ConstructorError as exc:
         line = getattr(exc.problem_mark, "line", None)
         at = f" at line {line + 1}" if line is not None else ""
-        raise ConfigError(f"{where}: {exc.problem}{at}; give each key once") from None
+        problem = str(exc.problem)
+        tag = re.search(r"constructor for the tag '([^']*)'", problem)
+        if tag:  # e.g. !!python/object/apply: only SafeLoader's plain types are read
+            name = tag.group(1).replace("tag:yaml.org,2002:", "!!")
+            raise ConfigError(f"{where}: the tag {name}{at} is not allowed; {_PLAIN_YAML}") from None
+        if "given twice" in problem:
+            raise ConfigError(f"{where}: {problem}{at}; give each key once") from None
+        # The others come from explicit tags (!!str [1], !!omap, !!set) or merge keys (<<).
+        raise ConfigError(f"{where}: {problem}{at}; {_PLAIN_YAML}") from None
     except yaml.YAMLError as exc:
         line = getattr(getattr(exc, "problem_mark", None), "line", None)
         at = f" at line {line + 1}" if line is not None else ""
         raise ConfigError(f"{where}: not valid YAML{at}") from None
+    except RecursionError:  # PyYAML composes nested nodes recursively: thousands of [ exhaust the stack
+        raise ConfigError(
+            f"{where}: lists or mappings nested too deeply to read; a task file nests at most 3 levels "
+            "(waypoints: [[x, y, z], ...])"
+        ) from None
+    except (ValueError, TypeError, AttributeError, OverflowError) as exc:
+        # SafeLoader's constructors raise these bare on a tagged value they cannot convert
+        # (!!int abc, !!timestamp x, !!map [1]): the text is at fault.
+        why = f" ({_short(str(exc))})" if isinstance(exc, (ValueError, OverflowError)) else ""
+        raise ConfigError(f"{where}: a tagged value cannot be read{why}; {_PLAIN_YAML}") from None
     if data is None:
         data = {}
     if not isinstance(data, dict):
@@ -146,7 +188,8 @@ def per(v: Any, n: int, key: str, where: str, unit: str, what: str) -> tuple[flo
 
 def check_keys(data: Mapping[str, Any], allowed: set[str] | frozenset[str], where: str) -> None:
     """Reject the first unknown key (sorted), listing the valid ones."""
-    unknown = sorted(set(data) - allowed)
+    # Names first, then other keys YAML allows (1, null, true), which do not sort with strings.
+    unknown = sorted(set(data) - allowed, key=lambda k: (not isinstance(k, str), str(k)))
     if unknown:
         raise ConfigError(f"{where}: unknown key {unknown[0]!r}; valid keys: {', '.join(sorted(allowed))}")
 

@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -46,6 +47,19 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
         raise
 
 
+def time_format(t: np.ndarray) -> str:
+    """The ``%`` format of a t_s column sampled every ``t[1] - t[0]`` s: fixed-point, with at least
+    6 decimals (so the default 1 ms files keep their bytes) and as many as the sample time needs to
+    be written exactly (1.5e-6 s: 7), so that consecutive times differ; where no decimal count is
+    exact within 9 significant digits (1/3 ms), enough to resolve it to 1e-6 of itself."""
+    ts = float(t[1] - t[0]) if len(t) > 1 else 0.0
+    if not (math.isfinite(ts) and ts > 0.0):
+        return "%.6f"
+    lead = math.ceil(-math.log10(ts))  # decimals before ts's first significant digit
+    exact = (d for d in range(6, max(6, lead + 9) + 1) if abs(round(ts, d) - ts) <= 1e-12 * ts)
+    return f"%.{next(exact, max(6, lead + 6))}f"
+
+
 def run_csv(run: RunResult) -> str:
     """The CSV of one run (header row, then one row per sample).
 
@@ -55,7 +69,7 @@ def run_csv(run: RunResult) -> str:
     cols = np.column_stack(
         (run.t, run.q_ref, run.u, run.response.th, run.p, run.p_ref, run.response.saturated.astype(float))
     )
-    return _csv(CSV_COLUMNS, cols, ["%.6f"] + ["%.10e"] * 15 + ["%d"])
+    return _csv(CSV_COLUMNS, cols, [time_format(run.t)] + ["%.10e"] * 15 + ["%d"])
 
 
 def _csv(header: tuple[str, ...], cols: np.ndarray, fmt: list[str]) -> str:
@@ -68,7 +82,7 @@ def _csv(header: tuple[str, ...], cols: np.ndarray, fmt: list[str]) -> str:
 
 def taught_data_csv(run: RunResult) -> str:
     """Columns :data:`TAUGHT_DATA_COLUMNS`, t (s), u1, u2, u3 (rad): what is sent to the servo."""
-    return _csv(TAUGHT_DATA_COLUMNS, np.column_stack((run.t, run.u)), ["%.6f"] + ["%.10e"] * 3)
+    return _csv(TAUGHT_DATA_COLUMNS, np.column_stack((run.t, run.u)), [time_format(run.t)] + ["%.10e"] * 3)
 
 
 # --------------------------------------------------------------------------- output directories
@@ -106,12 +120,15 @@ class OutputDir:
                 return
 
 
-def prepare_output_dir(path: str | Path, option: str = "--out") -> OutputDir:
+def prepare_output_dir(path: str | Path, option: str = "--out", outputs: Iterable[str] = ()) -> OutputDir:
     """Check that ``path`` is, or can be made, a writable directory; create it.
 
+    ``outputs``: names of the files the run will write there (none of them may be a directory).
+
     Raises :class:`OutputDirError` (one line, naming the path and what would
-    be valid) when it is an existing file, lies under a file, or cannot be
-    created or written; anything it created is removed again before raising.
+    be valid) when it is an existing file, lies under a file, holds a directory
+    named :data:`MANIFEST` or as one of ``outputs``, or cannot be created or written; anything it
+    created is removed again before raising.
     """
     if not str(path).strip():  # Path("") is the working directory: never meant
         raise OutputDirError(f"{option} {str(path)!r}: is empty; give a directory (existing or new)")
@@ -127,6 +144,7 @@ def prepare_output_dir(path: str | Path, option: str = "--out") -> OutputDir:
         q = q.parent
     if q.exists() and not q.is_dir():
         raise OutputDirError(f"{option} {p}: {q} is a file, so no directory can be made under it; give another path")
+    _check_targets(p, (MANIFEST, *outputs), option)  # found now, not after the work
     created: list[Path] = []
     for d in reversed(missing):
         try:
@@ -152,6 +170,19 @@ def prepare_output_dir(path: str | Path, option: str = "--out") -> OutputDir:
         out.discard()
         raise OutputDirError(f"{option} {p}: cannot write in it ({exc.strerror}); give a writable directory") from None
     return out
+
+
+def _check_targets(directory: Path, names: Iterable[str], option: str = "--out") -> None:
+    """Raise :class:`OutputDirError` if an output's path in ``directory`` is a directory: a file
+    cannot be renamed over one (a symlink can: the rename replaces the link)."""
+    for name in names:
+        f = directory / name
+        if f.is_dir() and not f.is_symlink():
+            what = "its manifest" if name == MANIFEST else "an output"
+            raise OutputDirError(
+                f"{option} {directory}: {f} is a directory, where mk3s writes {what} (a file); "
+                "remove it or give another directory"
+            )
 
 
 @dataclass(frozen=True)
@@ -210,8 +241,11 @@ def write_outputs(directory: str | Path, files: Mapping[str, bytes], command: st
     someone's own now); files the manifest never listed are not touched.  The
     manifest is first widened to the union of both runs, so that a run that
     stops half-way still leaves every mk3s output listed for the next one.
+    An output name that is a directory there raises :class:`OutputDirError`
+    before anything is written.
     """
     d = Path(directory)
+    _check_targets(d, (MANIFEST, *files))  # before the first write: all of them, or nothing
     new = {name: (_digest(data),) for name, data in files.items()}
     old = read_manifest(d)
     both = {k: tuple(dict.fromkeys(old.get(k, ()) + new.get(k, ()))) for k in {**old, **new}}

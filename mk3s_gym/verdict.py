@@ -24,6 +24,7 @@ run that happens to pass says nothing about the next one.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -97,6 +98,20 @@ def _tolerance(task: Task, m: Metrics) -> str:
 _DESCRIBE = {"acceleration": _acceleration, "velocity": _velocity, "tolerance": _tolerance}
 
 
+def _join_advice(texts: list[str]) -> str:
+    """The advice of several broken constraints as one list of alternatives, each given once.
+
+    The texts share alternatives (the CLI prefixes each with "--method search, or"; "lower corner
+    velocities" helps every constraint), so they are split at their "or"s and the parts deduplicated
+    in order; a single text is kept as written.
+    """
+    texts = list(dict.fromkeys(texts))
+    if len(texts) <= 1:
+        return texts[0] if texts else ""
+    parts = dict.fromkeys(p.strip() for t in texts for p in re.split(r",? or ", t))
+    return ", or ".join(p for p in parts if p)
+
+
 def judge(task: Task, metrics: Metrics, advice: str | Mapping[str, str]) -> Verdict:
     """Judge the run whose settings are written.
 
@@ -108,7 +123,7 @@ def judge(task: Task, metrics: Metrics, advice: str | Mapping[str, str]) -> Verd
     advice : str or mapping
         What to change: one text for any broken constraint, or one per
         constraint key (:data:`TUNE_ADVICE`); a mapping's texts for the broken
-        constraints are joined.
+        constraints are joined, each alternative once.
 
     Returns
     -------
@@ -127,9 +142,6 @@ def judge(task: Task, metrics: Metrics, advice: str | Mapping[str, str]) -> Verd
         )
     if not broken:
         return Verdict(True, None)
-    if isinstance(advice, str):
-        fix = advice
-    else:
-        fix = "; or ".join(dict.fromkeys(advice[k] for k in broken if k in advice))  # unique, in order
+    fix = advice if isinstance(advice, str) else _join_advice([advice[k] for k in broken if k in advice])
     head = "broken constraint" if len(broken) == 1 else "broken constraints"
     return Verdict(False, f"{head} {what}; to keep {'it' if len(broken) == 1 else 'them'}: {fix}", broken)
