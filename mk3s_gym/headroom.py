@@ -105,6 +105,18 @@ class Headroom:
             "reason": self.reason,
         }
 
+    @property
+    def constraint(self) -> str | None:
+        """The constraint an infeasible headroom cannot leave room for: ``"(6) speed"`` where the
+        servo's speed overshoot is the reason, else ``"(5) joint acceleration"``; None if feasible."""
+        if self.feasible:
+            return None
+        return "(6) speed" if (self.reason or "").startswith(SPEED_OVERSHOOT_REASON) else "(5) joint acceleration"
+
+
+#: How the reason of a headroom that the speed overshoot makes infeasible begins.
+SPEED_OVERSHOOT_REASON = "the servo's speed overshoot"
+
 
 def transient_gain(kv: float, poles: Poles) -> float:
     """``||h_T||_1``: the L1 norm of the impulse response of the compensated servo T(s).
@@ -288,7 +300,7 @@ def physics_headroom(
     vm = sigma * math.sqrt(speed_error2) / rated_velocity
     if vm > MAX_VELOCITY_MARGIN and reason is None:
         reason = (
-            f"the servo's speed overshoot ({vm * rated_velocity:.4g} m/s) leaves less than "
+            f"{SPEED_OVERSHOOT_REASON} ({vm * rated_velocity:.4g} m/s) leaves less than "
             f"{1 - MAX_VELOCITY_MARGIN:.0%} of the rated velocity {rated_velocity:.4g} m/s to the plan; "
             "use faster compensator poles, a shorter sample time or a higher rated velocity"
         )

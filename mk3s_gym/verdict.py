@@ -17,9 +17,10 @@ Constraints (chapter §2.3):
 
 A task whose planning headroom is infeasible (``task.headroom.feasible`` is
 False: the held taught data's ripple alone leaves no usable share of a joint
-limit) is judged broken whatever the simulation shows, with the headroom's
-own reason: no setting of v_t or poles can keep the constraints there, so a
-run that happens to pass says nothing about the next one.
+limit, or the servo's speed overshoot leaves too little of v_r) is judged
+broken whatever the simulation shows, with the headroom's own reason: the bound
+holds for every setting of v_t and poles up to v_r and the full limits, so a
+run that happens to pass (one slower than that) says nothing about the next one.
 """
 
 from __future__ import annotations
@@ -133,11 +134,13 @@ def judge(task: Task, metrics: Metrics, advice: str | Mapping[str, str]) -> Verd
     what = "; ".join(_DESCRIBE[k](task, metrics) for k in broken)
     h = task.headroom
     if not h.feasible:
-        # The reason already says what to change (sample time, gains, rated velocity).
-        run = f"; this run: {what}" if broken else ""
+        # The reason already says what to change (sample time, gains, rated velocity).  The bound is
+        # for every setting up to v_r and the full limits, so a run that stays below them may pass.
+        kept = "; this run kept (5)-(7), but the bound holds for any setting up to v_r, so the next need not"
+        run = f"; this run: {what}" if broken else kept
         return Verdict(
             False,
-            f"no setting can keep the constraints ((5) joint acceleration): {h.reason}{run}",
+            f"no setting is sure to keep the constraints ({h.constraint}): {h.reason}{run}",
             ("headroom", *broken),
         )
     if not broken:

@@ -76,7 +76,7 @@ short to join), so taught data made from it is the verified run's.
 
 ``verified`` is True when the chosen run keeps (5)-(7) *and* the task has
 planning headroom (``task.headroom.feasible``): on a task without it
-:func:`mk3s_gym.verdict.judge` fails every run, since no setting can keep the
+:func:`mk3s_gym.verdict.judge` fails every run, since no setting is sure to keep the
 constraints there and a run that passes says nothing about the next.  So
 ``verified`` is exactly the CLI's exit code 0.
 """

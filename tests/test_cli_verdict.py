@@ -81,7 +81,21 @@ def test_judge_fails_a_task_without_headroom_even_when_the_run_passes() -> None:
     assert not slow.headroom.feasible
     v = judge(slow, _metrics(), TUNE_ADVICE)
     assert not v.ok and v.broken == ("headroom",)
-    assert v.message.startswith("no setting can keep the constraints") and slow.headroom.reason in v.message
+    assert v.message.startswith("no setting is sure to keep the constraints ((5) joint acceleration)")
+    assert slow.headroom.reason in v.message and "this run kept (5)-(7)" in v.message
+
+
+def test_a_headroom_the_speed_overshoot_rules_out_is_labelled_as_speed() -> None:
+    from mk3s_gym.headroom import SPEED_OVERSHOOT_REASON
+
+    task = experiment_task()
+    servo = ServoParams(kp=task.servo.kp, kv=task.servo.kv, accel_limit=(100.0,) * 3, ts=task.servo.ts)
+    fast = dataclasses.replace(task, servo=servo)
+    h = fast.headroom
+    assert not h.feasible and h.reason.startswith(SPEED_OVERSHOOT_REASON) and h.constraint == "(6) speed"
+    message = judge(fast, _metrics(), TUNE_ADVICE).message
+    assert message.startswith("no setting is sure to keep the constraints ((6) speed)")
+    assert task.headroom.constraint is None
 
 
 # ----------------------------------------------------------------------------- exit codes of the CLI
@@ -105,7 +119,7 @@ def test_exit_3_tune_on_a_task_no_setting_can_run(tmp_path, capsys) -> None:
     out = tmp_path / "out"
     assert main(["tune", str(task), "--method", "analytic", "--out", str(out)]) == 3
     line = _verdict_line(capsys.readouterr().err)
-    assert line.startswith("mk3s: no setting can keep the constraints") and "shorter sample time" in line
+    assert line.startswith("mk3s: no setting is sure to keep the constraints") and "shorter sample time" in line
     doc = json.loads((out / "settings.json").read_text())
     assert doc["verdict"]["broken"][0] == "headroom" and (out / "taught_data.csv").exists()
     assert json.loads((out / "metrics.json").read_text())["headroom"]["feasible"] is False
@@ -116,7 +130,7 @@ def test_exit_3_policy_on_a_task_no_setting_can_run(tmp_path, capsys) -> None:
     out = tmp_path / "out"
     assert main(["tune", str(task), "--method", "policy", "--out", str(out)]) == 3
     line = _verdict_line(capsys.readouterr().err)
-    assert line.startswith("mk3s: no setting can keep the constraints")
+    assert line.startswith("mk3s: no setting is sure to keep the constraints")
     doc = json.loads((out / "settings.json").read_text())
     # 1 or 4 simulations, or one more for the proposal's step-up
     assert doc["verified"] is False and doc["simulations"] in (1, 2, 4, 5) and doc["verdict"]["exit_code"] == 3

@@ -145,7 +145,7 @@ def test_fleet_results_do_not_depend_on_the_workers(task_files, tmp_path, capsys
         assert _fleet(task_files, out, *extra) == 3
         cap = capsys.readouterr()
         broken = [ln for ln in cap.err.splitlines() if ln.startswith("mk3s: slow (")]
-        assert len(broken) == 1 and "no setting can keep the constraints" in broken[0], cap.err
+        assert len(broken) == 1 and "no setting is sure to keep the constraints" in broken[0], cap.err
         assert "Traceback" not in cap.err
         assert sorted(p.name for p in out.iterdir()) == sorted([*NAMES, "summary.csv", "summary.md", "fleet.json",
                                                                 ".mk3s-manifest.json"])  # fmt: skip
