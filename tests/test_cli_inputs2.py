@@ -247,3 +247,24 @@ def test_a_corner_velocity_above_the_planned_speed_is_said_with_6_digits(tmp_pat
     # The bound is rounded down: the value it names is one that passes, and it is within 6 digits.
     vplan = load_task(task).planning_rated_velocity
     assert float(bound.group(1)) <= vplan and vplan - float(bound.group(1)) <= 1e-5 * vplan
+
+
+# ----------------------------------------------------------------------------- paths refused up front
+
+
+@pytest.mark.parametrize("bad, needle", [
+    ("waypoints: [[0.2, 0.0, 0.1], [-0.2, 0.0, 0.1], [-0.2, 0.1, 0.1]]\n", "passes through the base axis"),
+    ("waypoints: [[-0.33, -0.05, 0.12], [-0.38, 0.05, 0.16], [-0.31, 0.06, 0.26]]\n", "joint 1's limit of +-180 deg"),
+])  # fmt: skip
+def test_a_fleet_refuses_a_path_through_the_base_axis_or_behind_it_before_tuning_any(tmp_path, capsys, bad,
+                                                                                   needle) -> None:  # fmt: skip
+    good = _write(tmp_path, WAYPOINTS, "good.yaml")
+    worse = _write(tmp_path, bad, "bad.yaml")
+    out = tmp_path / "fleet"
+    assert main(["tune", str(good), str(worse), "--method", "analytic", "--workers", "1", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    line = _one_line(err)
+    assert line.startswith(f"mk3s: error: {worse}: segment 0 (waypoints 0-1)") and needle in line
+    assert not out.exists()
+    assert main(["simulate", str(worse), "--out", str(out)]) == 2  # and alone, before any progress line
+    assert needle in _one_line(capsys.readouterr().err) and not out.exists()
