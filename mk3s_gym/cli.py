@@ -277,8 +277,8 @@ def _check_path(task: Task, own_speeds: bool = True) -> Task:
 
     check_polyline(task.waypoints, task.arm)  # repeated or unreachable waypoints
     polyline_corners(task.waypoints, task.tolerance, task.tolerance_margin)  # reversals
-    task.geometry  # noqa: B018  (an unreachable point between waypoints: found now, not mid-fleet)
     _check_length(task, own_speeds)
+    task.geometry  # noqa: B018  (an unreachable point between waypoints: found now, not mid-fleet)
     task.headroom  # noqa: B018  (computed once here, used by every run)
     return task
 
