@@ -135,14 +135,13 @@ def _as_parsed_yaml(value: Any) -> Any:
 
 
 def draw_task_seed(
-    np_random: np.random.Generator, options: dict[str, Any] | None, random_tasks: bool, task_seeds: tuple[int, int]
+    np_random: np.random.Generator, requested: int | None, random_tasks: bool, task_seeds: tuple[int, int]
 ) -> int | None:
-    """The RandomPath task number of a reset: ``options["task_seed"]`` or drawn from ``np_random``
-    in ``task_seeds``; None for ChapterPath.  Raises ValueError for bad options."""
-    k = check_reset_options(options, random_tasks)
-    if k is None and random_tasks:
+    """The RandomPath task number of a reset: ``requested`` (:func:`check_reset_options`'s answer)
+    or drawn from ``np_random`` in ``task_seeds``; None for ChapterPath."""
+    if requested is None and random_tasks:
         return int(np_random.integers(*task_seeds))
-    return k
+    return requested
 
 
 def check_reset_options(options: dict[str, Any] | None, random_tasks: bool) -> int | None:
@@ -488,9 +487,9 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[NDArray[np.float32], dict[str, Any]]:
-        check_reset_options(options, self.random_tasks)  # before the generator is reseeded
+        requested = check_reset_options(options, self.random_tasks)  # before the generator is reseeded
         super().reset(seed=seed)
-        k = draw_task_seed(self.np_random, options, self.random_tasks, self.task_seeds)
+        k = draw_task_seed(self.np_random, requested, self.random_tasks, self.task_seeds)
         if k is not None:
             self._where = f"RandomPath task {k}"
             self.state = self._prepare(random_task(k, self.task_params))
