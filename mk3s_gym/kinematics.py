@@ -15,15 +15,17 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
+from .trig import sincos
+
 FloatArray = NDArray[np.float64]
 
 
 @numba.njit(cache=True, inline="always")
 def trig_q(t1: float, t2: float, t3: float, tr: FloatArray) -> None:
     """tr = (s1, c1, s2, c2, s23, c23) of joint angles."""
-    tr[0], tr[1] = math.sin(t1), math.cos(t1)
-    tr[2], tr[3] = math.sin(t2), math.cos(t2)
-    tr[4], tr[5] = math.sin(t2 + t3), math.cos(t2 + t3)
+    tr[0], tr[1] = sincos(t1)
+    tr[2], tr[3] = sincos(t2)
+    tr[4], tr[5] = sincos(t2 + t3)
 
 
 @numba.njit(cache=True, inline="always")

@@ -26,6 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..kinematics import ik_jac_batch, ik_trig, jac_trig, jdot_trig, solve_into, solve_one, trig_q
+from ..trig import sincos
 
 FloatArray = NDArray[np.float64]
 
@@ -452,7 +453,7 @@ def constant_speed_motion_into(
     for k in range(n):
         if arc:
             phi = v * tau[k] / radius
-            c, s = math.cos(phi), math.sin(phi)
+            s, c = sincos(phi)
             for i in range(3):
                 p[k, i] = center[i] + radius * (c * e1[i] + s * e2[i])
                 pd[k, i] = v * (-s * e1[i] + c * e2[i])
@@ -558,7 +559,7 @@ def sample_pieces(
         elif kind[i] == PIECE_ARC:
             radius = cart[i, CART_RADIUS]
             phi = v * tau / radius
-            cs, sn = math.cos(phi), math.sin(phi)
+            sn, cs = sincos(phi)
             for c in range(3):
                 u1, u2 = cart[i, CART_E1 + c], cart[i, CART_E2 + c]
                 p[k, c] = cart[i, CART_CENTER + c] + radius * (cs * u1 + sn * u2)
@@ -1117,7 +1118,7 @@ def _corner_row(wp: FloatArray, i: int, rho: float, k: float, row: FloatArray) -
     start ``center + r e1`` and its end ``center + r (cos(angle) e1 + sin(angle) e2)``."""
     beta, r, tl, center, e1, e2 = corner_arc(wp[i - 1], wp[i], wp[i + 1], rho, k)
     angle = math.pi - beta
-    cs, sn = math.cos(angle), math.sin(angle)
+    sn, cs = sincos(angle)
     row[GC_BETA] = beta
     row[GC_RADIUS] = r
     row[GC_TANGENT] = tl
