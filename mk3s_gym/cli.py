@@ -90,7 +90,8 @@ import yaml
 from .config import ConfigError, Task, experiment_task, load_task
 
 if TYPE_CHECKING:  # the pipeline (numba, scipy) is imported only when a command runs
-    from .core import Settings
+    from .core import Settings, TaskState
+    from .core.codec import ActionScaling
     from .io import OutputDir
     from .pipeline import RunResult
     from .verdict import Verdict
@@ -119,7 +120,9 @@ this run does not rewrite are removed (listed in DIR/.mk3s-manifest.json); other
 files are not touched."""
 
 
-def _progress(msg: str) -> None:
+def progress_line(msg: str) -> None:
+    """Print one progress line on stderr (a held-back compile notice first)."""
+    _flush_notice()
     print(msg, file=sys.stderr, flush=True)
 
 
@@ -265,7 +268,7 @@ def _finish(v: Verdict) -> int:
     """The exit code of a judged run; a broken one says why in one stderr line."""
     if v.ok:
         return EXIT_OK
-    _progress(f"mk3s: {v.message}")
+    progress_line(f"mk3s: {v.message}")
     return EXIT_CONSTRAINT
 
 
@@ -274,8 +277,10 @@ def _check_path(task: Task, own_speeds: bool = True) -> Task:
     output directory is made: these are bad input, found in milliseconds.  ``own_speeds``: the
     task's corner velocities will run (not only a tuner's), so they must plan and fit too."""
     from .planner import check_polyline, polyline_corners
+    from .planner.geometry import check_axis_clearance
 
     check_polyline(task.waypoints, task.arm)  # repeated or unreachable waypoints
+    check_axis_clearance(task.waypoints, task.arm)  # through the base axis but for a rounding error
     polyline_corners(task.waypoints, task.tolerance, task.tolerance_margin)  # reversals
     _check_length(task, own_speeds)
     task.geometry  # noqa: B018  (an unreachable point between waypoints: found now, not mid-fleet)
@@ -322,10 +327,14 @@ def _check_length(task: Task, own_speeds: bool = True) -> None:
             )
     from .core.functional import pack, plan_status
     from .planner import plan
+    from .planner.lines import LineTooShort
 
     status, _, duration = plan_status(pack(task, task.geometry), task.corner_velocity)
     if status != 0:
-        plan(task.planner_input(), task.geometry)  # raises the planner's own message (a line too short ...)
+        try:
+            plan(task.planner_input(), task.geometry)  # the planner's own reason (a line too short ...)
+        except LineTooShort as exc:
+            raise ValueError(_too_short_message(task, exc)) from None
         return
     n = grid_samples(duration, ts, SETTLE_TIME_S)
     if n > MAX_KEPT_SAMPLES:
@@ -336,14 +345,35 @@ def _check_length(task: Task, own_speeds: bool = True) -> None:
         )
 
 
+def _too_short_message(task: Task, exc: Exception) -> str:
+    """Why the task file's own corner velocities do not plan (a line too short to join them), the
+    corners to lower and speeds that plan, rounded down (:func:`mk3s_gym.analytic.plannable_corner_velocity`)."""
+    from .analytic import plannable_corner_velocity
+
+    reason = str(exc).split("; lower the corner velocity")[0]  # the advice is given here, for the file's keys
+    given = task.corner_velocity
+    if not task.corner_velocity_given:  # pragma: no cover  (the analytical speeds are lowered until they plan)
+        return f"the analytical corner velocities ({_vt_text(given)}) do not plan: {reason}; give corner_velocity"
+    try:
+        ok = plannable_corner_velocity(task, given)
+    except ValueError:
+        ok = given
+    low = [i for i, (v, w) in enumerate(zip(given, ok)) if w < v]
+    if not low:  # pragma: no cover  (the planner and its lowering rule agree on what plans)
+        return f"{reason}; lower corner_velocity, or leave it out (each corner then runs at its analytical v_t)"
+    names = ", ".join(f"corner_velocity[{i}] = {given[i]:.6g}" for i in low)
+    speeds = ", ".join(f"{_round_down(w, 4):.4g}" for w in ok)
+    return (
+        f"{names} m/s: {reason}; give corner_velocity: [{speeds}] (m/s, each corner at most this), or leave "
+        "corner_velocity out (each corner then runs at its analytical v_t)"
+    )
+
+
 def _round_down(x: float, digits: int = 6) -> float:
     """``x`` > 0 rounded down to ``digits`` significant digits (a bound printed with ``%.6g`` that holds)."""
-    from decimal import ROUND_FLOOR, Decimal
+    from .planner.input import round_down
 
-    if float(f"{x:.{digits}g}") <= x:  # as read back from the message: 0.15 passes where v_plan is 0.15
-        return x
-    d = Decimal(x)  # exact: float arithmetic would floor 1.0 to 0.99999
-    return float(d.quantize(Decimal(1).scaleb(d.adjusted() - digits + 1), rounding=ROUND_FLOOR))
+    return round_down(x, digits)  # as read back from the message: 0.15 passes where v_plan is 0.15
 
 
 def _run_methods(task: Task, names: Sequence[str]) -> dict[str, RunResult]:
@@ -361,7 +391,7 @@ def _run_methods(task: Task, names: Sequence[str]) -> dict[str, RunResult]:
     for i, name in enumerate(names, 1):
         t0 = time.perf_counter()
         runs[name] = makers[name]()
-        _progress(f"[{i}/{len(names)}] {name}: {time.perf_counter() - t0:.2f} s")
+        progress_line(f"[{i}/{len(names)}] {name}: {time.perf_counter() - t0:.2f} s")
     return runs
 
 
@@ -370,7 +400,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
     task = experiment_task()
     with _output_dir(args.out, _output_names(METHODS)) as out:
-        _progress("mk3s reproduce: the chapter's experiment")
+        progress_line("mk3s reproduce: the chapter's experiment")
         runs = _run_methods(task, METHODS)
         summary = _write_outputs(out, task, runs, "reproduce")
     print(metrics_table(runs))
@@ -387,24 +417,28 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     if args.task is None:  # no file: the chapter's experiment, as the other commands default to
         args.task = "configs/experiment.yaml"
-        task = _check_path(experiment_task())
+        task = experiment_task()
     else:
-        task = _check_path(load_task(args.task))
-    with _output_dir(args.out, _output_names(("conventional", "proposed"))) as out:
-        _progress(f"mk3s simulate: {args.task}")
-        source = "task file"
-        if not task.corner_velocity_given:
-            from .analytic import analytic_corner_velocity
+        task = load_task(args.task)
+    source = "task file"
+    # The defaults' placeholder (the chapter's 0.02 m/s) does not run without a corner_velocity, so it
+    # is not checked: each corner's analytical v_t is, as the file's own speeds would be.
+    task = _check_path(task, own_speeds=task.corner_velocity_given)
+    if not task.corner_velocity_given:
+        from .analytic import analytic_corner_velocity
 
-            # The defaults' placeholder is the chapter's 0.02 m/s, meaningless on another path:
-            # each corner's own analytical v_t is a setting the arc can actually run.
-            task = dataclasses.replace(task, corner_velocity=analytic_corner_velocity(task))
-            source = "analytic"
-            if task.corner_velocity:  # a straight line has no corner to speak of
-                _progress(
-                    f"mk3s simulate: {args.task} gives no corner_velocity; using each corner's analytical v_t "
-                    f"({_vt_text(task.corner_velocity)})"
-                )
+        # The defaults' placeholder is meaningless on another path: each corner's own analytical
+        # v_t is a setting the arc can actually run.
+        task = dataclasses.replace(task, corner_velocity=analytic_corner_velocity(task))
+        source = "analytic"
+        _check_length(task)  # the analytical speeds plan, but a crawl may still not fit the outputs
+    with _output_dir(args.out, _output_names(("conventional", "proposed"))) as out:
+        progress_line(f"mk3s simulate: {args.task}")
+        if source == "analytic" and task.corner_velocity:  # a straight line has no corner to speak of
+            progress_line(
+                f"mk3s simulate: {args.task} gives no corner_velocity; using each corner's analytical v_t "
+                f"({_vt_text(task.corner_velocity)})"
+            )
         runs = _run_methods(task, ("conventional", "proposed"))
         verdict = judge(task, runs["proposed"].metrics, SIMULATE_ADVICE.format(task=args.task))
         summary = _write_outputs(
@@ -546,6 +580,46 @@ def _prepare_tune(args: argparse.Namespace, file: str | None, policy: Any) -> Tu
                    policy if args.method == "policy" else None, robust=args.robust)  # fmt: skip
 
 
+#: The lowest fraction of v_plan :func:`tune_scaling` lowers the action range's slowest corner speed to.
+MIN_VT_FRACTION = 1.0e-6
+
+
+def tune_scaling(task: Task) -> tuple[ActionScaling, str]:
+    """The action range ``mk3s tune`` scales the reward with (and searches), and a note on it.
+
+    The default range (:class:`~mk3s_gym.core.codec.ActionScaling`, v_t down to 1 % of v_plan),
+    unless its slowest setting (every corner at its lowest v_t), which sets the reward's time
+    scale, does not plan on this path (a fast v_r on short lines: a line cannot reach or leave
+    1 % of it).  Then the range starts lower, at the v1 envs' 0.2 % or a tenth of it, and so
+    on, down to :data:`MIN_VT_FRACTION`, at the first that plans: the path can be tuned, where
+    the default range has no reward scale at all.  A task the default range plans gets it
+    unchanged (and the note is "").
+    """
+    from .core.codec import V1_ACTION_SCALING, ActionScaling
+    from .core.functional import pack, planned_duration
+
+    default = ActionScaling()
+    try:
+        packed = pack(task, task.geometry)
+    except ValueError:  # the path does not plan at any speed: the tuner says why
+        return default, ""
+    vplan, n = task.planning_rated_velocity, packed.n_vt
+
+    def plans(f: float) -> bool:
+        return planned_duration(packed, (vplan * f,) * n) is not None
+
+    if plans(default.vt_fraction[0]):
+        return default, ""
+    f = V1_ACTION_SCALING.vt_fraction[0]
+    while f >= MIN_VT_FRACTION:
+        if plans(f):
+            note = (f"v_t ranges from {f:.3g} of v_plan ({vplan * f:.4g} m/s), not "
+                    f"{default.vt_fraction[0]:g}: lines too short to reach or leave that speed on this path")
+            return dataclasses.replace(default, vt_fraction=(f, default.vt_fraction[1])), note
+        f /= 10.0
+    return default, ""  # nothing plans: the reward scales raise their reason
+
+
 def tune_task(job: TuneJob, progress: bool = False) -> TuneResult:
     """Tune, simulate, judge and render one task (the work of ``mk3s tune``, one task; writes nothing).
 
@@ -553,7 +627,7 @@ def tune_task(job: TuneJob, progress: bool = False) -> TuneResult:
     or on Ray.  ``progress``: the search's progress bar on stderr.
     """
     from .analytic import analytic_settings
-    from .core import Settings, transition
+    from .core import Settings, prepare, transition
     from .io import taught_data_csv
     from .pipeline import run_conventional
     from .search import SearchBudget, search_settings
@@ -568,7 +642,13 @@ def tune_task(job: TuneJob, progress: bool = False) -> TuneResult:
     if job.robust is not None:
         # The task is planned with the robust margins: the lines run slower, and every run below
         # (the nominal servo's, the figures, taught_data.csv) is of that plan.
-        task, settings, rob, verdict_rob = _robust_tune(task, job.robust)
+        task, settings, rob, verdict_rob, state, range_note = _robust_tune(task, job.robust)
+    else:
+        scaling, range_note = tune_scaling(task)
+        # The default range's state is prepared where it is used, as before; another one here, once.
+        state = None if not range_note else prepare(task, scaling=scaling)
+    if job.robust is not None:
+        pass  # settings chosen by the robust rule above
     elif method == "analytic":
         settings, sel = analytic_settings(task)
         if not sel.feasible:
@@ -580,22 +660,24 @@ def tune_task(job: TuneJob, progress: bool = False) -> TuneResult:
     else:
         budget = SearchBudget(maxiter=job.generations, popsize=job.popsize, seed=job.seed)
         bar = (lambda g, best: _bar(g, budget.maxiter + 1, f"stages, best reward {best:.4f}")) if progress else None
-        res = search_settings(task, budget, progress=bar)
+        res = search_settings(task, budget, scaling=scaling, progress=bar)
         settings = res.settings
         note = f"{res.evaluations} evaluations from the analytical start"
     if rob is not None:
         seconds = time.perf_counter() - t0
         rob["seconds"] = seconds
-        ver = verify_settings(task, settings, max_simulations=1)  # the nominal servo's run, as written
+        ver = verify_settings(task, settings, max_simulations=1, state=state)  # the nominal servo's run
         note = rob.pop("note")
     elif method == "policy":
         # Simulated, and backed off toward the analytical settings where they break a constraint.
-        ver = verify_settings(task, settings, step_ups=STEP_UP)
+        ver = verify_settings(task, settings, step_ups=STEP_UP, state=state)
         seconds = chose + ver.seconds
         note = f"{_policy_text(job)}; {_verification_text(ver)}"
     else:
         seconds = time.perf_counter() - t0
-        ver = verify_settings(task, settings, max_simulations=1)  # judged as they are: never changed
+        ver = verify_settings(task, settings, max_simulations=1, state=state)  # judged as they are
+    if range_note:
+        note = f"{note}; {range_note}" if note else range_note
     tuned = ver.outcome
     hand = transition(tuned.state, Settings(task.corner_velocity, task.poles))
     runs: dict[str, RunResult] = {"conventional": run_conventional(task), "proposed": hand.run, "tuned": tuned.run}
@@ -645,16 +727,24 @@ def tune_task(job: TuneJob, progress: bool = False) -> TuneResult:
     )  # fmt: skip
 
 
-def _robust_tune(task: Task, fraction: float) -> tuple[Task, Settings, dict[str, Any], Verdict]:
+def _robust_tune(
+    task: Task, fraction: float
+) -> tuple[Task, Settings, dict[str, Any], Verdict, TaskState | None, str]:
     """``--robust``: the task planned with the robust margins, the robust rule on it, its verification
-    on the fixed plants, and the verdict on them."""
+    on the fixed plants, and the verdict on them; the state of another action range than the
+    default one, and the note on it (:func:`tune_scaling`; None and "" for the default)."""
+    from .core import prepare
     from .robust import robust_tune
     from .robust_headroom import plan_robust
     from .verdict import TUNE_ADVICE, Verdict, judge
 
     nominal_vplan = task.planning_rated_velocity
+    own = task.corner_velocity
     task, margins = plan_robust(task, fraction)
-    sel, rv = robust_tune(task, fraction)
+    capped = task.corner_velocity_given and task.corner_velocity != own
+    scaling, range_note = tune_scaling(task)
+    state = None if not range_note else prepare(task, scaling=scaling)
+    sel, rv = robust_tune(task, fraction, state)
     plants = rv.plants
     failing = rv.failing_plants
     doc: dict[str, Any] = {
@@ -687,8 +777,11 @@ def _robust_tune(task: Task, fraction: float) -> tuple[Task, Settings, dict[str,
             f"{'kept' if sel.poles.feasible else 'closest to keeping'} (5)-(7) on the plants' linear response; "
             f"{rv.simulations} simulations on {len(plants)} plants, {rv.step}"
             + ("" if rv.verified else f", {len(failing)} plants break a constraint"))  # fmt: skip
+    if capped:  # said, not done silently: the hand-picked run is not the file's own speeds then
+        note += (f"; the task file's corner_velocity above the robust plan's {task.planning_rated_velocity:.4g} m/s "
+                 "runs at that speed in the hand-picked row")  # fmt: skip
     doc["note"] = note
-    return task, rv.settings, doc, verdict
+    return task, rv.settings, doc, verdict, state, range_note
 
 
 def _policy_text(job: TuneJob) -> str:
@@ -781,7 +874,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
     policy = _load_policy(args)
     job = _prepare_tune(args, files[0] if files else None, policy)
     with _output_dir(args.out, _TUNE_OUTPUTS) as out:
-        _progress(f"mk3s tune: {job.where}, method {args.method}")
+        progress_line(f"mk3s tune: {job.where}, method {args.method}")
         res = tune_task(job, progress=True)
         summary = _write_files(out.path, res.files, res.command)
     print(res.table)
@@ -958,7 +1051,7 @@ def _tune_fleet(args: argparse.Namespace, files: list[str]) -> int:
     with contextlib.ExitStack() as stack:
         out = stack.enter_context(_output_dir(args.out, FLEET_FILES))
         task_dirs = [stack.enter_context(_output_dir(str(out.path / n), _TUNE_OUTPUTS)) for n in names]
-        _progress(f"mk3s tune: {len(jobs)} tasks, method {args.method}, on {ran_on}")
+        progress_line(f"mk3s tune: {len(jobs)} tasks, method {args.method}, on {ran_on}")
         t0 = time.perf_counter()
         results: list[TuneResult] = []
         n_files = 0
@@ -1006,7 +1099,7 @@ def _tune_fleet(args: argparse.Namespace, files: list[str]) -> int:
     print(f"\n{len(jobs)} tasks in {wall:.1f} s on {ran_on}; wrote {n_files} files to {len(jobs)} task "
           f"directories in {out.path}/ (NAME/); {summary}")  # fmt: skip
     for j, r in broken:
-        _progress(f"mk3s: {j.name} ({j.where}): {r.verdict.message}")
+        progress_line(f"mk3s: {j.name} ({j.where}): {r.verdict.message}")
     return code
 
 
@@ -1243,15 +1336,29 @@ def _needs_rl(fn: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Nam
     return wrapped
 
 
-COMPILE_NOTICE = "mk3s: compiling the numba kernels (first run only: about 2 min; later runs load them from the cache)"
+#: Printed once when numba compiles a kernel (a fresh cache).  Not an ``mk3s: `` line: those are
+#: the errors (exit 2) and the verdicts (exit 3).
+COMPILE_NOTICE = "note: compiling the numba kernels (first run only: about 2 min; later runs load them from the cache)"
+
+#: A compile notice held back (:func:`compile_notice` with ``defer``): printed before the next progress
+#: line, or never, when the command ends first (bad input: its error stays the only line on stderr).
+_PENDING_NOTICE: list[str] = []
+
+
+def _flush_notice() -> None:
+    while _PENDING_NOTICE:
+        print(_PENDING_NOTICE.pop(0), file=sys.stderr, flush=True)
 
 
 @contextlib.contextmanager
-def compile_notice() -> Iterator[None]:
+def compile_notice(defer: bool = False) -> Iterator[None]:
     """Print :data:`COMPILE_NOTICE` once if, and when, numba actually compiles a kernel.
 
     numba fires its ``numba:compile`` event only on a real compilation, not when it
-    loads a kernel from its on-disk cache, so a warm run prints nothing.
+    loads a kernel from its on-disk cache, so a warm run prints nothing.  ``defer``
+    (``main``): where stderr is not a terminal, the notice waits for the command's first
+    progress line and is dropped if the command ends before one (its checks of the input
+    compiled a kernel, and found the input bad: the error is then the one line on stderr).
     """
     from numba.core import event
 
@@ -1261,13 +1368,26 @@ def compile_notice() -> Iterator[None]:
         def on_start(self, ev: event.Event) -> None:
             if not self.shown:
                 self.shown = True
-                _progress(COMPILE_NOTICE)
+                if defer and not _isatty(sys.stderr):
+                    _PENDING_NOTICE[:] = [COMPILE_NOTICE]
+                else:
+                    progress_line(COMPILE_NOTICE)
 
         def on_end(self, ev: event.Event) -> None:
             pass
 
-    with event.install_listener("numba:compile", Notice()):
-        yield
+    try:
+        with event.install_listener("numba:compile", Notice()):
+            yield
+    finally:
+        _PENDING_NOTICE.clear()
+
+
+def _isatty(stream: Any) -> bool:
+    try:
+        return bool(stream.isatty())
+    except (AttributeError, ValueError):
+        return False
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -1279,7 +1399,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 0
     try:
-        with compile_notice():
+        with compile_notice(defer=True):
             return int(args.func(args))
     except (ConfigError, ValueError) as exc:
         # User mistakes (bad task file, bad --out, infeasible path): one line, no traceback.

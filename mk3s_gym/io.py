@@ -133,18 +133,12 @@ def prepare_output_dir(path: str | Path, option: str = "--out", outputs: Iterabl
     if not str(path).strip():  # Path("") is the working directory: never meant
         raise OutputDirError(f"{option} {str(path)!r}: is empty; give a directory (existing or new)")
     p = Path(path)
-    if p.exists() and not p.is_dir():
-        raise OutputDirError(f"{option} {p}: is an existing file; give a directory (existing or new)")
-    missing: list[Path] = []
-    q = p
-    while not q.exists():  # exists() is False under a file (ENOTDIR) as for a missing path
-        missing.append(q)
-        if q.parent == q:
-            break
-        q = q.parent
-    if q.exists() and not q.is_dir():
-        raise OutputDirError(f"{option} {p}: {q} is a file, so no directory can be made under it; give another path")
-    _check_targets(p, (MANIFEST, *outputs), option)  # found now, not after the work
+    try:
+        missing = _inspect_output_dir(p, option, outputs)
+    except OSError as exc:  # a name too long, a loop of symlinks: the path itself cannot be used
+        raise OutputDirError(
+            f"{option} {_short_path(p)}: cannot use this path ({exc.strerror}); give a writable directory"
+        ) from None
     created: list[Path] = []
     for d in reversed(missing):
         try:
@@ -170,6 +164,31 @@ def prepare_output_dir(path: str | Path, option: str = "--out", outputs: Iterabl
         out.discard()
         raise OutputDirError(f"{option} {p}: cannot write in it ({exc.strerror}); give a writable directory") from None
     return out
+
+
+def _inspect_output_dir(p: Path, option: str, outputs: Iterable[str]) -> list[Path]:
+    """:func:`prepare_output_dir`'s checks before it creates anything: the directories to make,
+    innermost first.  An OSError (not one of a missing path) is the caller's to report."""
+    if p.exists() and not p.is_dir():
+        raise OutputDirError(f"{option} {p}: is an existing file; give a directory (existing or new)")
+    missing: list[Path] = []
+    q = p
+    while not q.exists():  # exists() is False under a file (ENOTDIR) as for a missing path
+        missing.append(q)
+        if q.parent == q:
+            break
+        q = q.parent
+    if q.exists() and not q.is_dir():
+        raise OutputDirError(f"{option} {p}: {q} is a file, so no directory can be made under it; give another path")
+    _check_targets(p, (MANIFEST, *outputs), option)  # found now, not after the work
+    return missing
+
+
+def _short_path(p: Path, keep: int = 60) -> str:
+    """``p`` as text, its middle elided when it is longer than ``2 keep`` characters (a path too
+    long to use is named, not printed whole)."""
+    text = str(p)
+    return text if len(text) <= 2 * keep else f"{text[:keep]}...{text[-keep:]}"
 
 
 def _check_targets(directory: Path, names: Iterable[str], option: str = "--out") -> None:

@@ -293,17 +293,55 @@ def check_polyline(wp: FloatArray, arm: ArmParams) -> tuple[FloatArray, FloatArr
     raise_unreachable(wp, bad, arm)  # names the first unreachable waypoint and how far out it is
     i = kernels.base_axis_crossing(w)
     if i >= 0:
-        a, b = w[i], w[i + 1]
-        t = (a[0] * a[0] + a[1] * a[1]) / ((a[0] - b[0]) * a[0] + (a[1] - b[1]) * a[1])
-        raise ValueError(
-            f"segment {i} (waypoints {i}-{i + 1}) passes through the base axis x = y = 0 at z = "
-            f"{a[2] + t * (b[2] - a[2]):.4g} m, where joint 1 is undefined (it would turn 180 deg at once); "
-            "move the path off the axis"
-        )
+        raise ValueError(base_axis_message(w, i, arm))
     i = kernels.joint1_limit_crossing(w)
     if i >= 0:
         raise ValueError(joint1_limit_message(w, i))
     return seglen, q
+
+
+#: A segment whose interior comes closer than this (m) to the base axis x = y = 0 passes through it:
+#: waypoints written to pass exactly through it (the shoulder point, say) miss it by a rounding
+#: error of their decimals (1e-17 m), which the exact test of
+#: :func:`~mk3s_gym.planner.kernels.base_axis_crossing` does not catch.  As for repeated waypoints.
+AXIS_CLEARANCE_M = MIN_SEGMENT_M
+
+
+def base_axis_message(wp: FloatArray, i: int, arm: ArmParams) -> str:
+    """Why segment ``i`` of ``wp`` (m), which passes through the base axis, is rejected."""
+    a, b = wp[i], wp[i + 1]
+    t = (a[0] * a[0] + a[1] * a[1]) / ((a[0] - b[0]) * a[0] + (a[1] - b[1]) * a[1])
+    z = a[2] + t * (b[2] - a[2])
+    where = f"z = {z:.4g} m"
+    if abs(z - arm.links[0]) < AXIS_CLEARANCE_M:
+        where += " (the shoulder point, where the arm is singular too)"
+    return (
+        f"segment {i} (waypoints {i}-{i + 1}) passes through the base axis x = y = 0 at {where}, where "
+        "joint 1 is undefined (it would turn 180 deg at once); move the path off the axis"
+    )
+
+
+def check_axis_clearance(wp: FloatArray, arm: ArmParams) -> None:
+    """Reject a segment that passes through the base axis but for a rounding error of its waypoints'
+    decimals (:data:`AXIS_CLEARANCE_M`), as :func:`check_polyline` rejects one exactly through it.
+    A check of the task files (``mk3s``) only: the planner and the envs keep the exact test."""
+    w = np.ascontiguousarray(wp, dtype=float)
+    i = near_axis_crossing(w)
+    if i >= 0:
+        raise ValueError(base_axis_message(w, i, arm))
+
+
+def near_axis_crossing(wp: FloatArray, clearance: float = AXIS_CLEARANCE_M) -> int:
+    """The first segment of ``wp`` (m) whose interior passes within ``clearance`` (m) of the base
+    axis x = y = 0, or -1.  Its ends are checked as waypoints."""
+    a, b = wp[:-1, :2], wp[1:, :2]
+    d = b - a
+    dd = np.einsum("ij,ij->i", d, d)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = -np.einsum("ij,ij->i", a, d) / dd  # where the segment's line comes closest to the axis
+        dist = np.abs(a[:, 0] * d[:, 1] - a[:, 1] * d[:, 0]) / np.sqrt(dd)
+    hit = (dd > 0.0) & (t > 0.0) & (t < 1.0) & (dist < clearance)
+    return int(np.argmax(hit)) if bool(np.any(hit)) else -1
 
 
 def joint1_limit_message(wp: FloatArray, i: int) -> str:

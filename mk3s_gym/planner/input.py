@@ -77,9 +77,10 @@ class PlannerInput:
         for k, v in enumerate(vt):
             _positive(f"corner_velocity[{k}]", v, "m/s")
             if v > self.rated_velocity:
+                top = f"{round_down(self.rated_velocity):.6g}"  # a bound that, read back, passes
                 raise ValueError(
-                    f"corner_velocity[{k}] = {v!r} m/s exceeds the planned rated velocity {self.rated_velocity!r} "
-                    f"m/s (a task's v_r (1 - velocity_margin)); it must lie in (0, {self.rated_velocity!r}]"
+                    f"corner_velocity[{k}] = {v:.6g} m/s exceeds the planned rated velocity {top} "
+                    f"m/s (a task's v_r (1 - velocity_margin)); it must lie in (0, {top}]"
                 )
         object.__setattr__(self, "corner_velocity", vt)
         if len(self.accel_limit) != 3:
@@ -88,7 +89,7 @@ class PlannerInput:
             _positive(f"accel_limit[{j}]", a, "rad/s^2")
         object.__setattr__(self, "accel_limit", tuple(float(a) for a in self.accel_limit))
         if not (0.0 <= self.tolerance_margin < 1.0):
-            raise ValueError(f"tolerance_margin = {self.tolerance_margin!r} must lie in [0, 1)")
+            raise ValueError(f"tolerance_margin = {self.tolerance_margin:.6g} must lie in [0, 1)")
         if self.radius_rule not in ("errata", "chapter"):
             raise ValueError(f"radius_rule = {self.radius_rule!r}; valid: 'errata', 'chapter'")
 
@@ -97,4 +98,15 @@ def _positive(name: str, v: float, unit: str) -> None:
     if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)):
         raise ValueError(f"{name} = {v!r} must be a number ({unit})")
     if not math.isfinite(v) or v <= 0.0:
-        raise ValueError(f"{name} = {v!r} {unit} must be a positive finite number")
+        raise ValueError(f"{name} = {float(v):.6g} {unit} must be a positive finite number")
+
+
+def round_down(x: float, digits: int = 6) -> float:
+    """``x`` > 0 rounded down to ``digits`` significant digits: printed with ``%.6g``, a bound that
+    holds (``0.149822948737`` is said as ``0.149822``, not as ``0.149823``, which exceeds it)."""
+    from decimal import ROUND_FLOOR, Decimal
+
+    if not (math.isfinite(x) and x > 0.0) or float(f"{x:.{digits}g}") <= x:
+        return x
+    d = Decimal(x)  # exact: float arithmetic would floor 1.0 to 0.99999
+    return float(d.quantize(Decimal(1).scaleb(d.adjusted() - digits + 1), rounding=ROUND_FLOOR))
