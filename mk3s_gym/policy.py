@@ -268,7 +268,10 @@ def load_policy(path: str | Path | None = None) -> MlpPolicy | CornerPolicy:
     if p.is_dir():
         raise ValueError(f"policy file {str(p)!r} is a directory; give a policy.npz or an SB3 model.zip")
     if not p.is_file():
-        raise ValueError(f"policy file {str(p)!r} does not exist")
+        raise ValueError(
+            f"policy file {str(p)!r} does not exist; give a policy .npz (mk3s train writes one) or an SB3 "
+            "model .zip, or leave the option out for the shipped policy"
+        )
     if p.suffix == ".zip":
         try:
             from .agents.common import load_sb3_policy

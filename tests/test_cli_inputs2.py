@@ -6,13 +6,13 @@ from __future__ import annotations
 
 import os
 import re
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from clitools import one_line, write_task
 
-from mk3s_gym.cli import COMPILE_NOTICE, main
+from mk3s_gym.cli import main
 from mk3s_gym.config import TASK_MINIMA, ConfigError, experiment_task, load_task, parse_task
 from mk3s_gym.defaults import load_yaml
 from mk3s_gym.io import MANIFEST, OutputDirError, taught_data_csv, time_format, write_outputs
@@ -21,19 +21,6 @@ from mk3s_gym.verdict import TUNE_ADVICE, judge
 
 WAYPOINTS = "waypoints: [[0.33, -0.05, 0.12], [0.38, 0.05, 0.16], [0.31, 0.06, 0.26]]\n"
 STAMP = 1_577_836_800_000_000_000  # 2020-01-01, to see that a refused run leaves a directory's times
-
-
-def _one_line(err: str) -> str:
-    lines = [ln for ln in err.strip().splitlines() if ln.strip() and ln != COMPILE_NOTICE]
-    assert len(lines) == 1, err
-    assert "Traceback" not in err
-    return lines[0]
-
-
-def _write(tmp_path: Path, text: str, name: str = "task.yaml") -> Path:
-    p = tmp_path / name
-    p.write_text(text)
-    return p
 
 
 # ----------------------------------------------------------------------------- 1. keys and nesting
@@ -48,8 +35,8 @@ def _write(tmp_path: Path, text: str, name: str = "task.yaml") -> Path:
 ])  # fmt: skip
 def test_a_key_that_is_a_list_or_mapping_is_bad_input(tmp_path, capsys, text, needle) -> None:
     out = tmp_path / "o" / "x"
-    assert main(["simulate", str(_write(tmp_path, text)), "--out", str(out)]) == 2
-    line = _one_line(capsys.readouterr().err)
+    assert main(["simulate", str(write_task(tmp_path, text)), "--out", str(out)]) == 2
+    line = one_line(capsys.readouterr().err)
     assert line.startswith("mk3s: error: ") and needle in line and "keys are names such as waypoints" in line
     assert not (tmp_path / "o").exists()
 
@@ -60,11 +47,11 @@ def test_braces_for_a_list_say_to_use_brackets(tmp_path) -> None:
 
 
 def test_a_fleet_with_a_list_key_is_bad_input_before_anything_runs(tmp_path, capsys) -> None:
-    bad = _write(tmp_path, "waypoints: {[0.33, -0.05, 0.12], [0.38, 0.05, 0.16], [0.31, 0.06, 0.26]}\n", "bad.yaml")
-    good = _write(tmp_path, WAYPOINTS, "good.yaml")
+    bad = write_task(tmp_path, "waypoints: {[0.33, -0.05, 0.12], [0.38, 0.05, 0.16], [0.31, 0.06, 0.26]}\n", "bad.yaml")
+    good = write_task(tmp_path, WAYPOINTS, "good.yaml")
     out = tmp_path / "fleet"
     assert main(["tune", str(bad), str(good), "--method", "analytic", "--out", str(out)]) == 2
-    line = _one_line(capsys.readouterr().err)
+    line = one_line(capsys.readouterr().err)
     assert str(bad) in line and "a key is a list" in line
     assert not out.exists()
 
@@ -76,8 +63,8 @@ def test_a_fleet_with_a_list_key_is_bad_input_before_anything_runs(tmp_path, cap
 ])  # fmt: skip
 def test_nesting_too_deep_to_parse_is_bad_input(tmp_path, capsys, text) -> None:
     out = tmp_path / "o"
-    assert main(["simulate", str(_write(tmp_path, text)), "--out", str(out)]) == 2
-    assert "nested too deeply" in _one_line(capsys.readouterr().err)
+    assert main(["simulate", str(write_task(tmp_path, text)), "--out", str(out)]) == 2
+    assert "nested too deeply" in one_line(capsys.readouterr().err)
     assert not out.exists()
 
 
@@ -112,20 +99,20 @@ def test_a_directory_named_as_an_output_is_found_before_any_work(tmp_path, capsy
     out = tmp_path / "man"
     (out / name).mkdir(parents=True)
     os.utime(out, ns=(STAMP, STAMP))
-    task = _write(tmp_path, WAYPOINTS)
+    task = write_task(tmp_path, WAYPOINTS)
     assert main([command[0], str(task), *command[1:], "--out", str(out)]) == 2
-    line = _one_line(capsys.readouterr().err)  # no progress line: nothing ran
+    line = one_line(capsys.readouterr().err)  # no progress line: nothing ran
     assert f"{out / name} is a directory" in line and "give another directory" in line
     assert [p.name for p in out.iterdir()] == [name] and not any((out / name).iterdir())
     assert os.stat(out).st_mtime_ns == STAMP
 
 
 def test_a_fleets_task_directory_holding_a_directory_output_leaves_nothing(tmp_path, capsys) -> None:
-    a, b = _write(tmp_path, WAYPOINTS, "a.yaml"), _write(tmp_path, WAYPOINTS, "b.yaml")
+    a, b = write_task(tmp_path, WAYPOINTS, "a.yaml"), write_task(tmp_path, WAYPOINTS, "b.yaml")
     out = tmp_path / "fleet"
     (out / "b" / "tuned.csv").mkdir(parents=True)
     assert main(["tune", str(a), str(b), "--method", "analytic", "--out", str(out)]) == 2
-    assert "tuned.csv is a directory" in _one_line(capsys.readouterr().err)
+    assert "tuned.csv is a directory" in one_line(capsys.readouterr().err)
     assert sorted(p.name for p in out.iterdir()) == ["b"]  # a/ was made by the check and removed again
 
 
@@ -177,8 +164,8 @@ def test_a_sample_time_without_a_short_decimal_resolves_it() -> None:
 ])  # fmt: skip
 def test_a_servo_gain_below_the_minimum_is_bad_input(tmp_path, capsys, servo, needle) -> None:
     out = tmp_path / "o"
-    assert main(["simulate", str(_write(tmp_path, WAYPOINTS + f"servo: {servo}\n")), "--out", str(out)]) == 2
-    line = _one_line(capsys.readouterr().err)
+    assert main(["simulate", str(write_task(tmp_path, WAYPOINTS + f"servo: {servo}\n")), "--out", str(out)]) == 2
+    line = one_line(capsys.readouterr().err)
     assert needle in line and "out of range; give a value in [0.01, 1e+06] 1/s" in line
     assert not out.exists()
 
@@ -215,7 +202,7 @@ def test_advice_of_several_broken_constraints_names_each_alternative_once() -> N
 
 
 def test_tune_exit_3_says_each_fix_once(tmp_path, capsys) -> None:
-    task = _write(tmp_path, "waypoints: [[0.33,-0.05,0.12],[0.38,0.05,0.16],[0.31,0.06,0.26],[0.35,0.0,0.30]]\n"
+    task = write_task(tmp_path, "waypoints: [[0.33,-0.05,0.12],[0.38,0.05,0.16],[0.31,0.06,0.26],[0.35,0.0,0.30]]\n"
                             "tolerance: 1.0e-6\n")  # fmt: skip
     assert main(["tune", str(task), "--method", "analytic", "--out", str(tmp_path / "o")]) == 3
     line = capsys.readouterr().err.strip().splitlines()[-1]
@@ -229,16 +216,16 @@ def test_tune_exit_3_says_each_fix_once(tmp_path, capsys) -> None:
 
 
 def test_a_straight_line_prints_no_empty_corner_list(tmp_path, capsys) -> None:
-    task = _write(tmp_path, "waypoints: [[0.33, -0.05, 0.12], [0.38, 0.05, 0.16]]\n")
+    task = write_task(tmp_path, "waypoints: [[0.33, -0.05, 0.12], [0.38, 0.05, 0.16]]\n")
     assert main(["simulate", str(task), "--out", str(tmp_path / "o")]) in (0, 3)
     err = capsys.readouterr().err
     assert "( m/s)" not in err and "analytical v_t" not in err
 
 
 def test_a_corner_velocity_above_the_planned_speed_is_said_with_6_digits(tmp_path, capsys) -> None:
-    task = _write(tmp_path, WAYPOINTS + "corner_velocity: 0.149\n")
+    task = write_task(tmp_path, WAYPOINTS + "corner_velocity: 0.149\n")
     assert main(["simulate", str(task), "--out", str(tmp_path / "o")]) == 2
-    line = _one_line(capsys.readouterr().err)
+    line = one_line(capsys.readouterr().err)
     assert "corner_velocity[0] = 0.149 m/s exceeds the planned rated velocity" in line
     bound = re.search(r"give a value in \(0, ([0-9.e+-]+)\] m/s", line)
     assert bound and len(bound.group(1).replace("0.", "", 1)) <= 6
@@ -258,13 +245,13 @@ def test_a_corner_velocity_above_the_planned_speed_is_said_with_6_digits(tmp_pat
 ])  # fmt: skip
 def test_a_fleet_refuses_a_path_through_the_base_axis_or_behind_it_before_tuning_any(tmp_path, capsys, bad,
                                                                                    needle) -> None:  # fmt: skip
-    good = _write(tmp_path, WAYPOINTS, "good.yaml")
-    worse = _write(tmp_path, bad, "bad.yaml")
+    good = write_task(tmp_path, WAYPOINTS, "good.yaml")
+    worse = write_task(tmp_path, bad, "bad.yaml")
     out = tmp_path / "fleet"
     assert main(["tune", str(good), str(worse), "--method", "analytic", "--workers", "1", "--out", str(out)]) == 2
     err = capsys.readouterr().err
-    line = _one_line(err)
+    line = one_line(err)
     assert line.startswith(f"mk3s: error: {worse}: segment 0 (waypoints 0-1)") and needle in line
     assert not out.exists()
     assert main(["simulate", str(worse), "--out", str(out)]) == 2  # and alone, before any progress line
-    assert needle in _one_line(capsys.readouterr().err) and not out.exists()
+    assert needle in one_line(capsys.readouterr().err) and not out.exists()

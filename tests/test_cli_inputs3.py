@@ -6,10 +6,10 @@ from __future__ import annotations
 
 import json
 import re
-from pathlib import Path
 
 import numpy as np
 import pytest
+from clitools import one_line, write_task
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -23,30 +23,13 @@ CHAPTER = "waypoints: [[0.35, 0.0, 0.10], [0.41, 0.1, 0.15], [0.28, -0.1, 0.30],
 SHORT = "waypoints: [[0.35, 0.0, 0.10], [0.36, 0.0, 0.10], [0.36, 0.01, 0.10], [0.35, 0.01, 0.11]]\n"
 
 
-def _lines(err: str) -> list[str]:
-    return [ln for ln in err.strip().splitlines() if ln.strip() and ln != COMPILE_NOTICE]
-
-
-def _one_line(err: str) -> str:
-    lines = _lines(err)
-    assert len(lines) == 1, err
-    assert "Traceback" not in err
-    return lines[0]
-
-
-def _write(tmp_path: Path, text: str, name: str = "task.yaml") -> Path:
-    p = tmp_path / name
-    p.write_text(text)
-    return p
-
-
 # ----------------------------------------------------------------------------- a fast rated velocity
 
 
 def test_tune_runs_where_the_default_action_range_has_no_slowest_plan(tmp_path, capsys) -> None:
     """At v_r = 5 m/s the chapter's lines cannot reach or leave 1 % of v_plan: the tuner's range
     starts lower (and says so) instead of refusing the path."""
-    task = _write(tmp_path, CHAPTER + "rated_velocity: 5.0\n")
+    task = write_task(tmp_path, CHAPTER + "rated_velocity: 5.0\n")
     out = tmp_path / "o"
     rc = main(["tune", str(task), "--out", str(out), "--method", "analytic"])
     err = capsys.readouterr().err
@@ -70,10 +53,10 @@ def test_tune_scaling_keeps_the_default_range_where_it_plans() -> None:
 
 @pytest.mark.parametrize("vt", [0.4, 0.2])
 def test_corner_speeds_a_line_cannot_reach_name_speeds_that_plan(tmp_path, capsys, vt) -> None:
-    task = _write(tmp_path, SHORT + f"rated_velocity: 0.5\ncorner_velocity: {vt}\n")
+    task = write_task(tmp_path, SHORT + f"rated_velocity: 0.5\ncorner_velocity: {vt}\n")
     out = tmp_path / "o"
     assert main(["simulate", str(task), "--out", str(out)]) == 2
-    line = _one_line(capsys.readouterr().err)
+    line = one_line(capsys.readouterr().err)
     assert line.startswith("mk3s: error: corner_velocity[")
     assert "lower the corner velocity" not in line  # the advice names the file's own key instead
     assert not out.exists()
@@ -82,7 +65,7 @@ def test_corner_speeds_a_line_cannot_reach_name_speeds_that_plan(tmp_path, capsy
     speeds = [float(x) for x in m.group(1).split(",")]
     assert len(speeds) == 2 and all(0.0 < s <= vt for s in speeds)
     # The speeds the message gives, read back from it, plan: the run is not bad input any more.
-    fixed = _write(tmp_path, SHORT + f"rated_velocity: 0.5\ncorner_velocity: [{m.group(1)}]\n", "fixed.yaml")
+    fixed = write_task(tmp_path, SHORT + f"rated_velocity: 0.5\ncorner_velocity: [{m.group(1)}]\n", "fixed.yaml")
     assert main(["simulate", str(fixed), "--out", str(tmp_path / "o2")]) in (0, 3)
 
 
@@ -93,10 +76,10 @@ def test_a_segment_through_the_shoulder_point_by_its_decimals_is_named(tmp_path,
     """0.33/0.11 = 0.12/0.04 = 3: the segment is meant through x = y = 0, and misses it by 1e-18 m."""
     a, b = np.array([0.33, 0.11]), np.array([-0.12, -0.04])
     assert a[0] * b[1] - a[1] * b[0] != 0.0  # not exactly through: the exact test would pass it
-    task = _write(tmp_path, "waypoints: [[0.33, 0.11, 0.1], [-0.12, -0.04, 0.1]]\n")
+    task = write_task(tmp_path, "waypoints: [[0.33, 0.11, 0.1], [-0.12, -0.04, 0.1]]\n")
     out = tmp_path / "o"
     assert main(["simulate", str(task), "--out", str(out)]) == 2
-    line = _one_line(capsys.readouterr().err)
+    line = one_line(capsys.readouterr().err)
     assert "segment 0 (waypoints 0-1) passes through the base axis" in line
     assert "the shoulder point" in line
     assert not out.exists()
@@ -142,12 +125,12 @@ def test_round_down_prints_a_bound_that_holds(x) -> None:
 
 
 def test_a_corner_speed_above_the_plan_gives_a_bound_that_passes(tmp_path, capsys) -> None:
-    task = _write(tmp_path, CHAPTER + "rated_velocity: 0.15\ncorner_velocity: 0.149999999\n")
+    task = write_task(tmp_path, CHAPTER + "rated_velocity: 0.15\ncorner_velocity: 0.149999999\n")
     assert main(["simulate", str(task), "--out", str(tmp_path / "o")]) == 2
-    line = _one_line(capsys.readouterr().err)
+    line = one_line(capsys.readouterr().err)
     m = re.search(r"\(0, ([0-9.e-]+)\]", line)
     assert m is not None, line
-    ok = _write(tmp_path, CHAPTER + f"rated_velocity: 0.15\ncorner_velocity: {m.group(1)}\n", "ok.yaml")
+    ok = write_task(tmp_path, CHAPTER + f"rated_velocity: 0.15\ncorner_velocity: {m.group(1)}\n", "ok.yaml")
     assert main(["simulate", str(ok), "--out", str(tmp_path / "o2")]) in (0, 3)
 
 
@@ -155,10 +138,10 @@ def test_a_corner_speed_above_the_plan_gives_a_bound_that_passes(tmp_path, capsy
 
 
 def test_an_output_path_too_long_to_use_is_one_short_line(tmp_path, capsys) -> None:
-    task = _write(tmp_path, CHAPTER)
+    task = write_task(tmp_path, CHAPTER)
     out = tmp_path / ("a" * 300)  # over NAME_MAX (255) on the usual file systems
     assert main(["simulate", str(task), "--out", str(out)]) == 2
-    line = _one_line(capsys.readouterr().err)
+    line = one_line(capsys.readouterr().err)
     assert line.startswith("mk3s: error: --out ") and "cannot use this path" in line
     assert "..." in line and len(line) < 300
     assert sorted(p.name for p in tmp_path.iterdir()) == ["task.yaml"]  # nothing made
