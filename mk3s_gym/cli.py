@@ -317,10 +317,12 @@ def _check_length(task: Task, own_speeds: bool = True) -> None:
         return
     # The planner's own check of this prints v_plan unrounded; said here with 6 digits, rounded down so
     # that the bound given is one that passes.
+    from .planner.input import round_down
+
     vplan = task.planning_rated_velocity
     for i, v in enumerate(task.corner_velocity):
         if v > vplan:
-            top = _round_down(vplan)
+            top = round_down(vplan)  # as read back from the message: 0.15 passes where v_plan is 0.15
             raise ValueError(
                 f"corner_velocity[{i}] = {v!r} m/s exceeds the planned rated velocity {top:.6g} m/s "
                 f"(rated_velocity (1 - velocity_margin)); give a value in (0, {top:.6g}] m/s"
@@ -349,6 +351,7 @@ def _too_short_message(task: Task, exc: Exception) -> str:
     """Why the task file's own corner velocities do not plan (a line too short to join them), the
     corners to lower and speeds that plan, rounded down (:func:`mk3s_gym.analytic.plannable_corner_velocity`)."""
     from .analytic import plannable_corner_velocity
+    from .planner.input import round_down
 
     reason = str(exc).split("; lower the corner velocity")[0]  # the advice is given here, for the file's keys
     given = task.corner_velocity
@@ -362,18 +365,11 @@ def _too_short_message(task: Task, exc: Exception) -> str:
     if not low:  # pragma: no cover  (the planner and its lowering rule agree on what plans)
         return f"{reason}; lower corner_velocity, or leave it out (each corner then runs at its analytical v_t)"
     names = ", ".join(f"corner_velocity[{i}] = {given[i]:.6g}" for i in low)
-    speeds = ", ".join(f"{_round_down(w, 4):.4g}" for w in ok)
+    speeds = ", ".join(f"{round_down(w, 4):.4g}" for w in ok)
     return (
         f"{names} m/s: {reason}; give corner_velocity: [{speeds}] (m/s, each corner at most this), or leave "
         "corner_velocity out (each corner then runs at its analytical v_t)"
     )
-
-
-def _round_down(x: float, digits: int = 6) -> float:
-    """``x`` > 0 rounded down to ``digits`` significant digits (a bound printed with ``%.6g`` that holds)."""
-    from .planner.input import round_down
-
-    return round_down(x, digits)  # as read back from the message: 0.15 passes where v_plan is 0.15
 
 
 def _run_methods(task: Task, names: Sequence[str]) -> dict[str, RunResult]:
@@ -620,6 +616,15 @@ def tune_scaling(task: Task) -> tuple[ActionScaling, str]:
     return default, ""  # nothing plans: the reward scales raise their reason
 
 
+def _tune_range(task: Task) -> tuple[ActionScaling, TaskState | None, str]:
+    """:func:`tune_scaling`'s range, the task's state prepared for it (None for the default range:
+    the tuners prepare that one where they use it) and the note on it."""
+    from .core import prepare
+
+    scaling, note = tune_scaling(task)
+    return scaling, (prepare(task, scaling=scaling) if note else None), note
+
+
 def tune_task(job: TuneJob, progress: bool = False) -> TuneResult:
     """Tune, simulate, judge and render one task (the work of ``mk3s tune``, one task; writes nothing).
 
@@ -627,7 +632,7 @@ def tune_task(job: TuneJob, progress: bool = False) -> TuneResult:
     or on Ray.  ``progress``: the search's progress bar on stderr.
     """
     from .analytic import analytic_settings
-    from .core import Settings, prepare, transition
+    from .core import Settings, transition
     from .io import taught_data_csv
     from .pipeline import run_conventional
     from .search import SearchBudget, search_settings
@@ -644,25 +649,21 @@ def tune_task(job: TuneJob, progress: bool = False) -> TuneResult:
         # (the nominal servo's, the figures, taught_data.csv) is of that plan.
         task, settings, rob, verdict_rob, state, range_note = _robust_tune(task, job.robust)
     else:
-        scaling, range_note = tune_scaling(task)
-        # The default range's state is prepared where it is used, as before; another one here, once.
-        state = None if not range_note else prepare(task, scaling=scaling)
-    if job.robust is not None:
-        pass  # settings chosen by the robust rule above
-    elif method == "analytic":
-        settings, sel = analytic_settings(task)
-        if not sel.feasible:
-            note = "no pole of the family keeps the constraints in the linear response; the closest is used"
-    elif method == "policy":
-        t1 = time.perf_counter()
-        settings = job.policy.settings(task)  # the one interface a policy is relied on for
-        chose = time.perf_counter() - t1
-    else:
-        budget = SearchBudget(maxiter=job.generations, popsize=job.popsize, seed=job.seed)
-        bar = (lambda g, best: _bar(g, budget.maxiter + 1, f"stages, best reward {best:.4f}")) if progress else None
-        res = search_settings(task, budget, scaling=scaling, progress=bar)
-        settings = res.settings
-        note = f"{res.evaluations} evaluations from the analytical start"
+        scaling, state, range_note = _tune_range(task)
+        if method == "analytic":
+            settings, sel = analytic_settings(task)
+            if not sel.feasible:
+                note = "no pole of the family keeps the constraints in the linear response; the closest is used"
+        elif method == "policy":
+            t1 = time.perf_counter()
+            settings = job.policy.settings(task)  # the one interface a policy is relied on for
+            chose = time.perf_counter() - t1
+        else:
+            budget = SearchBudget(maxiter=job.generations, popsize=job.popsize, seed=job.seed)
+            bar = (lambda g, best: _bar(g, budget.maxiter + 1, f"stages, best reward {best:.4f}")) if progress else None
+            res = search_settings(task, budget, scaling=scaling, progress=bar)
+            settings = res.settings
+            note = f"{res.evaluations} evaluations from the analytical start"
     if rob is not None:
         seconds = time.perf_counter() - t0
         rob["seconds"] = seconds
@@ -733,7 +734,6 @@ def _robust_tune(
     """``--robust``: the task planned with the robust margins, the robust rule on it, its verification
     on the fixed plants, and the verdict on them; the state of another action range than the
     default one, and the note on it (:func:`tune_scaling`; None and "" for the default)."""
-    from .core import prepare
     from .robust import robust_tune
     from .robust_headroom import plan_robust
     from .verdict import TUNE_ADVICE, Verdict, judge
@@ -742,8 +742,7 @@ def _robust_tune(
     own = task.corner_velocity
     task, margins = plan_robust(task, fraction)
     capped = task.corner_velocity_given and task.corner_velocity != own
-    scaling, range_note = tune_scaling(task)
-    state = None if not range_note else prepare(task, scaling=scaling)
+    _, state, range_note = _tune_range(task)
     sel, rv = robust_tune(task, fraction, state)
     plants = rv.plants
     failing = rv.failing_plants
