@@ -170,6 +170,64 @@ def iir3_block(b: FloatArray, a: FloatArray, x: FloatArray, offset: FloatArray, 
         zs[j, 0], zs[j, 1], zs[j, 2] = z0, z1, z2
 
 
+@numba.njit(cache=True)
+def tustin_design(
+    kp: float, kv: float, m1: float, m2: float, g: float, ts: float, num: FloatArray, den: FloatArray
+) -> None:
+    """The Tustin-discretised compensator of one joint, into ``num`` and ``den`` (4,), powers of z^-1.
+
+    Parameters
+    ----------
+    kp, kv : float
+        The joint's position and velocity gains (1/s).
+    m1, m2, g : float
+        The poles mu1, mu2 and gamma (1/s).
+    ts : float
+        Sample time (s).
+    num, den : ndarray, shape (4,)
+        Written: the filter, normalised to ``den[0] = 1``.
+
+    The denominator is ``np.poly((m1, m2, g))`` and the numerator
+    :func:`chapter_coefficients`, in their own order of operations; the bilinear
+    transform ``s = (2/ts)(1 - z^-1)/(1 + z^-1)``, multiplied through by
+    ``(1 + z^-1)^3``, is summed term by term.  :func:`design` and the compiled
+    transition both call this one function, so their filters agree bit for bit
+    (a matrix product would leave the summation order, and fused multiply-adds,
+    to the BLAS library of the machine).
+    """
+    # np.poly((m1, m2, g)): convolve [1] with [1, -root] for each root in turn.
+    p1 = -m1
+    a1 = p1 + -m2
+    a2 = p1 * -m2
+    d1 = a1 + -g
+    d2 = a2 + a1 * -g
+    d3 = a2 * -g
+    Q = (kv + g) * (m1 + m2) + kv * kv + m1 * m2 + kv * g
+    c0 = -m1 * m2 * g
+    c1 = Q - m1 * m2 * g / kp
+    c2 = Q / kp - m1 * m2 * g / (kp * kv)
+    c3 = Q / (kp * kv)
+    c = 2.0 / ts
+    w3, w2, w1, w0 = math.pow(c, 3.0), math.pow(c, 2.0), math.pow(c, 1.0), math.pow(c, 0.0)
+    bn = (c3 * w3, c2 * w2, c1 * w1, c0 * w0)
+    an = (1.0 * w3, d1 * w2, d2 * w1, d3 * w0)
+    # Rows of (1 - z^-1)^k (1 + z^-1)^(3 - k), the s^3 row first.
+    W = ((1.0, -3.0, 3.0, -1.0), (1.0, -1.0, -1.0, 1.0), (1.0, 1.0, -1.0, -1.0), (1.0, 3.0, 3.0, 1.0))
+    nn = np.zeros(4)
+    dd = np.zeros(4)
+    for j in range(4):
+        sn = bn[0] * W[0][j]
+        sd = an[0] * W[0][j]
+        for i in range(1, 4):
+            sn = sn + bn[i] * W[i][j]
+            sd = sd + an[i] * W[i][j]
+        nn[j] = sn
+        dd[j] = sd
+    for j in range(4):
+        num[j] = nn[j] / dd[0]
+        den[j] = dd[j] / dd[0]
+
+
 def design(
     kp: tuple[float, float, float],
     kv: tuple[float, float, float],
@@ -179,45 +237,34 @@ def design(
 ) -> DiscreteCompensator:
     """Build C(s) per joint (eq. 16) and discretise it at ``ts`` (s).
 
-    ``"tustin"`` (the default) is the bilinear transform, done in closed form
-    (python-control's ``sample_system`` gives the same filter, as the tests
-    check, but takes milliseconds; ``"zoh"`` and ``"foh"`` use it).  It follows the
+    ``"tustin"`` (the default) is the bilinear transform, done in closed form by
+    :func:`tustin_design` (python-control's ``sample_system`` gives the same filter, as
+    the tests check, but takes milliseconds; ``"zoh"`` and ``"foh"`` use it).  It follows the
     continuous filter far better than ``"zoh"``, whose discrete command
     overshoots an acceleration step by ~50 % instead of T's 10.6 %.
     Joints with equal gains share one design.
     """
     num, den = np.empty((3, 4)), np.empty((3, 4))
     done: dict[tuple[float, float], tuple[FloatArray, FloatArray]] = {}
-    poly = _den(poles)
     for j in range(3):
         key = (float(kp[j]), float(kv[j]))
         if key not in done:
-            a0, a1, a2, a3 = chapter_coefficients(key[0], key[1], poles)
-            cn = np.array([a3, a2, a1, a0])
             if method == "tustin":
-                n, d = _bilinear3(cn, poly, ts)
+                n, d = np.empty(4), np.empty(4)
+                tustin_design(key[0], key[1], *poles.as_tuple(), float(ts), n, d)
             else:
-                import control
-
-                sysd = control.sample_system(control.tf(cn, poly), ts, method=method)
-                n, d = np.ravel(sysd.num[0][0]), np.ravel(sysd.den[0][0])
-                n = np.pad(np.atleast_1d(n), (4 - np.size(n), 0))
-            done[key] = (n / d[0], np.asarray(d) / d[0])
+                n, d = _sampled(key[0], key[1], poles, ts, method)
+            done[key] = (n, d)
         num[j], den[j] = done[key]
     return DiscreteCompensator(num, den, ts, poles, method)
 
 
-# Row k: coefficients (powers of z^-1) of (1 - z^-1)^k (1 + z^-1)^(3 - k).
-_TUSTIN3 = np.array([[1.0, 3.0, 3.0, 1.0], [1.0, 1.0, -1.0, -1.0], [1.0, -1.0, -1.0, 1.0], [1.0, -3.0, 3.0, -1.0]])
+def _sampled(kp: float, kv: float, poles: Poles, ts: float, method: str) -> tuple[FloatArray, FloatArray]:
+    """One joint's filter by ``control.sample_system`` (num and den (4,), ``den[0] = 1``)."""
+    import control
 
-
-def _bilinear3(b: FloatArray, a: FloatArray, ts: float) -> tuple[FloatArray, FloatArray]:
-    """Tustin transform of a third-order ``b(s)/a(s)`` (coefficients, highest power first).
-
-    ``s = (2/ts)(1 - z^-1)/(1 + z^-1)``, multiplied through by ``(1 + z^-1)^3``:
-    the same filter as ``scipy.signal.bilinear`` in ~2 us, so the env can design
-    one per step.
-    """
-    c = (2.0 / ts) ** np.arange(3, -1, -1)  # c^3 .. c^0 for s^3 .. s^0
-    w = _TUSTIN3[::-1]  # row for s^3 first
-    return (b * c) @ w, (a * c) @ w
+    a0, a1, a2, a3 = chapter_coefficients(kp, kv, poles)
+    sysd = control.sample_system(control.tf([a3, a2, a1, a0], _den(poles)), ts, method=method)
+    n, d = np.ravel(sysd.num[0][0]), np.ravel(sysd.den[0][0])
+    n = np.pad(np.atleast_1d(n), (4 - np.size(n), 0))
+    return n / d[0], np.asarray(d) / d[0]

@@ -22,7 +22,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import yaml
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
 import mk3s_gym
@@ -272,6 +272,9 @@ def test_sync_and_async_vector_envs_agree(env_id):
 @pytest.mark.parametrize("env_id", mk3s_gym.ENV_IDS)
 @FAST
 @given(seed=st.integers(0, 2**31 - 1), action=ANY_ACTIONS)
+# The slowest corners at the fastest observer pole: on RandomPath-v1 a 143 s run whose filter once
+# differed from the reference design's by one ulp of a denominator coefficient (summed by BLAS).
+@example(seed=15459, action=np.r_[np.zeros(K_MAX_V1 + 2), 1.0].astype(np.float32))
 def test_one_step_episode_and_info(env_id, seed, action):
     env = make(env_id).unwrapped
     action = fit(action, env)

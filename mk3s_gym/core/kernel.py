@@ -46,7 +46,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from ..compensator import iir3_block
+from ..compensator import iir3_block, tustin_design
 from ..kinematics import fk_velocity_into
 from ..metrics import (
     ACC_LAST_OUT,
@@ -107,46 +107,6 @@ BD_WIDTH = 8
 #: the cache, about 20 % faster than whole-run passes), and a run that may stop early checks its
 #: reward's bound after each block.
 BLOCK = 512
-
-
-@numba.njit(cache=True)
-def tustin_design(kp: float, kv: float, m1: float, m2: float, g: float, ts: float, num: FloatArray, den: FloatArray) -> None:
-    """The compensator's discrete filter for one joint (eq. 16, Tustin), into num and den (4,).
-
-    Same arithmetic, in the same order, as :func:`mk3s_gym.compensator.design`
-    (numpy's ``poly``, ``chapter_coefficients`` and the closed-form bilinear transform).
-    """
-    # np.poly((m1, m2, g)): convolve [1] with [1, -root] for each root in turn.
-    p1 = -m1
-    a1 = p1 + -m2
-    a2 = p1 * -m2
-    d1 = a1 + -g
-    d2 = a2 + a1 * -g
-    d3 = a2 * -g
-    Q = (kv + g) * (m1 + m2) + kv * kv + m1 * m2 + kv * g
-    c0 = -m1 * m2 * g
-    c1 = Q - m1 * m2 * g / kp
-    c2 = Q / kp - m1 * m2 * g / (kp * kv)
-    c3 = Q / (kp * kv)
-    c = 2.0 / ts
-    w3, w2, w1, w0 = math.pow(c, 3.0), math.pow(c, 2.0), math.pow(c, 1.0), math.pow(c, 0.0)
-    bn = (c3 * w3, c2 * w2, c1 * w1, c0 * w0)
-    an = (1.0 * w3, d1 * w2, d2 * w1, d3 * w0)
-    # Rows of (1 - z^-1)^k (1 + z^-1)^(3 - k), the s^3 row first.
-    W = ((1.0, -3.0, 3.0, -1.0), (1.0, -1.0, -1.0, 1.0), (1.0, 1.0, -1.0, -1.0), (1.0, 3.0, 3.0, 1.0))
-    nn = np.zeros(4)
-    dd = np.zeros(4)
-    for j in range(4):
-        sn = bn[0] * W[0][j]
-        sd = an[0] * W[0][j]
-        for i in range(1, 4):
-            sn = sn + bn[i] * W[i][j]
-            sd = sd + an[i] * W[i][j]
-        nn[j] = sn
-        dd[j] = sd
-    for j in range(4):
-        num[j] = nn[j] / dd[0]
-        den[j] = dd[j] / dd[0]
 
 
 @numba.njit(cache=True)
