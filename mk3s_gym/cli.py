@@ -636,7 +636,7 @@ def tune_task(job: TuneJob, progress: bool = False) -> TuneResult:
     from .io import taught_data_csv
     from .pipeline import run_conventional
     from .search import SearchBudget, search_settings
-    from .verdict import TUNE_ADVICE, judge
+    from .verdict import TUNE_ADVICE, judge, pole_headroom_advice
     from .verify import STEP_UP, verify_settings
 
     task, method = job.task, job.method
@@ -684,9 +684,13 @@ def tune_task(job: TuneJob, progress: bool = False) -> TuneResult:
     runs: dict[str, RunResult] = {"conventional": run_conventional(task), "proposed": hand.run, "tuned": tuned.run}
     # The tuned run is what taught_data.csv holds, so it is what the exit code speaks for; judged on
     # the verification's own numbers (the reference run's agree to ~1e-12), so exit 0 iff verified.
-    advice = TUNE_ADVICE if method == "search" else {
+    advice = dict(TUNE_ADVICE) if method == "search" else {
         k: f"--method search, or {v}" for k, v in TUNE_ADVICE.items()
     }  # fmt: skip
+    poles_fix = pole_headroom_advice(task, tuned.executed.poles) if rob is None else None
+    if poles_fix is not None:
+        # The plan's headroom is the file's poles' (5); the tuned poles may need more than that.
+        advice["acceleration"] = f"{poles_fix}, or {advice['acceleration']}"
     verdict = judge(task, tuned.metrics, advice) if verdict_rob is None else verdict_rob
     verified = ver.verified if rob is None else bool(rob["verified"])
     simulations = ver.simulations if rob is None else int(rob["simulations"])

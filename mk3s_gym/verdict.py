@@ -25,10 +25,12 @@ run that happens to pass (one slower than that) says nothing about the next one.
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass
 
+from .compensator import Poles
 from .config import Task
 from .metrics import Metrics
 
@@ -111,6 +113,33 @@ def _join_advice(texts: list[str]) -> str:
         return texts[0] if texts else ""
     parts = dict.fromkeys(p.strip() for t in texts for p in re.split(r",? or ", t))
     return ", or ".join(p for p in parts if p)
+
+
+def pole_headroom_advice(task: Task, poles: Poles) -> str | None:
+    """What to change when ``poles`` need more planning headroom than the task's own poles leave.
+
+    The planner leaves each joint the headroom of the task file's poles (its
+    ``transient_gain``, :func:`~mk3s_gym.headroom.physics_headroom`), while the taught
+    data is made with ``poles``, the tuner's.  Where their compensated transient
+    overshoots more (a larger ``||h_T||_1`` on some joint), the plan may leave too
+    little for it, and the file's poles set to the tuned ones give the plan their
+    headroom.  None when the poles are the task's, the headroom is a fixed margin, or
+    ``poles`` need no more than the task's on every joint.
+    """
+    h = task.headroom
+    if h.source != "physics" or not h.feasible or poles.as_tuple() == task.poles.as_tuple():
+        return None
+    need = dataclasses.replace(task, poles=poles).headroom.transient_gain
+    ratio = [n / g for n, g in zip(need, h.transient_gain)]
+    j = max(range(3), key=lambda i: ratio[i])
+    if ratio[j] <= 1.0 + 1e-9:
+        return None
+    m1, m2, g = poles.as_tuple()
+    return (
+        f"set the task file's poles to the tuned ones (mu1 = {m1:.6g}, mu2 = {m2:.6g}, gamma = {g:.6g} 1/s) "
+        f"and tune again: the plan leaves joint {j + 1} the headroom of the file's poles (transient gain "
+        f"x{h.transient_gain[j]:.3f}), and the tuned poles need x{need[j]:.3f}"
+    )
 
 
 def judge(task: Task, metrics: Metrics, advice: str | Mapping[str, str]) -> Verdict:
