@@ -687,7 +687,8 @@ def tune_task(job: TuneJob, progress: bool = False) -> TuneResult:
     advice = dict(TUNE_ADVICE) if method == "search" else {
         k: f"--method search, or {v}" for k, v in TUNE_ADVICE.items()
     }  # fmt: skip
-    poles_fix = pole_headroom_advice(task, tuned.executed.poles) if rob is None else None
+    saturates = rob is None and not tuned.metrics.satisfies["acceleration"]
+    poles_fix = pole_headroom_advice(task, tuned.executed.poles) if saturates else None
     if poles_fix is not None:
         # The plan's headroom is the file's poles' (5); the tuned poles may need more than that.
         advice["acceleration"] = f"{poles_fix}, or {advice['acceleration']}"
