@@ -57,29 +57,38 @@ def solve_into(a: FloatArray, b0: float, b1: float, b2: float, x: FloatArray) ->
 
 
 @numba.njit(cache=True, inline="always")
-def ik_trig(x: float, y: float, z: float, links: FloatArray, q: FloatArray, tr: FloatArray) -> bool:
-    """IK on the elbow branch theta3 > 0; also fills tr = (s1, c1, s2, c2, s23, c23)
-    algebraically, without further sin/cos calls.  False if unreachable."""
-    L1, L2, L3 = links[0], links[1], links[2]
+def ik_scalar(x: float, y: float, z: float, L1: float, L2: float, L3: float):  # type: ignore[no-untyped-def]
+    """IK on the elbow branch theta3 > 0 in scalars: ``(ok, t1, t2, t3, s1, c1, s2, c2, s23, c23)``,
+    the sines and cosines found algebraically, without further sin/cos calls; ``ok`` False (and
+    the rest zero) if unreachable.  The hot loops keep these in registers rather than arrays."""
     rxy = math.hypot(x, y)
     r = rxy - L1
     d2 = r * r + z * z
     c3 = (d2 - L2 * L2 - L3 * L3) / (2.0 * L2 * L3)
     if not (abs(c3) < 1.0) or not (rxy > 0.0):
-        return False
+        return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
     s3 = math.sqrt(1.0 - c3 * c3)
     d = math.sqrt(d2)
-    q[0] = math.atan2(y, x)
-    q[1] = math.atan2(r, z) - math.atan2(L3 * s3, L2 + L3 * c3)
-    q[2] = math.acos(c3)
+    t1 = math.atan2(y, x)
+    t2 = math.atan2(r, z) - math.atan2(L3 * s3, L2 + L3 * c3)
+    t3 = math.acos(c3)
     # theta2 = alpha - beta with alpha = atan2(r, z), beta = atan2(L3 s3, L2 + L3 c3); both radii are d.
     sa, ca = r / d, z / d
     sb, cb = L3 * s3 / d, (L2 + L3 * c3) / d
     s2 = sa * cb - ca * sb
     c2 = ca * cb + sa * sb
-    tr[0], tr[1] = y / rxy, x / rxy
-    tr[2], tr[3] = s2, c2
-    tr[4], tr[5] = s2 * c3 + c2 * s3, c2 * c3 - s2 * s3
+    return True, t1, t2, t3, y / rxy, x / rxy, s2, c2, s2 * c3 + c2 * s3, c2 * c3 - s2 * s3
+
+
+@numba.njit(cache=True, inline="always")
+def ik_trig(x: float, y: float, z: float, links: FloatArray, q: FloatArray, tr: FloatArray) -> bool:
+    """:func:`ik_scalar` into arrays: q (3,) the joint angles and tr = (s1, c1, s2, c2, s23, c23).
+    False (q and tr untouched) if unreachable."""
+    ok, t1, t2, t3, s1, c1, s2, c2, s23, c23 = ik_scalar(x, y, z, links[0], links[1], links[2])
+    if not ok:
+        return False
+    q[0], q[1], q[2] = t1, t2, t3
+    tr[0], tr[1], tr[2], tr[3], tr[4], tr[5] = s1, c1, s2, c2, s23, c23
     return True
 
 
@@ -147,20 +156,26 @@ def fk_velocity(q: FloatArray, qd: FloatArray, links: FloatArray) -> tuple[Float
 
 @numba.njit(cache=True)
 def fk_velocity_into(q: FloatArray, qd: FloatArray, links: FloatArray, p: FloatArray, v: FloatArray) -> None:
-    """:func:`fk_velocity` writing into ``p`` and ``v``."""
+    """:func:`fk_velocity` writing into ``p`` and ``v``.
+
+    The numbers of :func:`trig_q` and :func:`jac_trig`, operation for operation, kept in locals:
+    through arrays the compiler reloads them after every store to ``p`` and ``v`` (it cannot
+    prove they do not alias), the hot path's second largest cost after the sines."""
     n = q.shape[0]
-    J = np.empty((3, 3))
-    tr = np.empty(6)
     L1, L2, L3 = links[0], links[1], links[2]
     for k in range(n):
-        trig_q(q[k, 0], q[k, 1], q[k, 2], tr)
-        jac_trig(tr, links, J)
-        R = L1 + L2 * tr[2] + L3 * tr[4]
-        p[k, 0] = R * tr[1]
-        p[k, 1] = R * tr[0]
-        p[k, 2] = L2 * tr[3] + L3 * tr[5]
-        for i in range(3):
-            v[k, i] = J[i, 0] * qd[k, 0] + J[i, 1] * qd[k, 1] + J[i, 2] * qd[k, 2]
+        s1, c1 = sincos(q[k, 0])
+        s2, c2 = sincos(q[k, 1])
+        s23, c23 = sincos(q[k, 1] + q[k, 2])
+        w0, w1, w2 = qd[k, 0], qd[k, 1], qd[k, 2]
+        R = L1 + L2 * s2 + L3 * s23
+        Z = L2 * c2 + L3 * c23
+        p[k, 0] = R * c1
+        p[k, 1] = R * s1
+        p[k, 2] = L2 * c2 + L3 * c23
+        v[k, 0] = -s1 * R * w0 + c1 * Z * w1 + L3 * c1 * c23 * w2
+        v[k, 1] = c1 * R * w0 + s1 * Z * w1 + L3 * s1 * c23 * w2
+        v[k, 2] = 0.0 * w0 + (-L2 * s2 - L3 * s23) * w1 + (-L3 * s23) * w2
 
 
 @numba.njit(cache=True)

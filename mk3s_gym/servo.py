@@ -206,17 +206,22 @@ def simulate_block(
         x1 = x[j, 1]
         lim = amax[j]
         tol = lim * (1.0 + SAT_RTOL)
+        # The joint's numbers in locals: the compiler cannot prove the output arrays do not alias
+        # them, and would reload each one on every sample (about 1.8x slower).
+        kpj, kvj = kp[j], kv[j]
+        d00, d01, d10, d11, e0, e1 = Ad[j, 0, 0], Ad[j, 0, 1], Ad[j, 1, 0], Ad[j, 1, 1], Bd[j, 0], Bd[j, 1]
+        h00, h01, h10, h11, f0, f1 = Ah[j, 0, 0], Ah[j, 0, 1], Ah[j, 1, 0], Ah[j, 1, 1], Bh[j, 0], Bh[j, 1]
         for k in range(lo, hi):
             uk = u[k, j]
-            zk = kv[j] * (kp[j] * (uk - x0) - x1)
+            zk = kvj * (kpj * (uk - x0) - x1)
             th[k, j] = x0
             thd[k, j] = x1
             z[k, j] = zk
             thdd[k, j] = min(max(zk, -lim), lim)
             # Exact linear step, then check the command at the end of the period.
-            n0 = Ad[j, 0, 0] * x0 + Ad[j, 0, 1] * x1 + Bd[j, 0] * uk
-            n1 = Ad[j, 1, 0] * x0 + Ad[j, 1, 1] * x1 + Bd[j, 1] * uk
-            ze = kv[j] * (kp[j] * (uk - n0) - n1)
+            n0 = d00 * x0 + d01 * x1 + e0 * uk
+            n1 = d10 * x0 + d11 * x1 + e1 * uk
+            ze = kvj * (kpj * (uk - n0) - n1)
             if abs(zk) <= tol and abs(ze) <= tol:
                 x0 = n0
                 x1 = n1
@@ -229,8 +234,8 @@ def simulate_block(
                 # beyond the limit (same side) at every sub-step start, every sub-step holds a.
                 a = lim if zk > 0.0 else -lim
                 sg = 1.0 if zk > 0.0 else -1.0
-                c1 = -kv[j] * (kp[j] * x1 + a)
-                c2 = -0.5 * kv[j] * kp[j] * a
+                c1 = -kvj * (kpj * x1 + a)
+                c2 = -0.5 * kvj * kpj * a
                 te = (substeps - 1) * h
                 zlo = min(sg * zk, sg * (zk + c1 * te + c2 * te * te))
                 tv = -c1 / (2.0 * c2)
@@ -240,14 +245,14 @@ def simulate_block(
                     T = substeps * h
                     x0 = x0 + x1 * T + 0.5 * a * T * T
                     x1 = x1 + a * T
-                    z_end[k, j] = kv[j] * (kp[j] * (uk - x0) - x1)
+                    z_end[k, j] = kvj * (kpj * (uk - x0) - x1)
                     continue
             for _ in range(substeps):
-                zs = kv[j] * (kp[j] * (uk - x0) - x1)
+                zs = kvj * (kpj * (uk - x0) - x1)
                 if abs(zs) <= tol:
-                    m0 = Ah[j, 0, 0] * x0 + Ah[j, 0, 1] * x1 + Bh[j, 0] * uk
-                    m1 = Ah[j, 1, 0] * x0 + Ah[j, 1, 1] * x1 + Bh[j, 1] * uk
-                    zm = kv[j] * (kp[j] * (uk - m0) - m1)
+                    m0 = h00 * x0 + h01 * x1 + f0 * uk
+                    m1 = h10 * x0 + h11 * x1 + f1 * uk
+                    zm = kvj * (kpj * (uk - m0) - m1)
                     if abs(zm) <= tol:
                         x0 = m0
                         x1 = m1
@@ -259,7 +264,7 @@ def simulate_block(
                 a = lim if zs > 0.0 else -lim
                 x0 = x0 + x1 * h + 0.5 * a * h * h
                 x1 = x1 + a * h
-            z_end[k, j] = kv[j] * (kp[j] * (uk - x0) - x1)
+            z_end[k, j] = kvj * (kpj * (uk - x0) - x1)
             if abs(z_end[k, j]) > tol:
                 sat[k] = True
         x[j, 0] = x0

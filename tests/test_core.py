@@ -396,15 +396,24 @@ def test_the_pair_chooser_runs_the_faster_way_and_probes_the_other():
 
     c = PairChooser(probe_every=4, smoothing=0.5)
     assert c.pick() is True
+    c.record(True, 5.0, 1000)  # the first run shared is a warm-up (compiled code loading): not counted
+    assert c.seconds_per_sample == [None, None] and c.pick() is True
     c.record(True, 2e-3, 1000)  # 2 us per sample shared
+    assert c.pick() is False
+    c.record(False, 9.0, 1000)  # the warm-up alone
     assert c.pick() is False
     c.record(False, 1e-3, 1000)  # 1 us alone: alone is faster
     picks = [c.pick() for _ in range(8)]
-    assert picks == [False, True, False, False, False, True, False, False]  # runs 3..10: a probe every 4th
-    for _ in range(3):
-        c.record(True, 0.2e-3, 1000)  # sharing became faster (the other cores freed up)
+    assert picks == [False, False, False, True, False, False, False, True]  # runs 5..12: a probe every 4th
+    c.record(True, 1.6e-3, 1000)  # faster than the estimate: taken at once
+    assert c.seconds_per_sample[0] == pytest.approx(1.6e-6)
+    c.record(True, 2.6e-3, 1000)  # slower: moves the estimate halfway (smoothing 0.5)
+    assert c.seconds_per_sample[0] == pytest.approx(2.1e-6)
+    c.record(True, 0.2e-3, 1000)  # sharing became faster (the other cores freed up)
     assert c.seconds_per_sample[0] < c.seconds_per_sample[1]
-    assert [c.pick() for _ in range(4)] == [True, False, True, True]
+    assert [c.pick() for _ in range(4)] == [True, True, True, False]  # runs 13..16
+    c.record(False, 50e-3, 1000)  # one slow run alone (a pause) moves its estimate, not past sharing's
+    assert c.seconds_per_sample[1] == pytest.approx(25.5e-6)
     before = list(c.seconds_per_sample)
     c.record(False, 1.0, 0)  # a rejected plan simulates no samples: not counted
     assert c.seconds_per_sample == before

@@ -532,15 +532,20 @@ def _run_one(args: tuple[object, ...], out: FloatArray) -> None:
 class PairChooser:
     """Shares a run or not, by the wall time per sample of either way lately.
 
-    :meth:`pick` answers whichever way has the lower running mean (:meth:`record`), and the
+    :meth:`pick` answers whichever way has the lower running estimate (:meth:`record`), and the
     other one every ``probe_every`` runs, so that a change of machine load is seen; each way
-    is tried once before either is chosen.  ``smoothing``: the weight of the newest time.
+    is tried twice before either is chosen, as its first run is a warm-up (loading compiled
+    code, starting the helper thread, faulting in buffers) that says nothing of the next ones.
+    Noise only slows a run down, so a time below a way's estimate replaces it at once, while a
+    higher one moves it by ``smoothing`` (the weight of the newest time): one slow run does not
+    keep the faster way from being chosen for long.
     """
 
     def __init__(self, probe_every: int = PAIR_PROBE_EVERY, smoothing: float = PAIR_SMOOTHING) -> None:
         self.probe_every = probe_every
         self.smoothing = smoothing
         self.seconds_per_sample: list[float | None] = [None, None]  # shared, alone (None: not yet timed)
+        self.timed = [0, 0]  # runs timed each way, the warm-up included
         self.runs = 0
 
     def pick(self) -> bool:
@@ -553,13 +558,17 @@ class PairChooser:
         return (not faster) if self.runs % self.probe_every == 0 else faster
 
     def record(self, shared: bool, seconds: float, samples: int) -> None:
-        """A run's wall time (s) and its samples; a run of none (a rejected plan) is not counted."""
+        """A run's wall time (s) and its samples; a run of none (a rejected plan) and each way's
+        first run (the warm-up) are not counted."""
         if samples < 1:
             return
-        x = seconds / samples
         i = 0 if shared else 1
+        self.timed[i] += 1
+        if self.timed[i] == 1:
+            return
+        x = seconds / samples
         old = self.seconds_per_sample[i]
-        self.seconds_per_sample[i] = x if old is None else old + self.smoothing * (x - old)
+        self.seconds_per_sample[i] = x if old is None or x < old else old + self.smoothing * (x - old)
 
 
 class _PairWorkspace(threading.local):

@@ -25,7 +25,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from ..kinematics import ik_jac_batch, ik_trig, jac_trig, jdot_trig, solve_into, solve_one, trig_q
+from ..kinematics import ik_jac_batch, ik_scalar, ik_trig, jac_trig, jdot_trig, solve_into, solve_one
 from ..trig import sincos
 
 FloatArray = NDArray[np.float64]
@@ -502,6 +502,7 @@ def sample_pieces(
     """
     n = t.shape[0]
     m = kind.shape[0]
+    L1, L2, L3 = links[0], links[1], links[2]
     J = np.empty((3, 3))
     h = np.empty(3)
     tr = np.empty(6)
@@ -529,18 +530,24 @@ def sample_pieces(
             r = _interval(vstart, voff[i], voff[i + 1], tau, r if rpiece == i else voff[i])
             rpiece = i
             dt = tau - vstart[r]
-            for c in range(3):
-                a = vqdd[r, c]
-                q[k, c] = vq[r, c] + vqd[r, c] * dt + 0.5 * a * dt * dt
-                if derivatives:
+            # In locals, not through q and tr: the compiler would reload them after every store.
+            q0 = vq[r, 0] + vqd[r, 0] * dt + 0.5 * vqdd[r, 0] * dt * dt
+            q1 = vq[r, 1] + vqd[r, 1] * dt + 0.5 * vqdd[r, 1] * dt * dt
+            q2 = vq[r, 2] + vqd[r, 2] * dt + 0.5 * vqdd[r, 2] * dt * dt
+            q[k, 0], q[k, 1], q[k, 2] = q0, q1, q2
+            s1, c1 = sincos(q0)
+            s2, c2 = sincos(q1)
+            s23, c23 = sincos(q1 + q2)
+            R = L1 + L2 * s2 + L3 * s23
+            p[k, 0] = R * c1
+            p[k, 1] = R * s1
+            p[k, 2] = L2 * c2 + L3 * c23
+            if derivatives:
+                for c in range(3):
+                    a = vqdd[r, c]
                     qdd[k, c] = a
                     qd[k, c] = vqd[r, c] + a * dt
-            trig_q(q[k, 0], q[k, 1], q[k, 2], tr)
-            R = links[0] + links[1] * tr[2] + links[2] * tr[4]
-            p[k, 0] = R * tr[1]
-            p[k, 1] = R * tr[0]
-            p[k, 2] = links[1] * tr[3] + links[2] * tr[5]
-            if derivatives:
+                tr[0], tr[1], tr[2], tr[3], tr[4], tr[5] = s1, c1, s2, c2, s23, c23
                 jac_trig(tr, links, J)
                 for c in range(3):
                     pd[k, c] = J[c, 0] * qd[k, 0] + J[c, 1] * qd[k, 1] + J[c, 2] * qd[k, 2]
@@ -570,9 +577,12 @@ def sample_pieces(
                 p[k, c] = cart[i, CART_START + c] + v * tau * cart[i, CART_DIR + c]
                 w[c] = v * cart[i, CART_DIR + c]
                 pdd[c] = 0.0
-        if not ik_trig(p[k, 0], p[k, 1], p[k, 2], links, q[k], tr):
+        ok, q0, q1, q2, s1, c1, s2, c2, s23, c23 = ik_scalar(p[k, 0], p[k, 1], p[k, 2], L1, L2, L3)
+        if not ok:
             return k
+        q[k, 0], q[k, 1], q[k, 2] = q0, q1, q2
         if derivatives:
+            tr[0], tr[1], tr[2], tr[3], tr[4], tr[5] = s1, c1, s2, c2, s23, c23
             for c in range(3):
                 pd[k, c] = w[c]
             jac_trig(tr, links, J)
