@@ -151,11 +151,41 @@ def iir3(b: FloatArray, a: FloatArray, x: FloatArray, offset: FloatArray, y: Flo
     iir3_block(b, a, x, offset, y, 0, x.shape[0], zs)
 
 
+@numba.njit(cache=True, inline="always")
+def _tdf2_step(bj, aj, zj, xk):  # type: ignore[no-untyped-def]
+    """One sample of a third-order transposed direct form II section: ``(y, new state)`` from the
+    numerator ``bj`` (4 numbers), the denominator's ``aj`` (a1, a2, a3) and the state ``zj`` (3)."""
+    yk = bj[0] * xk + zj[0]
+    return yk, (bj[1] * xk - aj[0] * yk + zj[1], bj[2] * xk - aj[1] * yk + zj[2], bj[3] * xk - aj[2] * yk)
+
+
 @numba.njit(cache=True)
 def iir3_block(b: FloatArray, a: FloatArray, x: FloatArray, offset: FloatArray, y: FloatArray,
                lo: int, hi: int, zs: FloatArray) -> None:  # fmt: skip
     """Rows ``lo`` to ``hi`` of :func:`iir3` from the filter state ``zs`` (columns, 3), which it
     leaves at the state after row ``hi - 1``: consecutive blocks give the whole filter's numbers."""
+    if x.shape[1] == 3:
+        # The arm's three joints side by side: three independent recurrences overlap in the
+        # pipeline, where one after another each waits on its own multiply-add chain (about 1.5x).
+        p0 = (b[0, 0], b[0, 1], b[0, 2], b[0, 3])
+        p1 = (b[1, 0], b[1, 1], b[1, 2], b[1, 3])
+        p2 = (b[2, 0], b[2, 1], b[2, 2], b[2, 3])
+        r0, r1, r2 = (a[0, 1], a[0, 2], a[0, 3]), (a[1, 1], a[1, 2], a[1, 3]), (a[2, 1], a[2, 2], a[2, 3])
+        s0 = (zs[0, 0], zs[0, 1], zs[0, 2])
+        s1 = (zs[1, 0], zs[1, 1], zs[1, 2])
+        s2 = (zs[2, 0], zs[2, 1], zs[2, 2])
+        o0, o1, o2 = offset[0], offset[1], offset[2]
+        for k in range(lo, hi):
+            y0, s0 = _tdf2_step(p0, r0, s0, x[k, 0])
+            y1, s1 = _tdf2_step(p1, r1, s1, x[k, 1])
+            y2, s2 = _tdf2_step(p2, r2, s2, x[k, 2])
+            y[k, 0] = y0 + o0
+            y[k, 1] = y1 + o1
+            y[k, 2] = y2 + o2
+        zs[0, 0], zs[0, 1], zs[0, 2] = s0
+        zs[1, 0], zs[1, 1], zs[1, 2] = s1
+        zs[2, 0], zs[2, 1], zs[2, 2] = s2
+        return
     for j in range(x.shape[1]):
         b0, b1, b2, b3 = b[j, 0], b[j, 1], b[j, 2], b[j, 3]
         a1, a2, a3 = a[j, 1], a[j, 2], a[j, 3]

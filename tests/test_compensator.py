@@ -334,3 +334,43 @@ def test_compensated_servo_tracks_slow_sinusoid_much_better():
     for j in range(3):
         y = control.forced_response(T, t, q[:, j] - q[0, j]).outputs + q[0, j]
         assert np.abs(comp.th[:, j] - y).max() <= A * w * ts
+
+
+@SETTINGS
+@given(
+    cols=st.sampled_from([1, 2, 3, 5]),
+    n=st.integers(1, 400),
+    seed=st.integers(0, 2**31 - 1),
+    poles=poles_st,
+    cuts=st.lists(st.integers(0, 400), max_size=6),
+)
+def test_the_filter_is_lfilter_per_column_and_blocks_carry_its_state(cols, n, seed, poles, cuts):
+    """iir3 (the three joints side by side, or any other column count one by one) against
+    scipy.signal.lfilter, an independent implementation of the same difference equation; and
+    iir3_block over any split into blocks gives the whole run's numbers bit for bit."""
+    from scipy.signal import lfilter
+
+    from mk3s_gym.compensator import iir3, iir3_block, tustin_design
+
+    rng = np.random.default_rng(seed)
+    ts = float(rng.uniform(5e-4, 2e-3))
+    b = np.empty((cols, 4))
+    a = np.empty((cols, 4))
+    for j in range(cols):  # each column its own gains and poles, so that a mixed-up column shows
+        f = 1.0 + 0.37 * j
+        tustin_design(float(rng.uniform(5, 40)), float(rng.uniform(5, 40)), f * poles.mu1, f * poles.mu2,
+                      f * poles.gamma, ts, b[j], a[j])  # fmt: skip
+    x = np.cumsum(rng.normal(0.0, 1e-3, (n, cols)), axis=0)
+    off = rng.uniform(-1.0, 1.0, cols)
+    y = np.empty((n, cols))
+    iir3(b, a, x, off, y)
+    for j in range(cols):
+        ref = lfilter(b[j], a[j], x[:, j]) + off[j]
+        # The two sum each step's terms in different orders; slow poles amplify the rounding.
+        np.testing.assert_allclose(y[:, j], ref, rtol=1e-9, atol=1e-9 * float(np.abs(ref).max()))
+    yb = np.full((n, cols), np.nan)
+    zs = np.zeros((cols, 3))
+    edges = sorted({0, n, *(c for c in cuts if c < n)})
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        iir3_block(b, a, x, off, yb, lo, hi, zs)
+    assert np.array_equal(yb, y)
