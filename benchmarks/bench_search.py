@@ -19,12 +19,18 @@ start:
 * ``one_by_one``: :func:`one_by_one_search` below, the search as it was before
   it was batched, kept here as the reference: differential evolution with
   immediate updating and a sequential compass search (first improving move per
-  coordinate), each candidate scored by its own ``mk3s_gym.envs.execute``.
+  coordinate), each candidate scored by its own ``mk3s_gym.envs.execute``;
+* ``one_by_one_one_thread``: the same with each run on one thread
+  (``mk3s_gym.core.functional.PAIR_THREADS = False``), as every run was when the
+  search was one by one: a single run has shared its samples with a second
+  thread since (``run_element_pair``), which the one-by-one search now gets too.
+  It must give ``one_by_one``'s numbers bit for bit (``same_one_thread``).
 
 Per task: corners, the 1-minute load average before it, and per search the
 wall time (s; with ``--repeats R`` each search runs R times, alternating, and
 the fastest run counts, ``seconds_each`` lists them all), the reward, the
 rewards computed and whether all constraints hold; ``speedup`` is one-by-one
+seconds over batched seconds, ``speedup_one_thread`` the one-thread one-by-one
 seconds over batched seconds, ``speedup_early_stops`` whole-run seconds over
 batched seconds, ``reward_gain`` batched minus one-by-one reward.  The
 summary holds the medians of the seconds and of the speedup, its range, and
@@ -140,6 +146,18 @@ def _sequential_compass(
     return x, fx
 
 
+def one_by_one_one_thread(task: Any, budget: Any) -> tuple[Any, Any, int]:
+    """:func:`one_by_one_search` with every run on one thread (no shared runs)."""
+    from mk3s_gym.core import functional
+
+    before = functional.PAIR_THREADS
+    functional.PAIR_THREADS = False
+    try:
+        return one_by_one_search(task, budget)
+    finally:
+        functional.PAIR_THREADS = before
+
+
 def _batched(task: Any, budget: Any) -> tuple[Any, Any, int]:
     from mk3s_gym.search import search_settings
 
@@ -228,7 +246,8 @@ def main() -> None:
     rows: list[dict[str, Any]] = []
     failed: list[dict[str, Any]] = []  # a search raised: not in the summary
     for i, (tid, task) in enumerate(tasks):
-        order = [("one_by_one", one_by_one_search), ("batched", _batched), ("batched_whole", _batched_whole)]
+        order = [("one_by_one", one_by_one_search), ("batched", _batched), ("batched_whole", _batched_whole),
+                 ("one_by_one_one_thread", one_by_one_one_thread)]  # fmt: skip
         if i % 2:
             order.reverse()
         row: dict[str, Any] = {"task_id": tid, "n_corners": len(task.corner_velocity), "loadavg_1": os.getloadavg()[0]}
@@ -247,7 +266,11 @@ def main() -> None:
             _log(f"[{i + 1}/{len(tasks)}] {tid}: {row}")
             continue
         row["speedup"] = row["one_by_one"]["seconds"] / row["batched"]["seconds"]
+        row["speedup_one_thread"] = row["one_by_one_one_thread"]["seconds"] / row["batched"]["seconds"]
         row["speedup_early_stops"] = row["batched_whole"]["seconds"] / row["batched"]["seconds"]
+        row["same_one_thread"] = all(
+            row["one_by_one"][k] == row["one_by_one_one_thread"][k] for k in ("settings", "reward", "evaluations")
+        )
         # Early stops change nothing: the same settings, reward and evaluations as whole runs.
         row["same_as_whole"] = all(
             row["batched"][k] == row["batched_whole"][k] for k in ("settings", "reward", "evaluations")
@@ -257,7 +280,8 @@ def main() -> None:
         _log(
             f"[{i + 1}/{len(tasks)}] {tid}: one-by-one {row['one_by_one']['seconds']:.2f} s "
             f"r={row['one_by_one']['reward']:.5f}, batched {row['batched']['seconds']:.2f} s "
-            f"r={row['batched']['reward']:.5f}, x{row['speedup']:.2f}; whole runs "
+            f"r={row['batched']['reward']:.5f}, x{row['speedup']:.2f}; one by one on one thread "
+            f"{row['one_by_one_one_thread']['seconds']:.2f} s (x{row['speedup_one_thread']:.2f}); whole runs "
             f"{row['batched_whole']['seconds']:.2f} s (x{row['speedup_early_stops']:.2f}), "
             f"same result: {row['same_as_whole']}"
         )
@@ -272,6 +296,11 @@ def main() -> None:
         "median_seconds_batched": med(r["batched"]["seconds"] for r in rows),
         "median_seconds_batched_whole": med(r["batched_whole"]["seconds"] for r in rows),
         "median_speedup": med(r["speedup"] for r in rows),
+        "median_seconds_one_by_one_one_thread": med(r["one_by_one_one_thread"]["seconds"] for r in rows),
+        "median_speedup_one_thread": med(r["speedup_one_thread"] for r in rows),
+        "min_speedup_one_thread": min(r["speedup_one_thread"] for r in rows),
+        "max_speedup_one_thread": max(r["speedup_one_thread"] for r in rows),
+        "same_one_thread": sum(r["same_one_thread"] for r in rows),
         "median_speedup_early_stops": med(r["speedup_early_stops"] for r in rows),
         "same_as_whole": sum(r["same_as_whole"] for r in rows),
         "min_speedup": min(r["speedup"] for r in rows),
