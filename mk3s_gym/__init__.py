@@ -4,6 +4,8 @@ servo for the Performer MK-3s arm (Munasinghe & Nakamura, 2006).
 Units are SI throughout: m, s, rad.
 """
 
+# First, before any compiled module: importing it stamps their cached kernels with all of them.
+from . import numba_cache  # noqa: F401, I001
 from .arm import ArmParams, fk, ik, jacobian, jdot_qd
 from .compensator import Poles, closed_loop_tf, compensator_tf, design
 from .config import ConfigError, Task, experiment_task, load_task
