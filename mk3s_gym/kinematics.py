@@ -159,8 +159,8 @@ def fk_velocity_into(q: FloatArray, qd: FloatArray, links: FloatArray, p: FloatA
     """:func:`fk_velocity` writing into ``p`` and ``v``.
 
     The numbers of :func:`trig_q` and :func:`jac_trig`, operation for operation, kept in locals:
-    through arrays the compiler reloads them after every store to ``p`` and ``v`` (it cannot
-    prove they do not alias), the hot path's second largest cost after the sines."""
+    through arrays the compiler would reload them after every store to ``p`` and ``v``, as it
+    cannot prove that they do not alias."""
     n = q.shape[0]
     L1, L2, L3 = links[0], links[1], links[2]
     for k in range(n):
