@@ -187,17 +187,12 @@ def iir3_block(b: FloatArray, a: FloatArray, x: FloatArray, offset: FloatArray, 
         zs[2, 0], zs[2, 1], zs[2, 2] = s2
         return
     for j in range(x.shape[1]):
-        b0, b1, b2, b3 = b[j, 0], b[j, 1], b[j, 2], b[j, 3]
-        a1, a2, a3 = a[j, 1], a[j, 2], a[j, 3]
-        z0, z1, z2 = zs[j, 0], zs[j, 1], zs[j, 2]
+        pj, rj = (b[j, 0], b[j, 1], b[j, 2], b[j, 3]), (a[j, 1], a[j, 2], a[j, 3])
+        sj = (zs[j, 0], zs[j, 1], zs[j, 2])
         for k in range(lo, hi):
-            xk = x[k, j]
-            yk = b0 * xk + z0
-            z0 = b1 * xk - a1 * yk + z1
-            z1 = b2 * xk - a2 * yk + z2
-            z2 = b3 * xk - a3 * yk
+            yk, sj = _tdf2_step(pj, rj, sj, x[k, j])
             y[k, j] = yk + offset[j]
-        zs[j, 0], zs[j, 1], zs[j, 2] = z0, z1, z2
+        zs[j, 0], zs[j, 1], zs[j, 2] = sj
 
 
 @numba.njit(cache=True)

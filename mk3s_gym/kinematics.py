@@ -29,20 +29,31 @@ def trig_q(t1: float, t2: float, t3: float, tr: FloatArray) -> None:
 
 
 @numba.njit(cache=True, inline="always")
-def jac_trig(tr: FloatArray, links: FloatArray, J: FloatArray) -> None:
-    L1, L2, L3 = links[0], links[1], links[2]
-    s1, c1, s2, c2, s23, c23 = tr[0], tr[1], tr[2], tr[3], tr[4], tr[5]
+def fk_scalar(s1: float, c1: float, s2: float, c2: float, s23: float, c23: float, L1: float, L2: float,
+              L3: float) -> tuple[float, float, float]:  # fmt: skip
+    """End-effector position (m) from the joints' sines and cosines (eq. 1), in scalars."""
+    R = L1 + L2 * s2 + L3 * s23
+    return R * c1, R * s1, L2 * c2 + L3 * c23
+
+
+@numba.njit(cache=True, inline="always")
+def jac_scalar(s1: float, c1: float, s2: float, c2: float, s23: float, c23: float, L1: float, L2: float,
+               L3: float):  # type: ignore[no-untyped-def]
+    """The Jacobian (m/rad, eq. 2) from the joints' sines and cosines, row by row: 9 scalars. The hot
+    loops keep them in registers (through an array the compiler reloads them after every store)."""
     R = L1 + L2 * s2 + L3 * s23
     Z = L2 * c2 + L3 * c23
-    J[0, 0] = -s1 * R
-    J[0, 1] = c1 * Z
-    J[0, 2] = L3 * c1 * c23
-    J[1, 0] = c1 * R
-    J[1, 1] = s1 * Z
-    J[1, 2] = L3 * s1 * c23
-    J[2, 0] = 0.0
-    J[2, 1] = -L2 * s2 - L3 * s23
-    J[2, 2] = -L3 * s23
+    return (-s1 * R, c1 * Z, L3 * c1 * c23,
+            c1 * R, s1 * Z, L3 * s1 * c23,
+            0.0, -L2 * s2 - L3 * s23, -L3 * s23)  # fmt: skip
+
+
+@numba.njit(cache=True, inline="always")
+def jac_trig(tr: FloatArray, links: FloatArray, J: FloatArray) -> None:
+    """:func:`jac_scalar` of tr = (s1, c1, s2, c2, s23, c23) into J (3, 3)."""
+    (J[0, 0], J[0, 1], J[0, 2], J[1, 0], J[1, 1], J[1, 2], J[2, 0], J[2, 1], J[2, 2]) = jac_scalar(
+        tr[0], tr[1], tr[2], tr[3], tr[4], tr[5], links[0], links[1], links[2]
+    )
 
 
 @numba.njit(cache=True, inline="always")
@@ -156,11 +167,7 @@ def fk_velocity(q: FloatArray, qd: FloatArray, links: FloatArray) -> tuple[Float
 
 @numba.njit(cache=True)
 def fk_velocity_into(q: FloatArray, qd: FloatArray, links: FloatArray, p: FloatArray, v: FloatArray) -> None:
-    """:func:`fk_velocity` writing into ``p`` and ``v``.
-
-    The numbers of :func:`trig_q` and :func:`jac_trig`, operation for operation, kept in locals:
-    through arrays the compiler would reload them after every store to ``p`` and ``v``, as it
-    cannot prove that they do not alias."""
+    """:func:`fk_velocity` writing into ``p`` and ``v``."""
     n = q.shape[0]
     L1, L2, L3 = links[0], links[1], links[2]
     for k in range(n):
@@ -168,14 +175,11 @@ def fk_velocity_into(q: FloatArray, qd: FloatArray, links: FloatArray, p: FloatA
         s2, c2 = sincos(q[k, 1])
         s23, c23 = sincos(q[k, 1] + q[k, 2])
         w0, w1, w2 = qd[k, 0], qd[k, 1], qd[k, 2]
-        R = L1 + L2 * s2 + L3 * s23
-        Z = L2 * c2 + L3 * c23
-        p[k, 0] = R * c1
-        p[k, 1] = R * s1
-        p[k, 2] = L2 * c2 + L3 * c23
-        v[k, 0] = -s1 * R * w0 + c1 * Z * w1 + L3 * c1 * c23 * w2
-        v[k, 1] = c1 * R * w0 + s1 * Z * w1 + L3 * s1 * c23 * w2
-        v[k, 2] = 0.0 * w0 + (-L2 * s2 - L3 * s23) * w1 + (-L3 * s23) * w2
+        p[k, 0], p[k, 1], p[k, 2] = fk_scalar(s1, c1, s2, c2, s23, c23, L1, L2, L3)
+        j00, j01, j02, j10, j11, j12, j20, j21, j22 = jac_scalar(s1, c1, s2, c2, s23, c23, L1, L2, L3)
+        v[k, 0] = j00 * w0 + j01 * w1 + j02 * w2
+        v[k, 1] = j10 * w0 + j11 * w1 + j12 * w2
+        v[k, 2] = j20 * w0 + j21 * w1 + j22 * w2
 
 
 @numba.njit(cache=True)

@@ -25,7 +25,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from ..kinematics import ik_jac_batch, ik_scalar, ik_trig, jac_trig, jdot_trig, solve_into, solve_one
+from ..kinematics import fk_scalar, ik_jac_batch, ik_scalar, ik_trig, jac_trig, jdot_trig, solve_into, solve_one
 from ..trig import sincos
 
 FloatArray = NDArray[np.float64]
@@ -538,10 +538,7 @@ def sample_pieces(
             s1, c1 = sincos(q0)
             s2, c2 = sincos(q1)
             s23, c23 = sincos(q1 + q2)
-            R = L1 + L2 * s2 + L3 * s23
-            p[k, 0] = R * c1
-            p[k, 1] = R * s1
-            p[k, 2] = L2 * c2 + L3 * c23
+            p[k, 0], p[k, 1], p[k, 2] = fk_scalar(s1, c1, s2, c2, s23, c23, L1, L2, L3)
             if derivatives:
                 for c in range(3):
                     a = vqdd[r, c]
