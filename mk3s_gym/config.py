@@ -94,7 +94,8 @@ class Task:
         default, ``velocity_margin: auto``): derived from the servo's physics with
         the planning limits (:func:`~mk3s_gym.headroom.physics_headroom`).
     conventional_velocity : float
-        Speed (m/s) of the conventional baseline.
+        Speed (m/s) of the conventional baseline, at most v_r (from a task file
+        without one: the defaults', or v_r where that is slower).
     corner_velocity_given : bool
         False when the task file gave no ``corner_velocity`` (``corner_velocity``
         then holds the defaults' placeholder, or half of v_plan where that is
@@ -335,12 +336,14 @@ def parse_task(
             )
     conv = _positive(merged["conventional_velocity"], "conventional_velocity", where, "m/s")
     _check_maxima({"conventional_velocity": conv}, where)
-    if "conventional_velocity" in data and conv > rated:  # the default's 0.05 m/s is not the user's
+    if "conventional_velocity" not in data:
+        conv = min(conv, rated)  # the defaults' 0.05 m/s is not the user's: the baseline runs at most at v_r
+    elif conv > rated:
         raise ConfigError(
             f"{where}: conventional_velocity = {conv!r} m/s exceeds rated_velocity = {rated!r} m/s; "
             "the baseline runs at most at v_r"
         )
-    return Task(
+    task = Task(
         waypoints=wp,
         rated_velocity=rated,
         corner_velocity=vt,
@@ -352,6 +355,21 @@ def parse_task(
         corner_velocity_given=given,
         **margins,  # type: ignore[arg-type]
     )
+    return task if given or margins["velocity_margin"] is not None else _placeholder_within_plan(task)
+
+
+def _placeholder_within_plan(task: Task) -> Task:
+    """``task`` with each placeholder corner speed above its planned rated velocity (``velocity_margin:
+    auto``, known only from the servo's physics) lowered to half of it, as parse_task does for a fixed
+    margin: the file gave no speeds, so none of the defaults' may stop a tuner from running."""
+    try:
+        vplan = task.planning_rated_velocity
+    except ValueError:  # a path the planner rejects: its own error comes where it always did
+        return task
+    if all(v <= vplan for v in task.corner_velocity):
+        return task
+    lowered = tuple(v if v <= vplan else 0.5 * vplan for v in task.corner_velocity)
+    return dataclasses.replace(task, corner_velocity=lowered)
 
 
 def load_task(path: str | Path) -> Task:

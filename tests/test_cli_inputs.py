@@ -130,6 +130,8 @@ def test_conventional_velocity_above_rated_is_rejected_only_when_given() -> None
         parse_task({**base, "conventional_velocity": 5.0}, "task")
     slow = parse_task({**base, "rated_velocity": 0.01}, "task")  # the defaults' 0.02 and 0.05 m/s are not the user's
     assert slow.rated_velocity == 0.01 and all(v <= 0.01 for v in slow.corner_velocity)
+    assert slow.conventional_velocity == 0.01  # the baseline never runs above v_r
+    assert parse_task({**base, "rated_velocity": 0.2}, "task").conventional_velocity == 0.05
 
 
 def test_simulate_runs_with_no_task(tmp_path, capsys) -> None:

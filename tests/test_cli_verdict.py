@@ -278,3 +278,19 @@ def test_fig7_has_the_overview_and_one_panel_per_real_corner(tmp_path) -> None:
     assert len(fig.axes) == 1 + 7
     titles = [ax.get_title() for ax in fig.axes[1:]]
     assert [t.split(":")[0] for t in titles] == [f"corner {k}" for k in range(2, 9)]
+
+
+def test_tune_without_corner_velocity_where_the_servo_lowers_v_plan_below_the_placeholder(tmp_path, capsys) -> None:
+    # v_r = 0.021 m/s is above the placeholder's 0.02 m/s, but the held taught data of a 4 ms servo
+    # leaves v_plan = 0.0196 m/s: the file gave no speeds, so tune must still run (not exit 2).
+    task_file = _write(tmp_path, "slow.yaml", PATH + "rated_velocity: 0.021\nsample_time: 4.0e-3\n"
+                       "servo: {kp: [40.0, 40.0, 40.0], kv: [40.0, 40.0, 40.0]}\n")  # fmt: skip
+    task = load_task(task_file)
+    assert task.planning_rated_velocity < 0.02 < task.rated_velocity
+    out = tmp_path / "out"
+    code = main(["tune", str(task_file), "--method", "analytic", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code in (0, 3) and "Traceback" not in err, err
+    doc = json.loads((out / "settings.json").read_text())
+    assert all(0 < v <= task.planning_rated_velocity for v in doc["corner_velocity"])
+    assert all(0 < v <= task.planning_rated_velocity for v in doc["hand_picked"]["corner_velocity"])

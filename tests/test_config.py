@@ -530,3 +530,28 @@ def test_a_robot_key_in_experiment_yaml_wins_everywhere(fresh_defaults, monkeypa
     assert ServoParams() == t.servo == experiment_task().servo
     assert t.servo.kv == (20.0,) * 3 and t.servo.kp == tuple(packaged_yaml("robot.yaml")["servo"]["kp"])
     assert t.servo.ts == 2.0e-3 and ArmParams() == t.arm == ArmParams(links=(0.3, 0.3, 0.3))
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    ts=st.floats(1e-3, 1e-2),
+    gain=st.floats(5.0, 150.0),
+    rated=st.floats(0.0201, 0.05),
+)
+def test_the_placeholder_corner_speeds_plan_under_an_auto_velocity_margin(ts, gain, rated):
+    """Property: a file without corner_velocity always gives speeds within the planned rated velocity,
+    also where only the servo's physics (velocity_margin: auto) puts v_plan below the placeholder's
+    0.02 m/s, so the planner takes the task and a tuner can replace them."""
+    data = {"waypoints": CHAPTER_WAYPOINTS, "rated_velocity": rated, "sample_time": ts,
+            "servo": {"kp": [gain] * 3, "kv": [gain] * 3}}  # fmt: skip
+    t = parse_task(data, "nocv")
+    vplan = t.planning_rated_velocity
+    assert not t.corner_velocity_given
+    assert all(0.0 < v <= vplan for v in t.corner_velocity)
+    # Lowered only where too fast, and then to half of v_plan (as for a fixed margin).
+    assert all(v == 0.02 or v == 0.5 * vplan for v in t.corner_velocity)
+    assert (t.corner_velocity[0] == 0.02) == (vplan >= 0.02)
+    t.geometry  # noqa: B018  (the planner's input accepts them)
+    # A given speed is the user's and is never lowered.
+    g = parse_task({**data, "corner_velocity": 0.5 * vplan}, "cv")
+    assert g.corner_velocity == (0.5 * vplan,) * 2 and g.corner_velocity_given
