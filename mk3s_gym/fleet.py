@@ -27,6 +27,7 @@ import sys
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Any, TypeVar
 
 __all__ = ["run_map", "TaskError", "RAY_INSTALL_HINT"]
@@ -226,19 +227,40 @@ def _connect_ray(ray: Any, address: str, workers: int | None) -> None:
 RAY_PROBE_TIMEOUT_S = 5.0
 
 
+def _auto_address() -> tuple[str, str] | None:
+    """What ``"auto"`` resolves to, in Ray's order: ``RAY_ADDRESS``, else the cluster file the last
+    ``ray start`` wrote (under ``RAY_TMPDIR``, ``TMPDIR`` or /tmp); (address, where it came from) or None."""
+    env = os.environ.get("RAY_ADDRESS", "").strip()
+    if env:
+        return None if env in ("auto", "local") else (env, "RAY_ADDRESS")
+    tmp = os.environ.get("RAY_TMPDIR") or (os.environ.get("TMPDIR") if sys.platform.startswith("linux") else None)
+    path = Path(tmp or "/tmp") / "ray" / "ray_current_cluster"
+    try:
+        found = path.read_text().strip()
+    except (OSError, UnicodeDecodeError):
+        return None  # no cluster file: ray.init says at once that no instance runs
+    if not found:
+        return None
+    return found, f"the cluster file {path} of the last 'ray start'; 'ray stop' removes a stale one"
+
+
 def _probe(address: str) -> None:
-    """For a ``[ray://]HOST:PORT`` address, check that something listens there: ``ray.init`` itself
-    retries an unreachable address for minutes, logging each try."""
+    """For a ``[ray://]HOST:PORT`` address, or the one ``"auto"`` resolves to, check that something
+    listens there: ``ray.init`` itself retries an unreachable address for minutes, logging each try."""
     import socket
 
-    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    target, via = address, ""
+    if address == "auto" and (resolved := _auto_address()) is not None:
+        target, source = resolved
+        via = f" (from {source})"
+    host, sep, port = target.removeprefix("ray://").rpartition(":")
     if not sep or not port.isdigit():
-        return  # 'auto', 'local' or a form Ray parses itself
+        return  # 'local' or a form Ray parses itself
     try:
         socket.create_connection((host.strip("[]"), int(port)), timeout=RAY_PROBE_TIMEOUT_S).close()
     except OSError as exc:
         raise ConnectionError(
-            f"ray address {address!r}: nothing answers at {host}:{port} ({exc.strerror or exc}); give 'auto' "
+            f"ray address {address!r}{via}: nothing answers at {host}:{port} ({exc.strerror or exc}); give 'auto' "
             "(a running cluster: 'ray start --head'), 'local' (start one here) or the host:port of a running cluster"
         ) from None
 

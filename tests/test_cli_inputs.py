@@ -86,6 +86,32 @@ def test_an_unreachable_ray_address_is_bad_input(tmp_path, capsys) -> None:
     assert not out.exists()
 
 
+@pytest.mark.parametrize("via", ["cluster file", "RAY_ADDRESS"])
+def test_ray_auto_at_a_dead_cluster_is_bad_input_at_once(tmp_path, capsys, monkeypatch, via) -> None:
+    # 'auto' resolves to RAY_ADDRESS or the cluster file the last 'ray start' left; when that head is
+    # gone, ray.init retries for minutes (then aborts in C++): the address must be probed first.
+    pytest.importorskip("ray")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    monkeypatch.setenv("RAY_TMPDIR", str(tmp_path))
+    if via == "RAY_ADDRESS":
+        monkeypatch.setenv("RAY_ADDRESS", f"127.0.0.1:{port}")
+    else:
+        (tmp_path / "ray").mkdir()
+        (tmp_path / "ray" / "ray_current_cluster").write_text(f"127.0.0.1:{port}\n")
+    a, b = _task(tmp_path, ""), tmp_path / "b.yaml"
+    b.write_text(a.read_text())
+    out = tmp_path / "fleet"
+    t0 = time.perf_counter()
+    rc = main(["tune", str(a), str(b), "--method", "analytic", "--ray", "auto", "--out", str(out)])
+    assert rc == 2 and time.perf_counter() - t0 < 60
+    line = _one_line(capsys.readouterr().err)
+    assert "auto" in line and f"127.0.0.1:{port}" in line and via in line
+    assert not out.exists()
+
+
 @pytest.mark.parametrize("command", [["evaluate", "--episodes", "1"], ["train", "--total-timesteps", "8"]])
 def test_evaluate_and_train_check_out_before_any_work(tmp_path, capsys, command) -> None:
     pytest.importorskip("stable_baselines3")
