@@ -290,7 +290,8 @@ def _check_path(task: Task, own_speeds: bool = True) -> Task:
 
 def _check_length(task: Task, own_speeds: bool = True) -> None:
     """Reject, before any simulation, a task whose runs cannot fit the written outputs: even at
-    v_r all the way its run has more than MAX_KEPT_SAMPLES samples (a tiny sample time, a crawl)."""
+    v_r all the way its run has more than MAX_KEPT_SAMPLES samples (a tiny sample time, a crawl),
+    or at the planned rated velocity v_plan, which every planned run's lines keep to."""
     from .core.reward import path_time_scale
     from .pipeline import MAX_KEPT_SAMPLES, SETTLE_TIME_S, grid_samples
 
@@ -302,6 +303,18 @@ def _check_length(task: Task, own_speeds: bool = True) -> None:
             f"the path takes at least {fastest:.6g} s at rated_velocity = {task.rated_velocity!r} m/s: over "
             f"{n} samples at sample_time = {ts!r} s, more than the {MAX_KEPT_SAMPLES} the outputs may hold; "
             "raise sample_time or rated_velocity, or split the path"
+        )
+    # Checked at v_r first: its message needs no headroom, which a crawl's path may take long to derive.
+    vplan = task.planning_rated_velocity
+    planned = fastest * task.rated_velocity / vplan
+    n = grid_samples(planned, ts, SETTLE_TIME_S)
+    if n > MAX_KEPT_SAMPLES:
+        margin = 1.0 - vplan / task.rated_velocity
+        raise ValueError(
+            f"the path takes at least {planned:.6g} s at the planned rated velocity {vplan:.6g} m/s "
+            f"(rated_velocity = {task.rated_velocity!r} m/s less a velocity margin of {margin:.3g}): over {n} "
+            f"samples at sample_time = {ts!r} s, more than the {MAX_KEPT_SAMPLES} the outputs may hold; raise "
+            "sample_time or rated_velocity, or split the path"
         )
     # The baseline's run at conventional_velocity, and the plan at the file's corner velocities,
     # checked now too: found only after the first simulation, they would leave its output behind.
@@ -340,10 +353,13 @@ def _check_length(task: Task, own_speeds: bool = True) -> None:
         return
     n = grid_samples(duration, ts, SETTLE_TIME_S)
     if n > MAX_KEPT_SAMPLES:
+        # The analytical v_t are the fastest the joints allow: only the limits or the path can change.
+        given = task.corner_velocity_given
         raise ValueError(
-            f"at corner_velocity = {min(task.corner_velocity):.6g} m/s (the slowest given) the run lasts "
-            f"{duration:.6g} s: {n} samples at sample_time = {ts!r} s, more than the {MAX_KEPT_SAMPLES} the "
-            "outputs may hold; raise corner_velocity or max_joint_acceleration, or split the path"
+            f"at corner_velocity = {min(task.corner_velocity):.6g} m/s (the slowest "
+            f"{'given' if given else 'analytical'}) the run lasts {duration:.6g} s: {n} samples at sample_time "
+            f"= {ts!r} s, more than the {MAX_KEPT_SAMPLES} the outputs may hold; raise "
+            f"{'corner_velocity or ' if given else ''}max_joint_acceleration, or split the path"
         )
 
 

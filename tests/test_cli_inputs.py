@@ -7,7 +7,9 @@ import socket
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
+import yaml
 
 from mk3s_gym.cli import COMPILE_NOTICE, main
 from mk3s_gym.config import ConfigError, load_task, parse_task
@@ -69,6 +71,34 @@ def test_a_run_too_long_to_write_is_bad_input_found_at_once(tmp_path, capsys, te
     line = _one_line(capsys.readouterr().err)
     assert str(MAX_KEPT_SAMPLES) in line and needle in line
     assert not out.exists()
+
+
+@pytest.mark.parametrize("command", ["tune", "simulate"])
+def test_a_run_that_fits_at_v_r_but_not_at_the_planned_speed_is_found_before_any_run(
+    tmp_path, capsys, monkeypatch, command
+) -> None:
+    # The lines run at v_plan = v_r (1 - velocity_margin), not at v_r: a check at v_r alone lets a fleet
+    # tune its other tasks before this one fails (and a file without corner speeds is told to raise them).
+    import mk3s_gym.cli as cli
+
+    wp = np.array(yaml.safe_load(WAYPOINTS)["waypoints"])
+    length = float(np.linalg.norm(np.diff(wp, axis=0), axis=1).sum())
+    v_r = length / (0.75 * MAX_KEPT_SAMPLES * 1.0e-3)  # 3/4 of the samples at v_r; 3/2 at v_plan = v_r / 2
+    bad = _task(tmp_path, f"rated_velocity: {v_r!r}\nvelocity_margin: 0.5\nsample_time: 1.0e-3\n")
+    called = []
+    monkeypatch.setattr(cli, "tune_task", lambda job: called.append(job))
+    monkeypatch.setattr(cli, "_run_methods", lambda *a, **k: called.append(a))
+    out = tmp_path / "out"
+    if command == "tune":
+        good = tmp_path / "good.yaml"
+        good.write_text(WAYPOINTS)
+        argv = ["tune", str(good), str(bad), "--method", "analytic", "--workers", "1", "--out", str(out)]
+    else:
+        argv = ["simulate", str(bad), "--out", str(out)]
+    assert main(argv) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert str(MAX_KEPT_SAMPLES) in line and "planned rated velocity" in line and "given" not in line, line
+    assert not called and not out.exists()
 
 
 def test_an_unreachable_ray_address_is_bad_input(tmp_path, capsys) -> None:
