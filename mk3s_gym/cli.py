@@ -304,7 +304,7 @@ def _check_length(task: Task, own_speeds: bool = True) -> None:
             f"{n} samples at sample_time = {ts!r} s, more than the {MAX_KEPT_SAMPLES} the outputs may hold; "
             "raise sample_time or rated_velocity, or split the path"
         )
-    # Checked at v_r first: its message needs no headroom, which a crawl's path may take long to derive.
+    # v_plan below v_r (the velocity margin) lengthens every planned run; checked second, as it needs the headroom.
     vplan = task.planning_rated_velocity
     planned = fastest * task.rated_velocity / vplan
     n = grid_samples(planned, ts, SETTLE_TIME_S)
