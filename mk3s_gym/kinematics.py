@@ -21,14 +21,6 @@ FloatArray = NDArray[np.float64]
 
 
 @numba.njit(cache=True, inline="always")
-def trig_q(t1: float, t2: float, t3: float, tr: FloatArray) -> None:
-    """tr = (s1, c1, s2, c2, s23, c23) of joint angles."""
-    tr[0], tr[1] = sincos(t1)
-    tr[2], tr[3] = sincos(t2)
-    tr[4], tr[5] = sincos(t2 + t3)
-
-
-@numba.njit(cache=True, inline="always")
 def fk_scalar(s1: float, c1: float, s2: float, c2: float, s23: float, c23: float, L1: float, L2: float,
               L3: float) -> tuple[float, float, float]:  # fmt: skip
     """End-effector position (m) from the joints' sines and cosines (eq. 1), in scalars."""
