@@ -634,6 +634,7 @@ class Mk3sVectorEnv(gym.vector.VectorEnv[NDArray[np.float32], NDArray[np.float32
         for i, s in enumerate(seeds):
             if s is not None and (isinstance(s, (bool, np.bool_)) or not isinstance(s, (int, np.integer)) or s < 0):
                 raise ValueError(f"seed {s!r} of sub-env {i} must be a non-negative integer or None")
+        seeds = [None if s is None else int(s) for s in seeds]  # gymnasium's reset takes Python ints only
         check_reset_options(options, self.random_tasks)
         for e, s in zip(self.envs, seeds):
             e.reset(seed=s, options=options)

@@ -313,6 +313,17 @@ def test_vector_env_needs_a_reset_and_checks_every_argument_before_resetting(env
     assert a[4]["task_seed"].tobytes() == b[4]["task_seed"].tobytes()  # the generators were not reseeded
 
 
+def test_vector_env_takes_numpy_integer_seeds_in_a_list_as_python_ints():
+    """np.int64 passes the seed check, so it must reach every sub-env as the int it stands for
+    (gymnasium's own reset refuses anything else, which would leave earlier sub-envs reset)."""
+    venv = gym.make_vec(mk3s_gym.ENV_IDS[1], num_envs=3, vectorization_mode="vector_entry_point")
+    ref = gym.make_vec(mk3s_gym.ENV_IDS[1], num_envs=3, vectorization_mode="vector_entry_point")
+    obs, info = venv.reset(seed=[np.int64(5), 6, np.uint32(7)])
+    obs_ref, info_ref = ref.reset(seed=[5, 6, 7])
+    assert obs.tobytes() == obs_ref.tobytes()
+    assert info["task_seed"].tobytes() == info_ref["task_seed"].tobytes()
+
+
 def test_vector_env_takes_same_step_autoreset_only():
     same = gym.vector.AutoresetMode.SAME_STEP
     for mode in (None, same, "SameStep"):
