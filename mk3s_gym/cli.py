@@ -117,7 +117,8 @@ whether any setting can keep the constraints), and per planned run 'corners'
 'lines' (peak planned and simulated speed, profile or forward/middle/reverse);
 keys: python -m pydoc mk3s_gym.cli.  Outputs of an earlier mk3s run in DIR that
 this run does not rewrite are removed (listed in DIR/.mk3s-manifest.json); other
-files are not touched."""
+files are not touched, and a task file that the run would overwrite or remove
+there is bad input."""
 
 
 def progress_line(msg: str) -> None:
@@ -160,13 +161,15 @@ _TUNE_OUTPUTS = _output_names(("conventional", "proposed", "tuned"), ("settings.
 
 
 @contextlib.contextmanager
-def _output_dir(path: str, outputs: Sequence[str] = ()) -> Iterator[OutputDir]:
+def _output_dir(
+    path: str, outputs: Sequence[str] = (), inputs: Sequence[str | None] = ()
+) -> Iterator[OutputDir]:
     """Check ``--out`` before any work (a bad one raises OutputDirError: exit 2; ``outputs``: the
-    files the run writes there); if the run then fails, remove the directories the check created
-    (only while they are still empty)."""
+    files the run writes there; ``inputs``: the files it reads, which it must not overwrite); if
+    the run then fails, remove the directories the check created (only while they are still empty)."""
     from .io import prepare_output_dir
 
-    out = prepare_output_dir(path, outputs=outputs)
+    out = prepare_output_dir(path, outputs=outputs, inputs=[f for f in inputs if f is not None])
     try:
         yield out
     except BaseException:
@@ -444,7 +447,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         task = dataclasses.replace(task, corner_velocity=analytic_corner_velocity(task))
         source = "analytic"
         _check_length(task)  # the analytical speeds plan, but a crawl may still not fit the outputs
-    with _output_dir(args.out, _output_names(("conventional", "proposed"))) as out:
+    with _output_dir(args.out, _output_names(("conventional", "proposed")), [args.task]) as out:
         progress_line(f"mk3s simulate: {args.task}")
         if source == "analytic" and task.corner_velocity:  # a straight line has no corner to speak of
             progress_line(
@@ -893,7 +896,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
         )
     policy = _load_policy(args)
     job = _prepare_tune(args, files[0] if files else None, policy)
-    with _output_dir(args.out, _TUNE_OUTPUTS) as out:
+    with _output_dir(args.out, _TUNE_OUTPUTS, [*files, args.model]) as out:
         progress_line(f"mk3s tune: {job.where}, method {args.method}")
         res = tune_task(job, progress=True)
         summary = _write_files(out.path, res.files, res.command)
@@ -1069,8 +1072,9 @@ def _tune_fleet(args: argparse.Namespace, files: list[str]) -> int:
     else:
         ran_on = f"{n_local} local worker processes" if n_local > 1 else "this process"
     with contextlib.ExitStack() as stack:
-        out = stack.enter_context(_output_dir(args.out, FLEET_FILES))
-        task_dirs = [stack.enter_context(_output_dir(str(out.path / n), _TUNE_OUTPUTS)) for n in names]
+        inputs = [*files, args.model]
+        out = stack.enter_context(_output_dir(args.out, FLEET_FILES, inputs))
+        task_dirs = [stack.enter_context(_output_dir(str(out.path / n), _TUNE_OUTPUTS, inputs)) for n in names]
         progress_line(f"mk3s tune: {len(jobs)} tasks, method {args.method}, on {ran_on}")
         t0 = time.perf_counter()
         results: list[TuneResult] = []

@@ -120,21 +120,28 @@ class OutputDir:
                 return
 
 
-def prepare_output_dir(path: str | Path, option: str = "--out", outputs: Iterable[str] = ()) -> OutputDir:
+def prepare_output_dir(
+    path: str | Path, option: str = "--out", outputs: Iterable[str] = (), inputs: Iterable[str | Path] = ()
+) -> OutputDir:
     """Check that ``path`` is, or can be made, a writable directory; create it.
 
     ``outputs``: names of the files the run will write there (none of them may be a directory).
+    ``inputs``: the files the run reads; none may be a file the run would overwrite or remove
+    there (one of ``outputs``, or an earlier run's output listed in the manifest).
 
     Raises :class:`OutputDirError` (one line, naming the path and what would
     be valid) when it is an existing file, lies under a file, holds a directory
-    named :data:`MANIFEST` or as one of ``outputs``, or cannot be created or written; anything it
-    created is removed again before raising.
+    named :data:`MANIFEST` or as one of ``outputs``, would overwrite one of ``inputs``, or cannot be
+    created or written; anything it created is removed again before raising.
     """
     if not str(path).strip():  # Path("") is the working directory: never meant
         raise OutputDirError(f"{option} {str(path)!r}: is empty; give a directory (existing or new)")
     p = Path(path)
     try:
+        outputs = tuple(outputs)
         missing = _inspect_output_dir(p, option, outputs)
+        if not missing:  # a directory made now holds no inputs
+            _check_inputs(p, outputs, inputs, option)
     except OSError as exc:  # a name too long, a loop of symlinks: the path itself cannot be used
         raise OutputDirError(
             f"{option} {_short_path(p)}: cannot use this path ({exc.strerror}); give a writable directory"
@@ -182,6 +189,24 @@ def _inspect_output_dir(p: Path, option: str, outputs: Iterable[str]) -> list[Pa
         raise OutputDirError(f"{option} {p}: {q} is a file, so no directory can be made under it; give another path")
     _check_targets(p, (MANIFEST, *outputs), option)  # found now, not after the work
     return missing
+
+
+def _check_inputs(p: Path, outputs: Iterable[str], inputs: Iterable[str | Path], option: str) -> None:
+    """Raise :class:`OutputDirError` if a file the run reads is one it would overwrite or remove in
+    ``p`` (a task file named ``config.yaml`` in its own ``--out``, say): the user's file is not ours."""
+    names = (MANIFEST, *outputs, *read_manifest(p))
+    for inp in inputs:
+        src = Path(inp)
+        if not src.is_file():
+            continue
+        for name in names:
+            f = p / name
+            # A symlink there is replaced, not written through: its target is safe.
+            if f.exists() and not f.is_symlink() and os.path.samefile(f, src):
+                raise OutputDirError(
+                    f"{option} {p}: the run would overwrite or remove {f}, which is the input file {inp}; "
+                    "give another directory, or move the file out of it"
+                )
 
 
 def _short_path(p: Path, keep: int = 60) -> str:

@@ -170,3 +170,31 @@ def test_simulate_over_a_tune_run_leaves_no_stale_outputs(tmp_path, task) -> Non
     assert (out / "notes.txt").read_text() == "my own notes"
     assert json.loads((out / "metrics.json").read_text())["command"].startswith("simulate")
     assert set(read_manifest(out)) == names - {"notes.txt", MANIFEST}
+
+
+@pytest.mark.parametrize("command", ["simulate", "tune"])
+def test_a_task_file_the_run_would_overwrite_is_bad_input(tmp_path, capsys, command) -> None:
+    """A task file named like an output (config.yaml) in its own --out stays the user's file."""
+    out = tmp_path / "job"
+    out.mkdir()
+    mine = out / "config.yaml"
+    mine.write_text(TASK + "# my comment\n")
+    extra = ["--method", "analytic"] if command == "tune" else []
+    assert main([command, str(mine), *extra, "--out", str(out)]) == 2
+    line = _one_error_line(capsys.readouterr().err)
+    assert line.startswith(f"mk3s: error: --out {out}") and str(mine) in line and "another directory" in line
+    assert mine.read_text() == TASK + "# my comment\n"
+    assert [p.name for p in out.iterdir()] == ["config.yaml"]  # nothing written
+    assert main([command, str(mine), *extra, "--out", str(tmp_path / "elsewhere")]) == 0
+
+
+def test_an_earlier_output_the_run_would_remove_is_not_taken_as_input(tmp_path) -> None:
+    from mk3s_gym.io import OutputDirError
+
+    write_outputs(tmp_path, {"old.yaml": b"waypoints: []\n", "b.csv": b"2"}, "first")
+    with pytest.raises(OutputDirError, match="old.yaml"):  # not rewritten, so removed as stale
+        prepare_output_dir(tmp_path, outputs=("b.csv",), inputs=[tmp_path / "old.yaml"])
+    other = tmp_path.parent / f"{tmp_path.name}-task.yaml"
+    other.write_text("x")
+    (tmp_path / "link.csv").symlink_to(other)  # a link is replaced by the rename, its target kept
+    prepare_output_dir(tmp_path, outputs=("b.csv", "link.csv"), inputs=[other, tmp_path / "missing.yaml"])
