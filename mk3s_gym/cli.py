@@ -591,6 +591,14 @@ def _prepare_tune(args: argparse.Namespace, file: str | None, policy: Any) -> Tu
                 f"{where}: {n} corners, but the policy takes at most {limit}; "
                 "use --method analytic (or --method search) for this path"
             )
+        from .core.layout import unobservable_feature
+
+        bad = unobservable_feature(task)
+        if bad is not None:  # found here, before the progress line: one line of bad input
+            raise ConfigError(
+                f"{where}: {bad.key} = {bad.value:g} {bad.unit} is beyond what the policy observes "
+                f"(at most {bad.limit:g} {bad.unit}); use --method analytic (or --method search) for this task"
+            )
     return TuneJob(task, where, args.method, args.model, args.generations, args.popsize, args.seed,
                    policy if args.method == "policy" else None, robust=args.robust)  # fmt: skip
 

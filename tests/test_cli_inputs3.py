@@ -175,3 +175,32 @@ def test_a_deferred_compile_notice_is_dropped_when_no_progress_follows(capsys) -
     with cli.compile_notice(defer=True):  # and does not leak into the next command
         cli.progress_line("x")
     assert capsys.readouterr().err.splitlines() == ["x"]
+
+
+# ----------------------------------------------------------------------------- beyond the policy's observation
+
+
+@pytest.mark.parametrize(
+    ("text", "key"),
+    [("max_joint_acceleration: [0.72, 2000.0, 0.72]\n", "max_joint_acceleration[1]"),
+     ("servo: {kp: 15.0, kv: [15.0, 15.0, 20000.0]}\n", "servo.kv[2]"),
+     ("rated_velocity: 150.0\n", "rated_velocity")],
+)  # fmt: skip
+def test_a_task_the_policy_cannot_observe_is_one_line_of_bad_input_naming_the_files_key(
+    tmp_path, capsys, text, key
+) -> None:
+    """The analytical tuner takes it; the default method says which key and what to use instead,
+    in one line (before the progress line), and writes nothing."""
+    from mk3s_gym.config import load_task
+    from mk3s_gym.core.layout import unobservable_feature
+
+    task = write_task(tmp_path, CHAPTER + text)
+    bad = unobservable_feature(load_task(str(task)))
+    assert bad is not None and bad.key == key and abs(bad.value) > bad.limit
+    out = tmp_path / "o"
+    assert main(["tune", str(task), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    line = one_line(err)
+    assert [ln for ln in err.strip().splitlines() if ln != COMPILE_NOTICE] == [line]
+    assert f"{key} = " in line and "--method analytic" in line and not out.exists()
+    assert unobservable_feature(experiment_task()) is None

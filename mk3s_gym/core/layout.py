@@ -156,14 +156,67 @@ def observe(
     block[:n, 10:13] = unit[1:]
     block[:n, 13] = 1.0
     block /= np.asarray(CORNER_SCALES)
-    a, kp, kv = task.servo.accel_limit, task.servo.kp, task.servo.kv
-    glob = np.array([task.rated_velocity, *a, task.tolerance, *kp, *kv, task.servo.ts, n / max_corners])
-    glob /= np.asarray(TASK_SCALES)
-    big = np.flatnonzero(np.abs(glob) > OBS_LIMIT)
-    if big.size:
-        name = TASK_FEATURES[big[0]]
+    glob = _task_features(task, n / max_corners)
+    bad = unobservable_feature(task)
+    if bad is not None:
+        i = TASK_FEATURES.index(bad.feature)
         raise ValueError(
-            f"task feature {name} = {float(glob[big[0]] * TASK_SCALES[big[0]])!r} is outside the observation range "
-            f"(|value| <= {OBS_LIMIT * TASK_SCALES[big[0]]:g})"
+            f"task feature {bad.feature} = {float(glob[i] * TASK_SCALES[i])!r} is outside the observation range "
+            f"(|value| <= {bad.limit:g})"
         )
     return np.concatenate([block.ravel(), glob]).astype(np.float32)
+
+
+def _task_features(task: Task, corner_fraction: float) -> NDArray[np.float64]:
+    """The scaled task features (TASK_FEATURES' order)."""
+    a, kp, kv = task.servo.accel_limit, task.servo.kp, task.servo.kv
+    glob = np.array([task.rated_velocity, *a, task.tolerance, *kp, *kv, task.servo.ts, corner_fraction])
+    return glob / np.asarray(TASK_SCALES)
+
+
+#: The task file's key of each task feature but the corner fraction (``kp[0]``: joint 1's).
+TASK_FEATURE_KEYS = (
+    "rated_velocity", "max_joint_acceleration[0]", "max_joint_acceleration[1]", "max_joint_acceleration[2]",
+    "tolerance", "servo.kp[0]", "servo.kp[1]", "servo.kp[2]", "servo.kv[0]", "servo.kv[1]", "servo.kv[2]",
+    "sample_time",
+)  # fmt: skip
+#: The unit of each of TASK_FEATURE_KEYS.
+TASK_FEATURE_UNITS = ("m/s", "rad/s^2", "rad/s^2", "rad/s^2", "m", "1/s", "1/s", "1/s", "1/s", "1/s", "1/s", "s")
+
+
+@dataclass(frozen=True)
+class UnobservableFeature:
+    """A task feature beyond the observation range (:func:`unobservable_feature`).
+
+    Attributes
+    ----------
+    feature : str
+        Its name in TASK_FEATURES (SI units in the name).
+    key : str
+        The task file's key it comes from (TASK_FEATURE_KEYS).
+    value : float
+        The task's value (in ``unit``).
+    limit : float
+        The largest value observed, ``OBS_LIMIT`` times the feature's scale (in ``unit``).
+    unit : str
+        The SI unit of ``value`` and ``limit``.
+    """
+
+    feature: str
+    key: str
+    value: float
+    limit: float
+    unit: str
+
+
+def unobservable_feature(task: Task) -> UnobservableFeature | None:
+    """The first task feature an observation cannot hold (scaled beyond ``OBS_LIMIT``), or None.
+
+    Only the task features can be: the corner features are bounded by the planner's own checks."""
+    glob = _task_features(task, 0.0)
+    big = np.flatnonzero(np.abs(glob) > OBS_LIMIT)
+    if not big.size:
+        return None
+    i = int(big[0])
+    return UnobservableFeature(TASK_FEATURES[i], TASK_FEATURE_KEYS[i], float(glob[i] * TASK_SCALES[i]),
+                               OBS_LIMIT * TASK_SCALES[i], TASK_FEATURE_UNITS[i])  # fmt: skip
