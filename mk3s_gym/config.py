@@ -101,6 +101,11 @@ class Task:
         then holds the defaults' placeholder, or half of v_plan where that is
         faster than v_plan; ``mk3s simulate`` uses each corner's analytical v_t
         instead).
+    trade_acceleration : bool
+        Where the planning limits are derived, plan a strong arm with less acceleration when that
+        runs the path faster (:func:`~mk3s_gym.headroom.physics_headroom`'s ``trade``).  True for
+        task files; the environments' tasks keep the rule they shipped with (False).  Not a task
+        file key.
     """
 
     waypoints: FloatArray
@@ -116,6 +121,7 @@ class Task:
     velocity_margin: float | None = field(default_factory=lambda: packaged().velocity_margin)
     conventional_velocity: float = field(default_factory=lambda: packaged().conventional_velocity)
     corner_velocity_given: bool = True
+    trade_acceleration: bool = True
 
     def __eq__(self, other: object) -> bool:
         # The generated __eq__ compares the waypoint arrays with ==, whose truth is ambiguous.
@@ -144,7 +150,9 @@ class Task:
         pts, tan = path_points(self.waypoints, polyline_corners(self.waypoints, self.tolerance, self.tolerance_margin))
         return physics_headroom(
             self.servo.accel_limit, self.servo.kp, self.servo.kv, self.servo.ts, self.poles,
-            pts, tan, self.arm, self.rated_velocity, self.accel_margin,
+            pts, tan, self.arm, self.rated_velocity, self.accel_margin, trade=self.trade_acceleration,
+            path_length=float(np.sum(np.linalg.norm(np.diff(self.waypoints, axis=0), axis=1))),
+            lines=len(self.waypoints) - 1,
         )  # fmt: skip
 
     @property

@@ -81,7 +81,7 @@ def v0_task(task: Task) -> Task:
     """``task`` with the v0 envs' fixed planning margins where it has none of its own."""
     am = V0_ACCEL_MARGIN if task.accel_margin is None else task.accel_margin
     vm = V0_VELOCITY_MARGIN if task.velocity_margin is None else task.velocity_margin
-    return dataclasses.replace(task, accel_margin=am, velocity_margin=vm)
+    return dataclasses.replace(task, accel_margin=am, velocity_margin=vm, trade_acceleration=False)
 
 
 def chapter_task_v0() -> Task:
@@ -101,7 +101,9 @@ def env_task(env_id: str, task_seed: int | None = None) -> Task:
     if "ChapterPath" in env_id:
         if task_seed is not None:
             raise ValueError(f"task_seed applies to RandomPath only, not {env_id}")
-        return chapter_task_v0() if env_id.endswith("-v0") else experiment_task()
+        return chapter_task_v0() if env_id.endswith("-v0") else dataclasses.replace(
+            experiment_task(), trade_acceleration=False  # the environments' rule, as shipped
+        )
     if task_seed is None:
         raise ValueError(f"{env_id} needs a task_seed")
     return random_task(task_seed, params)
@@ -449,7 +451,8 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
                     f"of up to {most} corners would not fit; pass max_corners >= {most} or None"
                 )
         else:
-            first = resolve_task(task)
+            # The environments plan with the rule they shipped with (no acceleration traded for speed).
+            first = dataclasses.replace(resolve_task(task), trade_acceleration=False)
             first = v0_task(first) if legacy_margins else first
             most = len(first.waypoints) - 2
             if max_corners is not None and most > max_corners:

@@ -250,8 +250,20 @@ def physics_headroom(
     arm: ArmParams,
     rated_velocity: float,
     accel_margin: float | None = None,
+    *,
+    trade: bool = False,
+    path_length: float | None = None,
+    lines: int = 1,
 ) -> Headroom:
     """Planning limits ``a_plan_j = (a_j - ripple_j) / ||h_T,j||_1`` and the speed margin (module docstring).
+
+    With ``trade``, acceleration is traded for speed where that pays: the servo's speed
+    overshoot grows with the acceleration that brought it to speed, so a strong arm's full
+    derived limits can leave the plan little of v_r.  The derived limits are then all scaled
+    down by the one factor that minimises the time estimate of :func:`slower_acceleration`,
+    where that estimate is more than ``TRADE_GAIN`` shorter than at the full limits, or where
+    the full limits leave less than half of v_r.  Without it (the environments' rule) they
+    are kept, and a speed margin above ``MAX_VELOCITY_MARGIN`` leaves the task infeasible.
 
     Parameters
     ----------
@@ -270,7 +282,13 @@ def physics_headroom(
         v_r (m/s), the top speed of the plan.
     accel_margin : float, optional
         A fixed share of each joint limit to leave free instead of the derived one
-        (the speed margin is still derived, from these limits).
+        (the speed margin is still derived, from these limits, and never traded for acceleration).
+    trade : bool
+        Trade acceleration for speed (above); only where the limits are derived (no ``accel_margin``).
+    path_length : float, optional
+        Length of the path (m), for the time estimate; default: the length through ``points``.
+    lines : int
+        Number of the path's lines (each starts and ends at a corner speed), for the time estimate.
     """
     w, sigma = joint_speed_bound(points, tangents, arm, rated_velocity)
     plan, margin, gain, ripple = [], [], [], []
@@ -298,6 +316,17 @@ def physics_headroom(
         gain.append(gj)
         ripple.append(rj)
     vm = sigma * math.sqrt(speed_error2) / rated_velocity
+    if trade and reason is None and accel_margin is None:
+        if path_length is None:
+            path_length = float(np.sum(np.linalg.norm(np.diff(np.asarray(points, dtype=float), axis=0), axis=1)))
+        slower = slower_acceleration(
+            tuple(plan), accel_limit, gain, ripple, [step_characteristics(kv[j], poles)[1] for j in range(3)],
+            ts, sigma, w, rated_velocity, path_length, lines, vm,
+        )  # fmt: skip
+        if slower is not None:
+            scale, vm = slower
+            plan = [a * scale for a in plan]
+            margin = [1.0 - a / lim for a, lim in zip(plan, accel_limit)]
     if vm > MAX_VELOCITY_MARGIN and reason is None:
         reason = (
             f"{SPEED_OVERSHOOT_REASON} ({vm * rated_velocity:.4g} m/s) leaves less than "
@@ -315,6 +344,91 @@ def physics_headroom(
         feasible=reason is None,
         reason=reason,
     )
+
+
+#: Scales of the derived planning limits :func:`slower_acceleration` chooses from: this many,
+#: log-spaced over four decades below the largest one that leaves half of v_r.
+_SCALE_GRID = 400
+#: The least share of the time estimate that trading acceleration for speed must save where the
+#: full limits leave at least half of v_r: a path whose plan would change by less keeps its limits.
+TRADE_GAIN = 0.003
+
+
+def speed_margin(
+    scale: float, plan: tuple[float, ...], accel_limit: tuple[float, ...], gain: list[float], ripple: list[float],
+    area: list[float], ts: float, sigma: float, rated_velocity: float,
+) -> float:  # fmt: skip
+    """The speed margin (share of v_r) with the planning limits ``scale * plan`` (rad/s^2).
+
+    As in :func:`physics_headroom`, but the speed change within a held period is bounded by the
+    command's own bound ``||h_T||_1 a_plan + ripple`` where that is below the limit (a plan that
+    uses less acceleration changes the speed less within a period)."""
+    e2 = 0.0
+    for j in range(3):
+        a = scale * plan[j]
+        held = min(accel_limit[j], gain[j] * a + ripple[j])
+        e2 += (a * area[j] + held * ts / 2.0) ** 2
+    return sigma * math.sqrt(e2) / rated_velocity
+
+
+def slower_acceleration(
+    plan: tuple[float, ...], accel_limit: tuple[float, ...], gain: list[float], ripple: list[float],
+    area: list[float], ts: float, sigma: float, joint_speed: FloatArray, rated_velocity: float,
+    path_length: float, lines: int, full_margin: float,
+) -> tuple[float, float] | None:  # fmt: skip
+    """The scale (0, 1) of the derived planning limits ``plan`` (rad/s^2) that a strong arm plans
+    with, and its speed margin; None where the full limits (speed margin ``full_margin``) are
+    kept, or no scale leaves half of v_r.
+
+    Less acceleration lets the plan run faster: the servo's speed overshoot grows with the
+    acceleration that brought it to speed.  Of the scales whose speed margin is at most
+    ``MAX_VELOCITY_MARGIN``, the one minimising the time estimate
+
+        T(k) = L / v(k) + n v(k) / A(k),   v(k) = v_r (1 - m(k)),   A(k) = k min_j plan_j v_r / w_j
+
+    (L the path's length, n its lines, each speeding up and slowing down at A; w_j the bound on
+    joint j's speed at v_r; m the speed margin, :func:`speed_margin`) is taken, where the full
+    limits leave less than half of v_r or its estimate is more than ``TRADE_GAIN`` shorter than
+    theirs.
+    """
+
+    def m(k: float) -> float:
+        return speed_margin(k, plan, accel_limit, gain, ripple, area, ts, sigma, rated_velocity)
+
+    if m(0.0) >= MAX_VELOCITY_MARGIN:
+        return None
+    lo, hi = 0.0, 1.0  # m(lo) <= MAX < m(hi): the largest scale that leaves half of v_r, by bisection
+    for _ in range(60 if full_margin > MAX_VELOCITY_MARGIN else 0):
+        mid = 0.5 * (lo + hi)
+        if m(mid) <= MAX_VELOCITY_MARGIN:
+            lo = mid
+        else:
+            hi = mid
+    if full_margin <= MAX_VELOCITY_MARGIN:
+        lo = 1.0
+    if lo <= 0.0:
+        return None
+    moving = [plan[j] * rated_velocity / float(joint_speed[j]) for j in range(3) if joint_speed[j] > 0.0]
+    if not moving:
+        return None
+    accel = min(moving)  # m/s^2 of the path at scale 1 (centripetal terms aside)
+
+    def estimate(k: float, mk: float) -> float:
+        v = rated_velocity * (1.0 - mk)
+        return path_length / v + lines * v / (k * accel)
+
+    best_k, best_t = lo, math.inf
+    for k in lo * np.logspace(-4.0, 0.0, _SCALE_GRID):
+        t = estimate(float(k), m(float(k)))
+        if t < best_t:
+            best_k, best_t = float(k), t
+    # Where the full limits leave half of v_r, they are kept unless trading saves TRADE_GAIN of the
+    # estimate: ordinary tasks plan exactly as they did before the trade existed.
+    if full_margin <= MAX_VELOCITY_MARGIN and (
+        best_k >= 1.0 or best_t >= (1.0 - TRADE_GAIN) * estimate(1.0, full_margin)
+    ):
+        return None
+    return best_k, m(best_k)
 
 
 def fixed_headroom(accel_limit: tuple[float, float, float], accel_margin: float) -> Headroom:

@@ -367,8 +367,8 @@ def random_task(seed: int, params: RandomTaskParams | None = None) -> Task:
         kv: tuple[float, ...] = base.servo.kv
         ts = base.servo.ts
         if prm.gain_range_per_s is not None:  # drawn after the path: the v0 draws stay as they were
-            kp = tuple(float(x) for x in np.exp(d[_D_KP : _D_KP + 3].copy()))
-            kv = tuple(float(x) for x in np.exp(d[_D_KV : _D_KV + 3].copy()))
+            kp = tuple(math.exp(float(x)) for x in d[_D_KP : _D_KP + 3])
+            kv = tuple(math.exp(float(x)) for x in d[_D_KV : _D_KV + 3])
         if prm.sample_time_s is not None:
             ts = float(math.exp(d[_D_TS]))
         servo = ServoParams(kp=kp, kv=kv, accel_limit=amax, ts=ts)  # type: ignore[arg-type]
@@ -384,6 +384,7 @@ def random_task(seed: int, params: RandomTaskParams | None = None) -> Task:
             accel_margin=prm.accel_margin,
             velocity_margin=prm.velocity_margin,
             conventional_velocity=base.conventional_velocity,
+            trade_acceleration=False,  # the environments' rule, as shipped
         )
         if plannable_as_v0(task) if prm.acceptance == "v0" else plannable(task):
             return task

@@ -90,7 +90,8 @@ def test_a_headroom_the_speed_overshoot_rules_out_is_labelled_as_speed() -> None
 
     task = experiment_task()
     servo = ServoParams(kp=task.servo.kp, kv=task.servo.kv, accel_limit=(100.0,) * 3, ts=task.servo.ts)
-    fast = dataclasses.replace(task, servo=servo)
+    # The environments' rule: a task file's would trade some of that acceleration for speed.
+    fast = dataclasses.replace(task, servo=servo, trade_acceleration=False)
     h = fast.headroom
     assert not h.feasible and h.reason.startswith(SPEED_OVERSHOOT_REASON) and h.constraint == "(6) speed"
     message = judge(fast, _metrics(), TUNE_ADVICE).message
@@ -294,3 +295,17 @@ def test_tune_without_corner_velocity_where_the_servo_lowers_v_plan_below_the_pl
     doc = json.loads((out / "settings.json").read_text())
     assert all(0 < v <= task.planning_rated_velocity for v in doc["corner_velocity"])
     assert all(0 < v <= task.planning_rated_velocity for v in doc["hand_picked"]["corner_velocity"])
+
+
+def test_a_strong_arms_task_file_tunes_within_the_constraints(tmp_path, capsys) -> None:
+    """At 30 rad/s^2 the full derived limits leave no usable speed (exit 3 before the trade); the
+    task file's plan trades acceleration for speed and keeps (5)-(7), faster than at 10 rad/s^2."""
+    times = {}
+    for a in (10.0, 30.0):
+        task = _write(tmp_path, f"a{a:g}.yaml", PATH + f"max_joint_acceleration: {a}\n")
+        out = tmp_path / f"out{a:g}"
+        assert main(["tune", str(task), "--method", "analytic", "--out", str(out)]) == 0, capsys.readouterr().err
+        doc = json.loads((out / "metrics.json").read_text())
+        assert doc["headroom"]["feasible"] and doc["headroom"]["velocity_margin"] <= 0.5
+        times[a] = json.loads((out / "settings.json").read_text())["metrics"]["cycle_time_s"]
+    assert times[30.0] <= times[10.0] * 1.01

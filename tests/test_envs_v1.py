@@ -7,6 +7,7 @@ corners than K_MAX_V1, the vector env against single envs, and the constructor's
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import warnings
 from pathlib import Path
@@ -182,9 +183,12 @@ def test_random_path_v1_resets_to_random_task_k_with_its_own_margins() -> None:
 def test_chapter_path_v1_keeps_the_chapters_margins_and_v0_fixes_them() -> None:
     v1, v0 = gym.make(CHAPTER_V1).unwrapped, gym.make("mk3s_gym/ChapterPath-v0").unwrapped
     ch = experiment_task()
-    assert v1.task == ch and v1.task.accel_margin is None  # derived from the physics
+    # Derived from the physics, by the rule the environments shipped with (no acceleration traded).
+    env_rule = dataclasses.replace(ch, trade_acceleration=False)
+    assert v1.task == env_rule and v1.task.accel_margin is None
+    assert v1.task.headroom == ch.headroom  # the chapter's arm has nothing to trade
     assert (v0.task.accel_margin, v0.task.velocity_margin) == (0.1, 0.01)
-    assert env_task(CHAPTER_V1) == ch and env_task("mk3s_gym/ChapterPath-v0") == v0.task
+    assert env_task(CHAPTER_V1) == env_rule and env_task("mk3s_gym/ChapterPath-v0") == v0.task
     with pytest.raises(ValueError, match="task_seed"):
         env_task(CHAPTER_V1, 3)
     with pytest.raises(ValueError, match="task_seed"):

@@ -130,3 +130,73 @@ def test_step_characteristics_from_cached_states_equal_the_plain_recurrence(kv, 
     c = np.array([-p1 * p2 * p3, q_coefficient(kv, poles), 0.0])
     tv, area = _step_stats_recurrence(ad, bd, c, n, h)
     assert step_characteristics(kv, poles) == (float(max(1.0, tv)), float(area))
+
+
+# ----------------------------------------------------------------------------- acceleration traded for speed
+
+
+def _arm_with(accel: float, trade: bool = True, **servo: object):  # type: ignore[no-untyped-def]
+    task = experiment_task()
+    sv = dataclasses.replace(task.servo, accel_limit=(accel,) * 3, **servo)
+    return dataclasses.replace(task, servo=sv, trade_acceleration=trade)
+
+
+def test_a_stronger_arm_never_plans_the_chapters_path_much_slower() -> None:
+    """The servo's speed overshoot grows with the plan's acceleration: without the trade the
+    chapter's path plans slower from about 5 rad/s^2 on, and is infeasible from about 25; with
+    it, the planned duration never rises more than 1 % above a weaker arm's (the accuracy of the
+    time estimate the trade is chosen by)."""
+    from mk3s_gym import plan
+
+    limits = [0.72, 1.5, 3.0, 6.0, 12.0, 25.0, 50.0, 100.0, 1000.0, 1.0e5]
+    durations, untraded = [], []
+    for a in limits:
+        t = _arm_with(a)
+        h = t.headroom
+        assert h.feasible and h.velocity_margin <= 0.5, (a, h.reason)
+        assert all(p <= a for p in h.accel_limit)
+        v = (0.2 * t.planning_rated_velocity,) * len(t.corner_velocity)
+        durations.append(plan(t.planner_input(v)).duration)
+        old = _arm_with(a, trade=False)
+        untraded.append(old.headroom)
+    for k in range(1, len(durations)):  # never 1 % above the best of the weaker arms
+        assert durations[k] <= min(durations[:k]) * 1.01, (limits[k], durations)
+    assert not untraded[-1].feasible  # the environments' rule at 1e5 rad/s^2: no usable speed left
+    assert untraded[0] == _arm_with(0.72).headroom  # the chapter's arm: nothing to trade
+
+
+@SETTINGS
+@given(accel=st.floats(0.3, 1.0e4), kv=st.floats(5.0, 40.0), kp=st.floats(5.0, 40.0),
+       ts=st.floats(0.5e-3, 2.0e-3))  # fmt: skip
+def test_a_traded_headroom_keeps_both_bounds_and_never_plans_faster_than_the_derived_limits(accel, kv, kp, ts) -> None:
+    """Whatever it trades, the command's bound stays within the limit and the speed margin within
+    half of v_r (the module's bounds, recomputed here from their parts)."""
+    from mk3s_gym.headroom import joint_speed_bound, speed_margin
+
+    t = _arm_with(accel, kp=(kp,) * 3, kv=(kv,) * 3, ts=ts)
+    h, old = t.headroom, _arm_with(accel, trade=False, kp=(kp,) * 3, kv=(kv,) * 3, ts=ts).headroom
+    assert all(a <= b for a, b in zip(h.accel_limit, old.accel_limit))
+    for j in range(3):
+        assert h.transient_gain[j] * h.accel_limit[j] + h.ripple[j] <= accel * (1 + 1e-12)
+    if h.feasible:
+        areas = [step_characteristics(kv, t.poles)[1]] * 3
+        _, sigma = joint_speed_bound(*_points(t), t.arm, t.rated_velocity)
+        m = speed_margin(1.0, h.accel_limit, (accel,) * 3, list(h.transient_gain), list(h.ripple), areas, ts,
+                         sigma, t.rated_velocity)  # fmt: skip
+        assert h.velocity_margin <= 0.5 and m <= h.velocity_margin * (1 + 1e-9)
+
+
+def _points(task):  # type: ignore[no-untyped-def]
+    from mk3s_gym.planner import path_points, polyline_corners
+
+    return path_points(task.waypoints, polyline_corners(task.waypoints, task.tolerance, task.tolerance_margin))
+
+
+@pytest.mark.parametrize("accel", [5.0, 30.0, 300.0])
+def test_a_strong_arms_analytical_settings_keep_the_constraints_in_simulation(accel) -> None:
+    """The traded plan is checked where it matters: the saturating servo's run at the analytical
+    settings keeps (5)-(7), where the untraded plan of 30 rad/s^2 and more had no headroom."""
+    t = _arm_with(accel)
+    settings_, _ = analytic_settings(t)
+    run = run_proposed(t, settings_.corner_velocity, poles=settings_.poles)
+    assert all(run.metrics.satisfies.values()), run.metrics.satisfies
