@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from . import kinematics
+from . import kinematics, libm
 from .compensator import Poles, design
 from .config import Task
 from .core.settings import Settings
@@ -303,7 +303,7 @@ def _select_in_shape(
 ) -> tuple[PoleSelection, list[LinearCheck]]:
     """The fastest lam of one pole shape whose linear response keeps (5)-(7): a log grid of
     ``LAMBDA_GRID`` points from the fast end, then bisection towards the failing neighbour."""
-    grid = np.geomspace(lam_range[1], lam_range[0], LAMBDA_GRID)
+    grid = libm.geomspace(lam_range[1], lam_range[0], LAMBDA_GRID)
     checks: list[LinearCheck] = []
     first: int | None = None
     for k, lam in enumerate(grid):

@@ -15,6 +15,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
+from . import libm
 from .defaults import packaged
 
 FloatArray = NDArray[np.float64]
@@ -151,7 +152,7 @@ def ik(p: FloatArray, arm: ArmParams) -> FloatArray:
     if p.shape[-1:] != (3,):
         raise ValueError(f"positions must have a trailing axis of 3 (x, y, z in m), got shape {p.shape}")
     x, y, z = p[..., 0], p[..., 1], p[..., 2]
-    rxy = np.hypot(x, y)
+    rxy = libm.hypot(x, y)
     r = rxy - L1
     d2 = r * r + z * z
     cos3 = (d2 - L2 * L2 - L3 * L3) / (2.0 * L2 * L3)
@@ -160,7 +161,7 @@ def ik(p: FloatArray, arm: ArmParams) -> FloatArray:
         first = int(np.argmax(np.ravel(bad)))
         pt = p.reshape(-1, 3)[first]
         raise ValueError(_unreachable_message(pt, arm))
-    t3 = np.arccos(cos3)
+    t3 = libm.arccos(cos3)
     t2 = np.arctan2(r, z) - np.arctan2(L3 * np.sin(t3), L2 + L3 * cos3)
     t1 = np.arctan2(y, x)
     return np.stack((t1, t2, t3), axis=-1)
@@ -192,7 +193,7 @@ def workspace_margin(p: FloatArray, arm: ArmParams) -> FloatArray:
     """Signed distance (m) inside the reachable shell; negative means unreachable."""
     L1, L2, L3 = arm.links
     p = np.asarray(p, dtype=float)
-    dist = np.hypot(np.hypot(p[..., 0], p[..., 1]) - L1, p[..., 2])
+    dist = libm.hypot(libm.hypot(p[..., 0], p[..., 1]) - L1, p[..., 2])
     return np.minimum(L2 + L3 - dist, dist - abs(L2 - L3))
 
 

@@ -44,6 +44,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from . import libm
 from .config import Task
 from .core import Settings
 from .core.codec import ActionScaling, decode_action
@@ -228,13 +229,13 @@ class CornerPolicy:
         corners, glob, mask = split_inputs(obs, prior_vt, max_corners)
         x = (corners - self.corner_shift) / self.corner_scale
         m = mask[..., None]
-        h = np.tanh(x @ self.embed_w.T + self.embed_b) * m
+        h = libm.tanh(x @ self.embed_w.T + self.embed_b) * m
         for w, b in zip(self.conv_w, self.conv_b):
-            h = np.tanh(_conv3(h, w, b)) * m
+            h = libm.tanh(_conv3(h, w, b)) * m
         vt = (h @ self.vt_w.T + self.vt_b)[..., 0]
         pooled = masked_pools(h, mask)
         g = (glob - self.global_shift) / self.global_scale
-        z = np.tanh(np.concatenate([pooled, g], axis=1) @ self.pool_w.T + self.pool_b)
+        z = libm.tanh(np.concatenate([pooled, g], axis=1) @ self.pool_w.T + self.pool_b)
         poles = z @ self.pole_w.T + self.pole_b
         return np.concatenate([vt, poles], axis=1)
 

@@ -33,7 +33,7 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
 
-from . import kinematics
+from . import kinematics, libm
 from .arm import ArmParams
 from .compensator import Poles, q_coefficient
 
@@ -418,7 +418,7 @@ def slower_acceleration(
         return path_length / v + lines * v / (k * accel)
 
     best_k, best_t = lo, math.inf
-    for k in lo * np.logspace(-4.0, 0.0, _SCALE_GRID):
+    for k in lo * libm.geomspace(1.0e-4, 1.0, _SCALE_GRID):
         t = estimate(float(k), m(float(k)))
         if t < best_t:
             best_k, best_t = float(k), t

@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from . import libm
 from .arm import ArmParams, jacobian, jdot_qd
 from .config import Task, experiment_task
 from .core import Settings
@@ -226,8 +227,8 @@ class MlpPolicy:
         for i, (w, b) in enumerate(zip(self.weights, self.biases)):
             x = x @ w.T + b
             if i < last:
-                x = np.tanh(x) if self.activation == "tanh" else np.maximum(x, 0.0)
-        return np.tanh(x) if self.squash == "tanh" else np.clip(x, -1.0, 1.0)
+                x = libm.tanh(x) if self.activation == "tanh" else np.maximum(x, 0.0)
+        return libm.tanh(x) if self.squash == "tanh" else np.clip(x, -1.0, 1.0)
 
     def settings(self, task: Task, scaling: ActionScaling = ActionScaling()) -> Settings:  # noqa: B008
         """The policy's settings for ``task`` (v_t in m/s, poles in 1/s)."""

@@ -51,8 +51,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import numpy as np
-
+from . import libm
 from .analytic import (
     FALLBACK_SHAPES,
     LAMBDA_RANGE,
@@ -197,7 +196,7 @@ def closest_poles(task: Task, corner_velocity: tuple[float, ...], plants: tuple[
     ref = reference_sample(task, corner_velocity)
     servos = [p.servo(task.servo) for p in plants]
     best: tuple[float, float, LinearCheck] | None = None
-    for lam in np.geomspace(LAMBDA_RANGE[1], LAMBDA_RANGE[0], CLOSEST_GRID):
+    for lam in libm.geomspace(LAMBDA_RANGE[1], LAMBDA_RANGE[0], CLOSEST_GRID):
         checks = [linear_check(task, ref, pole_family(float(lam)), sv) for sv in servos]
         worst = max(c.excess(task) for c in checks)
         if best is None or worst < best[0]:

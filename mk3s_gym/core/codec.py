@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .. import libm
 from ..compensator import Poles
 from ..config import Task
 from ..tasks import K_MAX
@@ -53,12 +54,12 @@ V1_ACTION_SCALING = ActionScaling(vt_fraction=(0.002, 1.0))
 
 def lerp_log(a: FloatArray, lo: float, hi: float) -> FloatArray:
     """``exp`` of the point of [ln lo, ln hi] that ``a`` in [-1, 1] maps to linearly."""
-    return np.exp(math.log(lo) + (np.asarray(a, dtype=float) + 1.0) * 0.5 * (math.log(hi) - math.log(lo)))
+    return libm.exp(math.log(lo) + (np.asarray(a, dtype=float) + 1.0) * 0.5 * (math.log(hi) - math.log(lo)))
 
 
 def unlerp_log(x: FloatArray, lo: float, hi: float) -> FloatArray:
     """The inverse of :func:`lerp_log`: where ``x`` in [lo, hi] lies in [-1, 1], log-linearly."""
-    return 2.0 * (np.log(np.asarray(x, dtype=float)) - math.log(lo)) / (math.log(hi) - math.log(lo)) - 1.0
+    return 2.0 * (libm.log(np.asarray(x, dtype=float)) - math.log(lo)) / (math.log(hi) - math.log(lo)) - 1.0
 
 
 #: At most this many corner-speed nudges in :func:`plannable_action`.
@@ -172,7 +173,7 @@ def decode_clipped(action: FloatArray, task: Task, scaling: ActionScaling = Acti
     lo, span = _log_ranges(n, tuple(scaling.vt_fraction), tuple(scaling.pole_magnitude))
     x = np.concatenate((action[:n], action[k:]))
     # lerp_log's expression, elementwise with each entry's own range: the same numbers.
-    e = np.exp(lo + (x + 1.0) * 0.5 * span)
+    e = libm.exp(lo + (x + 1.0) * 0.5 * span)
     vt = (task.planning_rated_velocity * e[:n]).tolist()
     m = e[n:].tolist()
     return Settings(tuple(vt), Poles(-m[0], -m[1], -m[2]))
