@@ -332,6 +332,7 @@ def physics_headroom(
             f"{SPEED_OVERSHOOT_REASON} ({vm * rated_velocity:.4g} m/s) leaves less than "
             f"{1 - MAX_VELOCITY_MARGIN:.0%} of the rated velocity {rated_velocity:.4g} m/s to the plan; "
             "use faster compensator poles, a shorter sample time or a higher rated velocity"
+            + ("" if accel_margin is None else ", or plan with less acceleration (a larger accel_margin, or auto)")
         )
     return Headroom(
         accel_limit=(plan[0], plan[1], plan[2]),

@@ -200,3 +200,10 @@ def test_a_strong_arms_analytical_settings_keep_the_constraints_in_simulation(ac
     settings_, _ = analytic_settings(t)
     run = run_proposed(t, settings_.corner_velocity, poles=settings_.poles)
     assert all(run.metrics.satisfies.values()), run.metrics.satisfies
+
+
+def test_a_fixed_margin_is_never_traded_and_its_speed_verdict_says_how_to_plan_slower() -> None:
+    fixed = dataclasses.replace(_arm_with(100.0), accel_margin=0.1)
+    h = fixed.headroom
+    assert h.accel_limit == pytest.approx((90.0,) * 3) and not h.feasible
+    assert h.constraint == "(6) speed" and "a larger accel_margin" in (h.reason or "")
