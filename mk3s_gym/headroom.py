@@ -291,7 +291,7 @@ def physics_headroom(
         Number of the path's lines (each starts and ends at a corner speed), for the time estimate.
     """
     w, sigma = joint_speed_bound(points, tangents, arm, rated_velocity)
-    plan, margin, gain, ripple = [], [], [], []
+    plan, margin, gain, ripple, areas = [], [], [], [], []
     speed_error2 = 0.0
     reason = None
     for j in range(3):
@@ -315,13 +315,13 @@ def physics_headroom(
         margin.append(1.0 - aj / accel_limit[j])
         gain.append(gj)
         ripple.append(rj)
+        areas.append(area)
     vm = sigma * math.sqrt(speed_error2) / rated_velocity
     if trade and reason is None and accel_margin is None:
         if path_length is None:
             path_length = float(np.sum(np.linalg.norm(np.diff(np.asarray(points, dtype=float), axis=0), axis=1)))
         slower = slower_acceleration(
-            tuple(plan), accel_limit, gain, ripple, [step_characteristics(kv[j], poles)[1] for j in range(3)],
-            ts, sigma, w, rated_velocity, path_length, lines, vm,
+            tuple(plan), accel_limit, gain, ripple, areas, ts, sigma, w, rated_velocity, path_length, lines, vm,
         )  # fmt: skip
         if slower is not None:
             scale, vm = slower

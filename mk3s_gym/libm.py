@@ -13,6 +13,7 @@ numpy scalar, as numpy's do.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numba
 import numpy as np
@@ -66,28 +67,30 @@ def _flat(x: ArrayLike) -> tuple[FloatArray, tuple[int, ...]]:
     return np.ascontiguousarray(a).reshape(-1), a.shape
 
 
+def _unary(kernel: Callable[[FloatArray], FloatArray], x: ArrayLike) -> FloatArray:
+    """``kernel`` on ``x`` flattened, in ``x``'s shape (a numpy scalar for a 0-d ``x``)."""
+    a, shape = _flat(x)
+    return kernel(a).reshape(shape)[()]  # type: ignore[no-any-return]
+
+
 def exp(x: ArrayLike) -> FloatArray:
     """``e**x`` elementwise (float64, the shape of ``x``)."""
-    a, shape = _flat(x)
-    return _exp(a).reshape(shape)[()]
+    return _unary(_exp, x)
 
 
 def log(x: ArrayLike) -> FloatArray:
     """The natural logarithm elementwise (float64, the shape of ``x``; -inf at 0, nan below)."""
-    a, shape = _flat(x)
-    return _log(a).reshape(shape)[()]
+    return _unary(_log, x)
 
 
 def arccos(x: ArrayLike) -> FloatArray:
     """``acos`` elementwise (rad, float64, the shape of ``x``; nan outside [-1, 1])."""
-    a, shape = _flat(x)
-    return _acos(a).reshape(shape)[()]
+    return _unary(_acos, x)
 
 
 def tanh(x: ArrayLike) -> FloatArray:
     """``tanh`` elementwise (float64, the shape of ``x``)."""
-    a, shape = _flat(x)
-    return _tanh(a).reshape(shape)[()]
+    return _unary(_tanh, x)
 
 
 def hypot(x: ArrayLike, y: ArrayLike) -> FloatArray:

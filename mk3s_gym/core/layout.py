@@ -157,7 +157,7 @@ def observe(
     block[:n, 13] = 1.0
     block /= np.asarray(CORNER_SCALES)
     glob = _task_features(task, n / max_corners)
-    bad = unobservable_feature(task)
+    bad = _first_unobservable(glob)
     if bad is not None:
         i = TASK_FEATURES.index(bad.feature)
         raise ValueError(
@@ -213,7 +213,11 @@ def unobservable_feature(task: Task) -> UnobservableFeature | None:
     """The first task feature an observation cannot hold (scaled beyond ``OBS_LIMIT``), or None.
 
     Only the task features can be: the corner features are bounded by the planner's own checks."""
-    glob = _task_features(task, 0.0)
+    return _first_unobservable(_task_features(task, 0.0))
+
+
+def _first_unobservable(glob: NDArray[np.float64]) -> UnobservableFeature | None:
+    """:func:`unobservable_feature` of the scaled task features ``glob``."""
     big = np.flatnonzero(np.abs(glob) > OBS_LIMIT)
     if not big.size:
         return None
