@@ -274,7 +274,9 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     holds (every corner at the lowest v_t).  A run that keeps every
     constraint loses at most ``t_slow / t_ref`` to time, 0.2 to contour error
     (e <= 1) and 10 to not settling, so any run that breaks a constraint
-    scores below every run that keeps them all:
+    scores below every run that keeps them all at the corner speeds it asked
+    for (a run charged ``P_plan`` ranks with the violating runs, whatever its
+    constraints):
 
     * ``P5 = -(C + 10 s)`` if the fraction s of saturated samples is > 0;
     * ``P6 = -(C + 10 (v_max / v_r - 1))`` if the peak speed v_max exceeds v_r;
@@ -310,8 +312,9 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     ``r = r_u - sum over broken constraints of (C + w_i c_i) + P_settle + P_plan``
 
     with w = (10, 10, 1): a Lagrangian with fixed multipliers w_i plus the
-    fixed C that ranks every violating run below every compliant one.  So on
-    each task r's best setting keeps every constraint when any setting does,
+    fixed C that ranks every violating run below every compliant one that
+    plans as asked.  So on each task r's best setting keeps every constraint
+    when some setting plans as asked and keeps them,
     and among the compliant runs r and r_u differ only by P_settle and P_plan
     (up to rounding at the constraints' boundaries).  A constrained learner (a Lagrangian
     or a CPO-style method) reads r_u and c instead; a cost budget above 0
@@ -504,7 +507,10 @@ class Mk3sEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     def action_settings(self, action: NDArray[np.float32]) -> tuple[Settings, int]:
         """The settings an action decodes to on the current task, clipped to the box first, and
         the number of entries clipped.  Raises ValueError for a shape other than the action
-        space's or a NaN or infinite entry."""
+        space's or a NaN or infinite entry, and gymnasium's ResetNeeded on a RandomPath env that
+        has not been reset (it has no task yet; without the check it would run the placeholder)."""
+        if self.random_tasks and self.task_seed is None:
+            raise gym.error.ResetNeeded("call reset() before step(): this env draws its task at reset")
         a = np.asarray(action)
         if a.shape != self.action_space.shape:
             raise ValueError(f"action has shape {a.shape}; this env takes {self.action_space.shape}")

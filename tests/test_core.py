@@ -566,3 +566,17 @@ def test_decoding_in_one_pass_gives_lerp_logs_settings(k, seed, extra, v1):
     got = decode_clipped(c, task, scaling)
     assert got == want and got == decode_action(c, task, scaling)
     assert all(type(v) is float for v in got.corner_velocity)
+
+
+@pytest.mark.parametrize("env_id", mk3s_gym.ENV_IDS)
+def test_an_unwrapped_random_env_needs_a_reset_before_it_steps(env_id):
+    """Without the order-enforcing wrapper, a RandomPath (or RobustPath) env that has not been
+    reset has no task of its own: it refuses to step rather than score the placeholder task.
+    A fixed-task env's task is there from the start."""
+    env = gym.make(env_id).unwrapped
+    action = np.zeros(env.action_space.shape, np.float32)
+    if env.random_tasks:
+        with pytest.raises(gym.error.ResetNeeded):
+            env.step(action)
+        env.reset(seed=0)
+    assert np.isfinite(env.step(action)[1])

@@ -1,7 +1,7 @@
 """Tests for mk3s_gym.envs: the Gymnasium envs and the pure functions behind them.
 
 Property tests (hypothesis) check the action decoding, the reward's ordering (any run that
-breaks a constraint scores below every run that keeps them all, on the formula and on
+breaks a constraint scores below every run that keeps them all as planned, on the formula and on
 simulated runs), planner-rejected settings and the observation layout; the env tests check
 the Gymnasium / SB3 contracts (checkers, seeding, pickling, vector envs, rendering, task
 arguments, argument errors).
