@@ -32,9 +32,11 @@ from mk3s_gym.cli import int_at_least as _int_at_least
 from mk3s_gym.io import prepare_output_dir
 from mk3s_gym.policy import SHIPPED_POLICY, load_policy
 from mk3s_gym.search import SearchBudget
-from mk3s_gym.tasks import TEST_TASK_SEED
+from mk3s_gym.tasks import TEST_TASK_SEED, VALIDATION_TASK_SEED
 
 EXIT_USAGE = 2
+#: The most held-out tasks of one evaluation: the test seeds end where the validation seeds begin.
+MAX_EPISODES = VALIDATION_TASK_SEED - TEST_TASK_SEED
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -57,10 +59,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--episodes",
-        type=pos,
+        # At most the test seeds' block: the validation seeds of training start right after it.
+        type=_int_at_least(1, MAX_EPISODES),
         default=200,
         metavar="N",
-        help=f"held-out tasks, RandomPath seeds {TEST_TASK_SEED}.. (ChapterPath has one) (default: %(default)s)",
+        help=f"held-out tasks, RandomPath seeds {TEST_TASK_SEED}.., 1 to {MAX_EPISODES} (ChapterPath has one) "
+        "(default: %(default)s)",
     )
     parser.add_argument("--out", default="out/evaluate", metavar="DIR", help="output directory (default: %(default)s)")
     parser.add_argument(
@@ -122,10 +126,32 @@ def build_parser() -> argparse.ArgumentParser:
         "(simulated, backed off toward the analytical settings where it breaks a constraint, as mk3s tune "
         "--method policy does), against the analytical settings and a search from them: per task v_t (m/s), "
         "poles (1/s), reward, cycle time (s), max contour error (m), saturation, constraints, regret vs search "
-        "and times.  Writes report.json, report.md and three PNGs.",
+        "and times.  Writes report.json, report.md, config.yaml (the resolved options) and three PNGs.",
     )
     add_arguments(p)
     return p
+
+
+def resolved_config(args: argparse.Namespace, model: str) -> dict[str, object]:
+    """The run's options with their defaults filled in, as ``config.yaml`` records them.
+
+    ``workers``: None is every core (or, with ``ray``, as many tasks as Ray schedules); the
+    report does not depend on it but for its timings."""
+    return {
+        "model": model,
+        "env": args.env,
+        "episodes": args.episodes,
+        "out": str(args.out),
+        "workers": args.workers,
+        "ray": args.ray,
+        "reference": args.reference,
+        "search": {
+            "generations": args.search_generations,
+            "popsize": args.search_popsize,
+            "polish_evals": args.search_polish,
+            "seed": args.seed,
+        },
+    }
 
 
 def run(args: argparse.Namespace) -> int:
@@ -157,7 +183,7 @@ def run(args: argparse.Namespace) -> int:
         )
         src = str(SHIPPED_POLICY if args.model is None else args.model)
         report = replace(report, policy_source=src)
-        written = write_report(report, args.out)
+        written = write_report(report, args.out, config=resolved_config(args, src))
     except (ValueError, ConnectionError) as exc:  # bad model, reference, task or --ray; Ray unreachable
         if out is not None:
             out.discard()
@@ -166,6 +192,10 @@ def run(args: argparse.Namespace) -> int:
             message = message.replace(f"ray address {args.ray!r}", f"--ray {args.ray}", 1)
         print(f"{prog}: error: {message}", file=sys.stderr)
         return EXIT_USAGE
+    except BaseException:  # interrupted, or out of memory: leave no half-made --out behind
+        if out is not None:
+            out.discard()
+        raise
     for note in report.notes:
         print(f"note: {note}", file=sys.stderr)
     print(summary_table(report))

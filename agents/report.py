@@ -14,6 +14,7 @@ from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from mk3s_gym.envs import execute, reward_scales
 from mk3s_gym.io import atomic_write_bytes
@@ -278,8 +279,9 @@ def fig_speed_profile(report: Report) -> bytes:
 REPORT_FILES = ("report.json", "report.md", "vt_learned_vs_analytic.png", "regret.png", "speed_profile.png")
 
 
-def write_report(report: Report, out_dir: str | Path) -> list[Path]:
-    """Write :data:`REPORT_FILES` to ``out_dir``; each file whole or not at all.
+def write_report(report: Report, out_dir: str | Path, config: Mapping[str, object] | None = None) -> list[Path]:
+    """Write :data:`REPORT_FILES` to ``out_dir``, and with ``config`` (the run's resolved options)
+    ``config.yaml`` too; each file whole or not at all.
 
     report.json holds: ``format``, ``env_id``, ``episodes``, ``task_seeds``,
     ``budget``, ``reward_params``, ``policy`` (source, env_id, max_corners,
@@ -303,6 +305,9 @@ def write_report(report: Report, out_dir: str | Path) -> list[Path]:
         "regret.png": fig_regret(report),
         "speed_profile.png": fig_speed_profile(report),
     }
+    if config is not None:
+        header = "# mk3s evaluate: resolved options (units: m, s, rad; search budget in generations, evaluations)\n"
+        files["config.yaml"] = (header + yaml.safe_dump(dict(config), sort_keys=False)).encode()
     for name, data in files.items():
         atomic_write_bytes(out / name, data)  # temporary file in out/, then os.replace
     return [out / name for name in files]

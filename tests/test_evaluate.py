@@ -13,6 +13,7 @@ from pathlib import Path
 import gymnasium
 import numpy as np
 import pytest
+import yaml
 from mk3s_gym.agents import evaluate as cli
 from mk3s_gym.agents import evaluation as ev
 from mk3s_gym.agents import records
@@ -311,6 +312,7 @@ def _one_line_error(capsys) -> str:
     [
         (["--episodes", "0"], "--episodes"),
         (["--episodes", "x"], "--episodes"),
+        (["--episodes", "1000001"], "--episodes"),  # past the test seeds, into the validation seeds
         (["--env", "mk3s_gym/Nope-v0"], "--env"),
         (["--workers", "0"], "--workers"),
         (["--search-polish", "-1"], "--search-polish"),
@@ -364,6 +366,11 @@ def test_cli_writes_the_report_deterministically(tmp_path, cli_run) -> None:
     assert set(doc["reference"]) == {str(TEST_TASK_SEED + i) for i in range(N_TASKS)}
     assert "| constraints kept (%)" in (a / "report.md").read_text()
     assert not [p for p in a.iterdir() if p.name.startswith(".")]  # no temporary files left
+    config = yaml.safe_load((a / "config.yaml").read_text())  # the resolved options, defaults filled in
+    assert config == {
+        "model": str(base[1]), "env": "mk3s_gym/RandomPath-v0", "episodes": N_TASKS, "out": str(a), "workers": 1,
+        "ray": None, "reference": None, "search": {"generations": 1, "popsize": 2, "polish_evals": 10, "seed": 0},
+    }  # fmt: skip
     # a cached reference changes nothing but the caching marks and timings
     c = tmp_path / "c"
     assert cli.main([*base, "--out", str(c), "--reference", str(a / "report.json")]) == 0
