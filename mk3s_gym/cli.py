@@ -81,6 +81,7 @@ import math
 import os
 import sys
 import time
+import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -304,7 +305,7 @@ def _check_length(task: Task, own_speeds: bool = True) -> None:
     if n > MAX_KEPT_SAMPLES:
         raise ValueError(
             f"the path takes at least {fastest:.6g} s at rated_velocity = {task.rated_velocity!r} m/s: over "
-            f"{n} samples at sample_time = {ts!r} s, more than the {MAX_KEPT_SAMPLES} the outputs may hold; "
+            f"{_count(n)} samples at sample_time = {ts!r} s, more than the {MAX_KEPT_SAMPLES} the outputs may hold; "
             "raise sample_time or rated_velocity, or split the path"
         )
     # v_plan below v_r (the velocity margin) lengthens every planned run; checked second, as it needs the headroom.
@@ -315,7 +316,7 @@ def _check_length(task: Task, own_speeds: bool = True) -> None:
         margin = 1.0 - vplan / task.rated_velocity
         raise ValueError(
             f"the path takes at least {planned:.6g} s at the planned rated velocity {vplan:.6g} m/s "
-            f"(rated_velocity = {task.rated_velocity!r} m/s less a velocity margin of {margin:.3g}): over {n} "
+            f"(rated_velocity = {task.rated_velocity!r} m/s less a velocity margin of {margin:.3g}): over {_count(n)} "
             f"samples at sample_time = {ts!r} s, more than the {MAX_KEPT_SAMPLES} the outputs may hold; raise "
             "sample_time or rated_velocity, or split the path"
         )
@@ -326,8 +327,8 @@ def _check_length(task: Task, own_speeds: bool = True) -> None:
     if n > MAX_KEPT_SAMPLES:
         raise ValueError(
             f"the baseline takes at least {slowest:.6g} s at conventional_velocity = {task.conventional_velocity!r} "
-            f"m/s: over {n} samples at sample_time = {ts!r} s, more than the {MAX_KEPT_SAMPLES} the outputs may "
-            "hold; raise conventional_velocity or sample_time"
+            f"m/s: over {_count(n)} samples at sample_time = {ts!r} s, more than the {MAX_KEPT_SAMPLES} the outputs "
+            "may hold; raise conventional_velocity or sample_time"
         )
     if not own_speeds:
         return
@@ -360,10 +361,15 @@ def _check_length(task: Task, own_speeds: bool = True) -> None:
         given = task.corner_velocity_given
         raise ValueError(
             f"at corner_velocity = {min(task.corner_velocity):.6g} m/s (the slowest "
-            f"{'given' if given else 'analytical'}) the run lasts {duration:.6g} s: {n} samples at sample_time "
+            f"{'given' if given else 'analytical'}) the run lasts {duration:.6g} s: {_count(n)} samples at sample_time "
             f"= {ts!r} s, more than the {MAX_KEPT_SAMPLES} the outputs may hold; raise "
             f"{'corner_velocity or ' if given else ''}max_joint_acceleration, or split the path"
         )
+
+
+def _count(n: int) -> str:
+    """A sample count for a message: a tiny sample time can make it hundreds of digits long."""
+    return str(n) if n < 10**15 else f"{float(n):.3g}"
 
 
 def _too_short_message(task: Task, exc: Exception) -> str:
@@ -1431,7 +1437,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 0
     try:
-        with compile_notice(defer=True):
+        with compile_notice(defer=True), warnings.catch_warnings():
+            # gymnasium's two-line "out of date" notice for a v0 id the user chose (or train's
+            # default) would break the one-line rule of every error after it; the ids are kept on purpose.
+            warnings.filterwarnings("ignore", category=DeprecationWarning, module=r"gymnasium\.envs\.registration")
             return int(args.func(args))
     except (ConfigError, ValueError) as exc:
         # User mistakes (bad task file, bad --out, infeasible path): one line, no traceback.

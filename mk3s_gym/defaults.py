@@ -163,7 +163,12 @@ def number(v: Any, key: str, where: str) -> float:
         hint = (" (write exponents with a dot and a sign, as 1.0e-3 or 1.0e+6: YAML reads 1e-3 and 1.0e6 "
                 "as strings)" if looks_numeric else "")  # fmt: skip
         raise ConfigError(f"{where}: {key} = {v!r} must be a number{hint}")
-    f = float(v)
+    try:
+        f = float(v)
+    except OverflowError:  # an integer past float's range; its digits would swamp the message
+        digits = len(str(abs(v)))
+        raise ConfigError(f"{where}: {key} = an integer of {digits} digits must be a finite number "
+                          "(at most about 1.8e+308 in size)") from None  # fmt: skip
     if not math.isfinite(f):
         raise ConfigError(f"{where}: {key} = {v!r} must be finite")
     return f

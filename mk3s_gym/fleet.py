@@ -254,6 +254,12 @@ def _probe(address: str) -> None:
         target, source = resolved
         via = f" (from {source})"
     host, sep, port = target.removeprefix("ray://").rpartition(":")
+    if target.startswith("ray://") and not (sep and host.strip("[]") and port.isdigit()):
+        # Ray's client would retry such an address for half a minute, printing gRPC's errors.
+        raise ConnectionError(
+            f"ray address {address!r}{via}: a Ray client address is ray://HOST:PORT; give 'auto' (a running "
+            "cluster: 'ray start --head'), 'local' (start one here) or the host:port of a running cluster"
+        )
     if not sep or not port.isdigit():
         return  # 'local' or a form Ray parses itself
     try:

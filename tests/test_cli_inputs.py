@@ -116,6 +116,20 @@ def test_an_unreachable_ray_address_is_bad_input(tmp_path, capsys) -> None:
     assert not out.exists()
 
 
+@pytest.mark.parametrize("address", ["ray://", "ray://:10001", "ray://host", "ray://host:port"])
+def test_a_ray_client_address_without_host_and_port_is_bad_input_at_once(tmp_path, capsys, address) -> None:
+    # Ray's client would retry such an address for half a minute, printing gRPC's resolver errors.
+    pytest.importorskip("ray")
+    a, b = _task(tmp_path, ""), tmp_path / "b.yaml"
+    b.write_text(a.read_text())
+    out = tmp_path / "fleet"
+    t0 = time.perf_counter()
+    rc = main(["tune", str(a), str(b), "--method", "analytic", "--ray", address, "--out", str(out)])
+    assert rc == 2 and time.perf_counter() - t0 < 10
+    assert "ray://HOST:PORT" in _one_line(capsys.readouterr().err)
+    assert not out.exists()
+
+
 @pytest.mark.parametrize("via", ["cluster file", "RAY_ADDRESS"])
 def test_ray_auto_at_a_dead_cluster_is_bad_input_at_once(tmp_path, capsys, monkeypatch, via) -> None:
     # 'auto' resolves to RAY_ADDRESS or the cluster file the last 'ray start' left; when that head is

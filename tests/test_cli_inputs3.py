@@ -204,3 +204,40 @@ def test_a_task_the_policy_cannot_observe_is_one_line_of_bad_input_naming_the_fi
     assert [ln for ln in err.strip().splitlines() if ln != COMPILE_NOTICE] == [line]
     assert f"{key} = " in line and "--method analytic" in line and not out.exists()
     assert unobservable_feature(experiment_task()) is None
+
+
+def test_gymnasiums_out_of_date_notice_does_not_break_the_one_line_error(monkeypatch, capsys) -> None:
+    """A command that makes a v0 env (train's default) and then finds a bad value: gymnasium's
+    two-line deprecation notice must not come before the one-line error."""
+    import warnings
+
+    import gymnasium
+
+    from mk3s_gym import cli
+
+    def command(args) -> int:
+        gymnasium.make("mk3s_gym/ChapterPath-v0")
+        raise ValueError("x = 1 must be 2")
+
+    monkeypatch.setattr(cli, "cmd_reproduce", command)
+    with warnings.catch_warnings(record=True) as shown:  # what would go to stderr
+        warnings.simplefilter("always")
+        gymnasium.make("mk3s_gym/ChapterPath-v0")
+        assert any("out of date" in str(w.message) for w in shown)  # the notice exists outside the CLI
+        shown.clear()
+        assert cli.main(["reproduce"]) == 2
+    assert not [w for w in shown if "out of date" in str(w.message)]
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert err == ["mk3s: error: x = 1 must be 2"]
+
+
+@pytest.mark.parametrize("ts", ["1.0e-300", "1.0e-30", "1.0e-9"])
+def test_a_tiny_sample_time_is_refused_with_a_readable_sample_count(tmp_path, capsys, ts) -> None:
+    """The refusal names the sample count; at 1e-300 s it has some 300 digits, written in
+    scientific notation instead, so the line stays readable."""
+    task = write_task(tmp_path, f"waypoints: [[0.35, 0.0, 0.1], [0.41, 0.1, 0.15]]\nsample_time: {ts}\n")
+    out = tmp_path / "out"
+    assert main(["simulate", str(task), "--out", str(out)]) == 2
+    line = one_line(capsys.readouterr().err)
+    assert "sample_time" in line and len(line) < 300, line
+    assert not out.exists()

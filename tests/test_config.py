@@ -555,3 +555,26 @@ def test_the_placeholder_corner_speeds_plan_under_an_auto_velocity_margin(ts, ga
     # A given speed is the user's and is never lowered.
     g = parse_task({**data, "corner_velocity": 0.5 * vplan}, "cv")
     assert g.corner_velocity == (0.5 * vplan,) * 2 and g.corner_velocity_given
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    key=st.sampled_from(["rated_velocity", "tolerance", "sample_time", "waypoint", "kp"]),
+    digits=st.integers(310, 2000),
+    sign=st.sampled_from([1, -1]),
+)
+def test_an_integer_past_float_range_is_a_short_one_line_error(key, digits, sign):
+    """YAML reads a long digit string as a Python int that float() cannot hold: a ConfigError
+    naming the key, short (not the digits themselves), rather than an OverflowError."""
+    huge = sign * 10 ** (digits - 1)
+    doc = {"waypoints": [list(p) for p in CHAPTER_WAYPOINTS]}
+    if key == "waypoint":
+        doc["waypoints"][1][2], needle = huge, "waypoints"
+    elif key == "kp":
+        doc["servo"], needle = {"kp": huge}, "kp"
+    else:
+        doc[key], needle = huge, key
+    with pytest.raises(ConfigError) as exc:
+        parse_task(doc, "inline")
+    assert_one_line_error(exc, "inline", needle)
+    assert len(str(exc.value)) < 200
