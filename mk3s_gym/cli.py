@@ -434,7 +434,8 @@ def _vt_text(vt: Sequence[float]) -> str:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from .verdict import SIMULATE_ADVICE, judge
+    from .hold import hold_response
+    from .verdict import SIMULATE_ADVICE, judge, with_hold
 
     if args.task is None:  # no file: the chapter's experiment, as the other commands default to
         args.task = "configs/experiment.yaml"
@@ -461,7 +462,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
                 f"({_vt_text(task.corner_velocity)})"
             )
         runs = _run_methods(task, ("conventional", "proposed"))
-        verdict = judge(task, runs["proposed"].metrics, SIMULATE_ADVICE.format(task=args.task))
+        proposed = runs["proposed"]
+        verdict = with_hold(judge(task, proposed.metrics, SIMULATE_ADVICE.format(task=args.task)), task,
+                            hold_response(task, proposed.u, proposed.response.th, proposed.response.thd))  # fmt: skip
         summary = _write_outputs(
             out, task, runs, f"simulate {args.task}",
             info=_verdict_doc("proposed", verdict), sources={"proposed": source},
@@ -666,10 +669,11 @@ def tune_task(job: TuneJob, progress: bool = False) -> TuneResult:
     """
     from .analytic import analytic_settings
     from .core import Settings, transition
+    from .hold import hold_response
     from .io import taught_data_csv
     from .pipeline import run_conventional
     from .search import SearchBudget, search_settings
-    from .verdict import TUNE_ADVICE, judge, pole_headroom_advice
+    from .verdict import TUNE_ADVICE, judge, pole_headroom_advice, with_hold
     from .verify import STEP_UP, verify_settings
 
     task, method = job.task, job.method
@@ -726,7 +730,11 @@ def tune_task(job: TuneJob, progress: bool = False) -> TuneResult:
         # The plan's headroom is the file's poles' (5); the tuned poles may need more than that.
         advice["acceleration"] = f"{poles_fix}, or {advice['acceleration']}"
     verdict = judge(task, tuned.metrics, advice) if verdict_rob is None else verdict_rob
-    verified = ver.verified if rob is None else bool(rob["verified"])
+    # The taught data ends a fixed settling time after the plan; the servo then holds its last sample.
+    hold = hold_response(task, tuned.run.u, tuned.run.response.th, tuned.run.response.thd)
+    verdict = with_hold(verdict, task, hold)
+    # Verified: the written data keeps the constraints, the hold after its last sample included.
+    verified = (ver.verified if rob is None else bool(rob["verified"])) and hold.ok
     simulations = ver.simulations if rob is None else int(rob["simulations"])
     timed = method == "policy" or rob is not None
     doc = {

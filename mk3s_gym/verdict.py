@@ -32,6 +32,7 @@ from dataclasses import dataclass
 
 from .compensator import Poles
 from .config import Task
+from .hold import HoldResponse, hold_message
 from .metrics import Metrics
 
 #: The constraints in the chapter's order, with their numbers.
@@ -62,7 +63,9 @@ class Verdict:
         constraint with its size, then what to change.
     broken : tuple of str
         Keys of the broken constraints (``acceleration``, ``velocity``,
-        ``tolerance``), plus ``headroom`` for an infeasible task.
+        ``tolerance``), plus ``headroom`` for an infeasible task and ``hold``
+        when the arm, holding the taught data's last sample, breaks one or
+        comes to rest away from the path's end (:func:`with_hold`).
     """
 
     ok: bool
@@ -177,3 +180,15 @@ def judge(task: Task, metrics: Metrics, advice: str | Mapping[str, str]) -> Verd
     fix = advice if isinstance(advice, str) else _join_advice([advice[k] for k in broken if k in advice])
     head = "broken constraint" if len(broken) == 1 else "broken constraints"
     return Verdict(False, f"{head} {what}; to keep {'it' if len(broken) == 1 else 'them'}: {fix}", broken)
+
+
+def with_hold(verdict: Verdict, task: Task, hold: HoldResponse) -> Verdict:
+    """``verdict`` with what happens after the taught data ends (:mod:`mk3s_gym.hold`): a hold
+    that breaks (5)-(7), or does not come to rest within the tolerance of the final waypoint,
+    breaks the run too (``hold`` in ``broken``), its reason after the run's own."""
+    message = hold_message(task, hold)
+    if message is None:
+        return verdict
+    if verdict.ok:
+        return Verdict(False, message, ("hold",))
+    return Verdict(False, f"{verdict.message}; and {message}", (*verdict.broken, "hold"))
