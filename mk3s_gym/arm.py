@@ -43,8 +43,17 @@ class ArmParams:
                 raise ValueError(f"link length {name} = {v!r} m must be a positive finite number")
 
 
+def _trailing3(a: FloatArray, what: str) -> FloatArray:
+    """``a`` as a float array, or ValueError unless its trailing axis has length 3 (one entry per joint
+    or axis): a longer one would be truncated silently, a shorter one fail with an IndexError."""
+    a = np.asarray(a, dtype=float)
+    if a.shape[-1:] != (3,):
+        raise ValueError(f"{what} must have a trailing axis of 3, got shape {a.shape}")
+    return a
+
+
 def _trig(q: FloatArray) -> tuple[FloatArray, ...]:
-    q = np.asarray(q, dtype=float)
+    q = _trailing3(q, "joint angles q (rad)")
     t1, t2, t3 = q[..., 0], q[..., 1], q[..., 2]
     return np.sin(t1), np.cos(t1), np.sin(t2), np.cos(t2), np.sin(t2 + t3), np.cos(t2 + t3)
 
@@ -62,6 +71,11 @@ def fk(q: FloatArray, arm: ArmParams) -> FloatArray:
     -------
     p : ndarray, shape (..., 3)
         End-effector position (m).
+
+    Raises
+    ------
+    ValueError
+        If the trailing axis of ``q`` is not 3.
     """
     L1, L2, L3 = arm.links
     s1, c1, s2, c2, s23, c23 = _trig(q)
@@ -81,6 +95,11 @@ def jacobian(q: FloatArray, arm: ArmParams) -> FloatArray:
     -------
     J : ndarray, shape (..., 3, 3)
         ``J[..., i, j] = d p_i / d q_j`` (m/rad).
+
+    Raises
+    ------
+    ValueError
+        If the trailing axis of ``q`` is not 3.
     """
     L1, L2, L3 = arm.links
     s1, c1, s2, c2, s23, c23 = _trig(q)
@@ -113,10 +132,15 @@ def jdot_qd(q: FloatArray, qd: FloatArray, arm: ArmParams) -> FloatArray:
     Returns
     -------
     ndarray, shape (..., 3)
+
+    Raises
+    ------
+    ValueError
+        If the trailing axis of ``q`` or ``qd`` is not 3.
     """
     L1, L2, L3 = arm.links
     s1, c1, s2, c2, s23, c23 = _trig(q)
-    qd = np.asarray(qd, dtype=float)
+    qd = _trailing3(qd, "joint velocities qd (rad/s)")
     w1, w2, w23 = qd[..., 0], qd[..., 1], qd[..., 1] + qd[..., 2]
     R = L1 + L2 * s2 + L3 * s23
     Rd = L2 * c2 * w2 + L3 * c23 * w23
@@ -178,14 +202,25 @@ def _unreachable_message(pt: FloatArray, arm: ArmParams) -> str:
         return f"point {pstr} lies on the base axis x = y = 0, where theta1 is undefined"
     dist = float(np.hypot(rxy - L1, z))
     outer, inner = L2 + L3, abs(L2 - L3)
-    if dist >= outer:
+    if dist > outer:
         return (
             f"point {pstr} is unreachable: it is {dist - outer:.6g} m beyond the workspace "
             f"(shoulder distance {dist:.6g} m, reach L2+L3 = {outer:.6g} m)"
         )
+    if dist < inner:
+        return (
+            f"point {pstr} is unreachable: it is {inner - dist:.6g} m inside the inner workspace "
+            f"boundary (shoulder distance {dist:.6g} m, minimum |L2-L3| = {inner:.6g} m)"
+        )
+    # In the shell by this distance, yet ik's cos(theta3) rounded to +-1: the point is on a
+    # boundary (or within rounding of it), where the elbow is singular.  Name the nearer one.
+    if outer - dist <= dist - inner:
+        where, bound = "outer", f"reach L2+L3 = {outer:.6g} m"
+    else:
+        where, bound = "inner", f"minimum |L2-L3| = {inner:.6g} m"
     return (
-        f"point {pstr} is unreachable: it is {inner - dist:.6g} m inside the inner workspace "
-        f"boundary (shoulder distance {dist:.6g} m, minimum |L2-L3| = {inner:.6g} m)"
+        f"point {pstr} is unreachable: it is at the {where} workspace boundary (within rounding), "
+        f"where the elbow is singular (shoulder distance {dist:.6g} m, {bound})"
     )
 
 
@@ -212,13 +247,34 @@ def solve3(J: FloatArray, b: FloatArray) -> FloatArray:
     Returns
     -------
     ndarray, shape (..., 3)
+
+    Raises
+    ------
+    ValueError
+        If a ``J`` is singular (Cramer's determinant exactly 0); the message names the
+        first.  A nearly singular ``J`` is not detected: its ``x`` is large and inaccurate.
     """
     J = np.asarray(J, dtype=float)
     b = np.asarray(b, dtype=float)
     shape = np.broadcast_shapes(J.shape[:-2], b.shape[:-1])
     Jf = np.ascontiguousarray(np.broadcast_to(J, shape + (3, 3))).reshape(-1, 3, 3)
     bf = np.ascontiguousarray(np.broadcast_to(b, shape + (3,))).reshape(-1, 3)
-    return _solve3_kernel(Jf, bf).reshape(shape + (3,))
+    try:
+        x = _solve3_kernel(Jf, bf)
+    except ZeroDivisionError:  # the kernel's 1 / det; found after the fact, so free when none is 0
+        raise ValueError(_singular_message(Jf, shape)) from None
+    return x.reshape(shape + (3,))
+
+
+def _singular_message(Jf: FloatArray, shape: tuple[int, ...]) -> str:
+    """Which of the flattened systems ``Jf`` (n, 3, 3) is singular, by the kernel's own determinant."""
+    a = Jf
+    det = (a[:, 0, 0] * (a[:, 1, 1] * a[:, 2, 2] - a[:, 1, 2] * a[:, 2, 1])
+           + a[:, 0, 1] * (a[:, 1, 2] * a[:, 2, 0] - a[:, 1, 0] * a[:, 2, 2])
+           + a[:, 0, 2] * (a[:, 1, 0] * a[:, 2, 1] - a[:, 1, 1] * a[:, 2, 0]))  # fmt: skip
+    k = int(np.argmax(det == 0.0))
+    at = f" at index {tuple(int(i) for i in np.unravel_index(k, shape))}" if shape else ""
+    return f"J{at} = {Jf[k].tolist()} is singular (determinant 0): J x = b has no unique solution"
 
 
 @numba.njit(cache=True)

@@ -109,7 +109,8 @@ class DiscreteCompensator:
         Sample time (s).
     poles : Poles
     method : str
-        Discretisation method passed to ``control.sample_system``.
+        Discretisation method: ``"tustin"`` (the closed form of :func:`tustin_design`) or
+        ``"zoh"`` / ``"foh"`` (python-control's ``sample_system``); see :func:`design`.
     """
 
     num: FloatArray
@@ -131,8 +132,18 @@ class DiscreteCompensator:
         u : ndarray, shape (N, 3)
             Taught data (rad).  The filter starts in steady state at
             ``q_ref[0]`` (C has unit DC gain), so it adds no start-up transient.
+
+        Raises
+        ------
+        ValueError
+            If ``q_ref`` is not finite with shape (N, 3), N >= 1.
         """
         q_ref = np.asarray(q_ref, dtype=float)
+        # The compiled filter runs one column per row of num/den (3) without bounds checks.
+        if q_ref.ndim != 2 or q_ref.shape[1] != 3 or q_ref.shape[0] < 1:
+            raise ValueError(f"q_ref must have shape (N, 3) with N >= 1 (rad, one column per joint), got {q_ref.shape}")
+        if not np.isfinite(q_ref).all():
+            raise ValueError("q_ref contains NaN or infinite values; every entry must be a finite angle (rad)")
         q0 = q_ref[0]
         dq = q_ref - q0
         u = np.empty_like(q_ref)
@@ -268,7 +279,36 @@ def design(
     continuous filter far better than ``"zoh"``, whose discrete command
     overshoots an acceleration step by ~50 % instead of T's 10.6 %.
     Joints with equal gains share one design.
+
+    Parameters
+    ----------
+    kp, kv : sequence of float, length 3
+        Position- and velocity-loop gains (1/s) per joint, positive and finite.
+    poles : Poles
+        Compensator poles (1/s), validated by :class:`Poles`.
+    ts : float
+        Sample time (s), positive and finite.
+    method : {"tustin", "zoh", "foh"}
+        Discretisation method.
+
+    Returns
+    -------
+    DiscreteCompensator
+
+    Raises
+    ------
+    ValueError
+        If a gain, ``ts``, ``poles`` or ``method`` is not as above (a zero gain or sample time
+        would divide by zero in the design, a negative one give a meaningless filter).
     """
+    _check_gains("kp", kp)
+    _check_gains("kv", kv)
+    if not isinstance(poles, Poles):
+        raise ValueError(f"poles = {poles!r} must be a Poles (mu1, mu2, gamma in 1/s)")
+    if not (_is_real(ts) and math.isfinite(ts) and ts > 0.0):
+        raise ValueError(f"sample time ts = {ts!r} s must be a positive finite number")
+    if method not in ("tustin", "zoh", "foh"):
+        raise ValueError(f"method = {method!r}; valid: 'tustin', 'zoh', 'foh'")
     num, den = np.empty((3, 4)), np.empty((3, 4))
     done: dict[tuple[float, float], tuple[FloatArray, FloatArray]] = {}
     for j in range(3):
@@ -282,6 +322,24 @@ def design(
             done[key] = (n, d)
         num[j], den[j] = done[key]
     return DiscreteCompensator(num, den, ts, poles, method)
+
+
+def _is_real(v: object) -> bool:
+    """True for a real number (int, float or numpy scalar), False for bool, str and the rest."""
+    return isinstance(v, (int, float, np.floating, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+
+def _check_gains(name: str, vals: Any) -> None:
+    """ValueError unless ``vals`` holds 3 positive finite gains (1/s), as :class:`~mk3s_gym.servo.ServoParams` asks."""
+    try:
+        n = len(vals)
+    except TypeError:
+        n = -1
+    if n != 3:
+        raise ValueError(f"{name} = {vals!r} must hold 3 gains (1/s), one per joint")
+    for v in vals:
+        if not (_is_real(v) and math.isfinite(v) and v > 0.0):
+            raise ValueError(f"{name} = {tuple(vals)!r}: every entry must be a positive finite number (1/s)")
 
 
 def _sampled(kp: float, kv: float, poles: Poles, ts: float, method: str) -> tuple[FloatArray, FloatArray]:

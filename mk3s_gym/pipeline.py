@@ -157,7 +157,10 @@ def run_proposed(
     compensate : bool
         False sends the realizable trajectory itself as taught data.
     compensator : DiscreteCompensator, optional
-        A pre-designed filter (saves the python-control design, ~1 ms).
+        A pre-designed filter, used as given (``poles`` and ``method`` are then ignored).
+        Default: :func:`~mk3s_gym.compensator.design` for ``task.servo`` at ``method``; a
+        closed form for "tustin" (a few microseconds), python-control's ``sample_system``
+        for "zoh" and "foh" (a few ms), which is what a pre-designed filter saves.
     poles : Poles, optional
         Default ``task.poles``.
     geometry : PathGeometry, optional

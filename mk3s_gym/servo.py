@@ -19,6 +19,7 @@ sub-interval's start or end, and otherwise the exact linear transition.
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass, field
 
 import numba
@@ -307,6 +308,27 @@ def _zoh_of(kp: tuple[float, ...], kv: tuple[float, ...], ts: float, substeps: i
     return ZohTransitions(Ad, Bd, Ah, Bh)
 
 
+def _taught_data(u: FloatArray) -> FloatArray:
+    """``u`` as a C-contiguous float array, or ValueError unless it is finite with shape (N, 3), N >= 1:
+    the compiled loops index three columns and ``u[0]`` without bounds checks."""
+    u = np.ascontiguousarray(u, dtype=float)
+    if u.ndim != 2 or u.shape[1] != 3 or u.shape[0] < 1:
+        raise ValueError(f"taught data u must have shape (N, 3) with N >= 1 (rad, one column per joint), got {u.shape}")
+    if not np.isfinite(u).all():
+        raise ValueError("taught data u contains NaN or infinite values; every entry must be a finite angle (rad)")
+    return u
+
+
+def _joint_state(v: FloatArray, name: str, unit: str) -> FloatArray:
+    """A copy of the initial joint state ``v`` as a float array, or ValueError unless it is finite with shape (3,)."""
+    a = np.array(v, dtype=float)  # a copy: the caller's array is never aliased by the result
+    if a.shape != (3,):
+        raise ValueError(f"{name} must have shape (3,), one value ({unit}) per joint, got shape {a.shape}")
+    if not all(map(math.isfinite, a.tolist())):  # 3 numbers: plain floats are quicker than numpy
+        raise ValueError(f"{name} = {a.tolist()} {unit}: every entry must be finite")
+    return a
+
+
 def simulate(
     u: FloatArray,
     servo: ServoParams,
@@ -328,14 +350,16 @@ def simulate(
     -------
     ServoResponse
         State at the start of each period, so ``th[0] == th0``.
+
+    Raises
+    ------
+    ValueError
+        If ``u`` is not finite with shape (N, 3), N >= 1, or ``th0`` or ``thd0`` is not
+        finite with shape (3,).
     """
-    u = np.ascontiguousarray(u, dtype=float)
-    if u.ndim != 2 or u.shape[1] != 3 or u.shape[0] < 1:
-        raise ValueError(f"taught data must have shape (N, 3) with N >= 1, got {u.shape}")
-    if not np.all(np.isfinite(u)):
-        raise ValueError("taught data contains NaN or infinite values")
-    th0a = u[0].copy() if th0 is None else np.asarray(th0, dtype=float).copy()
-    thd0a = np.zeros(3) if thd0 is None else np.asarray(thd0, dtype=float).copy()
+    u = _taught_data(u)
+    th0a = u[0].copy() if th0 is None else _joint_state(th0, "th0", "rad")
+    thd0a = np.zeros(3) if thd0 is None else _joint_state(thd0, "thd0", "rad/s")
     tr = servo.zoh
     n = u.shape[0]
     th, thd, thdd, z, z_end = (np.empty((n, 3)) for _ in range(5))
@@ -404,9 +428,18 @@ def linear_response(u: FloatArray, servo: ServoParams, th0: FloatArray | None = 
     servo : ServoParams
     th0 : array_like, shape (3,), optional
         Initial joint angles (rad); default ``u[0]``.
+
+    Returns
+    -------
+    LinearResponse
+
+    Raises
+    ------
+    ValueError
+        If ``u`` is not finite with shape (N, 3), N >= 1, or ``th0`` is not finite with shape (3,).
     """
-    u = np.ascontiguousarray(u, dtype=float)
-    th0a = u[0].copy() if th0 is None else np.asarray(th0, dtype=float).copy()
+    u = _taught_data(u)
+    th0a = u[0].copy() if th0 is None else _joint_state(th0, "th0", "rad")
     tr = servo.zoh
     th, thd, z, z_end = (np.empty_like(u) for _ in range(4))
     _linear_kernel(

@@ -190,6 +190,12 @@ def joint_motion(
 Piece = ViaPiece | CartesianPiece | ProfiledLinePiece
 
 
+def _not_finite_message(t: FloatArray) -> str:
+    """The ValueError message for times ``t`` (s, 1-D) with a NaN or infinite entry: names the first."""
+    k = int(np.argmax(~np.isfinite(t)))
+    return f"t must be finite times (s); t[{k}] = {float(t[k])!r}"
+
+
 @dataclass(frozen=True)
 class TrajectorySample:
     """Samples of a trajectory; arrays have N rows.
@@ -207,7 +213,10 @@ class TrajectorySample:
     piece : ndarray of int, shape (N,)
         Index into ``piece_labels`` of the piece each sample lies in.
     piece_labels : tuple of str
-        ``forward``, ``middle``, ``reverse`` or ``corner-k`` (k: waypoint index).
+        The label of every piece of the trajectory, in order (so labels repeat): ``forward``,
+        ``middle`` or ``reverse`` (a line's chapter pieces, :class:`ViaPiece` and
+        :class:`CartesianPiece`), ``profile`` (a line run on a time-optimal speed profile,
+        :class:`ProfiledLinePiece`) or ``corner-k`` (the arc at waypoint k).
     """
 
     t: FloatArray
@@ -299,33 +308,70 @@ class RealizableTrajectory:
                 np.ascontiguousarray(cat(vqd, (0, 3))), np.ascontiguousarray(cat(vqdd, (0, 3))))  # fmt: skip
 
     def sample(self, t: FloatArray | float) -> TrajectorySample:
-        """Evaluate at times ``t`` (s); times past the end hold the final state at rest."""
+        """Evaluate the trajectory at times ``t`` (s).
+
+        Parameters
+        ----------
+        t : float or array_like, shape (N,)
+            Times (s), in any order.  The trajectory starts at 0 and ends at
+            :attr:`duration`: times past the end hold the final state at rest
+            (``end_q``, ``end_p``, zero velocity and acceleration), and times before
+            0 likewise hold the start state at rest (the angles and position at
+            t = 0, zero velocity and acceleration, piece 0).
+
+        Returns
+        -------
+        TrajectorySample
+            N samples (1 for a scalar ``t``), with ``t`` as given.
+
+        Raises
+        ------
+        ValueError
+            If ``t`` has more than one dimension or holds NaN or an infinite time.
+        """
         t = np.atleast_1d(np.asarray(t, dtype=float))
+        if t.ndim != 1:
+            raise ValueError(f"t must be a scalar or a 1-D array of times (s), got shape {t.shape}")
         n = t.size
         labels = tuple(pc.label for pc in self.pieces)
-        if n < 2 or bool(np.all(t[1:] >= t[:-1])):
-            # Sorted times (the usual case): one compiled pass over all pieces.
+        ordered = n < 2 or bool(np.all(t[1:] >= t[:-1]))
+        if n:
+            # Sorted (the usual case; a NaN fails the comparison): the two ends bound every time.
+            finite = math.isfinite(t[0]) and math.isfinite(t[-1]) if ordered else bool(np.isfinite(t).all())
+            if not finite:
+                raise ValueError(_not_finite_message(t))
+        # Times before the start are evaluated at 0, then held at rest (the pieces would run the
+        # first one backwards, off the path); other times take the unchanged path below.
+        early = n > 0 and (t[0] < 0.0 if ordered else bool(np.any(t < 0.0)))
+        te = np.where(t < 0.0, 0.0, t) if early else t
+        if ordered:
+            # Sorted times: one compiled pass over all pieces.
             q, qd, qdd, p, v = (np.empty((n, 3)) for _ in range(5))
             idx = np.empty(n, dtype=np.int64)
-            tc = np.ascontiguousarray(t)
+            tc = np.ascontiguousarray(te)
             bad = kernels.sample_pieces(
                 tc, *self._packed, self.duration, self.end_q, self.end_p,
                 np.asarray(self.arm.links, dtype=float), q, qd, qdd, p, v, idx, True,
             )  # fmt: skip
             raise_unreachable(p, bad, self.arm)
-            speed = np.sqrt(np.einsum("ni,ni->n", v, v))
-            return TrajectorySample(t, q, qd, qdd, p, speed, idx.astype(np.intp), labels)
-        q, qd, qdd = np.empty((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
-        p, v = np.empty((n, 3)), np.zeros((n, 3))
-        starts = np.array([pc.t0 for pc in self.pieces])
-        idx = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, len(self.pieces) - 1)
-        after = t >= self.duration
-        q[after] = self.end_q
-        p[after] = self.end_p
-        for i, pc in enumerate(self.pieces):
-            m = np.flatnonzero((idx == i) & ~after)
-            if m.size:
-                q[m], qd[m], qdd[m], p[m], v[m] = pc.evaluate(t[m], self.arm)
+            idx = idx.astype(np.intp)
+        else:
+            q, qd, qdd = np.empty((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
+            p, v = np.empty((n, 3)), np.zeros((n, 3))
+            starts = np.array([pc.t0 for pc in self.pieces])
+            idx = np.clip(np.searchsorted(starts, te, side="right") - 1, 0, len(self.pieces) - 1)
+            after = te >= self.duration
+            q[after] = self.end_q
+            p[after] = self.end_p
+            for i, pc in enumerate(self.pieces):
+                m = np.flatnonzero((idx == i) & ~after)
+                if m.size:
+                    q[m], qd[m], qdd[m], p[m], v[m] = pc.evaluate(te[m], self.arm)
+        if early:
+            rest = t < 0.0
+            qd[rest] = 0.0
+            qdd[rest] = 0.0
+            v[rest] = 0.0
         speed = np.sqrt(np.einsum("ni,ni->n", v, v))
         return TrajectorySample(t, q, qd, qdd, p, speed, idx, labels)
 
@@ -333,11 +379,20 @@ class RealizableTrajectory:
         """Joint angles q (rad) and positions p (m), shape (N, 3), at sorted times ``t`` (s).
 
         :meth:`sample` without the derivatives: the env's hot path (about a third cheaper).
+        Times before 0 and past :attr:`duration` hold the start and the end, as in :meth:`sample`.
+        Raises ValueError unless ``t`` is a 1-D array of sorted, finite times.
         """
         t = np.ascontiguousarray(t, dtype=float)
         if t.ndim != 1 or (t.size > 1 and not bool(np.all(t[1:] >= t[:-1]))):
+            if t.ndim == 1 and not np.isfinite(t).all():
+                raise ValueError(_not_finite_message(t))
             raise ValueError("positions() needs a 1-D array of sorted times; use sample() otherwise")
         n = t.size
+        # Sorted, so the two ends bound every time (O(1) on the hot path).
+        if n and not (math.isfinite(t[0]) and math.isfinite(t[-1])):
+            raise ValueError(_not_finite_message(t))
+        if n and t[0] < 0.0:
+            t = np.where(t < 0.0, 0.0, t)  # hold the start (sorted still); only positions are returned
         q, p = np.empty((n, 3)), np.empty((n, 3))
         dummy = np.empty((0, 3))
         idx = np.empty(n, dtype=np.int64)
