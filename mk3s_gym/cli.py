@@ -86,6 +86,7 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
 import yaml
 
 from .config import ConfigError, Task, experiment_task, load_task
@@ -1445,7 +1446,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 0
     try:
-        with compile_notice(defer=True), warnings.catch_warnings():
+        # errstate: a coordinate such as 1e+200 m overflows numpy's squares before the check that
+        # rejects it in one line; the warnings would come first.
+        with compile_notice(defer=True), warnings.catch_warnings(), np.errstate(over="ignore"):
             # gymnasium's two-line "out of date" notice for a v0 id the user chose (or train's
             # default) would break the one-line rule of every error after it; the ids are kept on purpose.
             warnings.filterwarnings("ignore", category=DeprecationWarning, module=r"gymnasium\.envs\.registration")

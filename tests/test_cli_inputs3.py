@@ -241,3 +241,18 @@ def test_a_tiny_sample_time_is_refused_with_a_readable_sample_count(tmp_path, ca
     line = one_line(capsys.readouterr().err)
     assert "sample_time" in line and len(line) < 300, line
     assert not out.exists()
+
+
+@pytest.mark.parametrize("z", ["1.0e+200", "-1.0e+300", "1.0e+154"])
+def test_a_coordinate_whose_square_overflows_is_one_line(tmp_path, capsys, z) -> None:
+    """numpy's overflow warnings (from squaring the coordinate) must not come before the error."""
+    import warnings
+
+    task = write_task(tmp_path, f"waypoints: [[0.38, 0.05, {z}], [0.33, -0.05, 0.12]]\n")
+    out = tmp_path / "out"
+    with warnings.catch_warnings(record=True) as shown:  # what would go to stderr
+        warnings.simplefilter("always")
+        assert main(["simulate", str(task), "--out", str(out)]) == 2
+    assert not [w for w in shown if issubclass(w.category, RuntimeWarning)]
+    assert "unreachable" in one_line(capsys.readouterr().err)
+    assert not out.exists()
