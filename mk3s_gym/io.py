@@ -293,9 +293,24 @@ def write_outputs(directory: str | Path, files: Mapping[str, bytes], command: st
     new = {name: (_digest(data),) for name, data in files.items()}
     old = read_manifest(d)
     both = {k: tuple(dict.fromkeys(old.get(k, ()) + new.get(k, ()))) for k in {**old, **new}}
-    _write_manifest(d, both, command)
-    for name, data in files.items():
-        atomic_write_bytes(d / name, data)
+    written: list[Path] = []
+    try:
+        _write_manifest(d, both, command)
+        for name, data in files.items():
+            atomic_write_bytes(d / name, data)
+            written.append(d / name)
+    except OSError as exc:  # a full disk, a quota, a directory made read-only meanwhile
+        # Take back this run's files (an earlier run's outputs they replaced are gone already); the
+        # widened manifest stays, so the next run still knows every mk3s output here.
+        for f in written:
+            f.unlink(missing_ok=True)
+        if not old:  # no earlier mk3s run here: leave nothing of this one
+            (d / MANIFEST).unlink(missing_ok=True)
+        where = exc.filename or d
+        raise OutputDirError(
+            f"could not write {where}: {exc.strerror or exc}; this run's {len(written)} files written so far "
+            "were removed; free space there or choose another --out"
+        ) from None
     removed = []
     for name in sorted(set(old) - set(new)):
         f = d / name
@@ -306,5 +321,8 @@ def write_outputs(directory: str | Path, files: Mapping[str, bytes], command: st
         except OSError:
             continue  # a stale file that cannot be removed is left, not an error of this run
         removed.append(f)
-    _write_manifest(d, new, command)
+    try:
+        _write_manifest(d, new, command)
+    except OSError:
+        pass  # every output is written; the widened manifest stays, a superset the next run reads as well
     return WriteReport(tuple(d / name for name in files), tuple(removed))

@@ -198,3 +198,51 @@ def test_an_earlier_output_the_run_would_remove_is_not_taken_as_input(tmp_path) 
     other.write_text("x")
     (tmp_path / "link.csv").symlink_to(other)  # a link is replaced by the rename, its target kept
     prepare_output_dir(tmp_path, outputs=("b.csv", "link.csv"), inputs=[other, tmp_path / "missing.yaml"])
+
+
+@pytest.mark.parametrize("fail_at", [0, 3, 6])
+def test_a_full_disk_is_one_line_and_leaves_no_output(tmp_path, capsys, task, monkeypatch, fail_at) -> None:
+    """A write that fails part-way (ENOSPC on the manifest or on the k-th file): exit 2 with one
+    line naming the file, and this run's files taken back, the fresh --out with them."""
+    import errno
+
+    import mk3s_gym.io
+
+    real = mk3s_gym.io.atomic_write_bytes
+    calls = []
+
+    def full(path: Path, data: bytes) -> None:
+        calls.append(path.name)
+        if len(calls) > fail_at:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+        real(path, data)
+
+    monkeypatch.setattr(mk3s_gym.io, "atomic_write_bytes", full)
+    out = tmp_path / "out"
+    assert main(["simulate", str(task), "--out", str(out)]) == 2
+    line = _one_error_line(capsys.readouterr().err)
+    assert "could not write" in line and "No space left on device" in line and calls[-1] in line
+    assert not out.exists()
+
+
+def test_a_full_disk_at_the_last_manifest_write_keeps_the_written_outputs(tmp_path, task, monkeypatch) -> None:
+    """Every output written, then the narrowed manifest fails: the run is done (exit 0) and the
+    widened manifest, a superset of the outputs, stays for the next run."""
+    import errno
+
+    import mk3s_gym.io
+
+    real = mk3s_gym.io.atomic_write_bytes
+    manifests = []
+
+    def full_at_second_manifest(path: Path, data: bytes) -> None:
+        if path.name == MANIFEST:
+            manifests.append(path)
+            if len(manifests) == 2:
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+        real(path, data)
+
+    monkeypatch.setattr(mk3s_gym.io, "atomic_write_bytes", full_at_second_manifest)
+    out = tmp_path / "out"
+    assert main(["simulate", str(task), "--out", str(out)]) == 0
+    assert set(read_manifest(out)) <= {p.name for p in out.iterdir()}

@@ -482,3 +482,25 @@ def test_cli_reference_packaged(tmp_path, model, monkeypatch) -> None:
     doc = json.loads((out / "report.json").read_text())
     assert doc["summary"]["cached_tasks"] == 1
     assert doc["reference"] == records.load_reference("packaged", CHAPTER)
+
+
+def test_a_full_disk_while_writing_the_report_is_one_line_and_leaves_no_output(tmp_path, capsys, monkeypatch) -> None:
+    import errno
+    import os
+
+    real = rp.atomic_write_bytes
+    calls = []
+
+    def full(path, data) -> None:
+        calls.append(path.name)
+        if len(calls) > 2:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+        real(path, data)
+
+    monkeypatch.setattr(rp, "atomic_write_bytes", full)
+    out = tmp_path / "o"
+    args = ["--env", CHAPTER_V1, "--workers", "1", "--out", str(out), *TINY_ARGS]
+    assert cli.main(args) == 2
+    err = [ln for ln in capsys.readouterr().err.splitlines() if "error" in ln]  # the progress bar aside
+    assert len(err) == 1 and err[0].startswith("mk3s evaluate: error: could not write") and calls[-1] in err[0]
+    assert not out.exists()
