@@ -274,10 +274,12 @@ def load_sb3_policy(path: str | Path) -> MlpPolicy:
         cfg = next((c for c in (path.parent / "config.yaml", path.parent.parent / "config.yaml") if c.is_file()),
                    path.parent / "config.yaml")  # fmt: skip
         if cfg.is_file():
-            import yaml
+            from mk3s_gym.agents.config import read_yaml
 
-            doc = yaml.safe_load(cfg.read_text()) or {}
-            hp = doc.get("hyperparams", {}) or {}
+            doc = read_yaml(cfg, " the model's run config")
+            hp = (doc.get("hyperparams") or {}) if isinstance(doc, dict) else None
+            if not isinstance(hp, dict):
+                raise ValueError(f"{cfg}: not a config.yaml written by mk3s train")
             env_id = str(doc.get("env", env_id))
             prior, frac = str(hp.get("prior", prior)), float(hp.get("prior_accel_fraction", frac))
         elif not corner and int(np.prod(model.observation_space.shape or (0,))) == ObservationLayout(n).size + n:

@@ -10,9 +10,10 @@ by env id then algorithm: the held-out evaluation, the fixed observation
 normaliser, behaviour cloning, the per-corner policy and the poles' own
 exploration std.
 
-Both loaders reject unknown keys and check every value's type with a one-line
-:class:`~mk3s_gym.config.ConfigError`.  :func:`resolve` turns an entry into the
-flat mapping that ``mk3s train`` runs with and saves as its run's
+Both loaders reject unknown keys and check every value's type and range (:data:`LOG_STD_RANGE`,
+:data:`MAX_SAMPLES`, :data:`MAX_ENVS`, ...; docs/training.md), and PPO's ``batch_size`` against its
+rollout, with a one-line :class:`~mk3s_gym.config.ConfigError`, before ``mk3s train`` writes anything.
+:func:`resolve` turns an entry into the flat mapping that ``mk3s train`` runs with and saves as its run's
 ``config.yaml`` (keys of :func:`keys`).  A key that an entry leaves out takes
 SB3's default for the SB3 keys, as in zoo, or the project default of
 ``_PROJECT`` for the keys of ``mk3s_train.yaml``; ``n_timesteps``, ``policy``
@@ -33,6 +34,7 @@ import yaml
 
 from mk3s_gym import ENV_IDS
 from mk3s_gym.config import ConfigError
+from mk3s_gym.tasks import TRAIN_TASK_SEEDS
 
 ALGO_NAMES = ("ppo", "sac", "td3")
 #: File names of the built-in configs (package ``mk3s_gym.configs``, the repository's ``configs/``).
@@ -43,29 +45,54 @@ ARC_WRAPPER = "mk3s_gym.agents.common.ArcPriorWrapper"
 #: The only ``policy`` of a zoo entry that mk3s train takes (``policy: corner`` of mk3s_train.yaml swaps it).
 ZOO_POLICY = "MlpPolicy"
 
-# Value kinds: "pos" int >= 1, "int" int >= 0, "float" finite >= 0, "real" finite, "unit" in (0, 1],
-# "arch" non-empty list of positive ints; the rest are choices or special cases of _check.
+# Value kinds: "pos" int >= 1, "int" int >= 0, "float" finite >= 0, "unit" in (0, 1], "frac" in [0, 1],
+# "log_std" in [LOG_STD_RANGE], "arch" non-empty list of positive ints (at most MAX_LAYERS of at most
+# MAX_WIDTH); the rest are choices or special cases of _check.  Ints may also have an upper bound (_MAX).
 _HEAD = (("n_envs", "pos"), ("total_timesteps", "pos"), ("net_arch", "arch"), ("activation", "activation"),
          ("eval_freq", "int"), ("eval_tasks", "pos"), ("checkpoint_freq", "pos"), ("obs_stats_tasks", "pos"),
          ("pretrain_tasks", "int"), ("pretrain_epochs", "pos"), ("pretrain_lr", "float"),
          ("pretrain_workers", "pos"), ("prior", "prior"), ("prior_accel_fraction", "unit"))  # fmt: skip
 _OFF_POLICY = (("learning_rate", "float"), ("buffer_size", "pos"), ("learning_starts", "int"),
-               ("batch_size", "pos"), ("tau", "float"), ("gamma", "float"), ("train_freq", "pos"),
+               ("batch_size", "pos"), ("tau", "unit"), ("gamma", "unit"), ("train_freq", "pos"),
                ("gradient_steps", "pos"))  # fmt: skip
 #: Every resolved key and its kind, in the order of a run's config.yaml.
 _KINDS: dict[str, dict[str, str]] = {
     "ppo": dict(_HEAD + (
         ("learning_rate", "float"), ("n_steps", "pos"), ("batch_size", "pos"), ("n_epochs", "pos"),
-        ("gamma", "float"), ("gae_lambda", "float"), ("clip_range", "float"), ("ent_coef", "float"),
-        ("vf_coef", "float"), ("max_grad_norm", "float"), ("log_std_init", "real"), ("pole_log_std_init", "real"),
+        ("gamma", "unit"), ("gae_lambda", "frac"), ("clip_range", "float"), ("ent_coef", "float"),
+        ("vf_coef", "float"), ("max_grad_norm", "float"), ("log_std_init", "log_std"),
+        ("pole_log_std_init", "log_std"),
         ("policy", "policy"), ("corner_hidden", "pos"), ("corner_convs", "int"), ("pretrain_vt_scale", "unit"),
         ("pretrain_pole_scale", "unit"), ("pretrain_labels", "labels"), ("residual_log_range", "log_range"),
         ("pole_prior", "pole_prior"), ("plannable", "bool"),
     )),
-    "sac": dict(_HEAD + _OFF_POLICY + (("ent_coef", "ent_coef"), ("log_std_init", "real"))),
+    "sac": dict(_HEAD + _OFF_POLICY + (("ent_coef", "ent_coef"), ("log_std_init", "log_std"))),
     "td3": dict(_HEAD + _OFF_POLICY + (("policy_delay", "pos"), ("target_policy_noise", "float"),
                                        ("target_noise_clip", "float"), ("action_noise_sigma", "float"))),
 }  # fmt: skip
+#: Initial log std of the Gaussian policies (action units): SB3's SAC clamps its log std to this range,
+#: std 2e-9 to 7.4; beyond e^2 the actions of [-1, 1] are noise, and exp(1000) is inf (NaN actions).
+LOG_STD_RANGE = (-20.0, 2.0)
+#: Samples a buffer may hold: PPO's rollout (n_steps * n_envs) and SAC's and TD3's replay buffer
+#: (buffer_size) and mini-batch.  About 1.5 kB a sample on the v1 observation (349 float32), 3 kB in
+#: a replay buffer (obs and next obs): 1.5 to 3 GB; SB3's default replay buffer (1e6) fits.
+MAX_SAMPLES = 2**20
+MAX_ENVS = 1024  # sub-envs, stepped in this one process
+MAX_WIDTH, MAX_LAYERS = 4096, 16  # hidden layers (net_arch, corner_hidden): a 4096 x 4096 layer is 64 MB
+#: Upper bounds of int keys, with why: beyond them a run dies of memory or of a numpy error after
+#: writing its run directory (the task seeds), so the loader says so first.
+_MAX: dict[str, tuple[int, str]] = {
+    "n_envs": (MAX_ENVS, "sub-envs stepped in one process"),
+    "n_steps": (MAX_SAMPLES, "the rollout buffer holds n_steps * n_envs samples"),
+    "buffer_size": (MAX_SAMPLES, "replay buffer samples held in memory"),
+    "batch_size": (MAX_SAMPLES, "samples per mini-batch"),
+    "obs_stats_tasks": (TRAIN_TASK_SEEDS[1] - TRAIN_TASK_SEEDS[0], "distinct training tasks"),
+    "pretrain_tasks": (TRAIN_TASK_SEEDS[1] - TRAIN_TASK_SEEDS[0], "distinct training tasks"),
+    "eval_tasks": (10_000, "validation tasks solved and simulated at every evaluation"),
+    "pretrain_workers": (64, "worker processes started at once"),
+    "corner_hidden": (MAX_WIDTH, "feature width"),
+    "corner_convs": (MAX_LAYERS, "convolution layers"),
+}
 #: Keys that are SB3 constructor keywords under the same name in a zoo entry.
 SB3_KEYS: dict[str, tuple[str, ...]] = {
     "ppo": ("learning_rate", "n_steps", "batch_size", "n_epochs", "gamma", "gae_lambda", "clip_range", "ent_coef",
@@ -211,17 +238,27 @@ def _check(key: str, value: Any, kind: str, where: str) -> Any:
     if isinstance(value, bool):
         raise ConfigError(f"{w} = {value!r}: booleans are not hyperparameters here")
     if kind == "ent_coef" and isinstance(value, str):
-        if value == "auto" or value.startswith("auto_"):
+        if value == "auto":
             return value
-        raise ConfigError(f"{w} = {value!r} must be a number, 'auto' or 'auto_<init>'")
+        # SB3 asserts on an initial value <= 0 and float()s the rest bare: say so here, before the run
+        init = value.removeprefix("auto_") if value.startswith("auto_") else None
+        try:
+            ok = init is not None and math.isfinite(float(init)) and float(init) > 0
+        except ValueError:
+            ok = False
+        if ok:
+            return value
+        raise ConfigError(f"{w} = {value!r} must be a number >= 0, 'auto' or 'auto_<init>' with an init > 0")
     if kind in ("pos", "int"):
         least = 1 if kind == "pos" else 0
         if not isinstance(value, int):
             raise ConfigError(f"{w} = {value!r} must be an integer")
-        if value < least:
-            raise ConfigError(f"{w} = {value} must be >= {least}")
+        most, why = _MAX.get(key.rsplit(".", 1)[-1], (None, ""))
+        if value < least or (most is not None and value > most):
+            valid = f">= {least}" if most is None else f"in [{least}, {most}] ({why})"
+            raise ConfigError(f"{w} = {value} must be {valid}")
         return value
-    if kind in ("float", "real", "unit", "ent_coef"):
+    if kind in ("float", "log_std", "unit", "frac", "ent_coef"):
         if not isinstance(value, (int, float)):
             hint = ""
             if isinstance(value, str):
@@ -233,13 +270,19 @@ def _check(key: str, value: Any, kind: str, where: str) -> Any:
             raise ConfigError(f"{w} = {value!r} must be finite")
         if kind == "unit" and not 0 < value <= 1:
             raise ConfigError(f"{w} = {value} must be in (0, 1]")
+        if kind == "frac" and not 0 <= value <= 1:
+            raise ConfigError(f"{w} = {value} must be in [0, 1]")
+        lo, hi = LOG_STD_RANGE
+        if kind == "log_std" and not lo <= value <= hi:
+            raise ConfigError(f"{w} = {value} must be in [{lo:g}, {hi:g}] (a std from {math.exp(lo):.0e} to "
+                              f"{math.exp(hi):.1f} action units)")  # fmt: skip
         if kind in ("float", "ent_coef") and value < 0:
             raise ConfigError(f"{w} = {value} must be >= 0")
         return float(value)
     if kind == "arch":
-        if not (isinstance(value, list) and value and all(isinstance(x, int) and not isinstance(x, bool) and x > 0
-                                                         for x in value)):  # fmt: skip
-            raise ConfigError(f"{w} = {value!r} must be a non-empty list of positive integers")
+        if not (isinstance(value, list) and 0 < len(value) <= MAX_LAYERS and all(
+                isinstance(x, int) and not isinstance(x, bool) and 0 < x <= MAX_WIDTH for x in value)):  # fmt: skip
+            raise ConfigError(f"{w} = {value!r} must be a list of 1 to {MAX_LAYERS} layer widths in [1, {MAX_WIDTH}]")
         return list(value)
     choices = {"prior": ("none", "arc"), "policy": ("mlp", "corner"), "activation": ("tanh", "relu"),
                "labels": ("analytic", "family")}[kind]  # fmt: skip
@@ -261,7 +304,39 @@ def check_resolved(hp: Any, algo: str, where: str) -> dict[str, Any]:
     missing = [k for k in kinds if k not in merged]
     if missing:
         raise ConfigError(f"{where}: missing {', '.join(missing)}")
-    return {k: _check(k, merged[k], kinds[k], where) for k in kinds}
+    out = {k: _check(k, merged[k], kinds[k], where) for k in kinds}
+    _check_together(out, algo, where)
+    return out
+
+
+def _divisors_near(n: int, b: int) -> list[int]:
+    """The divisors of ``n`` (>= 2) just below and just above ``b``."""
+    divs = sorted({d for i in range(1, math.isqrt(n) + 1) if n % i == 0 for d in (i, n // i)} - {1})
+    below, above = [d for d in divs if d < b], [d for d in divs if d > b]
+    return below[-1:] + above[:1]
+
+
+def _check_together(hp: Mapping[str, Any], algo: str, where: str, given: Any = None) -> None:
+    """The checks of several keys at once (``hp``: checked values, PPO's rollout keys all present;
+    ``given``: the keys the entry sets, the others named as defaults)."""
+    if algo != "ppo":
+        return
+
+    def shown(k: str) -> str:
+        return f"{hp[k]}" if given is None or k in given else f"{hp[k]} (the default)"
+
+    rollout = hp["n_steps"] * hp["n_envs"]
+    what = f"n_steps * n_envs = {shown('n_steps')} * {shown('n_envs')} = {rollout}"
+    if rollout > MAX_SAMPLES:
+        raise ConfigError(f"{where}: {what} must be <= {MAX_SAMPLES} (2**20 samples of PPO's rollout buffer, "
+                          "held in memory)")  # fmt: skip
+    # SB3 asserts batch_size > 1 (advantage normalisation), warns on a truncated last mini-batch
+    # and silently shrinks one larger than the rollout: only a divisor trains as written.
+    b = hp["batch_size"]
+    if b < 2 or rollout % b:
+        near = _divisors_near(rollout, b)
+        hint = f"e.g. {' or '.join(map(str, near))}" if near else "n_steps * n_envs must be at least 2 for one"
+        raise ConfigError(f"{where}.batch_size = {shown('batch_size')} must be a divisor >= 2 of {what} ({hint})")
 
 
 # --------------------------------------------------------------------------------------------
@@ -399,6 +474,8 @@ def parse_zoo_entry(entry: Any, algo: str, where: str) -> dict[str, Any]:
                          ("policy_kwargs", "mk3s train needs its net_arch")):  # fmt: skip
         if zoo_key not in entry:
             raise ConfigError(f"{where}: {zoo_key} is missing ({why})")
+    if algo == "ppo" and {"n_steps", "batch_size", "n_envs"} & set(checked):  # SB3's defaults agree together
+        _check_together({**_sb3_defaults(algo), **checked}, algo, where, checked)
     return checked
 
 
@@ -444,22 +521,79 @@ def parse_extras(doc: Any, where: str) -> dict[str, dict[str, dict[str, Any]]]:
     return out
 
 
+class _YamlLoader(yaml.SafeLoader):
+    """SafeLoader, but a key given twice in one mapping is an error: PyYAML silently keeps the last."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        seen: set[Any] = set()
+        for key_node, _ in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":  # <<: merged keys may be overridden
+                continue
+            key = self.construct_object(key_node, deep=True)
+            try:
+                again = key in seen
+                seen.add(key)
+            except TypeError:  # unhashable: SafeLoader's own error says so
+                continue
+            if again:
+                raise yaml.constructor.ConstructorError(None, None, f"the key {key!r} is given twice",
+                                                        key_node.start_mark)  # fmt: skip
+        return super().construct_mapping(node, deep=deep)
+
+
+def _one_line(text: Any) -> str:
+    return " ".join(str(text).split())
+
+
+def _at(mark: Any) -> str:
+    return f"line {mark.line + 1}, column {mark.column + 1}"
+
+
+def parse_yaml(text: str, where: str) -> Any:
+    """``text`` as YAML (plain types; an empty document is ``{}``), every error one line naming ``where``.
+
+    PyYAML's own messages span 5 lines (a context, a problem and the text under a caret):
+    this keeps the problem and both positions.
+    """
+    try:
+        doc = yaml.load(text, Loader=_YamlLoader)  # noqa: S506  (a SafeLoader)
+    except yaml.MarkedYAMLError as exc:
+        mark = exc.problem_mark or exc.context_mark
+        head = f" at {_at(mark)}" if mark is not None else ""
+        ctx = ""
+        if exc.problem and exc.context and exc.context_mark is not None:
+            ctx = f" ({_one_line(exc.context)} at {_at(exc.context_mark)})"
+        problem = _one_line(exc.problem or exc.context or "unreadable")
+        raise ConfigError(f"{where}: not valid YAML{head}: {problem}{ctx}") from None
+    except yaml.YAMLError as exc:  # unmarked: the reader's (a control character, at a position)
+        raise ConfigError(f"{where}: not valid YAML: {_one_line(exc)}") from None
+    except RecursionError:  # PyYAML composes nested nodes recursively
+        raise ConfigError(f"{where}: not valid YAML: lists or mappings nested too deeply to read") from None
+    except (ValueError, TypeError, AttributeError, OverflowError) as exc:
+        # SafeLoader's constructors raise these bare on a tagged value they cannot convert (!!int abc,
+        # !!timestamp x, !!map [1])
+        raise ConfigError(f"{where}: not valid YAML: a tagged value cannot be read ({_one_line(exc)[:80]})") from None
+    return {} if doc is None else doc
+
+
+def read_yaml(path: str | Path, what: str = "") -> Any:
+    """The YAML document of the file ``path`` (:func:`parse_yaml`); a file that cannot be read is one line too."""
+    try:
+        text = Path(path).read_text()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read{what}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: cannot read{what}: not UTF-8 text (byte {exc.start})") from None
+    return parse_yaml(text, str(path))
+
+
 def _read(path: str | Path | None, name: str) -> tuple[Any, str]:
     """The YAML document of ``path`` (None: the built-in ``name``) and how errors name it."""
     from mk3s_gym.defaults import config_text
 
     if path is None:
-        where, text = f"configs/{name}", config_text(name)
-    else:
-        where = str(path)
-        try:
-            text = Path(path).read_text()
-        except OSError as exc:
-            raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
-    try:
-        return yaml.safe_load(text) or {}, where
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{where}: not valid YAML: {str(exc).splitlines()[0]}") from None
+        return parse_yaml(config_text(name), f"configs/{name}"), f"configs/{name}"
+    return read_yaml(path), str(path)
 
 
 def load_zoo(path: str | Path | None, algo: str) -> dict[str, dict[str, Any]]:
@@ -485,6 +619,23 @@ def load_config(
     zoo = load_zoo(conf_file, algo)
     more = load_extras(extras)
     return {env_id: {algo: {**hp, **more.get(env_id, {}).get(algo, {})}} for env_id, hp in zoo.items()}
+
+
+def zoo_values(path: str | Path | None, algo: str, env_id: str) -> dict[str, Any] | None:
+    """Every resolved key that a zoo file decides for (env_id, algo): its entry's, SB3's defaults for the
+    rest (the keys of ``mk3s_train.yaml`` aside); None: the file has no entry for env_id."""
+    entry = load_zoo(path, algo).get(env_id)
+    if entry is None:
+        return None
+    d = defaults(algo)
+    return {k: entry[k] if k in entry else d[k] for k in _KINDS[algo] if k not in _PROJECT[algo]}
+
+
+def extras_values(path: str | Path | None, algo: str, env_id: str) -> dict[str, Any]:
+    """Every key of ``mk3s_train.yaml`` for (env_id, algo) in the file ``path``, the project defaults filling in."""
+    _algo(algo)
+    return {**{k: v for k, v in defaults(algo).items() if k in _PROJECT[algo]},
+            **load_extras(path).get(env_id, {}).get(algo, {})}  # fmt: skip
 
 
 def load_agents(directory: str | Path | None = None) -> dict[str, dict[str, dict[str, Any]]]:

@@ -56,6 +56,8 @@ POLE_BIAS = (0.5340, 0.5340, 0.8826)
 #: Exit code after Ctrl-C (128 + SIGINT), as a shell reports it.
 EXIT_INTERRUPTED = 130
 ALGO_CHOICES = ("ppo", "sac", "td3")
+#: The largest --seed: SB3 seeds numpy's legacy generator with it, which takes 32 bits.
+MAX_SEED = 2**32 - 1
 
 
 def packaged_config() -> Path:
@@ -87,18 +89,20 @@ class RunSpec:
 
     @staticmethod
     def from_yaml(path: Path) -> RunSpec:
-        from mk3s_gym.agents.config import check_resolved
+        from mk3s_gym.agents.config import check_resolved, read_yaml
 
-        try:
-            doc = yaml.safe_load(path.read_text())
-        except (OSError, yaml.YAMLError) as exc:
-            raise ConfigError(f"{path}: cannot read the run's config: {exc}") from None
+        doc = read_yaml(path, " the run's config")
         if not isinstance(doc, dict) or set(doc) != {"algo", "env", "seed", "total_timesteps", "hyperparams"}:
             raise ConfigError(f"{path}: not a config.yaml written by mk3s train")
         if doc["algo"] not in ALGO_CHOICES or doc["env"] not in ENV_IDS:
             raise ConfigError(f"{path}: algo {doc['algo']!r} on env {doc['env']!r} is not a run of mk3s train")
+        for key, lo, hi in (("seed", 0, MAX_SEED), ("total_timesteps", 1, None)):
+            v = doc[key]
+            if not isinstance(v, int) or isinstance(v, bool) or v < lo or (hi is not None and v > hi):
+                valid = f"an integer in [{lo}, {hi}]" if hi is not None else f"an integer >= {lo}"
+                raise ConfigError(f"{path}: {key} = {v!r} must be {valid}")
         hp = check_resolved(doc["hyperparams"], doc["algo"], f"{path}: hyperparams")
-        return RunSpec(doc["algo"], doc["env"], int(doc["seed"]), int(doc["total_timesteps"]), hp)
+        return RunSpec(doc["algo"], doc["env"], doc["seed"], doc["total_timesteps"], hp)
 
 
 # --------------------------------------------------------------------------------------------
@@ -642,6 +646,14 @@ def train(
         if remaining > 0:
             model.learn(remaining, callback=[*cbs, StopOnRequest()], reset_num_timesteps=not resume,
                         tb_log_name="run", progress_bar=False)  # fmt: skip
+    except ValueError as exc:
+        # torch's distributions refuse a NaN or inf mean or std with the whole tensor in the message
+        # (dozens of lines): a diverged run, from hyperparameters no single bound can rule out.
+        if "invalid values" not in str(exc):
+            raise
+        raise ConfigError(f"training diverged by step {model.num_timesteps}: the policy's actions are NaN or "
+                          f"infinite; lower learning_rate ({spec.hyperparams['learning_rate']:g}) or "
+                          "log_std_init") from None  # fmt: skip
     finally:
         if in_main and previous is not None:
             signal.signal(signal.SIGINT, previous)
@@ -689,11 +701,14 @@ def train(
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from mk3s_gym.cli import int_at_least as _int_at_least
 
-    p.add_argument("--algo", choices=ALGO_CHOICES, default="ppo", help="algorithm (default: ppo)")
+    # The defaults of --algo, --env and --seed are None here and filled in by run(): with --resume a
+    # flag that was given must match the run, and one left out must not be taken for a value.
+    p.add_argument("--algo", choices=ALGO_CHOICES, default=None, help="algorithm (default: ppo)")
     p.add_argument(
-        "--env", default=CHAPTER_ENV, metavar="ID", help=f"env id (default: {CHAPTER_ENV}); one of {', '.join(ENV_IDS)}"
+        "--env", default=None, metavar="ID", help=f"env id (default: {CHAPTER_ENV}); one of {', '.join(ENV_IDS)}"
     )  # noqa: E501
-    p.add_argument("--seed", type=_int_at_least(0), default=0, help="seed of the agent and the env (default: 0)")
+    p.add_argument("--seed", type=_int_at_least(0, MAX_SEED), default=None,
+                   help=f"seed of the agent and the env, at most {MAX_SEED} (default: 0)")  # fmt: skip
     p.add_argument("--total-timesteps", type=_int_at_least(1), default=None, metavar="N",
                    help="env steps (one trajectory each); default: the zoo entry's n_timesteps")  # fmt: skip
     p.add_argument("--conf-file", type=Path, default=None, metavar="YML",
@@ -708,12 +723,44 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--out", type=str, default=None, metavar="DIR", help="run directory (default: runs/<env>-<algo>-<seed>)"
     )  # noqa: E501
     p.add_argument(
-        "--resume", type=Path, default=None, metavar="DIR", help="continue the run in DIR to its total step count"
-    )  # noqa: E501
+        "--resume", type=Path, default=None, metavar="DIR",
+        help="continue the run in DIR to its total step count, with its config.yaml; --algo, --env, --seed, "
+             "--total-timesteps, --conf-file, --mk3s-config and --out may be given only as the run has them",
+    )  # fmt: skip
     p.add_argument("--vec", choices=VEC_BACKENDS, default="native",
                    help="vector env: the env's native one, one batched call per step (default), or SB3's "
                         "DummyVecEnv of single envs (same observations and rewards)")  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def check_resume_flags(args: argparse.Namespace, spec: RunSpec, run_dir: Path) -> None:
+    """Refuse a flag given with ``--resume`` whose value differs from the resumed run's.
+
+    The run continues as its config.yaml has it; before, such flags were silently ignored.
+    ``--vec`` may differ: both vector envs give the same steps, and each session records its own.
+    """
+    from mk3s_gym.agents.config import extras_values, zoo_values
+
+    for flag, given, was in (("--algo", args.algo, spec.algo), ("--env", args.env, spec.env),
+                             ("--seed", args.seed, spec.seed),
+                             ("--total-timesteps", args.total_timesteps, spec.total_timesteps)):  # fmt: skip
+        if given is not None and given != was:
+            raise ConfigError(f"{flag} {given} conflicts with the resumed run's {was}; drop it or start a new run")
+    if args.out is not None and Path(args.out).resolve() != run_dir.resolve():
+        raise ConfigError(f"--out {args.out} conflicts with --resume {run_dir}: a run resumes in its own directory; "
+                          "drop --out")  # fmt: skip
+    for flag, path, values in (("--conf-file", args.conf_file, zoo_values),
+                               ("--mk3s-config", args.mk3s_config, extras_values)):  # fmt: skip
+        if path is None:
+            continue
+        got = values(path, spec.algo, spec.env)
+        if got is None:
+            raise ConfigError(f"{flag} {path} has no entry for the resumed run's {spec.env}; "
+                              "drop it or start a new run")  # fmt: skip
+        for key, value in got.items():
+            if spec.hyperparams[key] != value:
+                raise ConfigError(f"{flag} {path} conflicts with the resumed run's {key} = {spec.hyperparams[key]!r} "
+                                  f"(the file gives {value!r}); drop it or start a new run")  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:
@@ -724,32 +771,39 @@ def run(args: argparse.Namespace) -> int:
         argv = sys.argv[2:] if sys.argv[1:2] == ["train"] else sys.argv[1:]
     command = "mk3s train " + " ".join(argv)
     try:
+        if getattr(args, "config", None) is not None:
+            raise ConfigError(
+                f"--config {args.config} is gone: the hyperparameters are rl-baselines3-zoo files now; pass "
+                f"--conf-file configs/{args.algo or 'ppo'}.yml (zoo's format) and --mk3s-config "
+                "configs/mk3s_train.yaml (the project-only settings); docs/training.md"
+            )
         if args.resume is not None:
             run_dir = args.resume
             if not (run_dir / "config.yaml").is_file():
                 raise ConfigError(f"--resume {run_dir}: no config.yaml there (not a run directory of mk3s train)")
             spec = RunSpec.from_yaml(run_dir / "config.yaml")
+            check_resume_flags(args, spec, run_dir)
+            if latest_checkpoint(run_dir) is None:  # before the env is built: nothing to continue from
+                raise ConfigError(f"--resume {run_dir}: no checkpoint in {run_dir / 'checkpoints'}; "
+                                  "start a new run instead")  # fmt: skip
             if not args.no_progress:
                 print(f"mk3s train: {spec.algo} on {spec.env}, {spec.total_timesteps} steps", file=sys.stderr)
             summary = train(spec, run_dir, resume=True, progress=not args.no_progress, command=command, vec=args.vec)
         else:
-            if getattr(args, "config", None) is not None:
-                raise ConfigError(
-                    f"--config {args.config} is gone: the hyperparameters are rl-baselines3-zoo files now; pass "
-                    f"--conf-file configs/{args.algo}.yml (zoo's format) and --mk3s-config configs/mk3s_train.yaml "
-                    "(the project-only settings); docs/training.md"
-                )
-            if args.env not in ENV_IDS:
-                raise ConfigError(f"--env {args.env!r} is not an env id; valid: {', '.join(ENV_IDS)}")
-            cfg = load_config(args.algo, args.conf_file, args.mk3s_config)
-            if args.env not in cfg:
-                where = args.conf_file or f"configs/{args.algo}.yml"
-                raise ConfigError(f"{where}: no entry for {args.env} (rl-zoo3 needs one too)")
-            hp = resolve(cfg, args.env, args.algo)
+            algo = args.algo or "ppo"
+            env_id = args.env or CHAPTER_ENV
+            seed = 0 if args.seed is None else args.seed
+            if env_id not in ENV_IDS:
+                raise ConfigError(f"--env {env_id!r} is not an env id; valid: {', '.join(ENV_IDS)}")
+            cfg = load_config(algo, args.conf_file, args.mk3s_config)
+            if env_id not in cfg:
+                where = args.conf_file or f"configs/{algo}.yml"
+                raise ConfigError(f"{where}: no entry for {env_id} (rl-zoo3 needs one too)")
+            hp = resolve(cfg, env_id, algo)
             total = args.total_timesteps or hp["total_timesteps"]
-            spec = RunSpec(args.algo, args.env, args.seed, total, hp)
-            short = args.env.split("/")[-1].split("-")[0].lower()
-            run_dir = Path("runs") / f"{short}-{args.algo}-{args.seed}" if args.out is None else Path(args.out)
+            spec = RunSpec(algo, env_id, seed, total, hp)
+            short = env_id.split("/")[-1].split("-")[0].lower()
+            run_dir = Path("runs") / f"{short}-{algo}-{seed}" if args.out is None else Path(args.out)
             try:  # before any work: a file, an empty path or an unwritable place is exit 2 at once
                 prepare_output_dir(args.out if args.out is not None else run_dir)
             except OutputDirError as exc:

@@ -393,10 +393,13 @@ class LinearResponse:
 
 
 @numba.njit(cache=True)
-def _linear_kernel(
+def linear_kernel(
     u: FloatArray, th0: FloatArray, kp: FloatArray, kv: FloatArray, Ad: FloatArray, Bd: FloatArray,
     th: FloatArray, thd: FloatArray, z: FloatArray, z_end: FloatArray,
 ) -> None:  # fmt: skip
+    """The compiled loop of :func:`linear_response`: the servo without its limit, from ``th0`` (3,) at
+    rest, through the exact ZOH transitions ``Ad`` (3, 2, 2), ``Bd`` (3, 2), into ``th``, ``thd``
+    (rad, rad/s), ``z`` and ``z_end`` (rad/s^2), each (N, 3); no checks (:func:`linear_response`'s)."""
     for j in range(3):
         x0 = th0[j]
         x1 = 0.0
@@ -442,7 +445,7 @@ def linear_response(u: FloatArray, servo: ServoParams, th0: FloatArray | None = 
     th0a = u[0].copy() if th0 is None else _joint_state(th0, "th0", "rad")
     tr = servo.zoh
     th, thd, z, z_end = (np.empty_like(u) for _ in range(4))
-    _linear_kernel(
+    linear_kernel(
         u, th0a, np.asarray(servo.kp, float), np.asarray(servo.kv, float), tr.Ad, tr.Bd, th, thd, z, z_end
     )
     return LinearResponse(th, thd, z, z_end)

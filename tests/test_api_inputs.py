@@ -22,7 +22,7 @@ from mk3s_gym.arm import ArmParams, fk, ik, jacobian, jdot_qd, solve3
 from mk3s_gym.compensator import DiscreteCompensator, Poles, design, iir3, tustin_design
 from mk3s_gym.planner import PlannerInput, TrajectorySample, kernels, plan
 from mk3s_gym.planner.input import MAX_VIA_POINTS, MIN_CORNER_VELOCITY_FRACTION
-from mk3s_gym.servo import SUBSTEPS, ServoParams, _linear_kernel, linear_response, simulate, simulate_kernel
+from mk3s_gym.servo import SUBSTEPS, ServoParams, linear_kernel, linear_response, simulate, simulate_kernel
 
 SETTINGS = settings(max_examples=30, deadline=None, derandomize=True, database=None)
 
@@ -125,7 +125,7 @@ def test_valid_servo_input_gives_the_kernels_numbers_bit_for_bit(n, seed, th0, t
     assert np.array_equal(res.saturated, sat)
     lin = linear_response(u, SERVO, th0=th0_in)
     lref = [np.empty((n, 3)) for _ in range(4)]
-    _linear_kernel(u, th0.copy(), np.asarray(SERVO.kp, float), np.asarray(SERVO.kv, float), tr.Ad, tr.Bd, *lref)
+    linear_kernel(u, th0.copy(), np.asarray(SERVO.kp, float), np.asarray(SERVO.kv, float), tr.Ad, tr.Bd, *lref)
     for got, want in zip((lin.th, lin.thd, lin.z, lin.z_end), lref):
         assert np.array_equal(got, want)
     # The default start (at rest at u[0]) is the same call with th0 = u[0].
