@@ -53,13 +53,13 @@ _HEAD = (("n_envs", "pos"), ("total_timesteps", "pos"), ("net_arch", "arch"), ("
          ("pretrain_tasks", "int"), ("pretrain_epochs", "pos"), ("pretrain_lr", "float"),
          ("pretrain_workers", "pos"), ("prior", "prior"), ("prior_accel_fraction", "unit"))  # fmt: skip
 _OFF_POLICY = (("learning_rate", "float"), ("buffer_size", "pos"), ("learning_starts", "int"),
-               ("batch_size", "pos"), ("tau", "unit"), ("gamma", "unit"), ("train_freq", "pos"),
+               ("batch_size", "pos"), ("tau", "unit"), ("gamma", "frac"), ("train_freq", "pos"),
                ("gradient_steps", "pos"))  # fmt: skip
 #: Every resolved key and its kind, in the order of a run's config.yaml.
 _KINDS: dict[str, dict[str, str]] = {
     "ppo": dict(_HEAD + (
         ("learning_rate", "float"), ("n_steps", "pos"), ("batch_size", "pos"), ("n_epochs", "pos"),
-        ("gamma", "unit"), ("gae_lambda", "frac"), ("clip_range", "float"), ("ent_coef", "float"),
+        ("gamma", "frac"), ("gae_lambda", "frac"), ("clip_range", "float"), ("ent_coef", "float"),
         ("vf_coef", "float"), ("max_grad_norm", "float"), ("log_std_init", "log_std"),
         ("pole_log_std_init", "log_std"),
         ("policy", "policy"), ("corner_hidden", "pos"), ("corner_convs", "int"), ("pretrain_vt_scale", "unit"),
@@ -330,13 +330,13 @@ def _check_together(hp: Mapping[str, Any], algo: str, where: str, given: Any = N
     if rollout > MAX_SAMPLES:
         raise ConfigError(f"{where}: {what} must be <= {MAX_SAMPLES} (2**20 samples of PPO's rollout buffer, "
                           "held in memory)")  # fmt: skip
-    # SB3 asserts batch_size > 1 (advantage normalisation), warns on a truncated last mini-batch
-    # and silently shrinks one larger than the rollout: only a divisor trains as written.
+    # SB3 asserts batch_size > 1 (advantage normalisation) and silently shrinks one larger than the
+    # rollout; one that does not divide it trains with a shorter last mini-batch, as in rl-zoo (SB3 warns).
     b = hp["batch_size"]
-    if b < 2 or rollout % b:
-        near = _divisors_near(rollout, b)
+    if b < 2 or b > rollout:
+        near = [d for d in _divisors_near(rollout, b) if d <= rollout]
         hint = f"e.g. {' or '.join(map(str, near))}" if near else "n_steps * n_envs must be at least 2 for one"
-        raise ConfigError(f"{where}.batch_size = {shown('batch_size')} must be a divisor >= 2 of {what} ({hint})")
+        raise ConfigError(f"{where}.batch_size = {shown('batch_size')} must be in [2, {what}] ({hint})")
 
 
 # --------------------------------------------------------------------------------------------

@@ -126,14 +126,14 @@ def build_parser() -> argparse.ArgumentParser:
         "(simulated, backed off toward the analytical settings where it breaks a constraint, as mk3s tune "
         "--method policy does), against the analytical settings and a search from them: per task v_t (m/s), "
         "poles (1/s), reward, cycle time (s), max contour error (m), saturation, constraints, regret vs search "
-        "and times.  Writes report.json, report.md, config.yaml (the resolved options) and three PNGs.",
+        "and times.  Writes report.json, report.md, evaluate.yaml (the resolved options) and three PNGs.",
     )
     add_arguments(p)
     return p
 
 
 def resolved_config(args: argparse.Namespace, model: str) -> dict[str, object]:
-    """The run's options with their defaults filled in, as ``config.yaml`` records them.
+    """The run's options with their defaults filled in, as ``evaluate.yaml`` records them.
 
     ``workers``: None is every core (or, with ``ray``, as many tasks as Ray schedules); the
     report does not depend on it but for its timings."""

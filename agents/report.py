@@ -281,7 +281,8 @@ REPORT_FILES = ("report.json", "report.md", "vt_learned_vs_analytic.png", "regre
 
 def write_report(report: Report, out_dir: str | Path, config: Mapping[str, object] | None = None) -> list[Path]:
     """Write :data:`REPORT_FILES` to ``out_dir``, and with ``config`` (the run's resolved options)
-    ``config.yaml`` too; each file whole or not at all.
+    ``evaluate.yaml`` too (not config.yaml: an --out that is a training run keeps its own); each
+    file whole or not at all.
 
     report.json holds: ``format``, ``env_id``, ``episodes``, ``task_seeds``,
     ``budget``, ``reward_params``, ``policy`` (source, env_id, max_corners,
@@ -307,7 +308,7 @@ def write_report(report: Report, out_dir: str | Path, config: Mapping[str, objec
     }
     if config is not None:
         header = "# mk3s evaluate: resolved options (units: m, s, rad; search budget in generations, evaluations)\n"
-        files["config.yaml"] = (header + yaml.safe_dump(dict(config), sort_keys=False)).encode()
+        files["evaluate.yaml"] = (header + yaml.safe_dump(dict(config), sort_keys=False)).encode()
     written: list[Path] = []
     try:
         for name, data in files.items():

@@ -366,7 +366,7 @@ def test_cli_writes_the_report_deterministically(tmp_path, cli_run) -> None:
     assert set(doc["reference"]) == {str(TEST_TASK_SEED + i) for i in range(N_TASKS)}
     assert "| constraints kept (%)" in (a / "report.md").read_text()
     assert not [p for p in a.iterdir() if p.name.startswith(".")]  # no temporary files left
-    config = yaml.safe_load((a / "config.yaml").read_text())  # the resolved options, defaults filled in
+    config = yaml.safe_load((a / "evaluate.yaml").read_text())  # the resolved options, defaults filled in
     assert config == {
         "model": str(base[1]), "env": "mk3s_gym/RandomPath-v0", "episodes": N_TASKS, "out": str(a), "workers": 1,
         "ray": None, "reference": None, "search": {"generations": 1, "popsize": 2, "polish_evals": 10, "seed": 0},
@@ -504,3 +504,14 @@ def test_a_full_disk_while_writing_the_report_is_one_line_and_leaves_no_output(t
     err = [ln for ln in capsys.readouterr().err.splitlines() if "error" in ln]  # the progress bar aside
     assert len(err) == 1 and err[0].startswith("mk3s evaluate: error: could not write") and calls[-1] in err[0]
     assert not out.exists()
+
+
+def test_evaluating_into_a_training_run_keeps_its_config(tmp_path, capsys) -> None:
+    """``--out`` the run directory of the model scored: the run's config.yaml (what --resume reads)
+    is left as it is; the evaluation's options go to evaluate.yaml."""
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.yaml").write_text("algo: ppo\n")
+    assert cli.main(["--env", CHAPTER_V1, "--workers", "1", "--out", str(run), *TINY_ARGS]) == 0
+    assert (run / "config.yaml").read_text() == "algo: ppo\n"
+    assert yaml.safe_load((run / "evaluate.yaml").read_text())["env"] == CHAPTER_V1

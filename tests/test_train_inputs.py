@@ -97,9 +97,9 @@ def cli_exit(argv: list[str]) -> int:
 @pytest.mark.parametrize(
     "over, named",
     [
-        ({"batch_size": 1}, ("batch_size = 1", "divisor >= 2", "n_steps * n_envs")),  # SB3 asserted
+        ({"batch_size": 1}, ("batch_size = 1", "must be in [2, ", "n_steps * n_envs")),  # SB3 asserted
         ({"policy_kwargs": "dict(net_arch=[8], log_std_init=1000.0)"}, ("log_std_init = 1000.0", "[-20, 2]")),
-        ({"gamma": 2.0}, ("gamma = 2.0", "(0, 1]")),  # trained, exit 0
+        ({"gamma": 2.0}, ("gamma = 2.0", "[0, 1]")),  # trained, exit 0
     ],
 )
 def test_a_bad_zoo_entry_exits_2_with_one_line_and_writes_nothing(tmp_path, over, named) -> None:
@@ -140,17 +140,16 @@ def test_resume_with_another_algo_exits_2_through_the_command(tmp_path) -> None:
         ("ppo", {"n_envs": 100_000_000}, ("n_envs = 100000000", f"[1, {MAX_ENVS}]")),
         ("ppo", {"n_steps": 10_000_000_000_000}, ("n_steps = 10000000000000", f"[1, {MAX_SAMPLES}]")),
         ("ppo", {"n_steps": 2048, "n_envs": 1024, "batch_size": 64}, ("n_steps * n_envs", str(MAX_SAMPLES))),
-        ("ppo", {"batch_size": 3}, ("batch_size = 3", "e.g. 2 or 4")),  # SB3 warned: a truncated mini-batch
         ("ppo", {"batch_size": 16}, ("batch_size = 16", "e.g. 8")),  # SB3 shrank it to the rollout
-        ("ppo", {"n_steps": 100, "batch_size": None}, ("batch_size = 64 (the default)", "e.g. 50 or 100")),
+        ("ppo", {"n_steps": 50, "batch_size": None}, ("batch_size = 64 (the default)", "e.g. 50")),
         ("ppo", {"n_steps": 1, "batch_size": 2}, ("batch_size = 2", "at least 2")),
         ("ppo", {"gae_lambda": 1.5}, ("gae_lambda = 1.5", "[0, 1]")),
-        ("ppo", {"gamma": 0.0}, ("gamma = 0.0", "(0, 1]")),
+        ("ppo", {"gamma": -0.1}, ("gamma = -0.1", "[0, 1]")),
         ("ppo", {"policy_kwargs": "dict(net_arch=[8], log_std_init=-30.0)"}, ("log_std_init = -30.0",)),
         ("ppo", {"policy_kwargs": "dict(net_arch=[1000000000])"}, ("net_arch", "[1, 4096]")),
         ("sac", {"buffer_size": 2 * MAX_SAMPLES}, ("buffer_size", f"[1, {MAX_SAMPLES}]")),
         ("sac", {"tau": 1.5}, ("tau = 1.5", "(0, 1]")),
-        ("sac", {"gamma": 2.0}, ("gamma = 2.0", "(0, 1]")),
+        ("sac", {"gamma": 2.0}, ("gamma = 2.0", "[0, 1]")),
         ("sac", {"ent_coef": "auto_-1"}, ("ent_coef = 'auto_-1'", "init > 0")),  # SB3 asserted
         ("sac", {"ent_coef": "auto_x"}, ("ent_coef = 'auto_x'",)),
         ("sac", {"policy_kwargs": "dict(net_arch=[8], log_std_init=1000.0)"}, ("log_std_init = 1000.0",)),
@@ -296,7 +295,7 @@ def test_resume_without_a_checkpoint_is_refused_before_the_env_is_built(tmp_path
         (lambda doc: doc.update(seed="zero"), "seed = 'zero'"),
         (lambda doc: doc.update(total_timesteps=0), "total_timesteps = 0"),
         (lambda doc: doc["hyperparams"].update(gamma=3.0), "gamma = 3.0"),
-        (lambda doc: doc["hyperparams"].update(batch_size=3), "batch_size = 3"),
+        (lambda doc: doc["hyperparams"].update(batch_size=1), "batch_size = 1"),
         (lambda doc: doc["hyperparams"].update(log_std_init=9.0), "log_std_init = 9.0"),
     ],
 )
@@ -367,10 +366,13 @@ NUMBERS = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(
 @example(2.0, ("ppo", "gamma"))
 @example(0.0, ("sac", "tau"))
 @example(1.0, ("td3", "gamma"))
+@example(0.0, ("ppo", "gamma"))
 def test_a_discount_or_tau_is_taken_exactly_in_0_1(value, algo_key) -> None:
+    """gamma in [0, 1] (0: the one-step episodes' natural discount, as SB3 takes it); tau in (0, 1]."""
     algo, key = algo_key
     entry = {**(BASE if algo == "ppo" else OFF), key: value}
-    if math.isfinite(value) and 0 < value <= 1:
+    low_ok = value >= 0 if key == "gamma" else value > 0
+    if math.isfinite(value) and low_ok and value <= 1:
         assert parse_zoo_entry(entry, algo, "f")[key] == value
     else:
         with pytest.raises(ConfigError, match=key):
@@ -421,9 +423,11 @@ def test_log_std_init_is_taken_exactly_in_its_documented_range(value, which) -> 
 @example(1, 1, 1)
 @example(8, 2, 16)
 @example(8, 1, 16)
-def test_ppo_batch_size_is_taken_when_it_divides_the_rollout(n_steps, n_envs, batch_size) -> None:
+def test_ppo_batch_size_is_taken_from_2_to_the_rollout(n_steps, n_envs, batch_size) -> None:
+    """SB3 asserts on 1 and shrinks a batch larger than the rollout; a non-divisor trains (a shorter
+    last mini-batch, as in rl-zoo)."""
     entry = {**BASE, "n_steps": n_steps, "n_envs": n_envs, "batch_size": batch_size}
-    if batch_size >= 2 and (n_steps * n_envs) % batch_size == 0:
+    if 2 <= batch_size <= n_steps * n_envs:
         assert parse_zoo_entry(entry, "ppo", "f")["batch_size"] == batch_size
     else:
         with pytest.raises(ConfigError, match="batch_size"):
@@ -448,7 +452,7 @@ def test_the_resolved_check_sees_the_same_bounds() -> None:
     """A run's config.yaml (check_resolved) is held to the loader's ranges."""
     good = {"total_timesteps": 8, "net_arch": [8], "n_steps": 8, "batch_size": 8}
     check_resolved(good, "ppo", "c")
-    for bad in ({"gamma": 1.5}, {"gae_lambda": -0.1}, {"batch_size": 3}, {"n_envs": MAX_ENVS + 1},
+    for bad in ({"gamma": 1.5}, {"gae_lambda": -0.1}, {"batch_size": 9}, {"n_envs": MAX_ENVS + 1},
                 {"log_std_init": 2.5}, {"pole_log_std_init": -21.0}):  # fmt: skip
         with pytest.raises(ConfigError, match=next(iter(bad))):
             check_resolved({**good, **bad}, "ppo", "c")
