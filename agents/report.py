@@ -17,7 +17,7 @@ import numpy as np
 import yaml
 
 from mk3s_gym.envs import execute, reward_scales
-from mk3s_gym.io import OutputDirError, atomic_write_bytes
+from mk3s_gym.io import write_files
 from mk3s_gym.planner import path_geometry
 from mk3s_gym.verify import STEP_UP
 
@@ -309,16 +309,4 @@ def write_report(report: Report, out_dir: str | Path, config: Mapping[str, objec
     if config is not None:
         header = "# mk3s evaluate: resolved options (units: m, s, rad; search budget in generations, evaluations)\n"
         files["evaluate.yaml"] = (header + yaml.safe_dump(dict(config), sort_keys=False)).encode()
-    written: list[Path] = []
-    try:
-        for name, data in files.items():
-            atomic_write_bytes(out / name, data)  # temporary file in out/, then os.replace
-            written.append(out / name)
-    except OSError as exc:  # a full disk, a quota: take back this run's files, say so in one line
-        for f in written:
-            f.unlink(missing_ok=True)
-        raise OutputDirError(
-            f"could not write {exc.filename or out}: {exc.strerror or exc}; this run's {len(written)} files "
-            "written so far were removed; free space there or choose another --out"
-        ) from None
-    return written
+    return write_files(out, files)  # each whole; a failed write takes back the others (one-line error)

@@ -276,6 +276,31 @@ def _write_manifest(directory: Path, files: Mapping[str, tuple[str, ...]], comma
     atomic_write_bytes(directory / MANIFEST, (json.dumps(doc, indent=2) + "\n").encode())
 
 
+def _write_error(exc: OSError, directory: Path, written: int) -> OutputDirError:
+    return OutputDirError(
+        f"could not write {exc.filename or directory}: {exc.strerror or exc}; this run's {written} files written "
+        "so far were removed; free space there or choose another --out"
+    )
+
+
+def write_files(directory: str | Path, files: Mapping[str, bytes]) -> list[Path]:
+    """Write ``files`` (name -> bytes) into ``directory``, each whole (:func:`atomic_write_bytes`); the
+    paths written.  If a write fails (a full disk, a quota, a directory made read-only meanwhile),
+    the files this call wrote are removed (an earlier run's outputs they replaced are gone already)
+    and :class:`OutputDirError` says so in one line."""
+    d = Path(directory)
+    written: list[Path] = []
+    try:
+        for name, data in files.items():
+            atomic_write_bytes(d / name, data)
+            written.append(d / name)
+    except OSError as exc:
+        for f in written:
+            f.unlink(missing_ok=True)
+        raise _write_error(exc, d, len(written)) from None
+    return written
+
+
 def write_outputs(directory: str | Path, files: Mapping[str, bytes], command: str) -> WriteReport:
     """Write ``files`` (name -> bytes) into ``directory``, each whole, and remove stale outputs.
 
@@ -293,24 +318,18 @@ def write_outputs(directory: str | Path, files: Mapping[str, bytes], command: st
     new = {name: (_digest(data),) for name, data in files.items()}
     old = read_manifest(d)
     both = {k: tuple(dict.fromkeys(old.get(k, ()) + new.get(k, ()))) for k in {**old, **new}}
-    written: list[Path] = []
     try:
         _write_manifest(d, both, command)
-        for name, data in files.items():
-            atomic_write_bytes(d / name, data)
-            written.append(d / name)
-    except OSError as exc:  # a full disk, a quota, a directory made read-only meanwhile
-        # Take back this run's files (an earlier run's outputs they replaced are gone already); the
-        # widened manifest stays, so the next run still knows every mk3s output here.
-        for f in written:
-            f.unlink(missing_ok=True)
-        if not old:  # no earlier mk3s run here: leave nothing of this one
+    except OSError as exc:
+        raise _write_error(exc, d, 0) from None
+    try:
+        write_files(d, files)
+    except OutputDirError:
+        # The widened manifest stays, so the next run still knows every mk3s output here; with no
+        # earlier mk3s run here, nothing of this one is left.
+        if not old:
             (d / MANIFEST).unlink(missing_ok=True)
-        where = exc.filename or d
-        raise OutputDirError(
-            f"could not write {where}: {exc.strerror or exc}; this run's {len(written)} files written so far "
-            "were removed; free space there or choose another --out"
-        ) from None
+        raise
     removed = []
     for name in sorted(set(old) - set(new)):
         f = d / name

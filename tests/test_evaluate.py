@@ -488,7 +488,9 @@ def test_a_full_disk_while_writing_the_report_is_one_line_and_leaves_no_output(t
     import errno
     import os
 
-    real = rp.atomic_write_bytes
+    import mk3s_gym.io
+
+    real = mk3s_gym.io.atomic_write_bytes
     calls = []
 
     def full(path, data) -> None:
@@ -497,7 +499,7 @@ def test_a_full_disk_while_writing_the_report_is_one_line_and_leaves_no_output(t
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
         real(path, data)
 
-    monkeypatch.setattr(rp, "atomic_write_bytes", full)
+    monkeypatch.setattr(mk3s_gym.io, "atomic_write_bytes", full)
     out = tmp_path / "o"
     args = ["--env", CHAPTER_V1, "--workers", "1", "--out", str(out), *TINY_ARGS]
     assert cli.main(args) == 2
